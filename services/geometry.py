@@ -1,0 +1,87 @@
+"""The drill and the screw path (spec section 1): small frozen value types shared by the core."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.errors import InvalidPath
+
+__all__ = ["Drill", "ScrewPath"]
+
+
+@dataclass(frozen=True)
+class Drill:
+    """A twist drill. Tip height ``h = (D/2) / tan(beta/2)`` (0.901 mm for the defaults)."""
+
+    diameter_mm: float = 3.0
+    vertex_angle_deg: float = 118.0
+    feed_mm_s: float = 0.5
+    spindle_rpm: float = 8000.0
+
+    def __post_init__(self) -> None:
+        for name in ("diameter_mm", "feed_mm_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InvalidPath(f"drill {name} must be a finite number > 0, got {value!r}")
+        if not (math.isfinite(self.vertex_angle_deg) and 0 < self.vertex_angle_deg < 180):
+            raise InvalidPath(
+                f"drill vertex_angle_deg must lie in (0, 180), got {self.vertex_angle_deg!r}"
+            )
+        if not (math.isfinite(self.spindle_rpm) and self.spindle_rpm >= 0):
+            raise InvalidPath(f"drill spindle_rpm must be >= 0, got {self.spindle_rpm!r}")
+
+    @property
+    def radius_mm(self) -> float:
+        return self.diameter_mm / 2.0
+
+    @property
+    def half_angle_rad(self) -> float:
+        return math.radians(self.vertex_angle_deg) / 2.0
+
+    @property
+    def tip_height_mm(self) -> float:
+        return self.radius_mm / math.tan(self.half_angle_rad)
+
+
+@dataclass(frozen=True)
+class ScrewPath:
+    """Entry ``E`` and target ``T`` in the image frame (mm). Depth 0 is at E, along ``u``."""
+
+    entry_mm: tuple[float, float, float]
+    target_mm: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        e = np.asarray(self.entry_mm, dtype=float)
+        t = np.asarray(self.target_mm, dtype=float)
+        if e.shape != (3,) or t.shape != (3,):
+            raise InvalidPath("entry_mm and target_mm must each be three numbers [x, y, z]")
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(t))):
+            raise InvalidPath("entry_mm and target_mm must be finite (no NaN or inf)")
+        if float(np.linalg.norm(t - e)) < 1e-6:
+            raise InvalidPath("entry_mm and target_mm coincide: the path has no direction")
+        object.__setattr__(self, "entry_mm", tuple(float(v) for v in e))
+        object.__setattr__(self, "target_mm", tuple(float(v) for v in t))
+
+    @property
+    def entry(self) -> np.ndarray:
+        return np.asarray(self.entry_mm, dtype=np.float64)
+
+    @property
+    def target(self) -> np.ndarray:
+        return np.asarray(self.target_mm, dtype=np.float64)
+
+    @property
+    def length_mm(self) -> float:
+        return float(np.linalg.norm(self.target - self.entry))
+
+    @property
+    def axis(self) -> np.ndarray:
+        """Unit vector ``u = (T - E) / |T - E|``."""
+        return (self.target - self.entry) / self.length_mm
+
+    def point_at(self, depth_mm: float) -> np.ndarray:
+        """The tip position in the image frame at ``depth_mm``."""
+        return self.entry + depth_mm * self.axis
