@@ -6,11 +6,22 @@ Spec sections 5 and 6 of ``drilling-model.md``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
 
 from services.errors import InvalidParameters
+from services.geometry import Drill, ScrewPath
+from services.path import Boundaries
 
-__all__ = ["KeyParameters", "Material", "Thresholds", "thresholds_from_key"]
+__all__ = [
+    "KeyParameters",
+    "Material",
+    "SimulationResult",
+    "Thresholds",
+    "thresholds_from_key",
+]
 
 
 @dataclass(frozen=True)
@@ -80,3 +91,60 @@ def thresholds_from_key(key: KeyParameters, *, k1: float = 0.5, k2: float = 0.3)
         f_th3=f_s + (key.f_peak2 - f_s) * k2,
         f_th4=f_s,
     )
+
+
+LAYER_AIR, LAYER_CORTICAL1, LAYER_CANCELLOUS, LAYER_CORTICAL2 = 0, 1, 2, 3
+"""Codes of ``SimulationResult.tip_layer`` (air before and after the bone is 0)."""
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """The simulated thrust along one path (spec section 5), sampled at tip depths ``depth_mm``.
+
+    Attributes
+    ----------
+    depth_mm : ndarray, shape (M,)
+        Tip depths ``x_i = x_start + i dx`` along the path axis (mm, 0 at the entry).
+    force_n : ndarray, shape (M,)
+        Thrust ``F_t = a F_c + (1 - a) F_e`` (N), eq. 1.
+    cutting_n, elastic_n : ndarray, shape (M,)
+        ``F_c`` (eq. 2) and ``F_e`` (eq. 3), before weighting by ``a``.
+    density_per_mm3 : ndarray, shape (M,)
+        Point density ``rho`` in the drill's cylinder, bins ``(x_i - dx/2, x_i + dx/2]`` by the
+        points' axial coordinate ``s`` (spec section 3).
+    n_removed : ndarray, shape (M, 3)
+        Summed weight of points removed in step i (their ``x*`` in ``(x_{i-1}, x_i]``), split by
+        the layer each point lies in: cortical 1, cancellous, cortical 2.
+    indentation_mm : ndarray, shape (M,)
+        ``d_i`` of eq. 5: depth of the tip into its cortical layer capped at ``h`` (0 elsewhere).
+    tip_layer : ndarray, shape (M,), int8
+        Layer of the tip (LAYER_* codes).
+    boundaries : Boundaries
+        ``B1..B4`` (spec section 4) and which were found.
+    key : KeyParameters
+    thresholds : Thresholds or None
+        Eq. 6 with ``k1, k2``; None when a key force is missing.
+    """
+
+    depth_mm: np.ndarray
+    force_n: np.ndarray
+    cutting_n: np.ndarray
+    elastic_n: np.ndarray
+    density_per_mm3: np.ndarray
+    n_removed: np.ndarray
+    indentation_mm: np.ndarray
+    tip_layer: np.ndarray
+    boundaries: Boundaries
+    key: KeyParameters
+    thresholds: Thresholds | None
+    path: ScrewPath
+    drill: Drill
+    material: Material
+    step_mm: float
+    a: float
+    k1: float
+    k2: float
+    layer_rule: Literal["point", "tip"]
+    point_volume_mm3: float | None
+    predicted_switch_mm: dict[str, float | None] | None = None
+    warnings: tuple[str, ...] = field(default=())
