@@ -1,13 +1,36 @@
-"""Screw path geometry, points near the path, density profile and layer boundaries.
+"""Points near a screw path, the density profile along it and the layer boundaries.
 
 Spec sections 3 and 4 of ``drilling-model.md``.
+
+The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
+a cell are one contiguous slice. A cylinder query visits only the cells the cylinder can
+touch, so one path costs the same on a 1 M or a 25 M point cloud, and the whole index is
+two plain arrays besides the points (cheap to cache on disk). It was chosen over scipy's
+cKDTree (ball queries return Python lists: 6-9 ms per path on 5 M points) and open3d's
+KD-tree (one call per ball, no batch) because a cylinder is a union of whole cells here.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-__all__ = ["Boundaries"]
+import numpy as np
+from scipy import ndimage
+
+from services.errors import InvalidParameters, InvalidScan
+from services.geometry import ScrewPath
+from services.scan import PointCloud
+
+__all__ = [
+    "Boundaries",
+    "CloudIndex",
+    "NearPoints",
+    "SegmentationLevels",
+    "density_profile",
+    "otsu_level",
+    "segment_layers",
+]
 
 
 @dataclass(frozen=True)
@@ -23,3 +46,333 @@ class Boundaries:
     @property
     def found(self) -> tuple[str, ...]:
         return tuple(n for n in ("B1", "B2", "B3", "B4") if getattr(self, n) is not None)
+
+    def as_dict(self) -> dict[str, float | None]:
+        return {"B1": self.B1, "B2": self.B2, "B3": self.B3, "B4": self.B4}
+
+
+@dataclass(frozen=True)
+class NearPoints:
+    """Points inside a path's cylinder: axial ``s_mm`` and radial ``r_mm`` coordinates, weights.
+
+    All arrays have shape (n,); ``weights`` is None when every point weighs 1.
+    """
+
+    s_mm: np.ndarray
+    r_mm: np.ndarray
+    weights: np.ndarray | None
+
+
+class CloudIndex:
+    """Uniform-grid index of a point cloud, built once per scan.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+    cell_mm : float
+        Edge of the grid cells (mm). About a third of the drill diameter keeps the points read
+        beyond the cylinder under ~70 % of those inside it.
+
+    Examples
+    --------
+    >>> pts = np.random.default_rng(0).uniform(0, 10, (1000, 3)).astype(np.float32)
+    >>> idx = CloudIndex(PointCloud(pts))
+    >>> near = idx.points_in_cylinder(ScrewPath((5, 5, 0), (5, 5, 10)), radius_mm=1.0)
+    """
+
+    def __init__(self, cloud: PointCloud, *, cell_mm: float = 0.5) -> None:
+        if not (math.isfinite(cell_mm) and cell_mm > 0):
+            raise InvalidParameters(f"cell_mm must be > 0, got {cell_mm!r}")
+        pts = np.asarray(cloud.points_mm)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+            raise InvalidScan("the point cloud must be a non-empty (N, 3) array")
+        if not np.all(np.isfinite(pts)):
+            raise InvalidScan("the point cloud holds NaN or inf coordinates")
+        lo = pts.min(axis=0).astype(np.float64)
+        cells = np.floor((pts - lo) / cell_mm).astype(np.int64)
+        dims = cells.max(axis=0) + 1
+        key = (cells[:, 2] * dims[1] + cells[:, 1]) * dims[0] + cells[:, 0]
+        del cells
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        self.cloud = cloud
+        self.cell_mm = float(cell_mm)
+        self.lo_mm = lo
+        self.dims = dims
+        self.points_mm = np.ascontiguousarray(pts[order], dtype=np.float32)
+        w = cloud.weights
+        self.weights = None if w is None else np.asarray(w, dtype=np.float32)[order]
+        self.cell_keys = key[starts]
+        self.cell_starts = np.r_[starts, key.size].astype(np.int64)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points_mm.shape[0])
+
+    def points_in_cylinder(
+        self,
+        path: ScrewPath,
+        *,
+        radius_mm: float,
+        s_range_mm: tuple[float, float] | None = None,
+    ) -> NearPoints:
+        """Points with radial distance ``r <= radius_mm`` from the path axis (spec section 3).
+
+        Parameters
+        ----------
+        path : ScrewPath
+        radius_mm : float
+            The cylinder's radius, ``D / 2`` for the drill.
+        s_range_mm : (float, float), optional
+            Axial range ``s`` kept (mm of depth from the entry); default ``(0, length)``.
+
+        Returns
+        -------
+        NearPoints
+            ``s = (p - E) . u`` and ``r = |(p - E) - s u|`` of the kept points.
+        """
+        s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
+        if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
+            raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
+        e, u = path.entry, path.axis
+        a, b = e + s0 * u, e + s1 * u
+        cell = self.cell_mm
+        reach = radius_mm + cell * math.sqrt(3) / 2
+        lo_c = np.floor((np.minimum(a, b) - reach - self.lo_mm) / cell).astype(np.int64)
+        hi_c = np.floor((np.maximum(a, b) + reach - self.lo_mm) / cell).astype(np.int64)
+        lo_c = np.maximum(lo_c, 0)
+        hi_c = np.minimum(hi_c, self.dims - 1)
+        if np.any(hi_c < lo_c):
+            return _empty_near(self.weights is not None)
+        gx, gy, gz = (np.arange(lo_c[i], hi_c[i] + 1) for i in range(3))
+        cz, cy, cx = np.meshgrid(gz, gy, gx, indexing="ij")
+        centres = (np.stack([cx, cy, cz], axis=-1).reshape(-1, 3) + 0.5) * cell + self.lo_mm
+        # distance of each cell centre to the segment [a, b]
+        t = np.clip((centres - a) @ u, 0.0, s1 - s0)
+        dist = np.linalg.norm(centres - (a + t[:, None] * u), axis=1)
+        keep = dist <= reach
+        keys = ((cz.ravel() * self.dims[1] + cy.ravel()) * self.dims[0] + cx.ravel())[keep]
+        pos = np.minimum(np.searchsorted(self.cell_keys, keys), self.cell_keys.size - 1)
+        pos = pos[self.cell_keys[pos] == keys]  # occupied cells only
+        begin, end = self.cell_starts[pos], self.cell_starts[pos + 1]
+        if begin.size == 0:
+            return _empty_near(self.weights is not None)
+        # Cells next to each other along x are contiguous in memory: read whole runs as slices.
+        new_run = np.r_[True, begin[1:] != end[:-1]]
+        run_begin = begin[new_run]
+        run_end = end[np.r_[new_run[1:], True]]
+        pts = np.concatenate([self.points_mm[b:f] for b, f in zip(run_begin, run_end, strict=True)])
+        d = pts - e.astype(np.float32)
+        s = d @ u.astype(np.float32)
+        r2 = (d * d) @ np.ones(3, dtype=np.float32) - s * s
+        inside = (r2 <= radius_mm * radius_mm) & (s >= s0) & (s <= s1)
+        w = None
+        if self.weights is not None:
+            ws = self.weights
+            w = np.concatenate([ws[b:f] for b, f in zip(run_begin, run_end, strict=True)])[inside]
+        return NearPoints(s_mm=s[inside], r_mm=np.sqrt(np.maximum(r2[inside], 0.0)), weights=w)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The index as plain arrays (for an on-disk cache; see ``from_arrays``)."""
+        arrays = {
+            "points_mm": self.points_mm,
+            "lo_mm": self.lo_mm,
+            "dims": self.dims,
+            "cell_keys": self.cell_keys,
+            "cell_starts": self.cell_starts,
+            "cell_mm": np.array(self.cell_mm),
+            "point_volume_mm3": np.array(
+                np.nan if self.cloud.point_volume_mm3 is None else self.cloud.point_volume_mm3
+            ),
+            "threshold": np.array(np.nan if self.cloud.threshold is None else self.cloud.threshold),
+        }
+        if self.weights is not None:
+            arrays["weights"] = self.weights
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> CloudIndex:
+        """Rebuild an index saved with ``to_arrays`` without sorting again."""
+        self = cls.__new__(cls)
+        pv = float(arrays["point_volume_mm3"])
+        th = float(arrays["threshold"])
+        self.points_mm = np.ascontiguousarray(arrays["points_mm"], dtype=np.float32)
+        self.weights = arrays.get("weights")
+        self.cloud = PointCloud(
+            self.points_mm,
+            weights=self.weights,
+            point_volume_mm3=None if math.isnan(pv) else pv,
+            threshold=None if math.isnan(th) else th,
+        )
+        self.cell_mm = float(arrays["cell_mm"])
+        self.lo_mm = np.asarray(arrays["lo_mm"], dtype=np.float64)
+        self.dims = np.asarray(arrays["dims"], dtype=np.int64)
+        self.cell_keys = np.asarray(arrays["cell_keys"], dtype=np.int64)
+        self.cell_starts = np.asarray(arrays["cell_starts"], dtype=np.int64)
+        return self
+
+
+def _empty_near(weighted: bool) -> NearPoints:
+    z = np.zeros(0, dtype=np.float32)
+    return NearPoints(s_mm=z, r_mm=z, weights=z if weighted else None)
+
+
+def density_profile(
+    near: NearPoints, depth_mm: np.ndarray, *, radius_mm: float, step_mm: float
+) -> np.ndarray:
+    """Points per mm^3 inside the drill's cylinder, binned along the path (spec section 3).
+
+    Parameters
+    ----------
+    near : NearPoints
+        Points of the cylinder of radius ``radius_mm``.
+    depth_mm : ndarray, shape (M,)
+        Bin centres ``x_i``, evenly spaced by ``step_mm``.
+    radius_mm, step_mm : float
+
+    Returns
+    -------
+    ndarray, shape (M,)
+        ``rho_i`` = weight in the bin of ``x_i`` / ``(pi r^2 dx)``.
+
+    Notes
+    -----
+    Each point is shared between the two nearest bin centres in proportion to its distance
+    (linear, "cloud-in-cell" binning) instead of falling wholly into one bin. The total weight
+    is the same, but a path along a voxel axis whose bin edges coincide with the voxel layers
+    no longer flips whole layers between neighbouring bins on rounding.
+    """
+    m = depth_mm.size
+    u = (near.s_mm - depth_mm[0]) / step_mm
+    lo = np.floor(u)
+    frac = u - lo
+    # bin index + 1, with everything outside [0, m) parked in the two end slots
+    slot = np.clip(lo, -1, m).astype(np.int64) + 1
+    w = near.weights
+    whole = np.bincount(slot, weights=w, minlength=m + 2)
+    upper = np.bincount(slot, weights=frac if w is None else w * frac, minlength=m + 2)
+    counts = whole - upper
+    counts[1:] += upper[:-1]
+    return counts[1 : m + 1] / (math.pi * radius_mm**2 * step_mm)
+
+
+def otsu_level(values: np.ndarray, *, bins: int = 256) -> float:
+    """Otsu's threshold of ``values`` (the level maximising the between-class variance)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0 or v.min() == v.max():
+        return float(v[0]) if v.size else 0.0
+    hist, edges = np.histogram(v, bins=bins)
+    centres = (edges[:-1] + edges[1:]) / 2
+    w0 = np.cumsum(hist)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centres)
+    mu0 = m0 / np.maximum(w0, 1)
+    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
+    between = w0 * w1 * (mu0 - mu1) ** 2
+    return float(edges[int(np.argmax(between[:-1])) + 1])
+
+
+@dataclass(frozen=True)
+class SegmentationLevels:
+    """Density levels of spec section 4 (points per mm^3); None means the default rule."""
+
+    rho_max: float | None = None
+    surface: float | None = None
+    rho_cort: float | None = None
+
+
+def _crossing(x: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
+    """Depth where ``y`` crosses ``level`` between samples i-1 and i (linear interpolation)."""
+    if i <= 0:
+        return float(x[0])
+    y0, y1 = y[i - 1], y[i]
+    if y1 == y0:
+        return float(x[i])
+    return float(x[i - 1] + (level - y0) / (y1 - y0) * (x[i] - x[i - 1]))
+
+
+def _first_run(mask: np.ndarray, start: int, min_len: int) -> int | None:
+    """First index >= start where ``mask`` holds for ``min_len`` samples in a row."""
+    m = mask[start:].astype(np.int8)
+    if m.size < min_len:
+        return None
+    run = np.convolve(m, np.ones(min_len, dtype=np.int8), mode="valid")
+    hits = np.flatnonzero(run == min_len)
+    return None if hits.size == 0 else start + int(hits[0])
+
+
+def segment_layers(
+    depth_mm: np.ndarray,
+    density: np.ndarray,
+    *,
+    w_seg_mm: float = 0.3,
+    levels: SegmentationLevels | None = None,
+) -> tuple[Boundaries, np.ndarray, SegmentationLevels]:
+    """Layer boundaries ``B1..B4`` from a density profile (spec section 4).
+
+    Parameters
+    ----------
+    depth_mm : ndarray, shape (M,)
+        Evenly spaced depths.
+    density : ndarray, shape (M,)
+        ``rho`` (points per mm^3).
+    w_seg_mm : float
+        Width of the centred moving median and the minimum run for B2/B3 (mm).
+    levels : SegmentationLevels, optional
+        Overrides of ``rho_max``, the surface level and ``rho_cort``.
+
+    Returns
+    -------
+    boundaries : Boundaries
+        Depths are interpolated linearly between samples; missing ones are None.
+    smoothed : ndarray, shape (M,)
+        The median-smoothed profile.
+    used : SegmentationLevels
+        The levels actually used.
+    """
+    step = float(depth_mm[1] - depth_mm[0]) if depth_mm.size > 1 else 1.0
+    if not (math.isfinite(w_seg_mm) and w_seg_mm > 0):
+        raise InvalidParameters(f"w_seg_mm must be > 0, got {w_seg_mm!r}")
+    n_win = max(1, round(w_seg_mm / step))
+    size = n_win if n_win % 2 == 1 else n_win + 1
+    smooth = ndimage.median_filter(np.asarray(density, dtype=np.float64), size=size, mode="nearest")
+    lv = levels or SegmentationLevels()
+    rho_max = lv.rho_max if lv.rho_max is not None else float(np.percentile(smooth, 99))
+    if rho_max <= 0:
+        return Boundaries(None, None, None, None), smooth, SegmentationLevels(rho_max, None, None)
+    surface = lv.surface if lv.surface is not None else rho_max / 2
+    if lv.rho_cort is not None:
+        rho_cort = lv.rho_cort
+    else:
+        above = smooth[smooth > 0.05 * rho_max]
+        rho_cort = otsu_level(above) if above.size else surface
+    used = SegmentationLevels(rho_max=rho_max, surface=surface, rho_cort=rho_cort)
+
+    at_surface = np.flatnonzero(smooth >= surface)
+    if at_surface.size == 0:
+        return Boundaries(None, None, None, None), smooth, used
+    i1, i4 = int(at_surface[0]), int(at_surface[-1])
+    b1 = _crossing(depth_mm, smooth, i1, surface)
+    b4 = (
+        None
+        if i4 == smooth.size - 1
+        else _crossing(depth_mm, smooth, i4 + 1, surface)  # last sample at or above, then below
+    )
+
+    b2 = b3 = None
+    dense = smooth >= rho_cort
+    reached = np.flatnonzero(dense[i1:])
+    if reached.size:
+        j = i1 + int(reached[0])
+        i2 = _first_run(~dense, j, n_win)
+        if i2 is not None and (b4 is None or i2 <= i4):
+            b2 = _crossing(depth_mm, smooth, i2, rho_cort)
+            i3 = _first_run(dense, i2, n_win)
+            if i3 is not None and i3 <= i4:
+                b3 = _crossing(depth_mm, smooth, i3, rho_cort)
+    if b2 is not None and b3 is None and b4 is not None:
+        # Only one cortex: the far surface found is the end of cancellous bone, not of cortex 2.
+        b4 = None
+    return Boundaries(B1=b1, B2=b2, B3=b3, B4=b4), smooth, used
