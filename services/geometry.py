@@ -9,7 +9,15 @@ import numpy as np
 
 from services.errors import InvalidPath
 
-__all__ = ["Drill", "ScrewPath"]
+__all__ = ["Drill", "ScrewPath", "as_xyz"]
+
+
+def as_xyz(v: object) -> tuple[float, float, float]:
+    """Three finite-or-not floats ``(x, y, z)`` from any 3-sequence or array."""
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,):
+        raise InvalidPath(f"expected three numbers [x, y, z], got {a.size}")
+    return (float(a[0]), float(a[1]), float(a[2]))
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ import numpy as np
 from scipy import ndimage, optimize
 
 from services.errors import InvalidParameters
-from services.geometry import ScrewPath
+from services.geometry import ScrewPath, as_xyz
 from services.scan import Volume
 
 __all__ = ["Phantom", "PhantomSpec", "PhantomTruth", "make_phantom"]
@@ -162,7 +162,7 @@ class Phantom:
         c = np.asarray(self.truth.centre_mm)
         entry = c - 1.0 * n
         target = c + (self.spec.total_mm + 1.5) * n
-        return ScrewPath(tuple(entry), tuple(target))  # type: ignore[arg-type]
+        return ScrewPath(as_xyz(entry), as_xyz(target))
 
 
 def _smooth_field(
@@ -210,8 +210,8 @@ def make_phantom(spec: PhantomSpec | None = None) -> Phantom:
     t1, ts = spec.cortical1_mm, spec.cancellous_mm
     offsets = (0.0, t1, t1 + ts, spec.total_mm)
     truth = PhantomTruth(
-        normal=tuple(float(v) for v in normal),  # type: ignore[arg-type]
-        centre_mm=tuple(float(v) for v in centre),  # type: ignore[arg-type]
+        normal=as_xyz(normal),
+        centre_mm=as_xyz(centre),
         curvature_per_mm=spec.curvature_per_mm,
         offsets_mm=offsets,
     )
