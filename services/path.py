@@ -20,7 +20,7 @@ from scipy import ndimage
 
 from services.errors import InvalidParameters, InvalidScan
 from services.geometry import ScrewPath
-from services.scan import PointCloud
+from services.scan import PointCloud, otsu_threshold
 
 __all__ = [
     "Boundaries",
@@ -28,7 +28,6 @@ __all__ = [
     "NearPoints",
     "SegmentationLevels",
     "density_profile",
-    "otsu_level",
     "segment_layers",
 ]
 
@@ -257,23 +256,6 @@ def density_profile(
     return counts[1 : m + 1] / (math.pi * radius_mm**2 * step_mm)
 
 
-def otsu_level(values: np.ndarray, *, bins: int = 256) -> float:
-    """Otsu's threshold of ``values`` (the level maximising the between-class variance)."""
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if v.size == 0 or v.min() == v.max():
-        return float(v[0]) if v.size else 0.0
-    hist, edges = np.histogram(v, bins=bins)
-    centres = (edges[:-1] + edges[1:]) / 2
-    w0 = np.cumsum(hist)
-    w1 = w0[-1] - w0
-    m0 = np.cumsum(hist * centres)
-    mu0 = m0 / np.maximum(w0, 1)
-    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
-    between = w0 * w1 * (mu0 - mu1) ** 2
-    return float(edges[int(np.argmax(between[:-1])) + 1])
-
-
 @dataclass(frozen=True)
 class SegmentationLevels:
     """Density levels of spec section 4 (points per mm^3); None means the default rule."""
@@ -347,7 +329,8 @@ def segment_layers(
         rho_cort = lv.rho_cort
     else:
         above = smooth[smooth > 0.05 * rho_max]
-        rho_cort = otsu_level(above) if above.size else surface
+        distinct = above.size > 1 and above.min() < above.max()
+        rho_cort = otsu_threshold(above) if distinct else surface
     used = SegmentationLevels(rho_max=rho_max, surface=surface, rho_cort=rho_cort)
 
     at_surface = np.flatnonzero(smooth >= surface)
@@ -364,15 +347,18 @@ def segment_layers(
     b2 = b3 = None
     dense = smooth >= rho_cort
     reached = np.flatnonzero(dense[i1:])
-    if reached.size:
-        j = i1 + int(reached[0])
-        i2 = _first_run(~dense, j, n_win)
-        if i2 is not None and (b4 is None or i2 <= i4):
+    i2 = _first_run(~dense, i1 + int(reached[0]), n_win) if reached.size else None
+    if i2 is not None:
+        i3 = _first_run(dense, i2, n_win)
+        if i3 is not None:
+            # a dense run follows: what lies between is cancellous bone (or a marrow canal)
             b2 = _crossing(depth_mm, smooth, i2, rho_cort)
-            i3 = _first_run(dense, i2, n_win)
-            if i3 is not None and i3 <= i4:
-                b3 = _crossing(depth_mm, smooth, i3, rho_cort)
-    if b2 is not None and b3 is None and b4 is not None:
-        # Only one cortex: the far surface found is the end of cancellous bone, not of cortex 2.
-        b4 = None
+            b3 = _crossing(depth_mm, smooth, i3, rho_cort)
+            if i4 < i3:
+                b4 = None
+        elif smooth[i2:].mean() >= 0.05 * rho_max:
+            # bone, but no second cortex: cancellous to the end (or out through it)
+            b2 = _crossing(depth_mm, smooth, i2, rho_cort)
+            b4 = None
+        # else: nothing but air after the cortex: a single-layer bone with far surface B4
     return Boundaries(B1=b1, B2=b2, B3=b3, B4=b4), smooth, used

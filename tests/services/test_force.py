@@ -1,0 +1,173 @@
+import math
+
+import numpy as np
+import pytest
+
+from services.errors import InvalidParameters
+from services.force import (
+    LAYER_CANCELLOUS,
+    LAYER_CORTICAL1,
+    LAYER_CORTICAL2,
+    Material,
+    material_from_k_area,
+    simulate,
+    thresholds_from_key,
+)
+from services.geometry import Drill, ScrewPath
+from services.path import CloudIndex
+from services.phantom import PhantomSpec, make_phantom
+from services.scan import PointCloud
+from tests.conftest import phantom_index
+
+
+def test_force_has_the_shape_of_fig5(default_phantom, default_index):
+    path = default_phantom.default_path()
+    r = simulate(default_index, path)
+    b, k, x, f = r.boundaries, r.key, r.depth_mm, r.force_n
+    assert r.boundaries.found == ("B1", "B2", "B3", "B4")
+    h = Drill().tip_height_mm
+    assert np.all(f[x < b.B1 - 0.05] == 0), "no force before contact"
+    assert np.all(f[x > b.B4 + h + 0.1] == 0), "no force once the shoulder has left the bone"
+    assert 2.0 <= k.f_s < k.f_peak1 <= 40.0
+    assert 2.0 <= k.f_s < k.f_peak2 <= 40.0
+    assert k.f_peak1 > 2 * k.f_s, "cancellous plateau well below the first peak"
+    assert k.f_peak2 > 2 * k.f_s, "cancellous plateau well below the second peak"
+    # the cancellous plateau lies between the two peaks
+    i1, i2 = (
+        int(np.argmax(np.where(r.tip_layer == LAYER_CORTICAL1, f, -1))),
+        int(np.argmax(np.where(r.tip_layer == LAYER_CORTICAL2, f, -1))),
+    )
+    mid = (x > b.B2 + h) & (x < b.B3)
+    assert x[i1] < x[mid].min()
+    assert x[mid].max() < x[i2]
+    assert np.all(f[mid] < k.f_peak1)
+    assert np.all(f[mid] < k.f_peak2)
+    print(f"f_peak1 {k.f_peak1:.2f} N, f_s {k.f_s:.2f} N, f_peak2 {k.f_peak2:.2f} N")
+    # thresholds of eq. 6 are ordered as the recognizer needs
+    th = r.thresholds
+    assert th is not None
+    assert th.f_th1 == th.f_th4 == pytest.approx(k.f_s)
+    assert k.f_s < th.f_th3 < k.f_peak2
+    assert k.f_s < th.f_th2 < k.f_peak1
+    np.testing.assert_allclose([k.h_p1, k.h_s, k.h_p2], [1.5, 4.0, 1.5], atol=0.15)
+
+
+def test_eq1_to_eq3_by_hand():
+    """One point at (s, r) is removed at x* = s + r / tan(beta/2); eqs. 1-3 then give F_t."""
+    # a thick slab from z = 1 to z = 3 of points on a fine lattice, drilled straight down
+    g = np.arange(-2.0, 2.0 + 1e-9, 0.1)
+    z = np.arange(1.0, 3.0 + 1e-9, 0.1)
+    pts = np.stack(np.meshgrid(g, g, z, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+    index = CloudIndex(PointCloud(pts, point_volume_mm3=1e-3))
+    path = ScrewPath((0.0, 0.0, 0.0), (0.0, 0.0, 4.0))
+    drill = Drill(diameter_mm=2.95)  # no lattice point exactly on the cylinder's wall
+    mat = Material(K_p1=0.01, K_s=0.01, K_p2=0.01, E_p1=0.2, E_p2=0.2)
+    r = simulate(index, path, drill=drill, material=mat, step_mm=0.1, a=0.4)
+    half = math.radians(59)
+    # total removed weight equals the points inside the cylinder
+    d = pts.astype(float)
+    inside = np.hypot(d[:, 0], d[:, 1]) <= 2.95 / 2
+    assert r.n_removed.sum() == pytest.approx(inside.sum())
+    cut = 0.5 * r.n_removed.sum(axis=1) * 0.01 * 2.95 * math.sin(half)
+    np.testing.assert_allclose(r.cutting_n, cut, rtol=1e-9)
+    e_sel = r.tip_layer == LAYER_CORTICAL1
+    d_ind = np.minimum(r.depth_mm[e_sel] - r.boundaries.B1, drill.tip_height_mm)
+    np.testing.assert_allclose(r.elastic_n[e_sel], math.pi / 2 * 0.2 * d_ind**2 * math.tan(half))
+    np.testing.assert_allclose(r.force_n, 0.4 * r.cutting_n + 0.6 * r.elastic_n)
+    # single-layer slab: no cancellous, so no key forces for thresholds
+    assert r.boundaries.found == ("B1", "B4")
+    assert r.thresholds is None
+
+
+def test_tip_rule_uses_the_tips_layer(default_phantom, default_index):
+    path = default_phantom.default_path()
+    mat = Material(K_p1=0.004, K_s=0.008, K_p2=0.002)
+    point = simulate(default_index, path, material=mat)
+    tip = simulate(default_index, path, material=mat, layer_rule="tip")
+    canc = tip.tip_layer == LAYER_CANCELLOUS
+    np.testing.assert_allclose(
+        tip.cutting_n[canc],
+        0.5 * 3.0 * math.sin(math.radians(59)) * 0.008 * tip.n_removed[canc].sum(1),
+    )
+    # after the tip leaves the far surface the paper's rule drops the cutting force to 0,
+    # while the point rule keeps cutting until the shoulder is through
+    after = point.depth_mm > point.boundaries.B4 + 0.1
+    assert tip.cutting_n[after].max() == 0
+    assert point.cutting_n[after].max() > 0
+
+
+def test_material_from_k_area_round_trips():
+    m = Material()
+    ka = m.k_area(point_volume_mm3=0.05**3, step_mm=0.05)
+    assert ka["K_p1"] == pytest.approx(0.0049 * 0.05 / 0.05**3)
+    back = material_from_k_area(ka, point_volume_mm3=0.05**3, step_mm=0.05)
+    np.testing.assert_allclose(back.as_tuple(), m.as_tuple())
+
+
+@pytest.mark.slow
+def test_resolution_independent_parameters_carry_across_voxel_and_step():
+    """Same bone at 0.05 and 0.08 mm voxels, steps 0.08 and 0.16 mm, K from one K_area."""
+    k_area = Material().k_area(point_volume_mm3=0.05**3, step_mm=0.05)
+    peaks, works = [], []
+    for voxel in (0.05, 0.08):
+        ph = make_phantom(PhantomSpec(seed=7, voxel_mm=voxel, lateral_mm=6.0))
+        index = phantom_index(ph)
+        path = ph.default_path()
+        for step in (0.08, 0.16):
+            mat = material_from_k_area(k_area, point_volume_mm3=voxel**3, step_mm=step)
+            r = simulate(index, path, material=mat, step_mm=step)
+            peaks.append((r.key.f_peak1, r.key.f_peak2))
+            works.append(float(r.force_n.sum() * step))
+            print(f"voxel {voxel} step {step}: peaks {peaks[-1]}, work {works[-1]:.3f} N mm")
+    peaks_a = np.array(peaks)
+    np.testing.assert_allclose(peaks_a, np.broadcast_to(peaks_a.mean(0), peaks_a.shape), rtol=0.05)
+    np.testing.assert_allclose(works, np.mean(works), rtol=0.05)
+
+
+def test_fine_step_warns_about_aliasing(default_phantom, default_index):
+    r = simulate(default_index, default_phantom.default_path(), step_mm=0.02)
+    assert any("aliases" in w for w in r.warnings)
+    r = simulate(default_index, default_phantom.default_path(), step_mm=0.05)
+    assert not any("aliases" in w for w in r.warnings)
+
+
+def test_path_that_misses_the_bone_is_a_result(default_index):
+    r = simulate(default_index, ScrewPath((50.0, 50.0, 0.0), (50.0, 50.0, 10.0)))
+    assert r.boundaries.found == ()
+    assert r.key.f_peak1 is None
+    assert r.thresholds is None
+    assert np.all(r.force_n == 0)
+    assert any("B1, B2, B3, B4" in w for w in r.warnings)
+
+
+def test_path_ending_in_cancellous_bone(default_phantom, default_index):
+    p = default_phantom.default_path()
+    short = ScrewPath(p.entry_mm, tuple(p.point_at(4.0)))
+    r = simulate(default_index, short, overrun_mm=0.5)
+    assert r.boundaries.found == ("B1", "B2")
+    assert r.key.f_peak1 is not None
+    assert r.key.f_peak2 is None
+    assert r.thresholds is None
+    assert np.any(r.tip_layer == LAYER_CANCELLOUS)
+    assert not np.any(r.tip_layer == LAYER_CORTICAL2)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "word"),
+    [
+        ({"step_mm": 0.0}, "step_mm"),
+        ({"a": 1.0}, "a must"),
+        ({"layer_rule": "both"}, "layer_rule"),
+        ({"overrun_mm": -1.0}, "overrun_mm"),
+    ],
+)
+def test_bad_simulation_parameters(default_phantom, default_index, kwargs, word):
+    with pytest.raises(InvalidParameters, match=word):
+        simulate(default_index, default_phantom.default_path(), **kwargs)
+
+
+def test_bad_material_and_ratios():
+    with pytest.raises(InvalidParameters, match="K_s"):
+        Material(K_s=-1.0)
+    with pytest.raises(InvalidParameters, match="k1"):
+        thresholds_from_key(None, k1=1.5)  # type: ignore[arg-type]
