@@ -1113,24 +1113,69 @@ def _ply_header(path: Path) -> tuple[str, int, int | None, int]:
     return fmt, count, row, header_len
 
 
-def _expected_points(path: Path) -> int | None:
-    """Points announced by the header; raises InvalidScan when the file is visibly truncated."""
+def _data_lines(path: Path, offset: int) -> int:
+    """Non-empty lines from byte ``offset`` to the end (the records of an ASCII cloud)."""
+    lines, last = 0, b"\n"
+    with path.open("rb") as fh:
+        fh.seek(offset)
+        while block := fh.read(1 << 20):
+            lines += block.count(b"\n") - block.count(b"\n\n")
+            last = block[-1:]
+    return lines + (last != b"\n")
+
+
+def _pcd_header(path: Path) -> tuple[str, int, int | None, int]:
+    """``(DATA kind, POINTS, record bytes or None, header bytes)`` of a PCD file."""
+    head = _read_head(path, 1 << 16)
+    count: int | None = None
+    row: int | None = None
+    sizes: list[int] = []
+    counts: list[int] = []
+    pos = 0
+    for raw in head.splitlines(keepends=True):
+        pos += len(raw)
+        words = raw.decode("ascii", "replace").split()
+        if not words or words[0].startswith("#"):
+            continue
+        key, values = words[0].upper(), words[1:]
+        if key == "POINTS" and values and values[0].isdigit():
+            count = int(values[0])
+        elif key == "SIZE":
+            sizes = [int(v) for v in values if v.isdigit()]
+        elif key == "COUNT":
+            counts = [int(v) for v in values if v.isdigit()]
+        elif key == "DATA":
+            if count is None:
+                break
+            if sizes:
+                row = sum(a * b for a, b in zip(sizes, counts or [1] * len(sizes), strict=False))
+            return (values[0].lower() if values else ""), count, row, pos
+    raise InvalidScan(f"{path.name} is not a PCD file (no 'POINTS N' ... 'DATA' header)")
+
+
+def _expected_points(path: Path) -> int:
+    """Points announced by the header; raises InvalidScan when the file is visibly truncated.
+
+    open3d fills the records a truncated file lacks with zeros or leftovers and only prints a
+    warning, so the record count is checked here against the file's size or its lines.
+    """
     if path.suffix.lower() == ".ply":
         fmt, count, row, header_len = _ply_header(path)
-        if fmt.startswith("binary") and row:
-            size = path.stat().st_size
-            if size < header_len + count * row:
-                raise InvalidScan(
-                    f"{path.name} is truncated ({size} bytes; the header announces {count} points)"
-                )
-        return count
-    for raw in _read_head(path, 1 << 16).decode("ascii", "replace").splitlines():
-        words = raw.split()
-        if len(words) == 2 and words[0] == "POINTS" and words[1].isdigit():
-            return int(words[1])
-        if words and words[0] == "DATA":
-            break
-    return None
+        binary = fmt.startswith("binary")
+    else:
+        fmt, count, row, header_len = _pcd_header(path)
+        binary = fmt == "binary"
+        if fmt not in ("ascii", "binary"):
+            return count  # binary_compressed: open3d checks the compressed sizes itself
+    if binary and row:
+        size = path.stat().st_size
+        if size < header_len + count * row:
+            raise InvalidScan(
+                f"{path.name} is truncated ({size} bytes; the header announces {count} points)"
+            )
+    elif not binary and _data_lines(path, header_len) < count:
+        raise InvalidScan(f"{path.name} is truncated (fewer records than the {count} announced)")
+    return count
 
 
 def load_point_cloud(path: PathLike, *, point_volume_mm3: float | None = None) -> PointCloud:
@@ -1172,7 +1217,7 @@ def load_point_cloud(path: PathLike, *, point_volume_mm3: float | None = None) -
     if "positions" not in pc.point or pc.is_empty():
         raise InvalidScan(f"{p.name} holds no readable points (empty, truncated or corrupt)")
     points = np.ascontiguousarray(pc.point.positions.numpy(), dtype=np.float32).reshape(-1, 3)
-    if expected is not None and points.shape[0] != expected:
+    if points.shape[0] != expected:
         raise InvalidScan(
             f"{p.name} is truncated: the header announces {expected} points, {points.shape[0]} read"
         )
@@ -1186,8 +1231,8 @@ def load_point_cloud(path: PathLike, *, point_volume_mm3: float | None = None) -
     return PointCloud(points_mm=points, weights=weights, point_volume_mm3=point_volume_mm3)
 
 
-def write_point_cloud(cloud: PointCloud, path: PathLike) -> None:
-    """Write a cloud as ``.ply`` or ``.pcd`` (binary), weights as a ``weights`` attribute.
+def write_point_cloud(cloud: PointCloud, path: PathLike, *, ascii: bool = False) -> None:
+    """Write a cloud as ``.ply`` or ``.pcd``, weights as a ``weights`` attribute.
 
     Parameters
     ----------
@@ -1195,6 +1240,8 @@ def write_point_cloud(cloud: PointCloud, path: PathLike) -> None:
         Non-empty; coordinates stored as float32 mm.
     path : str or path-like
         Ending in ``.ply`` or ``.pcd``.
+    ascii : bool
+        Text records instead of binary (larger, but readable).
     """
     import open3d as o3d
 
@@ -1212,7 +1259,7 @@ def write_point_cloud(cloud: PointCloud, path: PathLike) -> None:
             np.ascontiguousarray(cloud.weights, dtype=np.float32).reshape(-1, 1)
         )
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        ok = o3d.t.io.write_point_cloud(p, pc)
+        ok = o3d.t.io.write_point_cloud(p, pc, write_ascii=ascii)
     if not ok:
         raise InvalidScan(f"could not write the point cloud to {p.name}")
 

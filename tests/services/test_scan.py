@@ -748,26 +748,32 @@ def test_load_scan_dispatches(tmp_path: Path) -> None:
     assert cloud.weights is None
 
 
-def test_bad_point_cloud_files_are_refused(tmp_path: Path) -> None:
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+@pytest.mark.parametrize("ascii", [False, True])
+def test_truncated_point_cloud_is_refused(tmp_path: Path, suffix: str, ascii: bool) -> None:
+    # open3d itself fills the missing records with zeros or leftovers and only prints a warning
     pts = np.random.default_rng(7).random((100, 3)).astype(np.float32)
-    good = tmp_path / "g.ply"
-    write_point_cloud(PointCloud(pts), good)
-    cut = tmp_path / "cut.ply"
-    cut.write_bytes(good.read_bytes()[:-200])
+    good = tmp_path / f"g{suffix}"
+    write_point_cloud(PointCloud(pts), good, ascii=ascii)
+    np.testing.assert_allclose(load_point_cloud(good).points_mm, pts, atol=1e-6)
+    cut = tmp_path / f"cut{suffix}"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size * 2 // 3])
     with pytest.raises(InvalidScan, match="truncated"):
         load_point_cloud(cut)
-    pcd = tmp_path / "g.pcd"
-    write_point_cloud(PointCloud(pts), pcd)
-    cut_pcd = tmp_path / "cut.pcd"
-    cut_pcd.write_bytes(pcd.read_bytes()[:-200])
-    with pytest.raises(InvalidScan, match="truncated"):
-        load_point_cloud(cut_pcd)
+
+
+def test_bad_point_cloud_files_are_refused(tmp_path: Path) -> None:
+    good = tmp_path / "g.ply"
+    write_point_cloud(PointCloud(np.zeros((4, 3), np.float32)), good)
     (tmp_path / "e.ply").write_bytes(b"")
     with pytest.raises(InvalidScan, match="empty"):
         load_point_cloud(tmp_path / "e.ply")
     (tmp_path / "t.ply").write_bytes(b"not a ply file\n")
     with pytest.raises(InvalidScan, match="not a PLY"):
         load_point_cloud(tmp_path / "t.ply")
+    (tmp_path / "t.pcd").write_bytes(b"VERSION 0.7\nFIELDS x y z\n")
+    with pytest.raises(InvalidScan, match="not a PCD"):
+        load_point_cloud(tmp_path / "t.pcd")
     with pytest.raises(InvalidScan, match="does not exist"):
         load_point_cloud(tmp_path / "nope.ply")
     with pytest.raises(InvalidScan, match="point_volume_mm3"):
