@@ -12,6 +12,8 @@ Choices the spec leaves open, fixed here:
   transition is evaluated before the tare is complete (the first sample at or after
   ``t_first + tare_s``); meanwhile the reported thrust is tared with the partial mean. A run that
   starts in contact with the bone would tare the contact force away: start in air.
+- **Time comparisons** (filter window, debounce, stall timeout) allow 1 ns for the rounding of
+  sample times, so 100 samples at 1 kHz hold a condition for 0.1 s.
 - **Filter.** A causal moving average over the time window ``(t - filter_window_s, t]`` of the
   *raw* thrust, minus the bias (the same as averaging the tared thrust, the bias being constant
   once the tare is done). The window lives in a fixed ring buffer of
@@ -40,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -95,7 +98,7 @@ _STATES: tuple[DrillState, ...] = (DrillState.NON_CONTACT, *DrillState)  # index
 def _check_finite(
     name: str, value: object, *, low: float | None = None, strict: bool = False
 ) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise InvalidParameters(f"{name} must be a number, got {value!r}")
     v = float(value)
     if not math.isfinite(v):
@@ -168,6 +171,8 @@ class RecognizerSettings:
             isinstance(self.stop_at, bool) or self.stop_at not in (3, 4, 5)
         ):
             raise InvalidParameters(f"stop_at must be 3, 4, 5 or None, got {self.stop_at!r}")
+        if self.stop_at is not None:
+            object.__setattr__(self, "stop_at", int(self.stop_at))
         if self.ring_slots > _MAX_RING_SLOTS:
             raise InvalidParameters(
                 f"max_rate_hz * filter_window_s needs {self.ring_slots} filter slots "
@@ -231,6 +236,10 @@ class Sample:
         InvalidSample
             A field is missing or not numeric, or the wrench is not six numbers.
         """
+        if type(d) is dict:
+            fast = _fast_sample(d)
+            if fast is not None:
+                return fast
         if not isinstance(d, Mapping):
             raise InvalidSample(f"a sample must be an object with t and wrench, got {d!r}")
         for key in ("t", "wrench"):
@@ -244,6 +253,33 @@ class Sample:
             raise InvalidSample(f"wrench must be six numbers [fx, fy, fz, tx, ty, tz], got {w!r}")
         wrench = tuple(_sample_number(f"wrench[{i}]", v) for i, v in enumerate(w))
         return cls(t, depth_mm, wrench)  # type: ignore[arg-type]
+
+
+def _fast_sample(d: dict[str, Any]) -> Sample | None:
+    """The common message (floats only, finite): built without per-field checks; else None."""
+    t = d.get("t")
+    depth = d.get("depth_mm")
+    w = d.get("wrench")
+    if not (type(t) is float and (depth is None or type(depth) is float) and type(w) is list):
+        return None
+    if len(w) != 6:
+        return None
+    fx, fy, fz, tx, ty, tz = w
+    if not (
+        type(fx) is float
+        and type(fy) is float
+        and type(fz) is float
+        and type(tx) is float
+        and type(ty) is float
+        and type(tz) is float
+    ):
+        return None
+    probe = t * 0.0 + fx * 0.0 + fy * 0.0 + fz * 0.0 + tx * 0.0 + ty * 0.0 + tz * 0.0
+    if depth is not None:
+        probe += depth * 0.0
+    if not probe == 0.0:
+        return None  # the slow path names the non-finite field
+    return Sample(t, depth, (fx, fy, fz, tx, ty, tz))
 
 
 def _sample_number(name: str, value: object) -> float:

@@ -390,6 +390,17 @@ def test_sample_from_dict_parses_the_live_message_and_names_bad_fields() -> None
     for msg, match in table:
         with pytest.raises(InvalidSample, match=match):
             Sample.from_dict(msg)
+    # the all-float message (the common case) takes a fast path with the same outcome
+    floats: dict[str, object] = {
+        "t": 1.0,
+        "depth_mm": None,
+        "wrench": [0.0, 0.0, 3.0, 0.0, 0.0, 0.0],
+    }
+    assert Sample.from_dict(floats) == Sample(1.0, None, (0.0, 0.0, 3.0, 0.0, 0.0, 0.0))
+    with pytest.raises(InvalidSample, match=r"wrench\[5\] must be finite"):
+        Sample.from_dict({"t": 1.0, "wrench": [0.0, 0.0, 3.0, 0.0, 0.0, math.inf]})
+    with pytest.raises(InvalidSample, match="t must be finite"):
+        Sample.from_dict({"t": math.nan, "wrench": [0.0] * 6})
 
 
 # -- serialisation ----------------------------------------------------------------------------
