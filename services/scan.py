@@ -459,8 +459,13 @@ def _file_kind(path: Path) -> str:
     if head.startswith(_TIFF_MAGIC):
         return "tiff"
     if head.startswith(_ZIP_MAGIC):
-        return "zip"
-    if head[344:348] in (b"n+1\x00", b"ni1\x00"):
+        try:
+            with zipfile.ZipFile(path) as zf:
+                names = zf.namelist()
+        except zipfile.BadZipFile:
+            return "zip"  # refused, with its message, by the zip reader
+        return "npz" if names and all(n.endswith(".npy") for n in names) else "zip"
+    if head[344:348] == b"n+1\x00":
         return "nifti"
     if head.startswith(b"ply"):
         return "cloud"
@@ -561,8 +566,10 @@ def _dicom_slices(members: list[_Member], what: str) -> tuple[list[_Slice], Any]
     slices: list[_Slice] = []
     first_ds = None
     series: set[str] = set()
+    headers: list[tuple[_Member, Any]] = []
     for m in members:
         ds = _read_dicom(m, stop_before_pixels=True)
+        headers.append((m, ds))
         if first_ds is None:
             first_ds = ds
         if int(ds.get("NumberOfFrames", 1) or 1) > 1:
@@ -590,6 +597,14 @@ def _dicom_slices(members: list[_Member], what: str) -> tuple[list[_Slice], Any]
         )
     if len(series) > 1:
         raise InvalidScan(f"{what} holds {len(series)} DICOM series; give one series at a time")
+    pixel_spacings = {
+        None if (ps := _dicom_floats(ds_ps, "PixelSpacing", 2, m.name)) is None else tuple(ps)
+        for m, ds_ps in headers
+    }
+    if len(pixel_spacings) > 1:
+        raise InvalidScan(
+            f"{what}: slices with different PixelSpacing {sorted(map(str, pixel_spacings))}"
+        )
     sizes = {(s.rows, s.cols) for s in slices}
     if len(sizes) > 1:
         a = slices[0]
@@ -801,9 +816,10 @@ def _read_tiff(member: _Member) -> tuple[np.ndarray, tuple[float, float, float] 
             TypeError,
         ) as exc:
             raise InvalidScan(f"TIFF {member.name!r} is truncated or corrupt ({exc})") from exc
-    data = data.reshape([s for s in data.shape if s != 1] or [1])
-    if data.ndim == 1:
-        data = data.reshape(shape[-2:])
+    if len(axes) == data.ndim:  # drop singleton axes other than Y and X (samples, time...)
+        data = data.reshape(
+            [n for a, n in zip(axes, data.shape, strict=True) if n != 1 or a in "YX"]
+        )
     if data.ndim > 3:
         raise InvalidScan(f"TIFF {member.name!r} has {data.ndim} dimensions (axes {axes})")
     return data, spacing

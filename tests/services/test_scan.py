@@ -233,6 +233,7 @@ def test_clinical_ct_series_spacing_threshold_and_cloud_bounds() -> None:
         ("duplicate", "same position"),
         ("series", "series"),
         ("orientation", "orientations"),
+        ("pixel", "PixelSpacing"),
     ],
 )
 def test_dicom_inconsistent_series_is_refused(tmp_path: Path, mutate: str, word: str) -> None:
@@ -250,6 +251,7 @@ def test_dicom_inconsistent_series_is_refused(tmp_path: Path, mutate: str, word:
             position=(0.0, 0.0, z),
             series="1.2.3.9" if odd and mutate == "series" else "1.2.3.1",
             orientation=tilted if odd and mutate == "orientation" else (1, 0, 0, 0, 1, 0),
+            pixel_spacing=(0.5, 0.3) if odd and mutate == "pixel" else (0.5, 0.25),
         )
     with pytest.raises(InvalidScan, match=word):
         load_volume(tmp_path)
@@ -393,6 +395,11 @@ def test_npy_and_npz(tmp_path: Path) -> None:
     assert load_volume(tmp_path / "a.npz", spacing_mm=2).spacing_mm == (2.0, 2.0, 2.0)
     np.savez_compressed(tmp_path / "only.npz", scan=data)
     np.testing.assert_array_equal(load_volume(tmp_path / "only.npz", spacing_mm=1).data, data)
+    # Without a suffix the content decides (as for an upload saved under a bare name).
+    (tmp_path / "only.npz").rename(tmp_path / "upload")
+    np.testing.assert_array_equal(load_volume(tmp_path / "upload", spacing_mm=1).data, data)
+    (tmp_path / "v.npy").rename(tmp_path / "upload2")
+    np.testing.assert_array_equal(load_volume(tmp_path / "upload2", spacing_mm=1).data, data)
 
 
 def test_two_d_array_is_one_slice_and_bool_becomes_uint8(tmp_path: Path) -> None:
