@@ -1,0 +1,111 @@
+"""Recorded live runs and demo drilling."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+from fastapi.concurrency import run_in_threadpool
+
+from app import schemas
+from app.db import RunRow
+from app.deps import ManagerDep, StoreDep
+from app.store import Store
+from services import recognizer
+from services.force import KeyParameters
+from services.recognizer import DrillState
+
+router = APIRouter(tags=["runs"])
+
+
+def run_out(
+    store: Store, manager_runs: dict, row: RunRow, *, samples: bool, wrench: bool
+) -> schemas.RunOut:
+    live = manager_runs.get(row.id)
+    transitions = store.transitions(row.id)
+    switch: dict[str, float | None] = dict.fromkeys(recognizer.SWITCH_NAMES)
+    if live is not None:
+        switch = live.rec.switch_positions
+    else:
+        for t in transitions:
+            if t.kind == "state" and 2 <= t.state <= 5:
+                switch[f"P_s{t.state}"] = t.depth_mm
+    plan = store.plan(row.plan_id)
+    summ = plan.simulation or {}
+    kp = summ.get("key_parameters")
+    accuracy = None
+    if kp is not None:
+        accuracy = recognizer.accuracy_report(
+            switch, summ.get("predicted_switch_mm") or {}, KeyParameters(**kp)
+        )
+    n = live.n_samples if live is not None else row.n_samples
+    state = int(live.rec.state) if live is not None else row.state
+    out = schemas.RunOut(
+        id=row.id,
+        plan_id=row.plan_id,
+        source=row.source,
+        created_at=row.created_at,
+        updated_at=row.updated_at,
+        active=live is not None and live.connected,
+        n_samples=n,
+        state=state,
+        state_name=DrillState(state).label,
+        stop=live.rec.stopped if live is not None else row.stop,
+        reason=live.rec.reason if live is not None else row.reason,
+        switch_positions=schemas.SwitchPositions(**switch),
+        transitions=[
+            schemas.TransitionOut(
+                seq=t.seq,
+                t_s=t.t_s,
+                depth_mm=t.depth_mm,
+                kind=t.kind,  # type: ignore[arg-type]
+                state=t.state,
+                state_name=DrillState(t.state).label,
+                reason=t.reason,
+            )
+            for t in transitions
+        ],
+        accuracy=accuracy,
+    )
+    if samples:
+        rows = store.samples(row.id)
+        out.samples = schemas.RunSamplesOut(
+            t_s=[r.t_s for r in rows],
+            depth_mm=[r.est_depth_mm for r in rows],
+            thrust_N=[r.thrust_n for r in rows],
+            state=[r.state for r in rows],
+            wrench=[[r.fx, r.fy, r.fz, r.tx, r.ty, r.tz] for r in rows] if wrench else None,
+        )
+    return out
+
+
+@router.post("/api/plans/{plan_id}/demo-run", status_code=status.HTTP_202_ACCEPTED)
+async def demo_run(
+    plan_id: str, manager: ManagerDep, body: schemas.DemoRunIn | None = None
+) -> schemas.DemoRunOut:
+    """Start the wrench simulator streaming into a new run of the plan, in the background."""
+    opts = body or schemas.DemoRunIn()
+    prepared = await run_in_threadpool(manager.prepare_demo, plan_id, opts)
+    lr = manager.launch_demo(*prepared, opts)
+    return schemas.DemoRunOut(run_id=lr.id)
+
+
+@router.get("/api/plans/{plan_id}/runs")
+def plan_runs(plan_id: str, store: StoreDep, manager: ManagerDep) -> list[schemas.RunOut]:
+    """The plan's recorded runs (without their samples), oldest first."""
+    store.plan(plan_id)
+    return [
+        run_out(store, manager.runs, r, samples=False, wrench=False) for r in store.runs(plan_id)
+    ]
+
+
+@router.get("/api/runs/{run_id}")
+def get_run(
+    run_id: str,
+    store: StoreDep,
+    manager: ManagerDep,
+    samples: Annotated[bool, Query(description="include every stored sample")] = True,
+    wrench: Annotated[bool, Query(description="include the raw wrenches")] = False,
+) -> schemas.RunOut:
+    """One run: samples, states, switch positions, stop events and the accuracy report."""
+    return run_out(store, manager.runs, store.run(run_id), samples=samples, wrench=wrench)

@@ -1,0 +1,143 @@
+"""Scans: upload a Micro-CT (or a ready cloud), make a phantom, read the cloud."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile, status
+
+from app import schemas
+from app.db import ScanRow
+from app.deps import StoreDep
+from app.store import safe_filename
+from services.phantom import PhantomSpec
+
+router = APIRouter(prefix="/api/scans", tags=["scans"])
+
+SUFFIXES = (".npy", ".npz", ".tif", ".tiff", ".zip", ".ply", ".pcd", ".nii", ".nii.gz", ".dcm")
+
+
+def scan_out(row: ScanRow) -> schemas.ScanOut:
+    m = row.meta
+    return schemas.ScanOut(
+        id=row.id,
+        name=row.name,
+        kind=row.kind,  # type: ignore[arg-type]
+        created_at=row.created_at,
+        original_filename=row.original_filename,
+        sha256=row.sha256,
+        n_points=row.n_points,
+        bounds_mm=m["bounds_mm"],
+        spacing_mm=m.get("spacing_mm"),
+        origin_mm=m.get("origin_mm"),
+        threshold=m.get("threshold"),
+        units=m.get("units"),
+        point_volume_mm3=m.get("point_volume_mm3"),
+        ground_truth=m.get("ground_truth"),
+    )
+
+
+def _floats(text: str | None, name: str, n: tuple[int, ...]) -> tuple[float, ...] | None:
+    if text is None or not text.strip():
+        return None
+    try:
+        values = tuple(float(v) for v in text.replace(";", ",").split(","))
+    except ValueError:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_ENTITY,
+            f"{name} must be numbers separated by commas (x,y,z in mm), got {text!r}",
+        ) from None
+    if len(values) not in n or not all(math.isfinite(v) for v in values):
+        want = " or ".join(str(k) for k in n)
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_ENTITY,
+            f"{name} needs {want} finite numbers, got {text!r}",
+        )
+    return values
+
+
+@router.post("", status_code=status.HTTP_201_CREATED)
+def upload_scan(
+    store: StoreDep,
+    file: Annotated[UploadFile, File(description="DICOM zip, TIFF, NumPy, NIfTI, PLY or PCD")],
+    spacing_mm: Annotated[
+        str | None, Form(description="'0.05' or '0.05,0.05,0.05' (x,y,z)")
+    ] = None,
+    origin_mm: Annotated[str | None, Form(description="'x,y,z' of voxel (0,0,0) in mm")] = None,
+    threshold: Annotated[float | None, Form(description="bone threshold; default Otsu")] = None,
+    point_volume_mm3: Annotated[float | None, Form(description="for ready clouds")] = None,
+) -> schemas.ScanOut:
+    """Upload a scan; it is reconstructed into a point cloud and indexed."""
+    name = safe_filename(file.filename)
+    if not name.lower().endswith(SUFFIXES):
+        raise HTTPException(
+            status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+            f"file {name!r} has no supported extension (one of {', '.join(SUFFIXES)})",
+        )
+    spacing = _floats(spacing_mm, "spacing_mm", (1, 3))
+    origin = _floats(origin_mm, "origin_mm", (3,))
+    for label, v in (("threshold", threshold), ("point_volume_mm3", point_volume_mm3)):
+        if v is not None and not math.isfinite(v):
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, f"{label} must be finite")
+    staging = store.staging_dir()
+    target = staging / name
+    with target.open("wb") as out:
+        shutil.copyfileobj(file.file, out, 1 << 20)
+    if target.stat().st_size == 0:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise HTTPException(status.HTTP_400_BAD_REQUEST, f"file {name!r} is empty")
+    row = store.add_scan_file(
+        staging,
+        target,
+        filename=name,
+        spacing_mm=None if spacing is None else (spacing[0] if len(spacing) == 1 else spacing),  # type: ignore[arg-type]
+        origin_mm=origin,  # type: ignore[arg-type]
+        threshold=threshold,
+        point_volume_mm3=point_volume_mm3,
+    )
+    return scan_out(row)
+
+
+@router.post("/phantom", status_code=status.HTTP_201_CREATED)
+def make_phantom_scan(store: StoreDep, body: schemas.PhantomIn | None = None) -> schemas.ScanOut:
+    """Generate a synthetic lamellar bone phantom with known layers."""
+    spec = PhantomSpec(**(body or schemas.PhantomIn()).model_dump())
+    return scan_out(store.add_phantom(spec))
+
+
+@router.get("")
+def list_scans(store: StoreDep) -> list[schemas.ScanOut]:
+    """All stored scans, oldest first."""
+    return [scan_out(r) for r in store.scans()]
+
+
+@router.get("/{scan_id}")
+def get_scan(scan_id: str, store: StoreDep) -> schemas.ScanOut:
+    """One scan's metadata."""
+    return scan_out(store.scan(scan_id))
+
+
+@router.get("/{scan_id}/points")
+def get_points(
+    scan_id: str,
+    store: StoreDep,
+    max_points: Annotated[int, Query(ge=1, le=5_000_000)] = 200_000,
+) -> schemas.PointsOut:
+    """A reproducible subsample of the cloud for display, with a local density for colour."""
+    index = store.index(scan_id)
+    n = index.n_points
+    counts = np.diff(index.cell_starts)
+    density = np.repeat(counts / max(1, counts.max()), counts)
+    pick = (
+        np.arange(n)
+        if n <= max_points
+        else np.sort(np.random.default_rng(0).choice(n, size=max_points, replace=False))
+    )
+    return schemas.PointsOut(
+        n_total=n,
+        points_mm=np.round(index.points_mm[pick].astype(np.float64), 4).tolist(),
+        density=np.round(density[pick], 3).tolist(),
+    )

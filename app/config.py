@@ -1,0 +1,38 @@
+"""Settings in one class, from the environment with the BONEDRILL_ prefix."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Application settings (environment variables ``BONEDRILL_<NAME>``)."""
+
+    model_config = SettingsConfigDict(env_prefix="BONEDRILL_", extra="ignore")
+
+    token: str | None = Field(
+        default=None, description="Bearer token; generated at start and printed once when unset."
+    )
+    data_dir: Path = Field(default=Path("data"), description="Scans, caches and the SQLite file.")
+    database_url: str | None = Field(
+        default=None, description="Any SQLAlchemy URL; default SQLite in the data directory."
+    )
+    max_upload_mb: float = Field(default=1024.0, gt=0, description="Largest accepted upload.")
+    host: str = "127.0.0.1"
+    port: int = 8000
+    viser_host: str = "127.0.0.1"
+    viser_port: int = Field(default=8080, ge=0, le=65535, description="0 turns the 3D viewer off.")
+    demo: bool = Field(default=True, description="Store the demo phantom and a demo plan at start.")
+    watch_hz: float = Field(default=30.0, gt=0, le=200, description="Watcher message rate.")
+    stall_check_s: float = Field(default=0.01, gt=0, description="Watchdog period of live runs.")
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'bonedrill.sqlite3').resolve()}"
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * 1024 * 1024)

@@ -1,0 +1,570 @@
+"""Live runs: the recognizer fed by a websocket (or the demo simulator), stored as it goes.
+
+- ``RunWriter``: one thread writes every accepted sample, transition and run update, many
+  messages per transaction (group commit). A message is answered only after its samples are
+  committed, so whatever a client has been told is in the database.
+- ``LiveRun``: one run's recognizer and bookkeeping. ``ingest`` validates a whole message
+  first, so a malformed sample changes nothing.
+- ``RunManager``: opens, resumes (from memory, or by replaying the stored samples after a
+  restart), runs the stall watchdog and the watcher broadcast, and drives demo runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import insert, update
+
+from app import planning, schemas
+from app.db import PlanRow, RunRow, SampleRow, TransitionRow, utcnow
+from app.store import Conflict, Store, new_id
+from services import recognizer, wrench_sim
+from services.errors import DomainError, InvalidSample
+from services.recognizer import DrillState, Recognizer, RecognizerEvent, Sample
+
+log = logging.getLogger("bonedrill.live")
+
+MAX_BATCH = 20_000
+"""Most samples accepted in one message."""
+
+
+@dataclass
+class WriteJob:
+    run_id: str
+    samples: list[dict[str, Any]]
+    transitions: list[dict[str, Any]]
+    run_update: dict[str, Any]
+    future: concurrent.futures.Future[None] = field(default_factory=concurrent.futures.Future)
+
+
+class RunWriter:
+    """A single writer thread with group commit (SQLite allows one writer at a time anyway)."""
+
+    def __init__(self, store: Store) -> None:
+        self._store = store
+        self._q: queue.SimpleQueue[WriteJob | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name="bonedrill-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, job: WriteJob) -> concurrent.futures.Future[None]:
+        self._q.put(job)
+        return job.future
+
+    async def write(self, job: WriteJob) -> None:
+        await asyncio.wrap_future(self.submit(job))
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join(timeout=10)
+
+    def _loop(self) -> None:
+        while True:
+            job = self._q.get()
+            if job is None:
+                return
+            jobs = [job]
+            while len(jobs) < 2000:
+                try:
+                    nxt = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    self._commit(jobs)
+                    return
+                jobs.append(nxt)
+            self._commit(jobs)
+
+    def _commit(self, jobs: list[WriteJob]) -> None:
+        samples = [r for j in jobs for r in j.samples]
+        transitions = [r for j in jobs for r in j.transitions]
+        updates: dict[str, dict[str, Any]] = {}
+        for j in jobs:
+            updates.setdefault(j.run_id, {}).update(j.run_update)
+        try:
+            with self._store.engine.begin() as conn:
+                if samples:
+                    conn.execute(insert(SampleRow), samples)
+                if transitions:
+                    conn.execute(insert(TransitionRow), transitions)
+                for run_id, values in updates.items():
+                    if values:
+                        conn.execute(update(RunRow).where(RunRow.id == run_id).values(**values))
+        except Exception as exc:  # the futures carry it to the connections
+            log.exception("writing %d samples failed", len(samples))
+            for j in jobs:
+                j.future.set_exception(exc)
+            return
+        for j in jobs:
+            j.future.set_result(None)
+
+
+def parse_samples(message: Any) -> list[Sample]:
+    """Samples of one client message (spec section 10): one sample or ``{"samples": [...]}``."""
+    if not isinstance(message, dict):
+        raise InvalidSample('a message must be a JSON object: a sample or {"samples": [...]}')
+    if "samples" in message:
+        raw = message["samples"]
+        if not isinstance(raw, list) or not raw:
+            raise InvalidSample("'samples' must be a non-empty list of samples")
+        if len(raw) > MAX_BATCH:
+            raise InvalidSample(f"a batch holds at most {MAX_BATCH} samples, got {len(raw)}")
+    else:
+        raw = [message]
+    out = []
+    for i, item in enumerate(raw):
+        if not isinstance(item, dict):
+            raise InvalidSample(f"sample {i}: must be an object with t, depth_mm and wrench")
+        try:
+            out.append(Sample.from_dict(item))
+        except InvalidSample as exc:
+            raise InvalidSample(f"sample {i}: {exc}") from None
+    return out
+
+
+class LiveRun:
+    """One run in memory: its recognizer, sample counter, watchers' trace."""
+
+    def __init__(
+        self, row: RunRow, rec: Recognizer, *, n_samples: int, last_t: float | None
+    ) -> None:
+        self.id = row.id
+        self.plan_id = row.plan_id
+        self.source = row.source
+        self.rec = rec
+        self.n_samples = n_samples
+        self.last_t = last_t
+        self.last_event: RecognizerEvent | None = None
+        self.connected = False
+        self.last_arrival = time.monotonic()
+        self.pending_trace: list[tuple[float, float]] = []
+        self.history: deque[tuple[float, float]] = deque(maxlen=6000)
+        self.dirty = True
+        self.lock = asyncio.Lock()
+        self.notify: Callable[[dict[str, Any]], Awaitable[None]] | None = None
+        """Set by the connection: how the watchdog reaches the client."""
+        self.task: asyncio.Task[None] | None = None
+
+    @property
+    def drilling(self) -> bool:
+        return self.rec.state in (
+            DrillState.CORTICAL_1,
+            DrillState.CANCELLOUS,
+            DrillState.CORTICAL_2,
+        )
+
+    def answer(self, ev: RecognizerEvent | None, n_accepted: int) -> dict[str, Any]:
+        body: dict[str, Any] = (
+            ev.to_dict()
+            if ev is not None
+            else {
+                "t": self.last_t,
+                "state": int(self.rec.state),
+                "state_name": self.rec.state.label,
+                "thrust_N": None,
+                "switch_positions": self.rec.switch_positions,
+                "stop": self.rec.stopped,
+                "reason": self.rec.reason,
+            }
+        )
+        body["run_id"] = self.id
+        body["n_accepted"] = n_accepted
+        body["n_samples"] = self.n_samples
+        return body
+
+    def watch_message(self) -> dict[str, Any]:
+        trace = self.pending_trace
+        self.pending_trace = []
+        if len(trace) > 40:
+            step = len(trace) / 40
+            trace = [trace[int(i * step)] for i in range(40)] + [trace[-1]]
+        self.history.extend(trace[:: max(1, len(trace) // 8)])
+        ev = self.last_event
+        return {
+            "type": "state",
+            "run_id": self.id,
+            "plan_id": self.plan_id,
+            "source": self.source,
+            "t": None if ev is None else ev.t_s,
+            "depth_mm": None if ev is None else ev.depth_mm,
+            "thrust_N": None if ev is None else ev.thrust_n,
+            "state": int(self.rec.state),
+            "state_name": self.rec.state.label,
+            "switch_positions": self.rec.switch_positions,
+            "stop": self.rec.stopped,
+            "reason": self.rec.reason,
+            "n_samples": self.n_samples,
+            "connected": self.connected,
+            "trace": [[d, f] for d, f in trace],
+        }
+
+
+def _transition(
+    run_id: str, seq: int, ev: RecognizerEvent, kind: str, watchdog: bool = False
+) -> dict[str, Any]:
+    """A transition row; for a state change its depth is the recognized switch position."""
+    depth = ev.depth_mm
+    if kind == "state":
+        depth = ev.switch_positions.get(f"P_s{int(ev.state)}") or depth
+    return {
+        "run_id": run_id,
+        "seq": seq,
+        "t_s": ev.t_s,
+        "depth_mm": depth,
+        "kind": kind,
+        "state": int(ev.state),
+        "reason": ev.reason if kind == "stop" else None,
+        "watchdog": watchdog,
+    }
+
+
+def replay(row: RunRow, samples: Sequence[Any], watchdog_stops: Sequence[Any]) -> Recognizer:
+    """Rebuild a run's recognizer from its first state and its stored samples (deterministic)."""
+    rec = Recognizer.from_state(row.recognizer)
+    stops = sorted(watchdog_stops, key=lambda t: t.seq)
+    k = 0
+    for s in samples:
+        while k < len(stops) and stops[k].seq <= s.seq:
+            rec.check_stall(stops[k].t_s)
+            k += 1
+        rec.update(Sample(s.t_s, s.depth_mm, (s.fx, s.fy, s.fz, s.tx, s.ty, s.tz)))
+    for st in stops[k:]:
+        rec.check_stall(st.t_s)
+    return rec
+
+
+class RunManager:
+    """All live runs of the app, their watchers and background tasks."""
+
+    def __init__(
+        self,
+        store: Store,
+        writer: RunWriter,
+        sims: planning.SimulationCache,
+        *,
+        watch_hz: float,
+        stall_check_s: float,
+    ) -> None:
+        self.store = store
+        self.writer = writer
+        self.sims = sims
+        self.watch_hz = watch_hz
+        self.stall_check_s = stall_check_s
+        self.runs: dict[str, LiveRun] = {}
+        self.plan_current: dict[str, str] = {}
+        self.plan_watchers: dict[str, set[asyncio.Queue[dict[str, Any]]]] = {}
+        self.run_watchers: dict[str, set[asyncio.Queue[dict[str, Any]]]] = {}
+        self._tasks: list[asyncio.Task[None]] = []
+
+    # --- lifecycle -----------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._tasks = [
+            asyncio.create_task(self._watchdog(), name="bonedrill-watchdog"),
+            asyncio.create_task(self._broadcast(), name="bonedrill-broadcast"),
+        ]
+
+    async def stop(self) -> None:
+        for lr in list(self.runs.values()):
+            if lr.task is not None:
+                lr.task.cancel()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks + [lr.task for lr in self.runs.values() if lr.task is not None]:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+
+    # --- opening runs --------------------------------------------------------------------
+
+    def _plan_recognizer(self, plan: PlanRow) -> Recognizer:
+        params = schemas.PlanParams.model_validate(plan.params)
+        result = self.sims.get(self.store.index(plan.scan_id), plan.scan_id, params)
+        th, key = result.thresholds, result.key
+        if th is None or key.f_peak2 is None:
+            missing = ", ".join(
+                n for n in ("B1", "B2", "B3", "B4") if n not in result.boundaries.found
+            )
+            raise Conflict(
+                "the plan's simulation has no thresholds to recognise against "
+                f"(boundaries not found: {missing or 'none'}); re-plan the path"
+            )
+        return Recognizer(
+            th,
+            f_peak2_n=key.f_peak2,
+            plan_end_mm=result.path.length_mm,
+            settings=planning.recognizer_settings_of(params),
+        )
+
+    def open_run(self, plan_id: str, *, run_id: str | None = None, source: str = "live") -> LiveRun:
+        """A new run of the plan, or the run ``run_id`` resumed where it was left."""
+        plan = self.store.plan(plan_id)
+        if run_id is not None:
+            lr = self.runs.get(run_id)
+            if lr is None:
+                row = self.store.run(run_id)
+                if row.plan_id != plan_id:
+                    raise Conflict(
+                        f"run {run_id!r} belongs to plan {row.plan_id!r}, not {plan_id!r}"
+                    )
+                samples = self.store.samples(run_id)
+                stops = [t for t in self.store.transitions(run_id) if t.watchdog]
+                rec = replay(row, samples, stops)
+                lr = LiveRun(
+                    row, rec, n_samples=len(samples), last_t=samples[-1].t_s if samples else None
+                )
+                self.runs[run_id] = lr
+            elif lr.plan_id != plan_id:
+                raise Conflict(f"run {run_id!r} belongs to plan {lr.plan_id!r}, not {plan_id!r}")
+            if lr.connected:
+                raise Conflict(f"run {run_id!r} is already streaming on another connection")
+        else:
+            rec = self._plan_recognizer(plan)
+            now = utcnow()
+            row = RunRow(
+                id=new_id(),
+                plan_id=plan_id,
+                source=source,
+                created_at=now,
+                updated_at=now,
+                n_samples=0,
+                state=1,
+                stop=False,
+                reason=None,
+                recognizer=rec.to_state(),
+            )
+            self.store.add_run(row)
+            lr = LiveRun(row, rec, n_samples=0, last_t=None)
+            self.runs[row.id] = lr
+        lr.connected = True
+        lr.last_arrival = time.monotonic()
+        lr.dirty = True
+        self.plan_current[plan_id] = lr.id
+        return lr
+
+    def release(self, lr: LiveRun) -> None:
+        lr.connected = False
+        lr.notify = None
+        lr.dirty = True
+
+    # --- samples -------------------------------------------------------------------------
+
+    async def ingest(self, lr: LiveRun, samples: list[Sample]) -> dict[str, Any]:
+        """Feed a message's samples to the run; answers once they are committed."""
+        async with lr.lock:
+            last = lr.last_t
+            for i, s in enumerate(samples):
+                if last is not None and not s.t_s > last:
+                    raise InvalidSample(
+                        f"sample {i}: t {s.t_s!r} s does not come after the previous sample's "
+                        f"t {last!r} s (time must increase)"
+                    )
+                last = s.t_s
+            rows: list[dict[str, Any]] = []
+            transitions: list[dict[str, Any]] = []
+            ev: RecognizerEvent | None = None
+            run_id = lr.id
+            state_before = int(lr.rec.state)
+            stopped_before = lr.rec.stopped
+            seq = lr.n_samples
+            trace = lr.pending_trace
+            for s in samples:
+                ev = lr.rec.update(s)
+                w = s.wrench
+                state = int(ev.state)
+                rows.append(
+                    {
+                        "run_id": run_id,
+                        "seq": seq,
+                        "t_s": s.t_s,
+                        "depth_mm": s.depth_mm,
+                        "fx": w[0],
+                        "fy": w[1],
+                        "fz": w[2],
+                        "tx": w[3],
+                        "ty": w[4],
+                        "tz": w[5],
+                        "est_depth_mm": ev.depth_mm,
+                        "thrust_n": ev.thrust_n,
+                        "state": state,
+                        "stop": ev.stop,
+                    }
+                )
+                if state != state_before:
+                    transitions.append(_transition(run_id, seq, ev, "state"))
+                    state_before = state
+                if ev.stop and not stopped_before:
+                    transitions.append(_transition(run_id, seq, ev, "stop"))
+                    stopped_before = True
+                trace.append((ev.depth_mm, ev.thrust_n))
+                seq += 1
+            lr.n_samples = seq
+            lr.last_t = last
+            lr.last_event = ev
+            lr.last_arrival = time.monotonic()
+            lr.dirty = True
+            job = WriteJob(
+                run_id,
+                rows,
+                transitions,
+                {
+                    "n_samples": seq,
+                    "state": int(lr.rec.state),
+                    "stop": lr.rec.stopped,
+                    "reason": lr.rec.reason,
+                    "updated_at": utcnow(),
+                },
+            )
+            fut = self.writer.submit(job)
+        await asyncio.wrap_future(fut)
+        return lr.answer(ev, len(samples))
+
+    # --- background: watchdog and watchers -----------------------------------------------
+
+    async def _watchdog(self) -> None:
+        while True:
+            await asyncio.sleep(self.stall_check_s)
+            for lr in list(self.runs.values()):
+                if not lr.connected or lr.rec.stopped or lr.last_t is None or not lr.drilling:
+                    continue
+                await self.check_stall(lr)
+
+    async def check_stall(self, lr: LiveRun) -> None:
+        async with lr.lock:
+            if lr.last_t is None or lr.rec.stopped:
+                return
+            t_now = lr.last_t + (time.monotonic() - lr.last_arrival)
+            ev = lr.rec.check_stall(t_now)
+            if ev is None:
+                return
+            lr.last_event = ev
+            lr.dirty = True
+            job = WriteJob(
+                lr.id,
+                [],
+                [_transition(lr.id, lr.n_samples, ev, "stop", watchdog=True)],
+                {"stop": True, "reason": ev.reason, "updated_at": utcnow()},
+            )
+            fut = self.writer.submit(job)
+        await asyncio.wrap_future(fut)
+        if lr.notify is not None:
+            msg = lr.answer(ev, 0)
+            msg["watchdog"] = True
+            with contextlib.suppress(Exception):
+                await lr.notify(msg)
+
+    def subscribe(
+        self, *, plan_id: str | None = None, run_id: str | None = None
+    ) -> asyncio.Queue[dict[str, Any]]:
+        q: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=256)
+        if run_id is not None:
+            self.run_watchers.setdefault(run_id, set()).add(q)
+        elif plan_id is not None:
+            self.plan_watchers.setdefault(plan_id, set()).add(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue[dict[str, Any]]) -> None:
+        for group in (*self.plan_watchers.values(), *self.run_watchers.values()):
+            group.discard(q)
+
+    def hello(self, *, plan_id: str | None = None, run_id: str | None = None) -> dict[str, Any]:
+        rid = run_id if run_id is not None else self.plan_current.get(plan_id or "")
+        lr = self.runs.get(rid or "")
+        if lr is None:
+            return {"type": "hello", "run": None, "history": []}
+        return {
+            "type": "hello",
+            "run": lr.watch_message() | {"trace": []},
+            "history": [[d, f] for d, f in lr.history],
+        }
+
+    async def _broadcast(self) -> None:
+        period = 1.0 / self.watch_hz
+        while True:
+            await asyncio.sleep(period)
+            for lr in list(self.runs.values()):
+                if not lr.dirty:
+                    continue
+                lr.dirty = False
+                targets = self.run_watchers.get(lr.id, set())
+                if self.plan_current.get(lr.plan_id) == lr.id:
+                    targets = targets | self.plan_watchers.get(lr.plan_id, set())
+                msg = lr.watch_message()
+                for q in targets:
+                    if q.full():  # a slow watcher loses old messages, never slows the run
+                        with contextlib.suppress(asyncio.QueueEmpty):
+                            q.get_nowait()
+                    q.put_nowait(msg)
+
+    # --- demo drilling -------------------------------------------------------------------
+
+    def prepare_demo(self, plan_id: str, opts: schemas.DemoRunIn) -> tuple[LiveRun, Any]:
+        """Open a demo run and its wrench stream (blocking work: call from a thread)."""
+        plan = self.store.plan(plan_id)
+        params = schemas.PlanParams.model_validate(plan.params)
+        true_material = schemas.MaterialIn(
+            **{k: v * opts.material_scale for k, v in params.material.model_dump().items()}
+        )
+        truth = self.sims.get(
+            self.store.index(plan.scan_id),
+            plan.scan_id,
+            params.model_copy(update={"material": true_material}),
+        )
+        ax = params.recognition.axis_sensor
+        stream = wrench_sim.simulate_wrench(
+            truth,
+            rate_hz=opts.rate_hz,
+            seed=opts.seed,
+            noise_n=opts.noise_n,
+            vibration_n=opts.vibration_n,
+            bias_n=opts.bias_n,
+            axis_sensor=(ax[0], ax[1], ax[2]),
+        )
+        return self.open_run(plan_id, source="demo"), stream
+
+    def launch_demo(self, lr: LiveRun, stream: Any, opts: schemas.DemoRunIn) -> LiveRun:
+        """Stream the prepared demo into its run in the background (call from the loop)."""
+        lr.task = asyncio.create_task(self._feed(lr, stream, opts), name=f"demo-{lr.id}")
+        return lr
+
+    async def _feed(self, lr: LiveRun, stream: Any, opts: schemas.DemoRunIn) -> None:
+        tick = 0.01
+        per_tick = opts.rate_hz * opts.speed * tick
+        owed = 0.0
+        try:
+            while not lr.rec.stopped:
+                owed += per_tick
+                n = int(owed)
+                owed -= n
+                batch = [s for _, s in zip(range(n), stream, strict=False)]
+                if batch:
+                    await self.ingest(lr, batch)
+                if len(batch) < n:
+                    break
+                await asyncio.sleep(tick)
+        except (DomainError, asyncio.CancelledError):
+            pass
+        except Exception:
+            log.exception("demo run %s failed", lr.id)
+        finally:
+            self.release(lr)
+
+
+def event_json_safe(msg: dict[str, Any]) -> dict[str, Any]:
+    """Replace non-finite floats (which JSON cannot carry) by None."""
+    for k, v in list(msg.items()):
+        if isinstance(v, float) and not math.isfinite(v):
+            msg[k] = None
+    return msg
+
+
+__all__ = ["LiveRun", "RunManager", "RunWriter", "parse_samples", "recognizer"]

@@ -1,0 +1,178 @@
+"""The ASGI application: ``create_app(settings)`` builds one; ``app`` is the default."""
+
+from __future__ import annotations
+
+import json
+import logging
+import secrets
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, Depends, FastAPI
+from fastapi.concurrency import run_in_threadpool
+from fastapi.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app import __version__, errors, schemas
+from app.api import live, plans, registration, runs, scans
+from app.config import Settings
+from app.db import PlanRow, utcnow
+from app.deps import require_token
+from app.live import RunManager, RunWriter
+from app.planning import SimulationCache, summary_of
+from app.store import Store, new_id
+from services.phantom import PhantomSpec
+
+log = logging.getLogger("bonedrill")
+FRONTEND = Path(__file__).resolve().parents[1] / "frontend"
+
+
+class _TooLarge(Exception):
+    pass
+
+
+class UploadLimit:
+    """Answer 413 to a request body larger than the limit, declared or streamed."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
+            await self._refuse(send)
+            return
+        seen = 0
+        started = False
+
+        async def counting_receive() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge
+            return msg
+
+        async def tracking_send(msg: Message) -> None:
+            nonlocal started
+            if msg["type"] == "http.response.start":
+                started = True
+            await send(msg)
+
+        try:
+            await self.app(scope, counting_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await self._refuse(send)
+
+    async def _refuse(self, send: Send) -> None:
+        limit_mb = self.max_bytes // (1024 * 1024)
+        body = json.dumps(
+            {"detail": f"request body larger than the limit of {limit_mb} MB"}
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+
+def seed_demo(store: Store, sims: SimulationCache) -> None:
+    """The demo phantom and a plan straight through it, when the database has no scan yet."""
+    if store.scans():
+        return
+    row = store.add_phantom(PhantomSpec())
+    path = row.meta["ground_truth"]["default_path"]
+    params = schemas.PlanParams(entry_mm=path["entry_mm"], target_mm=path["target_mm"])
+    result = sims.get(store.index(row.id), row.id, params)
+    store.add_plan(
+        PlanRow(
+            id=new_id(),
+            scan_id=row.id,
+            name="demo: straight through the phantom",
+            created_at=utcnow(),
+            params=params.model_dump(),
+            simulation=summary_of(result),
+        )
+    )
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the application; its lifespan opens the store and starts the background work."""
+    settings = settings or Settings()
+    token = settings.token or secrets.token_urlsafe(24)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        store = await run_in_threadpool(Store, settings)
+        sims = SimulationCache()
+        writer = RunWriter(store)
+        manager = RunManager(
+            store, writer, sims, watch_hz=settings.watch_hz, stall_check_s=settings.stall_check_s
+        )
+        app.state.store, app.state.sims, app.state.manager = store, sims, manager
+        if settings.demo:
+            await run_in_threadpool(seed_demo, store, sims)
+        manager.start()
+        viewer: Any = None
+        if settings.viser_port:
+            try:
+                from app.viewer import start_viewer
+            except ImportError:  # the viewer is optional
+                start_viewer = None
+            if start_viewer is not None:
+                viewer = await run_in_threadpool(start_viewer, app, settings)
+        try:
+            yield
+        finally:
+            if viewer is not None:
+                await run_in_threadpool(viewer.stop)
+            await manager.stop()
+            writer.close()
+            store.close()
+
+    app = FastAPI(
+        title="bonedrill",
+        version=__version__,
+        description="Plan a screw path on a Micro-CT bone model, simulate the drilling thrust "
+        "force, and recognise the drilling state live (Jin et al.).",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.token = token
+    app.state.token_generated = settings.token is None
+    errors.install(app)
+
+    health = APIRouter(tags=["health"])
+
+    @health.get("/api/health")
+    def get_health() -> schemas.Health:
+        """Liveness; needs no token."""
+        return schemas.Health(version=__version__)
+
+    app.include_router(health)
+    secured = [Depends(require_token)]
+    for r in (scans.router, plans.router, registration.router, runs.router):
+        app.include_router(r, dependencies=secured)
+    app.include_router(live.router)  # websockets check ?token= themselves
+    if FRONTEND.is_dir():
+        app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")
+    app.add_middleware(UploadLimit, max_bytes=settings.max_upload_bytes)
+    return app
+
+
+app = create_app()

@@ -1,0 +1,338 @@
+"""Pydantic models at the HTTP edge (spec/api.md). The core never sees these."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from services import force, phantom, recognizer
+from services.geometry import Drill
+
+
+def _finite(v: float) -> float:
+    if not math.isfinite(v):
+        raise ValueError("must be a finite number (no NaN or inf)")
+    return v
+
+
+Finite = Annotated[float, AfterValidator(_finite)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3, description="[x, y, z] in mm")]
+Matrix4 = Annotated[
+    list[Annotated[list[Finite], Field(min_length=4, max_length=4)]],
+    Field(min_length=4, max_length=4),
+]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    version: str
+
+
+# --- scans -----------------------------------------------------------------------------------
+
+
+class ScanOut(BaseModel):
+    id: str
+    name: str
+    kind: Literal["volume", "cloud", "phantom"]
+    created_at: datetime
+    original_filename: str | None
+    sha256: str
+    n_points: int
+    bounds_mm: list[list[float]] = Field(description="[[xmin, ymin, zmin], [xmax, ymax, zmax]]")
+    spacing_mm: list[float] | None = Field(
+        description="voxel size [x, y, z]; null for a ready cloud"
+    )
+    origin_mm: list[float] | None = None
+    threshold: float | None
+    units: str | None = None
+    point_volume_mm3: float | None = None
+    ground_truth: dict[str, Any] | None = Field(
+        default=None, description="phantoms only: the layer surfaces"
+    )
+
+
+_PH = phantom.PhantomSpec()
+
+
+class PhantomIn(Strict):
+    """Generator options of the synthetic lamellar bone (lengths in mm)."""
+
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    cortical1_mm: Finite = Field(default=_PH.cortical1_mm, gt=0, le=10)
+    cancellous_mm: Finite = Field(default=_PH.cancellous_mm, gt=0, le=20)
+    cortical2_mm: Finite = Field(default=_PH.cortical2_mm, gt=0, le=10)
+    bv_tv: Finite = Field(default=_PH.bv_tv, ge=0.05, le=0.6)
+    trabecular_spacing_mm: Finite = Field(default=_PH.trabecular_spacing_mm, ge=0.4, le=3)
+    cortical_porosity: Finite = Field(default=_PH.cortical_porosity, ge=0, lt=0.5)
+    voxel_mm: Finite = Field(default=_PH.voxel_mm, ge=0.02, le=0.5)
+    lateral_mm: Finite = Field(default=_PH.lateral_mm, ge=3, le=40)
+    margin_mm: Finite = Field(default=_PH.margin_mm, ge=0, le=10)
+    tilt_deg: Finite = Field(default=_PH.tilt_deg, ge=0, le=45)
+    tilt_azimuth_deg: Finite = Field(default=_PH.tilt_azimuth_deg, ge=-360, le=360)
+    curvature_per_mm: Finite = Field(default=_PH.curvature_per_mm, ge=-0.05, le=0.05)
+    blur_voxels: Finite = Field(default=_PH.blur_voxels, ge=0, le=3)
+    noise: Finite = Field(default=_PH.noise, ge=0, le=0.3)
+
+
+class PointsOut(BaseModel):
+    n_total: int
+    points_mm: list[list[float]] = Field(description="a subsample of the cloud, [x, y, z] each")
+    density: list[float] | None = Field(
+        default=None, description="local point density of each returned point, 0..1 (for colour)"
+    )
+
+
+# --- plans -----------------------------------------------------------------------------------
+
+_DR = Drill()
+_MAT = force.Material()
+_REC = recognizer.RecognizerSettings()
+
+
+class DrillIn(Strict):
+    diameter_mm: Finite = Field(default=_DR.diameter_mm, gt=0, le=20)
+    vertex_angle_deg: Finite = Field(default=_DR.vertex_angle_deg, gt=0, lt=180)
+    feed_mm_s: Finite = Field(default=_DR.feed_mm_s, gt=0, le=50)
+    spindle_rpm: Finite = Field(default=_DR.spindle_rpm, ge=0, le=100_000)
+
+
+class SimulationIn(Strict):
+    step_mm: Finite = Field(default=0.05, gt=0, le=1)
+    a: Finite = Field(default=0.5, gt=0, lt=1)
+    layer_rule: Literal["point", "tip"] = "point"
+    x_start_mm: Finite = Field(default=-1.0, ge=-50, le=0)
+    overrun_mm: Finite = Field(default=2.0, ge=0, le=50)
+    w_seg_mm: Finite = Field(default=0.3, gt=0, le=10)
+
+
+class MaterialIn(Strict):
+    """K: N per point per simulation step (tied to the cloud's density and the step); E: N/mm^2."""
+
+    K_p1: Finite = Field(default=_MAT.K_p1, ge=0)
+    K_s: Finite = Field(default=_MAT.K_s, ge=0)
+    K_p2: Finite = Field(default=_MAT.K_p2, ge=0)
+    E_p1: Finite = Field(default=_MAT.E_p1, ge=0)
+    E_p2: Finite = Field(default=_MAT.E_p2, ge=0)
+
+
+class RecognitionIn(Strict):
+    """Eq. 6 ratios and the recognizer of spec section 8 (k2 default 0.3 as in spec section 6)."""
+
+    k1: Finite = Field(default=0.5, gt=0, lt=1)
+    k2: Finite = Field(default=0.3, gt=0, lt=1)
+    debounce_s: Finite = Field(default=_REC.debounce_s, ge=0, le=5)
+    stop_at: Literal[3, 4, 5] | None = 4
+    tare_s: Finite = Field(default=_REC.tare_s, ge=0, le=10)
+    filter_window_s: Finite = Field(default=_REC.filter_window_s, gt=0, le=1)
+    axis_sensor: Vec3 = Field(default_factory=lambda: list(_REC.axis_sensor))
+    depth_margin_mm: Finite = Field(default=_REC.depth_margin_mm, ge=0, le=20)
+    ceiling_factor: Finite = Field(default=_REC.ceiling_factor, gt=1, le=100)
+    stall_timeout_s: Finite = Field(default=_REC.stall_timeout_s, gt=0, le=10)
+
+
+class PlanParams(Strict):
+    entry_mm: Vec3
+    target_mm: Vec3
+    drill: DrillIn = Field(default_factory=DrillIn)
+    simulation: SimulationIn = Field(default_factory=SimulationIn)
+    material: MaterialIn = Field(default_factory=MaterialIn)
+    recognition: RecognitionIn = Field(default_factory=RecognitionIn)
+
+
+class PlanIn(PlanParams):
+    scan_id: str
+    name: str = Field(default="", max_length=255)
+
+
+class PlanOut(PlanIn):
+    id: str
+    created_at: datetime
+    bone_T_image: Matrix4 | None = None
+    entry_bone_mm: list[float] | None = None
+    target_bone_mm: list[float] | None = None
+    registration: dict[str, Any] | None = None
+    simulation_summary: dict[str, Any] | None = Field(
+        default=None, description="boundaries, key parameters, thresholds, predicted switches"
+    )
+
+
+class SimulateIn(Strict):
+    """Optional overrides, applied to this simulation only (the stored plan is not changed)."""
+
+    drill: DrillIn | None = None
+    simulation: SimulationIn | None = None
+    material: MaterialIn | None = None
+    recognition: RecognitionIn | None = None
+
+
+class Boundaries(BaseModel):
+    B1: float | None
+    B2: float | None
+    B3: float | None
+    B4: float | None
+
+
+class KeyParametersOut(BaseModel):
+    f_peak1: float | None
+    f_peak2: float | None
+    f_s: float | None
+    h_p1: float | None
+    h_s: float | None
+    h_p2: float | None
+
+
+class ThresholdsOut(BaseModel):
+    f_th1: float | None
+    f_th2: float | None
+    f_th3: float | None
+    f_th4: float | None
+
+
+class SwitchPositions(BaseModel):
+    P_s2: float | None = None
+    P_s3: float | None = None
+    P_s4: float | None = None
+    P_s5: float | None = None
+
+
+class SimulationOut(BaseModel):
+    depth_mm: list[float]
+    force_N: list[float]
+    cutting_N: list[float]
+    elastic_N: list[float]
+    density: list[float] = Field(description="points per mm^3 in the drill's cylinder")
+    tip_layer: list[int] = Field(description="0 air, 1 cortical 1, 2 cancellous, 3 cortical 2")
+    boundaries_mm: Boundaries
+    key_parameters: KeyParametersOut
+    thresholds: ThresholdsOut
+    predicted_switch_mm: SwitchPositions
+    step_mm: float
+    a: float
+    layer_rule: str
+    point_volume_mm3: float | None
+    K_area_N_mm2: dict[str, float] | None = Field(
+        description="resolution-independent K (N per mm^2 of bone cross-section removed)"
+    )
+    units: dict[str, str]
+    warnings: list[str]
+
+
+# --- identification ------------------------------------------------------------------------
+
+
+class IdentifyIn(Strict):
+    depth_mm: Annotated[list[Finite], Field(min_length=2)]
+    force_N: Annotated[list[Finite], Field(min_length=2)]
+    layer_rule: Literal["point", "tip"] | None = None
+
+
+class LayerFitOut(BaseModel):
+    rmse_N: float | None
+    r2: float | None
+    n: int
+    fitted: bool
+    reason: str | None = None
+
+
+class IdentifyOut(BaseModel):
+    material: MaterialIn
+    layers: dict[str, LayerFitOut]
+    rmse_N: float | None
+    converged: bool
+    message: str
+    a_fixed: float
+
+
+# --- registration --------------------------------------------------------------------------
+
+
+class RegistrationIn(Strict):
+    image_points: Annotated[list[Vec3], Field(min_length=1, max_length=1000)]
+    bone_points: Annotated[list[Vec3], Field(min_length=1, max_length=1000)]
+    target_image_points: list[Vec3] | None = None
+    target_bone_points: list[Vec3] | None = None
+    plan_id: str | None = Field(default=None, description="store the transform on this plan")
+
+
+class RegistrationOut(BaseModel):
+    bone_T_image: list[list[float]]
+    fre_mm: float
+    residuals_mm: list[float]
+    tre_mm: float | None = Field(default=None, description="RMS error at the targets")
+    target_errors_mm: list[float] | None = None
+    plan_id: str | None = None
+
+
+# --- runs ----------------------------------------------------------------------------------
+
+
+class DemoRunIn(Strict):
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    material_scale: Finite = Field(default=1.0, gt=0.2, le=5)
+    rate_hz: Finite = Field(default=1000.0, ge=50, le=20_000)
+    speed: Finite = Field(default=1.0, gt=0, le=200)
+    noise_n: Finite = Field(default=0.05, ge=0, le=5)
+    vibration_n: Finite = Field(default=0.2, ge=0, le=5)
+    bias_n: Finite = Field(default=1.3, ge=-50, le=50)
+
+
+class DemoRunOut(BaseModel):
+    run_id: str
+
+
+class TransitionOut(BaseModel):
+    seq: int
+    t_s: float
+    depth_mm: float
+    kind: Literal["state", "stop"]
+    state: int
+    state_name: str
+    reason: str | None
+
+
+class RunSamplesOut(BaseModel):
+    t_s: list[float]
+    depth_mm: list[float]
+    thrust_N: list[float]
+    state: list[int]
+    wrench: list[list[float]] | None = None
+
+
+class RunOut(BaseModel):
+    id: str
+    plan_id: str
+    source: str
+    created_at: datetime
+    updated_at: datetime
+    active: bool
+    n_samples: int
+    state: int
+    state_name: str
+    stop: bool
+    reason: str | None
+    switch_positions: SwitchPositions
+    transitions: list[TransitionOut]
+    accuracy: dict[str, Any] | None
+    samples: RunSamplesOut | None = None
+
+
+class ExportDoc(BaseModel):
+    """The versioned plan document: everything needed to reproduce the plan."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["bonedrill-plan"] = "bonedrill-plan"
+    version: Literal[1] = 1
+    plan: PlanOut
+    scan: dict[str, Any] = Field(description="scan reference: id, name, kind, sha256, n_points...")
+    path_bone: dict[str, Any] | None = Field(
+        default=None, description="entry/target in the bone frame when registered"
+    )

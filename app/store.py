@@ -1,0 +1,345 @@
+"""Persistence: scan files and cloud caches on disk, rows in the database.
+
+Writes are atomic: a scan is built in ``data_dir/tmp/<id>/``, renamed into
+``data_dir/scans/<id>/`` in one step, and only then given its database row; a crash or an
+error at any point leaves either nothing or a directory without a row, which the next start
+removes. Plans and runs are single transactions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import shutil
+import threading
+import uuid
+from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.config import Settings
+from app.db import PlanRow, RunRow, SampleRow, ScanRow, TransitionRow, make_engine, utcnow
+from services import phantom, scan
+from services.errors import DomainError
+from services.path import CloudIndex
+
+
+class NotFound(LookupError):
+    """An id that names nothing stored (mapped to 404)."""
+
+
+class Conflict(RuntimeError):
+    """A request that clashes with what is stored (mapped to 409)."""
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+_SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_filename(name: str | None, default: str = "upload") -> str:
+    """The base name of an uploaded file, stripped of directories and odd characters."""
+    base = Path((name or "").replace("\\", "/")).name
+    base = _SAFE_NAME.sub("_", base).strip("._") or default
+    return base[:120]
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def cloud_meta(cloud: scan.PointCloud, volume: scan.Volume | None) -> dict[str, Any]:
+    lo, hi = cloud.bounds_mm()
+    return {
+        "bounds_mm": [lo.astype(float).tolist(), hi.astype(float).tolist()],
+        "spacing_mm": None if volume is None else list(volume.spacing_mm),
+        "origin_mm": None if volume is None else list(volume.origin_mm),
+        "units": None if volume is None else volume.units,
+        "threshold": cloud.threshold,
+        "point_volume_mm3": cloud.point_volume_mm3,
+    }
+
+
+class Store:
+    """Scans, plans and runs of one data directory and database."""
+
+    def __init__(self, settings: Settings, *, index_cache_size: int = 4) -> None:
+        self.settings = settings
+        self.data_dir = Path(settings.data_dir)
+        self.scans_dir = self.data_dir / "scans"
+        self.tmp_dir = self.data_dir / "tmp"
+        for d in (self.scans_dir, self.tmp_dir):
+            d.mkdir(parents=True, exist_ok=True)
+        self.engine = make_engine(settings.sqlalchemy_url)
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._indexes: OrderedDict[str, CloudIndex] = OrderedDict()
+        self._index_cache_size = index_cache_size
+        self._lock = threading.Lock()
+        self._sweep()
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        with self.sessions() as s, s.begin():
+            yield s
+
+    def _sweep(self) -> None:
+        """Remove half-made scans: staging folders and scan folders without a row."""
+        shutil.rmtree(self.tmp_dir, ignore_errors=True)
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        with self.sessions() as s:
+            known = set(s.scalars(select(ScanRow.id)))
+        for d in self.scans_dir.iterdir():
+            if d.is_dir() and d.name not in known:
+                shutil.rmtree(d, ignore_errors=True)
+
+    def staging_dir(self) -> Path:
+        d = self.tmp_dir / new_id()
+        d.mkdir(parents=True)
+        return d
+
+    # --- scans ---------------------------------------------------------------------------
+
+    def add_scan_file(
+        self,
+        staging: Path,
+        upload: Path,
+        *,
+        filename: str,
+        spacing_mm: tuple[float, float, float] | float | None = None,
+        origin_mm: tuple[float, float, float] | None = None,
+        threshold: float | None = None,
+        point_volume_mm3: float | None = None,
+    ) -> ScanRow:
+        """Load an uploaded file (already in ``staging``), build its cloud and index, store it."""
+        try:
+            loaded = scan.load_scan(
+                upload,
+                spacing_mm=spacing_mm,
+                origin_mm=origin_mm,
+                point_volume_mm3=point_volume_mm3,
+            )
+            if isinstance(loaded, scan.Volume):
+                cloud = scan.volume_to_cloud(loaded, threshold=threshold)
+                volume: scan.Volume | None = loaded
+                kind = "volume"
+            else:
+                cloud, volume, kind = loaded, None, "cloud"
+            return self._commit_scan(
+                staging,
+                cloud,
+                volume,
+                name=filename,
+                kind=kind,
+                original_filename=filename,
+                sha256=_sha256(upload),
+                extra={},
+            )
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+
+    def add_phantom(self, spec: phantom.PhantomSpec) -> ScanRow:
+        staging = self.staging_dir()
+        try:
+            ph = phantom.make_phantom(spec)
+            cloud = scan.volume_to_cloud(ph.volume)
+            orig = staging / "original"
+            orig.mkdir()
+            np.savez_compressed(
+                orig / "phantom.npz",
+                volume=ph.volume.data,
+                spacing_mm=np.array(ph.volume.spacing_mm),
+                origin_mm=np.array(ph.volume.origin_mm),
+            )
+            truth = {
+                "normal": list(ph.truth.normal),
+                "centre_mm": list(ph.truth.centre_mm),
+                "curvature_per_mm": ph.truth.curvature_per_mm,
+                "offsets_mm": list(ph.truth.offsets_mm),
+                "layers": [
+                    "B1 near surface",
+                    "B2 cortical 1 / cancellous",
+                    "B3 cancellous / cortical 2",
+                    "B4 far surface",
+                ],
+                "default_path": {
+                    "entry_mm": list(ph.default_path().entry_mm),
+                    "target_mm": list(ph.default_path().target_mm),
+                },
+            }
+            return self._commit_scan(
+                staging,
+                cloud,
+                ph.volume,
+                name=f"phantom seed {spec.seed}",
+                kind="phantom",
+                original_filename=None,
+                sha256=hashlib.sha256(ph.volume.data.tobytes()).hexdigest(),
+                extra={"phantom_spec": asdict(spec), "ground_truth": truth},
+            )
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+
+    def _commit_scan(
+        self,
+        staging: Path,
+        cloud: scan.PointCloud,
+        volume: scan.Volume | None,
+        *,
+        name: str,
+        kind: str,
+        original_filename: str | None,
+        sha256: str,
+        extra: dict[str, Any],
+    ) -> ScanRow:
+        scan_id = new_id()
+        index = CloudIndex(cloud)
+        np.savez(staging / "index.npz", **index.to_arrays())  # type: ignore[arg-type]
+        meta = cloud_meta(cloud, volume) | extra
+        (staging / "meta.json").write_text(json.dumps(meta))
+        final = self.scans_dir / scan_id
+        staging.rename(final)
+        row = ScanRow(
+            id=scan_id,
+            name=name,
+            kind=kind,
+            original_filename=original_filename,
+            sha256=sha256,
+            n_points=cloud.n_points,
+            meta=meta,
+            created_at=utcnow(),
+        )
+        try:
+            with self.session() as s:
+                s.add(row)
+        except Exception:
+            shutil.rmtree(final, ignore_errors=True)
+            raise
+        self._remember(scan_id, index)
+        return row
+
+    def scan(self, scan_id: str) -> ScanRow:
+        with self.sessions() as s:
+            row = s.get(ScanRow, scan_id)
+        if row is None:
+            raise NotFound(f"no scan with id {scan_id!r}")
+        return row
+
+    def scans(self) -> list[ScanRow]:
+        with self.sessions() as s:
+            return list(s.scalars(select(ScanRow).order_by(ScanRow.created_at, ScanRow.id)))
+
+    def _remember(self, scan_id: str, index: CloudIndex) -> None:
+        with self._lock:
+            self._indexes[scan_id] = index
+            self._indexes.move_to_end(scan_id)
+            while len(self._indexes) > self._index_cache_size:
+                self._indexes.popitem(last=False)
+
+    def index(self, scan_id: str) -> CloudIndex:
+        """The scan's cloud index: from memory, else from its on-disk cache (no rebuild)."""
+        with self._lock:
+            hit = self._indexes.get(scan_id)
+            if hit is not None:
+                self._indexes.move_to_end(scan_id)
+                return hit
+        self.scan(scan_id)
+        path = self.scans_dir / scan_id / "index.npz"
+        if not path.exists():
+            raise Conflict(f"scan {scan_id!r} has lost its point cloud cache")
+        with np.load(path, allow_pickle=False) as z:
+            index = CloudIndex.from_arrays({k: z[k] for k in z.files})
+        self._remember(scan_id, index)
+        return index
+
+    # --- plans ---------------------------------------------------------------------------
+
+    def add_plan(self, row: PlanRow) -> PlanRow:
+        self.scan(row.scan_id)
+        with self.session() as s:
+            if s.get(PlanRow, row.id) is not None:
+                raise Conflict(f"a plan with id {row.id!r} exists already")
+            s.add(row)
+        return row
+
+    def plan(self, plan_id: str) -> PlanRow:
+        with self.sessions() as s:
+            row = s.get(PlanRow, plan_id)
+        if row is None:
+            raise NotFound(f"no plan with id {plan_id!r}")
+        return row
+
+    def plans(self, scan_id: str | None = None) -> list[PlanRow]:
+        q = select(PlanRow).order_by(PlanRow.created_at, PlanRow.id)
+        if scan_id is not None:
+            q = q.where(PlanRow.scan_id == scan_id)
+        with self.sessions() as s:
+            return list(s.scalars(q))
+
+    def update_plan(self, plan_id: str, **fields: Any) -> PlanRow:
+        with self.session() as s:
+            row = s.get(PlanRow, plan_id)
+            if row is None:
+                raise NotFound(f"no plan with id {plan_id!r}")
+            for k, v in fields.items():
+                setattr(row, k, v)
+        return row
+
+    # --- runs ----------------------------------------------------------------------------
+
+    def add_run(self, row: RunRow) -> RunRow:
+        with self.session() as s:
+            s.add(row)
+        return row
+
+    def run(self, run_id: str) -> RunRow:
+        with self.sessions() as s:
+            row = s.get(RunRow, run_id)
+        if row is None:
+            raise NotFound(f"no run with id {run_id!r}")
+        return row
+
+    def runs(self, plan_id: str) -> list[RunRow]:
+        with self.sessions() as s:
+            q = select(RunRow).where(RunRow.plan_id == plan_id)
+            return list(s.scalars(q.order_by(RunRow.created_at, RunRow.id)))
+
+    def transitions(self, run_id: str) -> list[TransitionRow]:
+        with self.sessions() as s:
+            q = select(TransitionRow).where(TransitionRow.run_id == run_id)
+            return list(s.scalars(q.order_by(TransitionRow.seq, TransitionRow.id)))
+
+    def samples(self, run_id: str) -> list[SampleRow]:
+        with self.sessions() as s:
+            q = select(SampleRow).where(SampleRow.run_id == run_id).order_by(SampleRow.seq)
+            return list(s.scalars(q))
+
+    def sample_count(self, run_id: str) -> int:
+        with self.sessions() as s:
+            q = select(func.count()).select_from(SampleRow).where(SampleRow.run_id == run_id)
+            return int(s.scalar(q) or 0)
+
+    def delete_run(self, run_id: str) -> None:
+        with self.session() as s:
+            s.execute(delete(SampleRow).where(SampleRow.run_id == run_id))
+            s.execute(delete(TransitionRow).where(TransitionRow.run_id == run_id))
+            s.execute(delete(RunRow).where(RunRow.id == run_id))
+
+
+__all__ = ["Conflict", "DomainError", "NotFound", "Store", "new_id", "safe_filename"]
