@@ -169,6 +169,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (scans.router, plans.router, registration.router, runs.router):
         app.include_router(r, dependencies=secured)
     app.include_router(live.router)  # websockets check ?token= themselves
+    from app.api import frontend_assets  # the page's plot library, from the plotly wheel
+
+    app.include_router(frontend_assets.router)
     if FRONTEND.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")
     app.add_middleware(UploadLimit, max_bytes=settings.max_upload_bytes)
