@@ -147,18 +147,18 @@ async def _identify_input(request: Request) -> tuple[Any, Literal["point", "tip"
     """(curve, layer_rule, from_csv) from a JSON body, a CSV body or a multipart CSV upload."""
     ctype = request.headers.get("content-type", "")
     if ctype.startswith("multipart/form-data"):
-        form = await request.form(max_files=1, max_fields=4)
-        upload = form.get("file")
-        if upload is None or isinstance(upload, str):
-            raise HTTPException(
-                status.HTTP_422_UNPROCESSABLE_ENTITY, "multipart body needs a 'file' CSV"
-            )
-        rule = form.get("layer_rule")
-        if rule not in (None, "point", "tip"):
-            raise HTTPException(
-                status.HTTP_422_UNPROCESSABLE_ENTITY, "layer_rule must be 'point' or 'tip'"
-            )
-        return await upload.read(), rule, True  # type: ignore[return-value]
+        async with request.form(max_files=1, max_fields=4) as form:
+            upload = form.get("file")
+            rule = form.get("layer_rule")
+            if upload is None or isinstance(upload, str):
+                raise HTTPException(
+                    status.HTTP_422_UNPROCESSABLE_CONTENT, "multipart body needs a 'file' CSV"
+                )
+            if rule not in (None, "point", "tip"):
+                raise HTTPException(
+                    status.HTTP_422_UNPROCESSABLE_CONTENT, "layer_rule must be 'point' or 'tip'"
+                )
+            return await upload.read(), rule, True  # type: ignore[return-value]
     raw = await request.body()
     if ctype.startswith("text/csv") or ctype.startswith("text/plain"):
         return raw, None, True
@@ -166,11 +166,11 @@ async def _identify_input(request: Request) -> tuple[Any, Literal["point", "tip"
         body = schemas.IdentifyIn.model_validate_json(raw)
     except ValidationError as exc:
         raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_ENTITY, validation_detail(exc.errors())
+            status.HTTP_422_UNPROCESSABLE_CONTENT, validation_detail(exc.errors())
         ) from None
     if len(body.depth_mm) != len(body.force_N):
         raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_ENTITY,
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"depth_mm has {len(body.depth_mm)} values but force_N has {len(body.force_N)}",
         )
     return (np.asarray(body.depth_mm), np.asarray(body.force_N)), body.layer_rule, False

@@ -19,7 +19,7 @@ def register(body: schemas.RegistrationIn, store: StoreDep) -> schemas.Registrat
     tre, target_errors = None, None
     if (body.target_image_points is None) != (body.target_bone_points is None):
         raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_ENTITY,
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
             "target_image_points and target_bone_points go together",
         )
     if body.target_image_points is not None and body.target_bone_points is not None:

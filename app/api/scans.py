@@ -47,13 +47,13 @@ def _floats(text: str | None, name: str, n: tuple[int, ...]) -> tuple[float, ...
         values = tuple(float(v) for v in text.replace(";", ",").split(","))
     except ValueError:
         raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_ENTITY,
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"{name} must be numbers separated by commas (x,y,z in mm), got {text!r}",
         ) from None
     if len(values) not in n or not all(math.isfinite(v) for v in values):
         want = " or ".join(str(k) for k in n)
         raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_ENTITY,
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"{name} needs {want} finite numbers, got {text!r}",
         )
     return values
@@ -81,7 +81,7 @@ def upload_scan(
     origin = _floats(origin_mm, "origin_mm", (3,))
     for label, v in (("threshold", threshold), ("point_volume_mm3", point_volume_mm3)):
         if v is not None and not math.isfinite(v):
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, f"{label} must be finite")
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{label} must be finite")
     staging = store.staging_dir()
     target = staging / name
     with target.open("wb") as out:

@@ -17,9 +17,8 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def make_settings(data_dir: Path, **kw: Any) -> Settings:
-    return Settings(
-        data_dir=data_dir, token=TOKEN, demo=False, viser_port=0, max_upload_mb=20, **kw
-    )
+    base: dict[str, Any] = {"token": TOKEN, "demo": False, "viser_port": 0, "max_upload_mb": 20}
+    return Settings(data_dir=data_dir, **(base | kw))
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +45,11 @@ def plan(client: TestClient, phantom_scan: dict[str, Any]) -> dict[str, Any]:
     path = phantom_scan["ground_truth"]["default_path"]
     r = client.post(
         "/api/plans",
-        json={"scan_id": phantom_scan["id"], "entry_mm": path["entry_mm"], "target_mm": path["target_mm"]},
+        json={
+            "scan_id": phantom_scan["id"],
+            "entry_mm": path["entry_mm"],
+            "target_mm": path["target_mm"],
+        },
     )
     assert r.status_code == 201, r.text
     return r.json()
