@@ -316,14 +316,21 @@ def simulate(
     tip_layer = _tip_layers(depth, boundaries)
 
     # Removed in step i: the cone's surface at radius r trails the tip by r / tan(beta/2).
-    x_star = near.s_mm + near.r_mm / math.tan(half)
-    step_i = np.ceil((x_star - x_start_mm) / step_mm - 1e-6).astype(np.int64)
-    ok = (step_i >= 0) & (step_i < m)
+    # step index + 1 in [0, m + 1]: slot 0 holds points removed before the first step and
+    # slot m + 1 those after the last; both are dropped below.
+    inv = np.float32(1.0 / step_mm)
+    x_star = near.r_mm * np.float32(1.0 / math.tan(half))
+    x_star += near.s_mm
+    x_star -= np.float32(x_start_mm)
+    x_star *= inv
+    x_star -= np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
+    slot = np.clip(np.ceil(x_star), -1, m).astype(np.int64) + 1
     b2 = boundaries.B2 if boundaries.B2 is not None else np.inf
     b3 = boundaries.B3 if boundaries.B3 is not None else np.inf
-    point_layer = np.where(near.s_mm < b2, 0, np.where(near.s_mm < b3, 1, 2))
-    w = None if near.weights is None else near.weights[ok]
-    flat = np.bincount(step_i[ok] * 3 + point_layer[ok], weights=w, minlength=3 * m)
+    point_layer = np.searchsorted(np.array([b2, b3], dtype=np.float32), near.s_mm, side="right")
+    slot *= 3
+    slot += point_layer
+    flat = np.bincount(slot, weights=near.weights, minlength=3 * (m + 2))[3 : 3 * (m + 1)]
     n_removed = flat.reshape(m, 3).astype(np.float64)
 
     cut_coef = 0.5 * drill.diameter_mm * math.sin(half)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from services.errors import InvalidPath
+from services.errors import InvalidParameters, InvalidPath
 
-__all__ = ["Drill", "ScrewPath", "as_xyz"]
+__all__ = ["Drill", "ScrewPath", "as_xyz", "orthonormal_frame"]
 
 
 def as_xyz(v: object) -> tuple[float, float, float]:
@@ -93,3 +94,29 @@ class ScrewPath:
     def point_at(self, depth_mm: float) -> np.ndarray:
         """The tip position in the image frame at ``depth_mm``."""
         return self.entry + depth_mm * self.axis
+
+
+def _unit(axis: Sequence[float] | np.ndarray, name: str) -> np.ndarray:
+    v = np.asarray(axis, dtype=np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise InvalidParameters(f"{name} must be three finite numbers (x, y, z), got {axis!r}")
+    n = float(np.linalg.norm(v))
+    if n < 1e-9:
+        raise InvalidParameters(f"{name} must not be the zero vector")
+    return v / n
+
+
+def orthonormal_frame(axis_sensor: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit vectors ``(e1, e2, n)``: ``n`` along ``axis_sensor``, ``e1, e2`` orthogonal to it.
+
+    Returns
+    -------
+    e1, e2, n : ndarray, shape (3,)
+        A right-handed orthonormal frame in the sensor frame.
+    """
+    n = _unit(axis_sensor, "axis_sensor")
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    return e1, e2, n

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import ndimage
 
 from services.errors import InvalidParameters, InvalidScan
-from services.geometry import ScrewPath
+from services.geometry import ScrewPath, orthonormal_frame
 from services.scan import PointCloud, otsu_threshold
 
 __all__ = [
@@ -79,7 +79,7 @@ class CloudIndex:
     >>> near = idx.points_in_cylinder(ScrewPath((5, 5, 0), (5, 5, 10)), radius_mm=1.0)
     """
 
-    def __init__(self, cloud: PointCloud, *, cell_mm: float = 0.5) -> None:
+    def __init__(self, cloud: PointCloud, *, cell_mm: float = 0.4) -> None:
         if not (math.isfinite(cell_mm) and cell_mm > 0):
             raise InvalidParameters(f"cell_mm must be > 0, got {cell_mm!r}")
         pts = np.asarray(cloud.points_mm)
@@ -162,15 +162,27 @@ class CloudIndex:
         run_begin = begin[new_run]
         run_end = end[np.r_[new_run[1:], True]]
         pts = np.concatenate([self.points_mm[b:f] for b, f in zip(run_begin, run_end, strict=True)])
-        d = pts - e.astype(np.float32)
-        s = d @ u.astype(np.float32)
-        r2 = (d * d) @ np.ones(3, dtype=np.float32) - s * s
-        inside = (r2 <= radius_mm * radius_mm) & (s >= s0) & (s <= s1)
+        # Coordinates in the path's frame (u, v, w) in one BLAS call, rows contiguous.
+        frame = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
+        q = frame.astype(np.float32) @ pts.T
+        c = (frame @ e).astype(np.float32)
+        s = q[0]
+        s -= c[0]
+        r2 = q[1]
+        r2 -= c[1]
+        r2 *= r2
+        w2 = q[2]
+        w2 -= c[2]
+        w2 *= w2
+        r2 += w2
+        inside = r2 <= np.float32(radius_mm * radius_mm)
+        inside &= s >= s0
+        inside &= s <= s1
         w = None
         if self.weights is not None:
             ws = self.weights
             w = np.concatenate([ws[b:f] for b, f in zip(run_begin, run_end, strict=True)])[inside]
-        return NearPoints(s_mm=s[inside], r_mm=np.sqrt(np.maximum(r2[inside], 0.0)), weights=w)
+        return NearPoints(s_mm=s[inside], r_mm=np.sqrt(r2[inside]), weights=w)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The index as plain arrays (for an on-disk cache; see ``from_arrays``)."""
@@ -243,14 +255,18 @@ def density_profile(
     no longer flips whole layers between neighbouring bins on rounding.
     """
     m = depth_mm.size
-    u = (near.s_mm - depth_mm[0]) / step_mm
+    u = near.s_mm - np.float32(depth_mm[0])
+    u *= np.float32(1.0 / step_mm)
     lo = np.floor(u)
     frac = u - lo
     # bin index + 1, with everything outside [0, m) parked in the two end slots
-    slot = np.clip(lo, -1, m).astype(np.int64) + 1
+    slot = np.clip(lo, -1, m).astype(np.int64)
+    slot += 1
     w = near.weights
+    if w is not None:
+        frac *= w
     whole = np.bincount(slot, weights=w, minlength=m + 2)
-    upper = np.bincount(slot, weights=frac if w is None else w * frac, minlength=m + 2)
+    upper = np.bincount(slot, weights=frac, minlength=m + 2)
     counts = whole - upper
     counts[1:] += upper[:-1]
     return counts[1 : m + 1] / (math.pi * radius_mm**2 * step_mm)
