@@ -16,7 +16,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__, errors, schemas
-from app.api import live, plans, registration, runs, scans
+from app.api import interop, live, plans, registration, runs, scans
 from app.config import Settings
 from app.db import PlanRow, utcnow
 from app.deps import require_token
@@ -166,7 +166,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.include_router(health)
     secured = [Depends(require_token)]
-    for r in (scans.router, plans.router, registration.router, runs.router):
+    for r in (scans.router, plans.router, registration.router, runs.router, interop.router):
         app.include_router(r, dependencies=secured)
     app.include_router(live.router)  # websockets check ?token= themselves
     from app.api import frontend_assets  # the page's plot library, from the plotly wheel
