@@ -1,0 +1,282 @@
+"""The browser page against a real server: token, scans, plans, the force plot, export and
+import, demo drilling on the live monitor, registration. Screenshots go to test-artifacts/."""
+
+from __future__ import annotations
+
+import json
+import re
+import uuid
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.app.conftest import TOKEN
+from tests.e2e.conftest import CHROMIUM_ARGS, VIEWPORT
+
+PLOT_READY = "document.getElementById('force-plot') && document.getElementById('force-plot').data"
+
+
+def test_token_is_asked_once_and_asked_again_when_refused(
+    browser: Any, server: str, artifacts: Path
+) -> None:
+    context = browser.new_context(viewport=VIEWPORT, base_url=server)
+    page = context.new_page()
+    page.set_default_timeout(15_000)
+    page.goto("/#/scans")
+    dialog = page.locator("#token-dialog")
+    dialog.wait_for(state="visible")
+    page.screenshot(path=artifacts / "token-dialog.png")
+    page.fill("#token-input", "not-the-token")
+    page.click("#token-dialog button[type=submit]")
+    # the server answers 403: the dialog comes back and says so
+    page.wait_for_selector("#token-message.error")
+    assert "not accepted" in page.inner_text("#token-message")
+    assert dialog.is_visible()
+    page.fill("#token-input", TOKEN)
+    page.click("#token-dialog button[type=submit]")
+    page.wait_for_selector("#scans-list table, #scans-list .empty")
+    assert not dialog.is_visible()
+    assert page.evaluate("sessionStorage.getItem('bonedrill.token')") == TOKEN
+    # kept for the tab: another view does not ask again
+    page.goto("/#/plans")
+    page.wait_for_selector("#plans-h")
+    assert not dialog.is_visible()
+    context.close()
+
+
+def test_demo_phantom_button_adds_a_scan(page: Any, api: httpx.Client) -> None:
+    before = len(api.get("/api/scans").json())
+    page.goto("/#/scans")
+    page.wait_for_selector("#scans-list table, #scans-list .empty")
+    page.fill("#phantom-seed", "7")
+    page.fill("#phantom-lateral", "4")
+    page.click("#create-phantom")
+    page.wait_for_selector("#phantom-msg.ok", timeout=30_000)
+    scans = api.get("/api/scans").json()
+    assert len(scans) == before + 1
+    assert scans[-1]["kind"] == "phantom"
+    assert page.locator(f'tr[data-scan-id="{scans[-1]["id"]}"]').count() == 1
+
+
+def test_plan_page_draws_the_force_plot_and_downloads_the_export(
+    page: Any, api: httpx.Client, plan: dict[str, Any], artifacts: Path
+) -> None:
+    pid = plan["id"]
+    page.goto(f"/#/plans/{pid}")
+    page.wait_for_function(f"{PLOT_READY} && document.querySelector('#force-plot .main-svg')")
+    fig = page.evaluate(
+        """() => {
+            const d = document.getElementById('force-plot');
+            return {
+                n: d.data[0].x.length,
+                y_max: Math.max(...d.data[0].y),
+                names: d.data.map(t => t.name),
+                shapes: d.layout.shapes.length,
+                labels: d.layout.annotations.map(a => a.text),
+                path_len: document.querySelector('#force-plot .scatterlayer .js-line').getAttribute('d').length,
+            };
+        }"""
+    )
+    sim = api.post(f"/api/plans/{pid}/simulate").json()
+    assert fig["n"] == len(sim["depth_mm"]) > 100
+    assert fig["y_max"] == pytest.approx(max(sim["force_N"]), rel=1e-9)
+    assert fig["path_len"] > 500  # the drawn svg line, not an empty box
+    labels = " ".join(fig["labels"])
+    for name in ("cortical 1", "cancellous", "cortical 2", "B1", "B4", "f_th1", "f_th4", "P_s2", "P_s5"):
+        assert name in labels
+    assert fig["shapes"] >= 3 + 4 + 4  # layer bands, B1..B4 and P_s2..P_s5 lines
+    kp = plan["simulation_summary"]["key_parameters"]
+    key_text = page.inner_text("#key-parameters")
+    assert f"{kp['f_peak1']:.2f} N" in key_text and f"{kp['h_s']:.2f} mm" in key_text
+    viewer = page.get_attribute("#open-viewer", "href")
+    assert viewer == f"http://127.0.0.1:8080/?plan={pid}"
+    page.screenshot(path=artifacts / "plan-detail.png", full_page=True)
+
+    # hover shows values; a drag zooms the depth axis
+    box = page.locator("#force-plot .nsewdrag").first.bounding_box()
+    page.mouse.move(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.5)
+    page.wait_for_selector("#force-plot .hoverlayer .hovertext, #force-plot .hoverlayer .legend")
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] * 0.6, box["y"] + box["height"] * 0.5, steps=5)
+    page.mouse.up()
+    page.wait_for_function(
+        "document.getElementById('force-plot').layout.xaxis.range[0] > "
+        f"{sim['depth_mm'][0] + 0.5}"
+    )
+
+    with page.expect_download() as info:
+        page.click("#download-plan")
+    download = info.value
+    assert download.suggested_filename == f"plan-{pid}.json"
+    saved = Path(download.path()).read_text()
+    exported = api.get(f"/api/plans/{pid}/export")
+    assert saved == exported.text
+    assert json.loads(saved) == exported.json()
+
+
+def test_plan_created_from_the_form_with_the_phantom_path(
+    page: Any, phantom: dict[str, Any]
+) -> None:
+    page.goto(f"/#/plans?scan={phantom['id']}")
+    page.wait_for_selector("#plan-form")
+    default = phantom["ground_truth"]["default_path"]
+    assert float(page.input_value("#entry-z")) == pytest.approx(default["entry_mm"][2], abs=1e-3)
+    assert float(page.input_value("#target-z")) == pytest.approx(default["target_mm"][2], abs=1e-3)
+    page.fill("#plan-name", "from the form")
+    page.click("#create-plan")
+    page.wait_for_url(re.compile(r"#/plans/[0-9a-f]+$"))
+    page.wait_for_function(f"{PLOT_READY} && document.getElementById('force-plot').data[0].x.length > 100")
+    assert page.inner_text("#plan-title") == "from the form"
+
+
+def test_import_plan_json_from_the_file_picker(
+    page: Any, api: httpx.Client, plan: dict[str, Any]
+) -> None:
+    doc = api.get(f"/api/plans/{plan['id']}/export").json()
+    new_id = uuid.uuid4().hex
+    doc["plan"]["id"] = new_id
+    doc["plan"]["name"] = "imported copy"
+    page.goto("/#/plans")
+    page.wait_for_selector("#import-btn")
+    page.set_input_files(
+        "#import-file",
+        files=[{"name": "plan.json", "mimeType": "application/json", "buffer": json.dumps(doc).encode()}],
+    )
+    page.wait_for_url(re.compile(f"#/plans/{new_id}$"))
+    page.wait_for_selector("#plan-title")
+    assert page.inner_text("#plan-title") == "imported copy"
+    # a document that is not JSON is refused in words
+    page.goto("/#/plans")
+    page.wait_for_selector("#import-btn")
+    page.set_input_files(
+        "#import-file", files=[{"name": "junk.json", "mimeType": "application/json", "buffer": b"{nope"}]
+    )
+    page.wait_for_selector(".msg.error")
+    assert "junk.json is not a JSON document" in page.inner_text(".msg.error")
+
+
+def test_demo_drilling_passes_the_states_to_stop_at_cortical_2(
+    page: Any, api: httpx.Client, plan: dict[str, Any], artifacts: Path
+) -> None:
+    pid = plan["id"]
+    page.goto(f"/#/plans/{pid}/live")
+    page.wait_for_selector("#conn.on")
+    page.wait_for_function("document.getElementById('live-plot').data")
+    # every text the indicator shows, in order
+    page.evaluate(
+        """() => {
+            const el = document.getElementById('state-indicator');
+            window.__seen = [el.innerText];
+            new MutationObserver(() => {
+                const t = el.innerText;
+                if (t !== window.__seen[window.__seen.length - 1]) window.__seen.push(t);
+            }).observe(el, {subtree: true, childList: true, characterData: true, attributes: true});
+        }"""
+    )
+    page.fill("#demo-speed", "10")
+    page.click("#demo-run")
+    page.wait_for_function(
+        "document.getElementById('indicator-state').textContent === 'STOP'", timeout=30_000
+    )
+    page.wait_for_selector("#accuracy-report", timeout=15_000)
+    seen = [s.lower() for s in page.evaluate("window.__seen")]
+
+    def first(word: str) -> int:
+        hits = [i for i, s in enumerate(seen) if word in s]
+        assert hits, f"the indicator never showed {word!r}: {seen}"
+        return hits[0]
+
+    # stop_at=4: the STOP comes with the entry into cortical 2 ("STOP / in cortical 2")
+    assert first("cortical 1") < first("cancellous") < first("cortical 2") <= first("stop")
+    assert "cortical 2" in seen[first("stop")]
+    runs = api.get(f"/api/plans/{pid}/runs").json()
+    run = runs[-1]
+    assert run["stop"] and run["state_name"] == "cortical 2"
+    assert page.inner_text("#indicator-reason") == run["reason"] != ""
+    assert "stop_at=4" in run["reason"]
+    assert page.locator("#state-indicator").get_attribute("class") == "indicator stop"
+    colour = page.evaluate(
+        "getComputedStyle(document.getElementById('state-indicator')).backgroundColor"
+    )
+    assert colour == "rgb(220, 38, 38)"  # STOP is red
+    n_live = page.evaluate(
+        "(() => { const d = document.getElementById('live-plot'); "
+        "return d.data.find(t => t.name === 'thrust (live)').x.length; })()"
+    )
+    assert n_live > 100
+    report = api.get(f"/api/runs/{run['id']}", params={"samples": "false"}).json()
+    rec = report["switch_positions"]["P_s3"]
+    assert rec is not None
+    assert f"{rec:.2f}" in page.inner_text("#accuracy-report")
+    assert page.inner_text('#switch-table td[data-switch="P_s4"]') == (
+        f"{report['switch_positions']['P_s4']:.2f}"
+    )
+    page.screenshot(path=artifacts / "live-monitor.png", full_page=True)
+
+
+def test_corrupt_upload_shows_the_server_detail(page: Any, artifacts: Path) -> None:
+    page.goto("/#/scans")
+    page.wait_for_selector("#upload-form")
+    page.set_input_files(
+        "#scan-file",
+        files=[{"name": "broken.tif", "mimeType": "image/tiff", "buffer": b"this is not a tiff at all"}],
+    )
+    page.click("#upload-btn")
+    page.wait_for_selector("#upload-msg.error")
+    text = page.inner_text("#upload-msg")
+    assert "HTTP 400" in text and "'broken.tif' is not a TIFF file" in text
+    page.screenshot(path=artifacts / "scans-upload-error.png", full_page=True)
+    page.set_input_files(
+        "#scan-file",
+        files=[{"name": "series.zip", "mimeType": "application/zip", "buffer": b"PK\x03\x04 truncated"}],
+    )
+    page.click("#upload-btn")
+    page.wait_for_function(
+        "document.getElementById('upload-msg').textContent.includes('series.zip')"
+    )
+    assert "not a zip" in page.inner_text("#upload-msg")
+
+
+def test_registration_shows_fre_and_residuals_and_stores_on_the_plan(
+    page: Any, api: httpx.Client, phantom: dict[str, Any], artifacts: Path
+) -> None:
+    path = phantom["ground_truth"]["default_path"]
+    other = api.post(
+        "/api/plans",
+        json={"scan_id": phantom["id"], "name": "to register", **path},
+    ).json()
+    page.goto(f"/#/registration?plan={other['id']}")
+    page.wait_for_selector("#reg-form")
+    assert page.input_value("#reg-plan") == other["id"]
+    page.click("#reg-example")
+    page.click("#reg-submit")
+    page.wait_for_selector("#reg-fre")
+    image = [[float(v) for v in ln.split()] for ln in page.input_value("#fid-image").splitlines()]
+    bone = [[float(v) for v in ln.split()] for ln in page.input_value("#fid-bone").splitlines()]
+    expected = api.post(
+        "/api/registration", json={"image_points": image, "bone_points": bone}
+    ).json()
+    assert page.inner_text("#reg-fre") == f"{expected['fre_mm']:.3f} mm"
+    assert page.locator("tr.residual-row").count() == len(expected["residuals_mm"]) == 5
+    page.screenshot(path=artifacts / "registration.png", full_page=True)
+    stored = api.get(f"/api/plans/{other['id']}").json()
+    assert stored["registration"]["fre_mm"] == pytest.approx(expected["fre_mm"], rel=1e-9)
+    # the plan page now shows the path in the bone frame
+    page.goto(f"/#/plans/{other['id']}")
+    page.wait_for_selector("#path-h")
+    path_text = page.inner_text("#path-h >> xpath=..")
+    assert f"{stored['entry_bone_mm'][0]:.3f}" in path_text
+    # a malformed line is refused before sending, naming the line
+    page.goto("/#/registration")
+    page.wait_for_selector("#reg-form")
+    page.fill("#fid-image", "1 2 3\n4 5\n")
+    page.fill("#fid-bone", "1 2 3\n4 5 6\n")
+    page.click("#reg-submit")
+    page.wait_for_selector("#reg-msg.error")
+    assert "line 2" in page.inner_text("#reg-msg")
+
+
+def test_chromium_flags_are_the_headless_debian_ones() -> None:
+    assert "--headless" in CHROMIUM_ARGS and "--no-sandbox" in CHROMIUM_ARGS
