@@ -1,0 +1,254 @@
+"""Bridges: the Net F/T RDT emulator, NetFT's client on it, the bridge into a real uvicorn app,
+and the OpenIGTLink publisher read by pyigtl's own client."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+import struct
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+
+from app import schemas
+from app.bridges import netft
+from app.main import create_app
+from services import wrench_sim
+from services.force import SimulationResult
+from tests.app.conftest import AUTH, TOKEN, make_settings
+
+FEED_MM_S = 2.5  # a quick plan: 12.5 mm of path in 5 s
+RATE_HZ = 1000.0
+
+
+class ThreadServer:
+    """A real uvicorn serving the app on a free 127.0.0.1 port, in a thread of this process."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.app = create_app(make_settings(data_dir))
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        config = uvicorn.Config(
+            self.app, log_level="warning", ws="websockets-sansio", lifespan="on"
+        )
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True
+        )
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> ThreadServer:
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=15)
+        self.sock.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadServer]:
+    with ThreadServer(tmp_path_factory.mktemp("bridge-data")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def http(server: ThreadServer) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.base, headers=AUTH, timeout=60) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def fast_plan(http: httpx.Client) -> dict[str, Any]:
+    scan = http.post("/api/scans/phantom", json={"seed": 2, "lateral_mm": 6.0}).json()
+    path = scan["ground_truth"]["default_path"]
+    r = http.post(
+        "/api/plans",
+        json={
+            "scan_id": scan["id"],
+            "entry_mm": path["entry_mm"],
+            "target_mm": path["target_mm"],
+            "drill": {"feed_mm_s": FEED_MM_S},
+            "recognition": {"stop_at": 4},
+        },
+    )
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _truth(server: ThreadServer, plan: dict[str, Any]) -> SimulationResult:
+    state: Any = server.app.state
+    params = schemas.PlanParams.model_validate(
+        {k: plan[k] for k in schemas.PlanParams.model_fields}
+    )
+    return state.sims.get(state.store.index(plan["scan_id"]), plan["scan_id"], params)
+
+
+def _samples(truth: SimulationResult, **kw: Any) -> list[Any]:
+    opts: dict[str, Any] = {"rate_hz": RATE_HZ, "seed": 5, "include_depth": False} | kw
+    return list(wrench_sim.simulate_wrench(truth, **opts))
+
+
+# --- RDT ------------------------------------------------------------------------------------
+
+
+def test_rdt_records_round_trip_in_counts() -> None:
+    w = (1.25, -2.5, 30.000_000_4, 0.012_345_6, -0.001, 0.0)
+    data = netft.pack_record(7, 6, w, counts_per_force=1e6, counts_per_torque=1e6)
+    assert len(data) == 36
+    rec = netft.parse_record(data)
+    assert rec is not None
+    assert (rec.rdt_sequence, rec.ft_sequence, rec.status) == (7, 6, 0)
+    assert rec.counts == (1_250_000, -2_500_000, 30_000_000, 12_346, -1_000, 0)
+    got = rec.wrench(counts_per_force=1e6, counts_per_torque=1e6)
+    np.testing.assert_allclose(got, w, atol=0.5e-6)
+    # the sensor's int32 range clips instead of wrapping around
+    big = netft.parse_record(netft.pack_record(1, 1, (5e3, -5e3, 0, 0, 0, 0)))
+    assert big is not None
+    assert big.counts[:2] == (2**31 - 1, -(2**31))
+    assert netft.parse_record(b"\x00" * 35) is None
+    assert netft.pack_request(2, 0) == struct.pack("!HHI", 0x1234, 2, 0)
+
+
+def test_live_url() -> None:
+    assert (
+        netft.live_url("http://127.0.0.1:8000/", "p1", "t k")
+        == "ws://127.0.0.1:8000/api/plans/p1/live?token=t+k"
+    )
+    assert netft.live_url("https://h/base", "p", "t", run_id="r").startswith(
+        "wss://h/base/api/plans/p/live?token=t&run_id=r"
+    )
+    with pytest.raises(ValueError, match="http"):
+        netft.live_url("ftp://h", "p", "t")
+
+
+def test_netft_library_reads_the_emulator_on_port_49152(
+    server: ThreadServer, fast_plan: dict[str, Any]
+) -> None:
+    NetFT = pytest.importorskip("NetFT")
+    samples = _samples(_truth(server, fast_plan))[:200]
+    try:
+        emulator = netft.RdtEmulator(samples, port=netft.RDT_PORT, rate_hz=RATE_HZ, speed=5.0)
+    except OSError as exc:
+        pytest.skip(f"127.0.0.1:{netft.RDT_PORT} (NetFT's fixed port) is busy: {exc}")
+    expected = [[round(v * 1e6) for v in s.wrench] for s in samples]
+    with emulator:
+        sensor = NetFT.Sensor("127.0.0.1")
+        sensor.sock.settimeout(5)
+        try:
+            assert sensor.getMeasurement() == expected[0]  # one record on request
+            assert sensor.getForce() == expected[1][:3]
+            assert sensor.getTorque() == expected[2][3:]
+            mean = sensor.tare(n=10)  # ten records, averaged
+            np.testing.assert_allclose(mean, np.mean(expected[3:13], axis=0))
+            sensor.zero()
+            sensor.startStreaming(handler=False)
+            got = [sensor.receive() for _ in range(50)]
+            sensor.stopStreaming()
+        finally:
+            sensor.sock.close()
+    assert got == expected[13:63]
+    # as counts per unit: the sensor's newtons are the simulator's to 1e-6 N
+    np.testing.assert_allclose(np.array(got) / 1e6, [s.wrench for s in samples[13:63]], atol=1e-6)
+    assert emulator.requests[:4] == [(2, 1), (2, 1), (2, 1), (2, 10)]
+    assert emulator.requests[-2:] == [(2, 0), (0, 0)]
+
+
+def test_bridge_forwards_the_emulated_sensor_into_a_live_run(
+    server: ThreadServer, http: httpx.Client, fast_plan: dict[str, Any]
+) -> None:
+    samples = _samples(_truth(server, fast_plan))
+    answers: list[dict[str, Any]] = []
+    lines: list[str] = []
+    with netft.RdtEmulator(samples, port=0, rate_hz=RATE_HZ, speed=2.5) as emulator:
+        cfg = netft.BridgeConfig(
+            sensor_host="127.0.0.1",
+            sensor_port=emulator.port,
+            url=netft.live_url(server.base, fast_plan["id"], TOKEN),
+            rate_hz=RATE_HZ,
+            idle_timeout_s=0.5,
+        )
+        report = asyncio.run(netft.run_bridge(cfg, on_answer=answers.append, say=lines.append))
+    assert report.ended_by == "sensor silent"
+    assert emulator.exhausted
+    assert report.n_records + report.n_lost == len(samples)
+    assert report.n_sent == report.n_records
+    assert report.n_errors == 0
+    assert report.n_answers == report.n_messages
+    assert report.n_messages > len(samples) / RATE_HZ / 2.5 / 0.05  # batched, not one by one
+    # STOP at state 4 goes to the robot; the sensor streams on and recognition goes on
+    assert [s for s, _ in report.states] == [1, 2, 3, 4, 5]
+    assert report.stop
+    assert report.reason is not None
+    assert "stop_at" in report.reason or "state 4" in report.reason
+    assert any(line.startswith("STOP") for line in lines)
+    run = http.get(f"/api/runs/{report.run_id}", params={"wrench": True}).json()
+    assert run["n_samples"] == report.n_records
+    predicted = fast_plan["simulation_summary"]["predicted_switch_mm"]
+    for name in ("P_s2", "P_s3", "P_s4", "P_s5"):
+        err = abs(run["switch_positions"][name] - predicted[name])
+        assert err < 0.3, (name, err)  # the paper's bar
+    if report.n_lost == 0:  # then the stored wrenches are the simulator's, to the count
+        np.testing.assert_allclose(
+            run["samples"]["wrench"], [s.wrench for s in samples], atol=0.51e-6
+        )
+        np.testing.assert_allclose(
+            run["samples"]["t_s"], np.arange(len(samples)) / RATE_HZ, atol=1e-9
+        )
+
+
+def test_bridge_sends_the_robots_depth_from_udp(
+    server: ThreadServer, http: httpx.Client, fast_plan: dict[str, Any]
+) -> None:
+    samples = _samples(_truth(server, fast_plan))[:300]
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as probe:
+        probe.bind(("127.0.0.1", 0))
+        depth_port = probe.getsockname()[1]
+    ready = asyncio.Event()
+
+    async def feed_depth() -> None:
+        await ready.wait()
+        with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as out:
+            out.sendto(b'{"depth_mm": -0.75}', ("127.0.0.1", depth_port))
+
+    async def session(port: int) -> netft.BridgeReport:
+        cfg = netft.BridgeConfig(
+            sensor_host="127.0.0.1",
+            sensor_port=port,
+            url=netft.live_url(server.base, fast_plan["id"], TOKEN),
+            rate_hz=RATE_HZ,
+            depth_port=depth_port,
+            idle_timeout_s=0.3,
+        )
+        feeder = asyncio.create_task(feed_depth())
+        report = await netft.run_bridge(cfg, say=lambda _: None, ready=ready)
+        await feeder
+        return report
+
+    # The emulator starts streaming only when the bridge's start request comes; the depth is
+    # sent at that moment, so the first records may still go without it.
+    with netft.RdtEmulator(samples, port=0, rate_hz=RATE_HZ, speed=1.0) as emulator:
+        report = asyncio.run(session(emulator.port))
+    run = http.get(f"/api/runs/{report.run_id}").json()
+    depths = np.array(run["samples"]["depth_mm"])
+    assert run["n_samples"] == report.n_records
+    assert np.count_nonzero(depths == -0.75) > 0.8 * depths.size
