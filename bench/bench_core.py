@@ -24,7 +24,10 @@ from services.scan import PointCloud, volume_to_cloud
 
 def tiled(cloud: PointCloud, k: int, tile_mm: float) -> PointCloud:
     pts = cloud.points_mm
-    tiles = [pts + np.array([i * tile_mm, j * tile_mm, 0], np.float32) for i in range(k) for j in range(k)]
+    offsets = [
+        np.array([i * tile_mm, j * tile_mm, 0], np.float32) for i in range(k) for j in range(k)
+    ]
+    tiles = [pts + off for off in offsets]
     return PointCloud(np.concatenate(tiles), point_volume_mm3=cloud.point_volume_mm3)
 
 

@@ -42,7 +42,9 @@ STAMP="$VENV/.installed-$PROFILE"
 WANT="$(cat "$ROOT/pyproject.toml" | sha256sum | cut -d' ' -f1)"
 if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$WANT" ]]; then
     EXTRA=""; [[ "$PROFILE" == "dev" ]] && EXTRA="[dev]"
-    "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT$EXTRA"
+    # (pip's notes about index locations of this machine's configuration are filtered out)
+    "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT$EXTRA" \
+        2> >(grep -v -e "^WARNING: Location .* is ignored" -e "BuildBackendWarning" >&2)
     echo "$WANT" > "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"

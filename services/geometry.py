@@ -106,7 +106,9 @@ def _unit(axis: Sequence[float] | np.ndarray, name: str) -> np.ndarray:
     return v / n
 
 
-def orthonormal_frame(axis_sensor: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def orthonormal_frame(
+    axis_sensor: Sequence[float] | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit vectors ``(e1, e2, n)``: ``n`` along ``axis_sensor``, ``e1, e2`` orthogonal to it.
 
     Returns

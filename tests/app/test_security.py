@@ -54,7 +54,10 @@ def test_every_websocket_refuses_missing_and_wrong_tokens(client, plan):
     for path in routes:
         concrete = path.replace("{plan_id}", plan["id"]).replace("{run_id}", "x")
         for query in ("", "?token=", "?token=nope"):
-            with pytest.raises(WebSocketDisconnect), client.websocket_connect(concrete + query) as ws:
+            with (
+                pytest.raises(WebSocketDisconnect),
+                client.websocket_connect(concrete + query) as ws,
+            ):
                 ws.receive_text()
 
 
