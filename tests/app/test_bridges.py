@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import socket
 import struct
 import threading
@@ -252,3 +253,101 @@ def test_bridge_sends_the_robots_depth_from_udp(
     depths = np.array(run["samples"]["depth_mm"])
     assert run["n_samples"] == report.n_records
     assert np.count_nonzero(depths == -0.75) > 0.8 * depths.size
+
+
+# --- OpenIGTLink ----------------------------------------------------------------------------
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_igtl_publishes_state_and_tip_of_a_live_run(tmp_path: Path) -> None:
+    pyigtl = pytest.importorskip("pyigtl")
+    from fastapi.testclient import TestClient
+
+    from app.bridges import igtl
+
+    with TestClient(create_app(make_settings(tmp_path))) as c:
+        c.headers.update(AUTH)
+        scan = c.post("/api/scans/phantom", json={"seed": 4, "lateral_mm": 6.0}).json()
+        path = scan["ground_truth"]["default_path"]
+        plan = c.post(
+            "/api/plans",
+            json={
+                "scan_id": scan["id"],
+                "entry_mm": path["entry_mm"],
+                "target_mm": path["target_mm"],
+            },
+        ).json()
+        rot, shift = _rot_z(30.0), np.array([10.0, -5.0, 2.0])
+        image_pts = np.array([[0, 0, 0], [20, 0, 0], [0, 20, 0], [0, 0, 20]], dtype=float)
+        r = c.post(
+            "/api/registration",
+            json={
+                "image_points": image_pts.tolist(),
+                "bone_points": (image_pts @ rot.T + shift).tolist(),
+                "plan_id": plan["id"],
+            },
+        )
+        assert r.status_code == 200, r.text
+        manager = c.app.state.manager  # type: ignore[attr-defined]
+        pub = c.portal.call(lambda: igtl.start_publisher(manager, port=0, rate_hz=50.0))  # type: ignore[union-attr]
+        client = pyigtl.OpenIGTLinkClient("127.0.0.1", pub.port)
+        try:
+            deadline = time.monotonic() + 10
+            while pub.n_clients < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert pub.n_clients == 1
+            run_id = c.post(f"/api/plans/{plan['id']}/demo-run", json={"speed": 20.0}).json()[
+                "run_id"
+            ]
+            states_seen: set[int] = set()
+            final: dict[str, Any] = {}
+            deadline = time.monotonic() + 60
+            ended = False
+            while time.monotonic() < deadline:
+                for m in client.get_latest_messages():
+                    final[m.device_name] = m
+                    if m.device_name == igtl.STATE_DEVICE:
+                        states_seen.add(json.loads(m.string)["state"])
+                if ended:
+                    break
+                run = c.get(f"/api/runs/{run_id}", params={"samples": False}).json()
+                if not run["active"]:
+                    ended = True
+                    time.sleep(0.2)  # the last ticks after the run ended
+                time.sleep(0.02)
+        finally:
+            client.stop()
+            c.portal.call(pub.stop)  # type: ignore[union-attr]
+        assert {1, 2, 3, 4} <= states_seen
+        state = json.loads(final[igtl.STATE_DEVICE].string)
+        assert state["run_id"] == run_id
+        assert state["frame"] == "bone"
+        assert state["stop"] is True
+        run = c.get(f"/api/runs/{run_id}", params={"samples": False}).json()
+        assert state["n_samples"] == run["n_samples"]
+        assert state["switch_positions"] == pytest.approx(run["switch_positions"])
+        # the tip: on the path at the recognized depth, in the bone frame, z along the drill
+        e, t = np.asarray(plan["entry_mm"]), np.asarray(plan["target_mm"])
+        u = (t - e) / np.linalg.norm(t - e)
+        m = np.asarray(final[igtl.TIP_DEVICE].matrix, dtype=float)
+        want_p = rot @ (e + state["depth_mm"] * u) + shift
+        np.testing.assert_allclose(m[:3, 3], want_p, atol=1e-4)  # float32 on the wire
+        np.testing.assert_allclose(m[:3, 2], rot @ u, atol=1e-6)
+        np.testing.assert_allclose(m[:3, :3].T @ m[:3, :3], np.eye(3), atol=1e-6)
+        assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0, abs=1e-6)
+    assert pub.n_clients == 0
+
+
+def test_igtl_tip_without_registration_is_in_ras() -> None:
+    from app.bridges import igtl
+
+    geom = igtl.PlanGeometry(np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.6, 0.8]), None)
+    assert geom.frame == "RAS"
+    m = igtl.tip_matrix(geom, 5.0)
+    np.testing.assert_allclose(m[:3, 3], [-1.0, -(2.0 + 3.0), 3.0 + 4.0])
+    np.testing.assert_allclose(m[:3, 2], [0.0, -0.6, 0.8])
+    assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0)

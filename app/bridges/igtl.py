@@ -1,0 +1,256 @@
+"""OpenIGTLink: the recognized state and the drill tip, published while runs are live.
+
+An OpenIGTLink server (TCP, default port 18944, bound to 127.0.0.1 unless told otherwise)
+that 3D Slicer's OpenIGTLinkIF module or any OpenIGTLink client (PLUS, pyigtl) connects to.
+For every run that received samples since the last tick it sends, at ``rate_hz``:
+
+- a STRING message, device ``BonedrillState``: the state as compact JSON
+  (``{"run_id", "plan_id", "source", "t", "depth_mm", "thrust_N", "state", "state_name",
+  "switch_positions", "stop", "reason", "n_samples", "frame"}``, ASCII);
+- a TRANSFORM message, device ``BonedrillTip``: the drill tip on the plan's path at the
+  recognized depth. Its z axis is the drilling direction ``u`` (entry to target), x and y
+  complete a right-handed frame, and the translation is ``E + depth u``.
+
+Frames: when the plan is registered (``bone_T_image``), the tip is in the bone (tracker /
+robot) frame, ``"frame": "bone"``; otherwise in the image frame written as Slicer's RAS
+(x and y negated: the image frame is LPS, see :mod:`services.slicer`), ``"frame": "RAS"``,
+so the tip moves along the Line markup exported for the same plan.
+
+Meant for one drilling at a time: with several live runs, the devices carry the last one
+published. Off by default: the app starts it only when a port is configured (see
+:func:`start_publisher`). pyigtl packs the messages; it is imported on start.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from app import planning, schemas
+from services.wrench_sim import orthonormal_frame
+
+if TYPE_CHECKING:
+    from app.live import LiveRun, RunManager
+
+__all__ = ["IgtlPublisher", "PlanGeometry", "start_publisher", "tip_matrix"]
+
+log = logging.getLogger("bonedrill.igtl")
+
+STATE_DEVICE = "BonedrillState"
+TIP_DEVICE = "BonedrillTip"
+_RAS_FROM_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
+_MAX_BUFFER = 1 << 20  # bytes queued for a slow client before its messages are skipped
+
+
+@dataclass(frozen=True)
+class PlanGeometry:
+    """What the tip transform needs of a plan: its path and, when registered, bone_T_image."""
+
+    entry_mm: np.ndarray
+    axis: np.ndarray
+    bone_T_image: np.ndarray | None
+
+    @property
+    def frame(self) -> str:
+        return "RAS" if self.bone_T_image is None else "bone"
+
+
+def tip_matrix(geom: PlanGeometry, depth_mm: float) -> np.ndarray:
+    """The 4x4 tip pose at ``depth_mm`` along the path (z axis = drilling direction).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        In the bone frame when registered, else in RAS (the image frame with x, y negated).
+    """
+    e1, e2, n = orthonormal_frame(geom.axis)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2] = e1, e2, n
+    m[:3, 3] = geom.entry_mm + depth_mm * geom.axis
+    if geom.bone_T_image is not None:
+        return geom.bone_T_image @ m
+    # LPS -> RAS negates x and y: a rotation by pi about z, so the pose stays a rigid one.
+    return _RAS_FROM_LPS @ m
+
+
+class IgtlPublisher:
+    """An OpenIGTLink server publishing the live runs of a :class:`~app.live.RunManager`.
+
+    Parameters
+    ----------
+    manager : RunManager
+        The app's run manager (``app.state.manager``).
+    host, port : str, int
+        Where to listen; ``port=0`` binds a free port (see :attr:`port` after start).
+    rate_hz : float
+        Publishing rate (messages per device per second, at most).
+    """
+
+    def __init__(
+        self,
+        manager: RunManager,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 18944,
+        rate_hz: float = 30.0,
+    ) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
+        self.manager = manager
+        self.host = host
+        self.port = port
+        self.rate_hz = rate_hz
+        self.n_published = 0
+        self._server: asyncio.Server | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._clients: set[asyncio.StreamWriter] = set()
+        self._geometry: dict[str, PlanGeometry] = {}
+        self._seen: dict[str, tuple[int, bool, int]] = {}
+
+    async def start(self) -> IgtlPublisher:
+        import pyigtl  # noqa: F401  (fail at start, not at the first message, when absent)
+
+        self._server = await asyncio.start_server(self._on_client, self.host, self.port)
+        self.port = self._server.sockets[0].getsockname()[1]
+        self._task = asyncio.create_task(self._loop(), name="bonedrill-igtl")
+        log.info("OpenIGTLink server on %s:%d", self.host, self.port)
+        return self
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        for w in list(self._clients):
+            w.close()
+        self._clients.clear()
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._server.wait_closed(), 2)
+
+    @property
+    def n_clients(self) -> int:
+        return len(self._clients)
+
+    async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._clients.add(writer)
+        try:
+            while await reader.read(65536):  # clients may send; nothing here needs it
+                pass
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            self._clients.discard(writer)
+            writer.close()
+
+    def geometry(self, plan_id: str) -> PlanGeometry:
+        """The plan's path and registration (read once per plan and kept)."""
+        geom = self._geometry.get(plan_id)
+        if geom is None:
+            row = self.manager.store.plan(plan_id)
+            path = planning.path_of(schemas.PlanParams.model_validate(row.params))
+            bone = None if row.bone_T_image is None else np.asarray(row.bone_T_image, float)
+            geom = PlanGeometry(path.entry, path.axis, bone)
+            self._geometry[plan_id] = geom
+        return geom
+
+    def forget_plan(self, plan_id: str) -> None:
+        """Drop a plan's cached geometry (after its registration changed)."""
+        self._geometry.pop(plan_id, None)
+
+    def messages(self, lr: LiveRun) -> list[Any]:
+        """The STRING and TRANSFORM messages of a run's current state (pyigtl messages)."""
+        import pyigtl
+
+        ev = lr.last_event
+        geom = self.geometry(lr.plan_id)
+        msg = {
+            "run_id": lr.id,
+            "plan_id": lr.plan_id,
+            "source": lr.source,
+            "t": None if ev is None else ev.t_s,
+            "depth_mm": None if ev is None else ev.depth_mm,
+            "thrust_N": None if ev is None else ev.thrust_n,
+            "state": int(lr.rec.state),
+            "state_name": lr.rec.state.label,
+            "switch_positions": lr.rec.switch_positions,
+            "stop": lr.rec.stopped,
+            "reason": lr.rec.reason,
+            "n_samples": lr.n_samples,
+            "frame": geom.frame,
+        }
+        for k, v in msg.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                msg[k] = None
+        out = [
+            pyigtl.StringMessage(
+                json.dumps(msg, separators=(",", ":"), allow_nan=False, default=float),
+                device_name=STATE_DEVICE,
+            )
+        ]
+        depth = msg.get("depth_mm")
+        if isinstance(depth, int | float):
+            out.append(
+                pyigtl.TransformMessage(tip_matrix(geom, float(depth)), device_name=TIP_DEVICE)
+            )
+        return out
+
+    def publish(self) -> int:
+        """Send the runs that changed since the last call; the number of runs sent."""
+        sent = 0
+        for lr in list(self.manager.runs.values()):
+            key = (lr.n_samples, lr.rec.stopped, int(lr.rec.state))
+            if self._seen.get(lr.id) == key or lr.last_event is None:
+                continue
+            self._seen[lr.id] = key
+            try:
+                packed = b"".join(m.pack() for m in self.messages(lr))
+            except Exception:  # a plan that vanished, a value pyigtl cannot pack
+                log.exception("OpenIGTLink: run %s could not be packed", lr.id)
+                continue
+            for w in list(self._clients):
+                if w.transport.get_write_buffer_size() > _MAX_BUFFER:
+                    continue  # a slow client loses messages, never slows the app
+                try:
+                    w.write(packed)
+                except (ConnectionError, OSError, RuntimeError):
+                    self._clients.discard(w)
+            sent += 1
+        self.n_published += sent
+        return sent
+
+    async def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        while True:
+            await asyncio.sleep(period)
+            if self._clients:
+                self.publish()
+
+
+async def start_publisher(
+    manager: RunManager, *, host: str = "127.0.0.1", port: int = 18944, rate_hz: float = 30.0
+) -> IgtlPublisher:
+    """Start an :class:`IgtlPublisher` in the running event loop (call from the lifespan).
+
+    Example, in ``create_app``'s lifespan, with settings ``igtl_port`` (0 = off) and
+    ``igtl_host``::
+
+        igtl = None
+        if settings.igtl_port:
+            from app.bridges.igtl import start_publisher
+            igtl = await start_publisher(manager, host=settings.igtl_host,
+                                         port=settings.igtl_port)
+        ...
+        finally:
+            if igtl is not None:
+                await igtl.stop()
+    """
+    return await IgtlPublisher(manager, host=host, port=port, rate_hz=rate_hz).start()
