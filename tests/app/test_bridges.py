@@ -89,7 +89,8 @@ def fast_plan(http: httpx.Client) -> dict[str, Any]:
             "entry_mm": path["entry_mm"],
             "target_mm": path["target_mm"],
             "drill": {"feed_mm_s": FEED_MM_S},
-            "recognition": {"stop_at": 4},
+            # a stall stop needs 100 ms without samples; a loaded CI machine must not fake one
+            "recognition": {"stop_at": 4, "stall_timeout_s": 2.0},
         },
     )
     assert r.status_code == 201, r.text
@@ -191,7 +192,9 @@ def test_bridge_forwards_the_emulated_sensor_into_a_live_run(
         report = asyncio.run(netft.run_bridge(cfg, on_answer=answers.append, say=lines.append))
     assert report.ended_by == "sensor silent"
     assert emulator.exhausted
-    assert report.n_records + report.n_lost == len(samples)
+    # losses at the very end show no gap, so they are not counted
+    assert report.n_records + report.n_lost <= len(samples)
+    assert report.n_records > 0.95 * len(samples)
     assert report.n_sent == report.n_records
     assert report.n_errors == 0
     assert report.n_answers == report.n_messages
@@ -200,7 +203,7 @@ def test_bridge_forwards_the_emulated_sensor_into_a_live_run(
     assert [s for s, _ in report.states] == [1, 2, 3, 4, 5]
     assert report.stop
     assert report.reason is not None
-    assert "stop_at" in report.reason or "state 4" in report.reason
+    assert report.reason == "reached cortical 2 (stop_at=4)"
     assert any(line.startswith("STOP") for line in lines)
     run = http.get(f"/api/runs/{report.run_id}", params={"wrench": True}).json()
     assert run["n_samples"] == report.n_records
@@ -208,7 +211,7 @@ def test_bridge_forwards_the_emulated_sensor_into_a_live_run(
     for name in ("P_s2", "P_s3", "P_s4", "P_s5"):
         err = abs(run["switch_positions"][name] - predicted[name])
         assert err < 0.3, (name, err)  # the paper's bar
-    if report.n_lost == 0:  # then the stored wrenches are the simulator's, to the count
+    if report.n_records == len(samples):  # nothing lost: the wrenches are the simulator's
         np.testing.assert_allclose(
             run["samples"]["wrench"], [s.wrench for s in samples], atol=0.51e-6
         )
@@ -279,6 +282,9 @@ def test_igtl_publishes_state_and_tip_of_a_live_run(tmp_path: Path) -> None:
                 "scan_id": scan["id"],
                 "entry_mm": path["entry_mm"],
                 "target_mm": path["target_mm"],
+                # the demo runs 20x faster than real time, the stall watchdog on wall time:
+                # a loaded machine must not fake a stall
+                "recognition": {"stall_timeout_s": 10.0},
             },
         ).json()
         rot, shift = _rot_z(30.0), np.array([10.0, -5.0, 2.0])
