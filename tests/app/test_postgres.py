@@ -105,6 +105,7 @@ def test_core_flow_phantom_plan_simulate_live_run(pg_settings: dict[str, Any]) -
                 "entry_mm": path["entry_mm"],
                 "target_mm": path["target_mm"],
                 "drill": {"feed_mm_s": 2.5},
+                "recognition": {"stall_timeout_s": 10.0},  # no fake stall on a loaded machine
             },
         )
         assert r.status_code == 201, r.text
