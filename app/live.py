@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import logging
 import math
@@ -21,7 +20,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import insert, update
@@ -37,19 +35,52 @@ log = logging.getLogger("bonedrill.live")
 
 MAX_BATCH = 20_000
 """Most samples accepted in one message."""
+MAX_ABS_WRENCH = 1e6
+"""Largest accepted force (N) or torque (N m) component: far beyond any drilling sensor, and
+small enough that the recognizer's sums of them stay finite and exact to 1e-9 N."""
+MAX_ABS_T_S = 1e9
+"""Largest accepted |t| (s)."""
+MAX_ABS_DEPTH_MM = 1e6
+"""Largest accepted |depth_mm| (mm)."""
 
 
-@dataclass
 class WriteJob:
-    run_id: str
-    samples: list[dict[str, Any]]
-    transitions: list[dict[str, Any]]
-    run_update: dict[str, Any]
-    future: concurrent.futures.Future[None] = field(default_factory=concurrent.futures.Future)
+    """Rows of one message (or one watchdog stop) for the writer; ``done`` once committed."""
+
+    __slots__ = ("done", "run_id", "run_update", "samples", "transitions")
+
+    def __init__(
+        self,
+        run_id: str,
+        samples: list[dict[str, Any]],
+        transitions: list[dict[str, Any]],
+        run_update: dict[str, Any],
+    ) -> None:
+        self.run_id = run_id
+        self.samples = samples
+        self.transitions = transitions
+        self.run_update = run_update
+        self.done: asyncio.Future[None] | None = None
+
+
+def _settle(futures: list[asyncio.Future[None]], exc: BaseException | None) -> None:
+    for f in futures:
+        if f.done():  # its connection went away
+            continue
+        if exc is None:
+            f.set_result(None)
+        else:
+            f.set_exception(exc)
 
 
 class RunWriter:
-    """A single writer thread with group commit (SQLite allows one writer at a time anyway)."""
+    """A single writer thread with group commit (SQLite allows one writer at a time anyway).
+
+    :meth:`submit` is called on the event loop and returns a future of that loop, resolved once
+    the job is committed. The thread commits whatever has queued up in one transaction and
+    settles all of its jobs with a single ``call_soon_threadsafe``, so a message costs the loop
+    a plain future, not a thread-safe future chained to one.
+    """
 
     def __init__(self, store: Store) -> None:
         self._store = store
@@ -57,12 +88,14 @@ class RunWriter:
         self._thread = threading.Thread(target=self._loop, name="bonedrill-writer", daemon=True)
         self._thread.start()
 
-    def submit(self, job: WriteJob) -> concurrent.futures.Future[None]:
+    def submit(self, job: WriteJob) -> asyncio.Future[None]:
+        """Queue ``job`` (call from the event loop); the future resolves once it is committed."""
+        job.done = asyncio.get_running_loop().create_future()
         self._q.put(job)
-        return job.future
+        return job.done
 
     async def write(self, job: WriteJob) -> None:
-        await asyncio.wrap_future(self.submit(job))
+        await self.submit(job)
 
     def close(self) -> None:
         self._q.put(None)
@@ -91,6 +124,8 @@ class RunWriter:
         updates: dict[str, dict[str, Any]] = {}
         for j in jobs:
             updates.setdefault(j.run_id, {}).update(j.run_update)
+        now = utcnow()
+        error: Exception | None = None
         try:
             with self._store.engine.begin() as conn:
                 if samples:
@@ -99,14 +134,18 @@ class RunWriter:
                     conn.execute(insert(TransitionRow), transitions)
                 for run_id, values in updates.items():
                     if values:
+                        values["updated_at"] = now
                         conn.execute(update(RunRow).where(RunRow.id == run_id).values(**values))
         except Exception as exc:  # the futures carry it to the connections
             log.exception("writing %d samples failed", len(samples))
-            for j in jobs:
-                j.future.set_exception(exc)
-            return
+            error = exc
+        by_loop: dict[asyncio.AbstractEventLoop, list[asyncio.Future[None]]] = {}
         for j in jobs:
-            j.future.set_result(None)
+            if j.done is not None:
+                by_loop.setdefault(j.done.get_loop(), []).append(j.done)
+        for loop, futures in by_loop.items():
+            with contextlib.suppress(RuntimeError):  # that loop has closed meanwhile
+                loop.call_soon_threadsafe(_settle, futures, error)
 
 
 def parse_samples(message: Any) -> list[Sample]:
@@ -126,10 +165,29 @@ def parse_samples(message: Any) -> list[Sample]:
         if not isinstance(item, dict):
             raise InvalidSample(f"sample {i}: must be an object with t, depth_mm and wrench")
         try:
-            out.append(Sample.from_dict(item))
+            s = Sample.from_dict(item)
         except InvalidSample as exc:
             raise InvalidSample(f"sample {i}: {exc}") from None
+        except (TypeError, ValueError, OverflowError) as exc:  # e.g. an integer beyond float
+            raise InvalidSample(f"sample {i}: not usable as numbers ({exc})") from None
+        _check_range(i, s)
+        out.append(s)
     return out
+
+
+def _check_range(i: int, s: Sample) -> None:
+    """Refuse finite but absurd values: their sums would overflow or swamp the filter."""
+    if not -MAX_ABS_T_S <= s.t_s <= MAX_ABS_T_S:
+        raise InvalidSample(f"sample {i}: t {s.t_s!r} s is outside +-{MAX_ABS_T_S:g} s")
+    d = s.depth_mm
+    if d is not None and not -MAX_ABS_DEPTH_MM <= d <= MAX_ABS_DEPTH_MM:
+        raise InvalidSample(f"sample {i}: depth_mm {d!r} is outside +-{MAX_ABS_DEPTH_MM:g} mm")
+    w = s.wrench
+    if max(w) > MAX_ABS_WRENCH or min(w) < -MAX_ABS_WRENCH:
+        raise InvalidSample(
+            f"sample {i}: wrench {list(w)!r} has a component outside +-{MAX_ABS_WRENCH:g} "
+            "(N or N m)"
+        )
 
 
 class LiveRun:
@@ -150,7 +208,6 @@ class LiveRun:
         self.pending_trace: list[tuple[float, float]] = []
         self.history: deque[tuple[float, float]] = deque(maxlen=6000)
         self.dirty = True
-        self.lock = asyncio.Lock()
         self.notify: Callable[[dict[str, Any]], Awaitable[None]] | None = None
         """Set by the connection: how the watchdog reaches the client."""
         self.task: asyncio.Task[None] | None = None
@@ -163,7 +220,10 @@ class LiveRun:
             DrillState.CORTICAL_2,
         )
 
-    def answer(self, ev: RecognizerEvent | None, n_accepted: int) -> dict[str, Any]:
+    def answer(
+        self, ev: RecognizerEvent | None, n_accepted: int, *, n_samples: int | None = None
+    ) -> dict[str, Any]:
+        """The answer to a message; ``n_samples`` counts the run's samples up to its last."""
         body: dict[str, Any] = (
             ev.to_dict()
             if ev is not None
@@ -179,16 +239,20 @@ class LiveRun:
         )
         body["run_id"] = self.id
         body["n_accepted"] = n_accepted
-        body["n_samples"] = self.n_samples
+        body["n_samples"] = self.n_samples if n_samples is None else n_samples
         return body
 
     def watch_message(self) -> dict[str, Any]:
+        """The watchers' next message; takes the trace gathered since the previous one."""
         trace = self.pending_trace
         self.pending_trace = []
         if len(trace) > 40:
             step = len(trace) / 40
             trace = [trace[int(i * step)] for i in range(40)] + [trace[-1]]
         self.history.extend(trace[:: max(1, len(trace) // 8)])
+        return self.state_message(trace)
+
+    def state_message(self, trace: list[tuple[float, float]]) -> dict[str, Any]:
         ev = self.last_event
         return {
             "type": "state",
@@ -265,6 +329,8 @@ class RunManager:
         self.plan_watchers: dict[str, set[asyncio.Queue[dict[str, Any]]]] = {}
         self.run_watchers: dict[str, set[asyncio.Queue[dict[str, Any]]]] = {}
         self._tasks: list[asyncio.Task[None]] = []
+        self._open_lock = threading.Lock()
+        """open_run runs in worker threads: two resumes of one run must not both succeed."""
 
     # --- lifecycle -----------------------------------------------------------------------
 
@@ -309,46 +375,52 @@ class RunManager:
         """A new run of the plan, or the run ``run_id`` resumed where it was left."""
         plan = self.store.plan(plan_id)
         if run_id is not None:
-            lr = self.runs.get(run_id)
-            if lr is None:
-                row = self.store.run(run_id)
-                if row.plan_id != plan_id:
-                    raise Conflict(
-                        f"run {run_id!r} belongs to plan {row.plan_id!r}, not {plan_id!r}"
-                    )
-                samples = self.store.samples(run_id)
-                stops = [t for t in self.store.transitions(run_id) if t.watchdog]
-                rec = replay(row, samples, stops)
-                lr = LiveRun(
-                    row, rec, n_samples=len(samples), last_t=samples[-1].t_s if samples else None
-                )
-                self.runs[run_id] = lr
-            elif lr.plan_id != plan_id:
-                raise Conflict(f"run {run_id!r} belongs to plan {lr.plan_id!r}, not {plan_id!r}")
-            if lr.connected:
-                raise Conflict(f"run {run_id!r} is already streaming on another connection")
-        else:
-            rec = self._plan_recognizer(plan)
-            now = utcnow()
-            row = RunRow(
-                id=new_id(),
-                plan_id=plan_id,
-                source=source,
-                created_at=now,
-                updated_at=now,
-                n_samples=0,
-                state=1,
-                stop=False,
-                reason=None,
-                recognizer=rec.to_state(),
-            )
-            self.store.add_run(row)
-            lr = LiveRun(row, rec, n_samples=0, last_t=None)
+            with self._open_lock:
+                return self._resume(plan_id, run_id)
+        rec = self._plan_recognizer(plan)
+        now = utcnow()
+        row = RunRow(
+            id=new_id(),
+            plan_id=plan_id,
+            source=source,
+            created_at=now,
+            updated_at=now,
+            n_samples=0,
+            state=1,
+            stop=False,
+            reason=None,
+            recognizer=rec.to_state(),
+        )
+        self.store.add_run(row)
+        lr = LiveRun(row, rec, n_samples=0, last_t=None)
+        with self._open_lock:
             self.runs[row.id] = lr
+            return self._take(lr)
+
+    def _resume(self, plan_id: str, run_id: str) -> LiveRun:
+        lr = self.runs.get(run_id)
+        if lr is None:
+            row = self.store.run(run_id)
+            if row.plan_id != plan_id:
+                raise Conflict(f"run {run_id!r} belongs to plan {row.plan_id!r}, not {plan_id!r}")
+            samples = self.store.samples(run_id)
+            stops = [t for t in self.store.transitions(run_id) if t.watchdog]
+            rec = replay(row, samples, stops)
+            lr = LiveRun(
+                row, rec, n_samples=len(samples), last_t=samples[-1].t_s if samples else None
+            )
+            self.runs[run_id] = lr
+        elif lr.plan_id != plan_id:
+            raise Conflict(f"run {run_id!r} belongs to plan {lr.plan_id!r}, not {plan_id!r}")
+        if lr.connected:
+            raise Conflict(f"run {run_id!r} is already streaming on another connection")
+        return self._take(lr)
+
+    def _take(self, lr: LiveRun) -> LiveRun:
         lr.connected = True
         lr.last_arrival = time.monotonic()
         lr.dirty = True
-        self.plan_current[plan_id] = lr.id
+        self.plan_current[lr.plan_id] = lr.id
         return lr
 
     def release(self, lr: LiveRun) -> None:
@@ -358,75 +430,86 @@ class RunManager:
 
     # --- samples -------------------------------------------------------------------------
 
-    async def ingest(self, lr: LiveRun, samples: list[Sample]) -> dict[str, Any]:
-        """Feed a message's samples to the run; answers once they are committed."""
-        async with lr.lock:
-            last = lr.last_t
-            for i, s in enumerate(samples):
-                if last is not None and not s.t_s > last:
-                    raise InvalidSample(
-                        f"sample {i}: t {s.t_s!r} s does not come after the previous sample's "
-                        f"t {last!r} s (time must increase)"
-                    )
-                last = s.t_s
-            rows: list[dict[str, Any]] = []
-            transitions: list[dict[str, Any]] = []
-            ev: RecognizerEvent | None = None
-            run_id = lr.id
-            state_before = int(lr.rec.state)
-            stopped_before = lr.rec.stopped
-            seq = lr.n_samples
-            trace = lr.pending_trace
-            for s in samples:
-                ev = lr.rec.update(s)
-                w = s.wrench
-                state = int(ev.state)
-                rows.append(
-                    {
-                        "run_id": run_id,
-                        "seq": seq,
-                        "t_s": s.t_s,
-                        "depth_mm": s.depth_mm,
-                        "fx": w[0],
-                        "fy": w[1],
-                        "fz": w[2],
-                        "tx": w[3],
-                        "ty": w[4],
-                        "tz": w[5],
-                        "est_depth_mm": ev.depth_mm,
-                        "thrust_n": ev.thrust_n,
-                        "state": state,
-                        "stop": ev.stop,
-                    }
+    def submit_samples(
+        self, lr: LiveRun, samples: list[Sample]
+    ) -> tuple[asyncio.Future[None], dict[str, Any]]:
+        """Feed a message's samples to the run and queue them for storage.
+
+        Returns the commit's future and the answer to send once it is done. The whole message
+        is checked before the recognizer sees any of it, so a refused message changes nothing.
+        There is no ``await`` in here: on the event loop this runs whole, so the samples of
+        concurrent messages (and the watchdog's stop) never interleave.
+        """
+        last = lr.last_t
+        for i, s in enumerate(samples):
+            if last is not None and not s.t_s > last:
+                raise InvalidSample(
+                    f"sample {i}: t {s.t_s!r} s does not come after the previous sample's "
+                    f"t {last!r} s (time must increase)"
                 )
-                if state != state_before:
-                    transitions.append(_transition(run_id, seq, ev, "state"))
-                    state_before = state
-                if ev.stop and not stopped_before:
-                    transitions.append(_transition(run_id, seq, ev, "stop"))
-                    stopped_before = True
-                trace.append((ev.depth_mm, ev.thrust_n))
-                seq += 1
-            lr.n_samples = seq
-            lr.last_t = last
-            lr.last_event = ev
-            lr.last_arrival = time.monotonic()
-            lr.dirty = True
-            job = WriteJob(
-                run_id,
-                rows,
-                transitions,
+            last = s.t_s
+        rows: list[dict[str, Any]] = []
+        transitions: list[dict[str, Any]] = []
+        ev: RecognizerEvent | None = None
+        run_id = lr.id
+        update_rec = lr.rec.update
+        state_before = int(lr.rec.state)
+        stopped_before = lr.rec.stopped
+        seq = lr.n_samples
+        trace = lr.pending_trace
+        for s in samples:
+            ev = update_rec(s)
+            w = s.wrench
+            state = int(ev.state)
+            rows.append(
                 {
-                    "n_samples": seq,
-                    "state": int(lr.rec.state),
-                    "stop": lr.rec.stopped,
-                    "reason": lr.rec.reason,
-                    "updated_at": utcnow(),
-                },
+                    "run_id": run_id,
+                    "seq": seq,
+                    "t_s": s.t_s,
+                    "depth_mm": s.depth_mm,
+                    "fx": w[0],
+                    "fy": w[1],
+                    "fz": w[2],
+                    "tx": w[3],
+                    "ty": w[4],
+                    "tz": w[5],
+                    "est_depth_mm": ev.depth_mm,
+                    "thrust_n": ev.thrust_n,
+                    "state": state,
+                    "stop": ev.stop,
+                }
             )
-            fut = self.writer.submit(job)
-        await asyncio.wrap_future(fut)
-        return lr.answer(ev, len(samples))
+            if state != state_before:
+                transitions.append(_transition(run_id, seq, ev, "state"))
+                state_before = state
+            if ev.stop and not stopped_before:
+                transitions.append(_transition(run_id, seq, ev, "stop"))
+                stopped_before = True
+            trace.append((ev.depth_mm, ev.thrust_n))
+            seq += 1
+        lr.n_samples = seq
+        lr.last_t = last
+        lr.last_event = ev
+        lr.last_arrival = time.monotonic()
+        lr.dirty = True
+        job = WriteJob(
+            run_id,
+            rows,
+            transitions,
+            {
+                "n_samples": seq,
+                "state": state_before,
+                "stop": stopped_before,
+                "reason": lr.rec.reason,
+            },
+        )
+        return self.writer.submit(job), lr.answer(ev, len(samples), n_samples=seq)
+
+    async def ingest(self, lr: LiveRun, samples: list[Sample]) -> dict[str, Any]:
+        """Feed a message's samples to the run; the answer, once they are committed."""
+        done, answer = self.submit_samples(lr, samples)
+        await done
+        return answer
 
     # --- background: watchdog and watchers -----------------------------------------------
 
@@ -439,23 +522,22 @@ class RunManager:
                 await self.check_stall(lr)
 
     async def check_stall(self, lr: LiveRun) -> None:
-        async with lr.lock:
-            if lr.last_t is None or lr.rec.stopped:
-                return
-            t_now = lr.last_t + (time.monotonic() - lr.last_arrival)
-            ev = lr.rec.check_stall(t_now)
-            if ev is None:
-                return
-            lr.last_event = ev
-            lr.dirty = True
-            job = WriteJob(
-                lr.id,
-                [],
-                [_transition(lr.id, lr.n_samples, ev, "stop", watchdog=True)],
-                {"stop": True, "reason": ev.reason, "updated_at": utcnow()},
-            )
-            fut = self.writer.submit(job)
-        await asyncio.wrap_future(fut)
+        """Stop the run when its stream has stalled; tell its client once that is stored."""
+        if lr.last_t is None or lr.rec.stopped:
+            return
+        t_now = lr.last_t + (time.monotonic() - lr.last_arrival)
+        ev = lr.rec.check_stall(t_now)
+        if ev is None:
+            return
+        lr.last_event = ev
+        lr.dirty = True
+        job = WriteJob(
+            lr.id,
+            [],
+            [_transition(lr.id, lr.n_samples, ev, "stop", watchdog=True)],
+            {"stop": True, "reason": ev.reason},
+        )
+        await self.writer.submit(job)
         if lr.notify is not None:
             msg = lr.answer(ev, 0)
             msg["watchdog"] = True
@@ -483,7 +565,7 @@ class RunManager:
             return {"type": "hello", "run": None, "history": []}
         return {
             "type": "hello",
-            "run": lr.watch_message() | {"trace": []},
+            "run": lr.state_message([]),  # the pending trace stays for the next broadcast
             "history": [[d, f] for d, f in lr.history],
         }
 

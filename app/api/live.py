@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import time
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -14,14 +15,18 @@ from fastapi.concurrency import run_in_threadpool
 from app.deps import websocket_authorised
 from app.live import LiveRun, RunManager, parse_samples
 from app.store import Conflict, NotFound
-from services.errors import DomainError
+from services.errors import DomainError, InvalidSample
 
 router = APIRouter(tags=["live"])
 log = logging.getLogger("bonedrill.live")
 
+_Pending = tuple[float, "asyncio.Future[None] | None", dict[str, Any]]
+"""A message's arrival (perf_counter, s), its commit (None for a refused message), its answer."""
+_encoder = json.JSONEncoder(allow_nan=False, default=float)
+
 
 def _dumps(msg: dict[str, Any]) -> str:
-    return json.dumps(msg, allow_nan=False, default=float)
+    return _encoder.encode(msg)
 
 
 @router.websocket("/api/plans/{plan_id}/live")
@@ -33,10 +38,15 @@ async def live(ws: WebSocket, plan_id: str, run_id: str | None = None) -> None:
     try:
         lr = await run_in_threadpool(manager.open_run, plan_id, run_id=run_id)
     except (NotFound, Conflict, DomainError) as exc:
-        code = 4404 if isinstance(exc, NotFound) else 4409
-        await ws.close(code=code, reason=str(exc)[:120])
+        # Accepted, then closed: a close before the handshake reaches the client as a bare
+        # HTTP 403 (uvicorn), indistinguishable from a bad token; this way code and reason do.
+        await _refuse(ws, 4404 if isinstance(exc, NotFound) else 4409, str(exc))
         return
-    await ws.accept()
+    try:
+        await ws.accept()
+    except Exception:  # the client left during the handshake: the run must not stay taken
+        manager.release(lr)
+        raise
     send_lock = asyncio.Lock()
 
     async def send(msg: dict[str, Any]) -> None:
@@ -44,36 +54,60 @@ async def live(ws: WebSocket, plan_id: str, run_id: str | None = None) -> None:
             await ws.send_text(_dumps(msg))
 
     lr.notify = send
-    # Answers go out in order, each once its samples are committed; reading goes on meanwhile.
-    answers: asyncio.Queue[asyncio.Future[dict[str, Any]] | None] = asyncio.Queue(maxsize=1024)
-    sender = asyncio.create_task(_send_answers(answers, send))
+    # Each message is recognized as it is read; its answer goes out, in order, once its
+    # samples are committed. Reading goes on meanwhile (up to 1024 answers pending).
+    answers: asyncio.Queue[_Pending | None] = asyncio.Queue(maxsize=1024)
+    timing = bool(getattr(ws.app.state, "live_timing", False))
+    sender = asyncio.create_task(_send_answers(answers, send, lr.id, timing=timing))
     try:
         while True:
-            text = await ws.receive_text()
-            await answers.put(asyncio.ensure_future(_handle(manager, lr, text)))
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            arrived = time.perf_counter()
+            data = message.get("text")
+            if data is None:
+                data = message.get("bytes") or b""
+            done, answer = _handle(manager, lr, data)
+            await answers.put((arrived, done, answer))
     except WebSocketDisconnect:
         pass
     except Exception:
         log.exception("live connection of run %s failed", lr.id)
     finally:
-        with contextlib.suppress(asyncio.QueueFull):
-            answers.put_nowait(None)
         with contextlib.suppress(Exception):
+            await asyncio.wait_for(answers.put(None), timeout=5)
             await asyncio.wait_for(sender, timeout=5)
         sender.cancel()
         manager.release(lr)
 
 
-async def _handle(manager: RunManager, lr: LiveRun, text: str) -> dict[str, Any]:
+async def _refuse(ws: WebSocket, code: int, reason: str) -> None:
+    await ws.accept()
+    # A close reason is at most 123 bytes of UTF-8.
+    await ws.close(code=code, reason=reason.encode()[:120].decode(errors="ignore"))
+
+
+def _loads(data: str | bytes) -> Any:
+    """The message's JSON (a text frame, or a binary frame of UTF-8 JSON)."""
     try:
-        message = json.loads(text)
+        return json.loads(data if isinstance(data, str) else data.decode())
+    except UnicodeDecodeError:
+        raise InvalidSample("a binary message must be UTF-8 encoded JSON") from None
     except json.JSONDecodeError as exc:
-        return {"error": f"message is not JSON: {exc.msg} at position {exc.pos}", "run_id": lr.id}
+        raise InvalidSample(f"message is not JSON: {exc.msg} at position {exc.pos}") from None
+    except (ValueError, RecursionError) as exc:  # too many digits, too deeply nested
+        raise InvalidSample(f"message is not usable JSON: {exc}") from None
+
+
+def _handle(
+    manager: RunManager, lr: LiveRun, data: str | bytes
+) -> tuple[asyncio.Future[None] | None, dict[str, Any]]:
+    """Recognize one message now; its commit to wait for (None if refused) and its answer."""
     try:
-        samples = parse_samples(message)
-        return await manager.ingest(lr, samples)
+        return manager.submit_samples(lr, parse_samples(_loads(data)))
     except DomainError as exc:
-        return {
+        return None, {
             "error": str(exc),
             "run_id": lr.id,
             "stop": lr.rec.stopped,
@@ -82,16 +116,24 @@ async def _handle(manager: RunManager, lr: LiveRun, text: str) -> dict[str, Any]
 
 
 async def _send_answers(
-    answers: asyncio.Queue[asyncio.Future[dict[str, Any]] | None], send: Any
+    answers: asyncio.Queue[_Pending | None], send: Any, run_id: str, *, timing: bool
 ) -> None:
     while True:
-        fut = await answers.get()
-        if fut is None:
+        item = await answers.get()
+        if item is None:
             return
-        try:
-            msg = await fut
-        except Exception as exc:  # storage failed: say so, never pretend it was stored
-            msg = {"error": f"the samples could not be stored ({type(exc).__name__}); resend them"}
+        arrived, done, msg = item
+        if done is not None:
+            try:
+                await done
+            except Exception as exc:  # storage failed: say so, never pretend it was stored
+                msg = {
+                    "error": f"recognized but not stored ({type(exc).__name__}): "
+                    "the stored run lacks these samples",
+                    "run_id": run_id,
+                }
+        if timing:  # arrival of the message to its answer, committed (a benchmark's setting)
+            msg["server_ms"] = (time.perf_counter() - arrived) * 1e3
         with contextlib.suppress(Exception):
             await send(msg)
 
@@ -106,27 +148,34 @@ async def _watch(ws: WebSocket, *, plan_id: str | None = None, run_id: str | Non
         elif plan_id is not None:
             await run_in_threadpool(manager.store.plan, plan_id)
     except NotFound as exc:
-        await ws.close(code=4404, reason=str(exc)[:120])
+        await _refuse(ws, 4404, str(exc))
         return
     await ws.accept()
     q = manager.subscribe(plan_id=plan_id, run_id=run_id)
+    receiver = asyncio.create_task(ws.receive())  # notices the watcher leaving
+    getter: asyncio.Task[dict[str, Any]] | None = None
     try:
         await ws.send_text(_dumps(manager.hello(plan_id=plan_id, run_id=run_id)))
-        receiver = asyncio.create_task(ws.receive_text())  # notices the watcher leaving
         while True:
             getter = asyncio.create_task(q.get())
             done, _ = await asyncio.wait({getter, receiver}, return_when=asyncio.FIRST_COMPLETED)
-            if receiver in done:
+            if getter in done:
+                await ws.send_text(_dumps(getter.result()))
+            else:
                 getter.cancel()
+            if receiver in done:  # whatever a watcher sends is ignored; it may only leave
                 if receiver.exception() is not None:
                     break
-                receiver = asyncio.create_task(ws.receive_text())
-                continue
-            await ws.send_text(_dumps(getter.result()))
+                if receiver.result()["type"] == "websocket.disconnect":
+                    break
+                receiver = asyncio.create_task(ws.receive())
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
         manager.unsubscribe(q)
+        for task in (receiver, getter):
+            if task is not None:
+                task.cancel()
 
 
 @router.websocket("/api/plans/{plan_id}/watch")
