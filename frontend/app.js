@@ -5,7 +5,7 @@ import { api, askToken, download, ensureToken, forgetToken, upload } from "./js/
 import { forceFigure, plotlyReady } from "./js/plots.js";
 import { liveView } from "./js/live.js";
 import { registrationView } from "./js/registration.js";
-import { clear, fmt, fmtDate, fmtVec, h, hush, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
+import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
 const VIEWER_PORT = 8080;
@@ -443,19 +443,26 @@ function keyParameterTable(sim) {
   const kp = sim.key_parameters || {};
   const b = sim.boundaries_mm || {};
   const th = sim.thresholds || {};
-  const p = sim.predicted_switch_mm || sim.predicted_switch || {};
-  const row = (sym, label, v, unit) => [h("span", {}, h("span", { class: "mono" }, sym), " ", h("span", { class: "muted" }, label)), `${fmt(v, 2)} ${unit}`];
+  const p = sim.predicted_switch_mm || {};
+  const group = (title, rows) =>
+    h(
+      "div",
+      {},
+      h("h3", {}, title),
+      h(
+        "table",
+        { class: "params", "aria-label": title },
+        h("tbody", {}, rows.map(([sym, label, v, unit]) =>
+          h("tr", {}, h("th", { scope: "row", class: "mono" }, sym), h("td", { class: "muted" }, label), h("td", { class: "num" }, `${fmt(v, 2)} ${unit}`)))),
+      ),
+    );
   return h(
     "div",
-    {},
-    h("h3", {}, "Model key parameters"),
-    kvTable(KEY_ROWS.map(([k, label, unit]) => row(k, label, kp[k], unit)), { label: "key parameters" }),
-    h("h3", { class: "section-gap" }, "Layer boundaries"),
-    kvTable(["B1", "B2", "B3", "B4"].map((k, i) => row(k, ["near surface", "cortical 1 / cancellous", "cancellous / cortical 2", "far surface"][i], b[k], "mm")), { label: "boundaries" }),
-    h("h3", { class: "section-gap" }, "Recognition thresholds (eq. 6)"),
-    kvTable(["f_th1", "f_th2", "f_th3", "f_th4"].map((k, i) => row(k, ["contact", "leave cortical 1", "reach cortical 2", "penetration"][i], th[k], "N")), { label: "thresholds" }),
-    h("h3", { class: "section-gap" }, "Predicted switch positions"),
-    kvTable(["P_s2", "P_s3", "P_s4", "P_s5"].map((k, i) => row(k, ["cortical 1", "cancellous", "cortical 2", "penetrated"][i], p[k], "mm")), { label: "predicted switch positions" }),
+    { class: "grid grid-2 params-grid" },
+    group("Model key parameters", KEY_ROWS.map(([k, label, unit]) => [k, label, kp[k], unit])),
+    group("Layer boundaries", ["B1", "B2", "B3", "B4"].map((k, i) => [k, ["near surface", "cortical 1 / cancellous", "cancellous / cortical 2", "far surface"][i], b[k], "mm"])),
+    group("Recognition thresholds (eq. 6)", ["f_th1", "f_th2", "f_th3", "f_th4"].map((k, i) => [k, ["contact (state 1)", "leave cortical 1", "reach cortical 2", "penetration"][i], th[k], "N"])),
+    group("Predicted switch positions", ["P_s2", "P_s3", "P_s4", "P_s5"].map((k, i) => [k, ["cortical 1 entered", "cancellous entered", "cortical 2 entered", "penetrated"][i], p[k], "mm"])),
   );
 }
 
@@ -639,9 +646,10 @@ async function planView(root, ctx, planId) {
           say(msg, "error", `The simulation failed: ${exc.detail || exc.message}`);
         }
       })),
-    h("div", { class: "grid grid-3" },
-      h("section", { class: "card", "aria-labelledby": "kp-h" }, h("h2", { id: "kp-h" }, "Key parameters"), keyBox),
-      pathCard(plan, summary),
+    h("div", { class: "grid grid-plan" },
+      h("div", { class: "stack" },
+        h("section", { class: "card", "aria-labelledby": "kp-h" }, h("h2", { id: "kp-h" }, "Key parameters"), keyBox),
+        pathCard(plan, summary)),
       settingsCard(plan, summary)),
   );
   await simulate();

@@ -257,6 +257,7 @@ export async function liveView(root, ctx, planId) {
   let switchKey = "";
   let endKey = "";
   let lastText = "";
+  let stopDepth = null; // the depth at the first STOP message of the run
   const visited = new Set();
 
   const setIndicator = (msg) => {
@@ -273,7 +274,10 @@ export async function liveView(root, ctx, planId) {
       big = capital(label);
       detail = msg.connected ? "drilling run in progress" : "run ended";
     }
-    if (msg.depth_mm !== null && msg.depth_mm !== undefined) detail += ` \u00b7 depth ${fmt(msg.depth_mm, 2)} mm`;
+    // The indicator is an assertive live region: it changes with the state only (the depth
+    // has its own readout), except at STOP, where the depth it stopped at is worth saying.
+    if (msg.stop && stopDepth === null) stopDepth = msg.depth_mm ?? null;
+    if (msg.stop && stopDepth !== null) detail += ` \u00b7 depth ${fmt(stopDepth, 2)} mm`;
     const reason = msg.stop ? msg.reason || "no reason given" : "";
     const text = `${cls}|${big}|${detail}|${reason}`;
     if (text === lastText) return;
@@ -294,6 +298,7 @@ export async function liveView(root, ctx, planId) {
     runId = id;
     switchKey = "";
     endKey = "";
+    stopDepth = null;
     visited.clear();
     resetTrace();
     extendTrace(history || []);

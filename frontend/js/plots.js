@@ -118,6 +118,7 @@ function thresholdTraces(sim) {
     annotations.push({
       x: (x0 + x1) / 2, y, xref: "x", yref: "y", yanchor: "bottom", showarrow: false,
       text: `${name} ${y.toFixed(2)} N`, font: { size: 11, color: COLOURS.threshold },
+      bgcolor: "rgba(255,255,255,0.85)", yshift: 3,
     });
   });
   if (traces.length) traces[0].name = "thresholds f_th1..f_th4";

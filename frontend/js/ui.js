@@ -37,6 +37,7 @@ export function fmt(v, digits = 2) {
 export function fmtSigned(v, digits = 2) {
   if (v === null || v === undefined || Number.isNaN(v)) return "\u2014";
   const s = Number(v).toFixed(digits);
+  if (Number(s) === 0) return (0).toFixed(digits);
   return v > 0 ? `+${s}` : s;
 }
 

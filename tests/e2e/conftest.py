@@ -107,7 +107,9 @@ def artifacts() -> Path:
 @pytest.fixture
 def page(browser: Any, server: str) -> Iterator[Any]:
     """A 1280x800 page that already holds the token; uncaught script errors fail the test."""
-    context = browser.new_context(viewport=VIEWPORT, accept_downloads=True, base_url=server)
+    context = browser.new_context(
+        viewport=VIEWPORT, accept_downloads=True, base_url=server, locale="en-US"
+    )
     context.add_init_script(f"sessionStorage.setItem('bonedrill.token', {TOKEN!r});")
     pg = context.new_page()
     pg.set_default_timeout(15_000)

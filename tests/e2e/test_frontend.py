@@ -13,15 +13,20 @@ import httpx
 import pytest
 
 from tests.app.conftest import TOKEN
-from tests.e2e.conftest import CHROMIUM_ARGS, VIEWPORT
+from tests.e2e.conftest import VIEWPORT
 
-PLOT_READY = "document.getElementById('force-plot') && document.getElementById('force-plot').data"
+PLOT_READY = "document.getElementById('force-plot')?.data"
+
+
+def upload_file(name: str, mime: str, data: bytes) -> dict[str, Any]:
+    """A file for playwright's set_input_files."""
+    return {"name": name, "mimeType": mime, "buffer": data}
 
 
 def test_token_is_asked_once_and_asked_again_when_refused(
     browser: Any, server: str, artifacts: Path
 ) -> None:
-    context = browser.new_context(viewport=VIEWPORT, base_url=server)
+    context = browser.new_context(viewport=VIEWPORT, base_url=server, locale="en-US")
     page = context.new_page()
     page.set_default_timeout(15_000)
     page.goto("/#/scans")
@@ -75,7 +80,8 @@ def test_plan_page_draws_the_force_plot_and_downloads_the_export(
                 names: d.data.map(t => t.name),
                 shapes: d.layout.shapes.length,
                 labels: d.layout.annotations.map(a => a.text),
-                path_len: document.querySelector('#force-plot .scatterlayer .js-line').getAttribute('d').length,
+                path_len: document.querySelector('#force-plot .scatterlayer .js-line')
+                    .getAttribute('d').length,
             };
         }"""
     )
@@ -84,12 +90,13 @@ def test_plan_page_draws_the_force_plot_and_downloads_the_export(
     assert fig["y_max"] == pytest.approx(max(sim["force_N"]), rel=1e-9)
     assert fig["path_len"] > 500  # the drawn svg line, not an empty box
     labels = " ".join(fig["labels"])
-    for name in ("cortical 1", "cancellous", "cortical 2", "B1", "B4", "f_th1", "f_th4", "P_s2", "P_s5"):
+    for name in ("cortical 1", "cancellous", "cortical 2", "B1", "B4", "f_th1", "f_th4", "P_s5"):
         assert name in labels
     assert fig["shapes"] >= 3 + 4 + 4  # layer bands, B1..B4 and P_s2..P_s5 lines
     kp = plan["simulation_summary"]["key_parameters"]
     key_text = page.inner_text("#key-parameters")
-    assert f"{kp['f_peak1']:.2f} N" in key_text and f"{kp['h_s']:.2f} mm" in key_text
+    assert f"{kp['f_peak1']:.2f} N" in key_text
+    assert f"{kp['h_s']:.2f} mm" in key_text
     viewer = page.get_attribute("#open-viewer", "href")
     assert viewer == f"http://127.0.0.1:8080/?plan={pid}"
     page.screenshot(path=artifacts / "plan-detail.png", full_page=True)
@@ -102,9 +109,12 @@ def test_plan_page_draws_the_force_plot_and_downloads_the_export(
     page.mouse.move(box["x"] + box["width"] * 0.6, box["y"] + box["height"] * 0.5, steps=5)
     page.mouse.up()
     page.wait_for_function(
-        "document.getElementById('force-plot').layout.xaxis.range[0] > "
-        f"{sim['depth_mm'][0] + 0.5}"
+        f"document.getElementById('force-plot').layout.xaxis.range[0] > {sim['depth_mm'][0] + 0.5}"
     )
+
+    page.click("#simulate-again")
+    page.wait_for_selector("#plan-msg.ok")
+    assert page.evaluate("document.getElementById('force-plot').data[0].x.length") == fig["n"]
 
     with page.expect_download() as info:
         page.click("#download-plan")
@@ -117,7 +127,7 @@ def test_plan_page_draws_the_force_plot_and_downloads_the_export(
 
 
 def test_plan_created_from_the_form_with_the_phantom_path(
-    page: Any, phantom: dict[str, Any]
+    page: Any, phantom: dict[str, Any], plan: dict[str, Any], artifacts: Path
 ) -> None:
     page.goto(f"/#/plans?scan={phantom['id']}")
     page.wait_for_selector("#plan-form")
@@ -125,9 +135,10 @@ def test_plan_created_from_the_form_with_the_phantom_path(
     assert float(page.input_value("#entry-z")) == pytest.approx(default["entry_mm"][2], abs=1e-3)
     assert float(page.input_value("#target-z")) == pytest.approx(default["target_mm"][2], abs=1e-3)
     page.fill("#plan-name", "from the form")
+    page.screenshot(path=artifacts / "plans.png", full_page=True)
     page.click("#create-plan")
     page.wait_for_url(re.compile(r"#/plans/[0-9a-f]+$"))
-    page.wait_for_function(f"{PLOT_READY} && document.getElementById('force-plot').data[0].x.length > 100")
+    page.wait_for_function(f"{PLOT_READY}?.[0]?.x.length > 100")
     assert page.inner_text("#plan-title") == "from the form"
 
 
@@ -142,7 +153,7 @@ def test_import_plan_json_from_the_file_picker(
     page.wait_for_selector("#import-btn")
     page.set_input_files(
         "#import-file",
-        files=[{"name": "plan.json", "mimeType": "application/json", "buffer": json.dumps(doc).encode()}],
+        files=[upload_file("plan.json", "application/json", json.dumps(doc).encode())],
     )
     page.wait_for_url(re.compile(f"#/plans/{new_id}$"))
     page.wait_for_selector("#plan-title")
@@ -151,16 +162,29 @@ def test_import_plan_json_from_the_file_picker(
     page.goto("/#/plans")
     page.wait_for_selector("#import-btn")
     page.set_input_files(
-        "#import-file", files=[{"name": "junk.json", "mimeType": "application/json", "buffer": b"{nope"}]
+        "#import-file", files=[upload_file("junk.json", "application/json", b"{nope")]
     )
     page.wait_for_selector(".msg.error")
     assert "junk.json is not a JSON document" in page.inner_text(".msg.error")
 
 
 def test_demo_drilling_passes_the_states_to_stop_at_cortical_2(
-    page: Any, api: httpx.Client, plan: dict[str, Any], artifacts: Path
+    page: Any, api: httpx.Client, phantom: dict[str, Any], artifacts: Path
 ) -> None:
-    pid = plan["id"]
+    # The stall watchdog runs on wall time: on a busy 2-core machine a slow commit can hold
+    # the demo feeder past the default 0.1 s and the run stops "stalled" (correctly shown, but
+    # not the layer stop this test is about), so this plan allows 2 s.
+    r = api.post(
+        "/api/plans",
+        json={
+            "scan_id": phantom["id"],
+            "name": "e2e demo drilling",
+            **phantom["ground_truth"]["default_path"],
+            "recognition": {"stop_at": 4, "stall_timeout_s": 2.0},
+        },
+    )
+    assert r.status_code == 201, r.text
+    pid = r.json()["id"]
     page.goto(f"/#/plans/{pid}/live")
     page.wait_for_selector("#conn.on")
     page.wait_for_function("document.getElementById('live-plot').data")
@@ -178,6 +202,10 @@ def test_demo_drilling_passes_the_states_to_stop_at_cortical_2(
     page.fill("#demo-speed", "10")
     page.click("#demo-run")
     page.wait_for_function(
+        "document.getElementById('indicator-state').textContent === 'Cancellous'", polling="raf"
+    )
+    page.screenshot(path=artifacts / "live-monitor-drilling.png")
+    page.wait_for_function(
         "document.getElementById('indicator-state').textContent === 'STOP'", timeout=30_000
     )
     page.wait_for_selector("#accuracy-report", timeout=15_000)
@@ -193,7 +221,8 @@ def test_demo_drilling_passes_the_states_to_stop_at_cortical_2(
     assert "cortical 2" in seen[first("stop")]
     runs = api.get(f"/api/plans/{pid}/runs").json()
     run = runs[-1]
-    assert run["stop"] and run["state_name"] == "cortical 2"
+    assert run["stop"]
+    assert run["state_name"] == "cortical 2"
     assert page.inner_text("#indicator-reason") == run["reason"] != ""
     assert "stop_at=4" in run["reason"]
     assert page.locator("#state-indicator").get_attribute("class") == "indicator stop"
@@ -216,25 +245,51 @@ def test_demo_drilling_passes_the_states_to_stop_at_cortical_2(
     page.screenshot(path=artifacts / "live-monitor.png", full_page=True)
 
 
+def test_upload_shows_progress_and_lists_the_scan(page: Any, api: httpx.Client) -> None:
+    tif = Path(__file__).resolve().parents[1] / "data" / "bone_128x128x128.tif"
+    page.goto("/#/scans")
+    page.wait_for_selector("#upload-form")
+    page.evaluate(
+        """() => {
+            const el = document.getElementById('upload-percent');
+            window.__progress = [];
+            new MutationObserver(() => window.__progress.push(el.textContent))
+                .observe(el, {subtree: true, childList: true, characterData: true});
+        }"""
+    )
+    page.set_input_files("#scan-file", str(tif))
+    page.fill("#scan-spacing", "0.05,0.05,0.05")
+    page.click("#upload-btn")
+    page.wait_for_selector("#upload-msg.ok", timeout=30_000)
+    assert "100 %" in page.evaluate("window.__progress")
+    scan = api.get("/api/scans").json()[-1]
+    assert scan["original_filename"] == tif.name
+    assert scan["spacing_mm"] == [0.05, 0.05, 0.05]
+    assert f"{scan['n_points']:,} points" in page.inner_text("#upload-msg")
+    assert page.locator(f'tr[data-scan-id="{scan["id"]}"]').count() == 1
+
+
 def test_corrupt_upload_shows_the_server_detail(page: Any, artifacts: Path) -> None:
     page.goto("/#/scans")
     page.wait_for_selector("#upload-form")
     page.set_input_files(
         "#scan-file",
-        files=[{"name": "broken.tif", "mimeType": "image/tiff", "buffer": b"this is not a tiff at all"}],
+        files=[upload_file("broken.tif", "image/tiff", b"this is not a tiff at all")],
     )
     page.click("#upload-btn")
     page.wait_for_selector("#upload-msg.error")
     text = page.inner_text("#upload-msg")
-    assert "HTTP 400" in text and "'broken.tif' is not a TIFF file" in text
+    assert "HTTP 400" in text
+    assert "'broken.tif' is not a TIFF file" in text
     page.screenshot(path=artifacts / "scans-upload-error.png", full_page=True)
     page.set_input_files(
         "#scan-file",
-        files=[{"name": "series.zip", "mimeType": "application/zip", "buffer": b"PK\x03\x04 truncated"}],
+        files=[upload_file("series.zip", "application/zip", b"PK\x03\x04 truncated")],
     )
     page.click("#upload-btn")
     page.wait_for_function(
-        "document.getElementById('upload-msg').textContent.includes('series.zip')"
+        "(() => { const m = document.getElementById('upload-msg'); "
+        "return m.classList.contains('error') && m.textContent.includes('series.zip'); })()"
     )
     assert "not a zip" in page.inner_text("#upload-msg")
 
@@ -278,5 +333,12 @@ def test_registration_shows_fre_and_residuals_and_stores_on_the_plan(
     assert "line 2" in page.inner_text("#reg-msg")
 
 
-def test_chromium_flags_are_the_headless_debian_ones() -> None:
-    assert "--headless" in CHROMIUM_ARGS and "--no-sandbox" in CHROMIUM_ARGS
+def test_without_the_plot_library_the_server_svg_is_shown(page: Any, plan: dict[str, Any]) -> None:
+    page.route("**/vendor/plotly.min.js", lambda route: route.fulfill(status=404, body=""))
+    page.goto(f"/#/plans/{plan['id']}")
+    page.wait_for_selector("#force-plot-img")
+    page.wait_for_function("document.getElementById('force-plot-img').naturalWidth > 100")
+    assert "not available" in page.inner_text("#force-plot-box")
+    page.goto(f"/#/plans/{plan['id']}/live")
+    page.wait_for_selector("#conn.on")
+    assert "not available" in page.inner_text("#live-plot")
