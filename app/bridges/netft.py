@@ -70,6 +70,8 @@ CMD_START = 2
 REQUEST = struct.Struct("!HHI")
 RECORD = struct.Struct("!IIIiiiiii")
 _INT32 = (-(2**31), 2**31 - 1)
+RCVBUF_BYTES = 1 << 22
+"""Receive buffer asked for the RDT socket: seconds of records while the bridge is busy."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -452,7 +454,9 @@ class _Bridge:
     async def wait_end(self, receiver: asyncio.Task[None], stop: asyncio.Event | None) -> None:
         cfg = self.cfg
         first = asyncio.create_task(self.first_record.wait())
-        await asyncio.wait({first, receiver}, timeout=cfg.connect_timeout_s)
+        await asyncio.wait(
+            {first, receiver}, timeout=cfg.connect_timeout_s, return_when=asyncio.FIRST_COMPLETED
+        )
         if not first.done():
             first.cancel()
             self.end(f"no record from {cfg.sensor_host}:{cfg.sensor_port}")
@@ -517,6 +521,9 @@ async def run_bridge(
         transport, _ = await loop.create_datagram_endpoint(
             lambda: _RdtProtocol(bridge), remote_addr=(cfg.sensor_host, cfg.sensor_port)
         )
+        sock = transport.get_extra_info("socket")
+        with contextlib.suppress(OSError, AttributeError):  # capped by net.core.rmem_max
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
         depth_transport = None
         if cfg.depth_port is not None:
             depth_transport, _ = await loop.create_datagram_endpoint(

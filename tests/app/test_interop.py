@@ -209,7 +209,7 @@ def _check_fit(body: dict[str, Any], plan: dict[str, Any], n: int) -> None:
     assert body["recording"]["n_samples"] == n
     want = _expected_material(plan)
     for k in ("K_p1", "K_s", "K_p2"):
-        assert body["material"][k] == pytest.approx(want[k], rel=0.05), k
+        assert body["material"][k] == pytest.approx(want[k], rel=0.02), k
     for layer in ("cortical1", "cancellous", "cortical2"):
         assert body["layers"][layer]["r2"] > 0.9, layer
 
@@ -293,7 +293,7 @@ def _check_replay(body: dict[str, Any], plan: dict[str, Any], n: int) -> dict[st
     # the recording's material is 1.2x the plan's: the switches still land near the model's
     for name in ("P_s2", "P_s3", "P_s4"):
         assert sw[name] is not None, name
-        assert abs(sw[name] - predicted[name]) < 0.5, (name, sw[name], predicted[name])
+        assert abs(sw[name] - predicted[name]) < 0.3, (name, sw[name], predicted[name])
     assert run["stop"] is True
     assert run["state"] >= 4
     return run
