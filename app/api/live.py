@@ -75,11 +75,13 @@ async def live(ws: WebSocket, plan_id: str, run_id: str | None = None) -> None:
     except Exception:
         log.exception("live connection of run %s failed", lr.id)
     finally:
+        # Free the run first, so that the client may resume it at once; the answers still
+        # pending are sent (or, the socket being closed, dropped) below, their samples stored.
+        manager.release(lr)
         with contextlib.suppress(Exception):
             await asyncio.wait_for(answers.put(None), timeout=5)
             await asyncio.wait_for(sender, timeout=5)
         sender.cancel()
-        manager.release(lr)
 
 
 async def _refuse(ws: WebSocket, code: int, reason: str) -> None:
