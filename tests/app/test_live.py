@@ -12,7 +12,6 @@ import math
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import anyio
@@ -260,7 +259,7 @@ BAD_MESSAGES = {
 
 
 @pytest.fixture(scope="module")
-def clean(client, plan, samples, into_cortex) -> dict[str, Any]:
+def clean(client, plan, samples, into_cortex):
     """The first samples into cortex 1 with no bad message: answers and stored samples."""
     good = samples[: into_cortex + 200]
     with live(client, plan["id"]) as ws:
@@ -336,7 +335,7 @@ def test_resume_continues_with_the_same_recognizer_state(client, plan, samples, 
 
 
 def test_resume_after_a_restart_replays_the_stored_samples(
-    client, plan, samples, reference, data_dir: Path
+    client, plan, samples, reference, data_dir
 ):
     p_s4 = plan["simulation_summary"]["predicted_switch_mm"]["P_s4"]
     split = index_past(samples, p_s4 - 0.2) // 100 * 100  # cancellous, cortex 2 about to start
@@ -431,7 +430,7 @@ def test_no_stall_stop_in_air(client, stall_plan, samples):
 
 def test_watchers_get_a_hello_then_the_state_at_the_watch_rate(client, phantom_scan, samples):
     watched = make_plan(client, phantom_scan)
-    watch_hz = client.app.state.settings.watch_hz  # type: ignore[attr-defined]
+    watch_hz = client.app.state.settings.watch_hz
     per_tick, period_s, ticks = 60, 0.01, 100  # 6 kHz of samples for 1 s of real time
     with client.websocket_connect(f"/api/plans/{watched['id']}/watch?token={TOKEN}") as pw:
         hello = receive(pw)
@@ -451,7 +450,7 @@ def test_watchers_get_a_hello_then_the_state_at_the_watch_rate(client, phantom_s
                 while last is None or last["n_samples"] < ticks * per_tick:
                     last = receive(run_watch)
         n_sent = ticks * per_tick
-        plan_msgs = []
+        plan_msgs: list[dict[str, Any]] = []
         while not plan_msgs or plan_msgs[-1]["connected"]:  # the release is broadcast too
             plan_msgs.append(receive(pw))
     assert run_hello["type"] == "hello"

@@ -1,0 +1,354 @@
+"""The live websocket on a real uvicorn over loopback: throughput, latency, concurrent sessions.
+
+The server is a separate process (``tests/app/uvicorn_server.py``: ``create_app`` on a
+temporary data directory, SQLite, the answers' ``server_ms`` timing switched on); the client
+is this process (``websockets``, messages encoded before the clock starts). The stream is the
+wrench simulator over a phantom plan (spec section 9), cycled with time shifted when a run
+needs more than its 25 s.
+
+- (a) samples/s one way, one session: the client sends as fast as the server takes them (at
+  most ``--window`` messages unanswered), in batches of 100 and 10 and as pipelined
+  single-sample messages; the time is until the last answer, so every sample counted is
+  committed. Goal: 7 kHz sustained with room to spare.
+- (b) round trip at 1 kHz, single-sample messages: client send -> answer (p50, p99, max),
+  and the server's own time per message (``server_ms``: arrival to committed answer).
+  Goal: p99 server time <= 2 ms.
+- (c) ``--sessions`` concurrent 1 kHz sessions of single-sample messages for ``--duration-s``
+  (default 60 s): every sample counted in the database at the end, errors counted.
+
+Usage: ``.venv/bin/python bench/bench_live.py [--duration-s 60] [--latency-s 20] [--quick]``.
+The machine's other load shares the cores; the table says how many there are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import httpx  # noqa: E402
+from websockets.asyncio.client import ClientConnection, connect  # noqa: E402
+
+from services.recognizer import Sample  # noqa: E402
+from tests.app.uvicorn_server import (  # noqa: E402
+    AUTH,
+    LiveServer,
+    batch_text,
+    plan_simulation,
+    plan_stream,
+)
+
+PHANTOM = {"seed": 1, "lateral_mm": 6.0}
+
+
+@dataclass
+class Result:
+    name: str
+    figures: dict[str, str] = field(default_factory=dict)
+    ok: bool = True
+    note: str = ""
+
+
+def _q(values: Sequence[float], p: float) -> float:
+    v = sorted(values)
+    return v[min(len(v) - 1, int(round(p * (len(v) - 1))))] if v else float("nan")
+
+
+def _cycled(samples: Sequence[Sample], n: int, *, t_shift_s: float = 0.0) -> list[Sample]:
+    """``n`` samples: the stream repeated with its time shifted so that t keeps increasing."""
+    period = samples[-1].t_s - samples[0].t_s + (samples[1].t_s - samples[0].t_s)
+    out = []
+    for i in range(n):
+        k, j = divmod(i, len(samples))
+        s = samples[j]
+        out.append(Sample(s.t_s + k * period + t_shift_s, s.depth_mm, s.wrench))
+    return out
+
+
+async def _open(server: LiveServer, plan_id: str) -> ClientConnection:
+    return await connect(
+        server.ws_url(f"/api/plans/{plan_id}/live"), compression=None, max_queue=None
+    )
+
+
+# --- (a) throughput --------------------------------------------------------------------------
+
+
+async def throughput(
+    server: LiveServer, plan_id: str, samples: Sequence[Sample], *, batch: int, window: int
+) -> dict[str, Any]:
+    texts = [batch_text(samples[i : i + batch]) for i in range(0, len(samples), batch)]
+    ws = await _open(server, plan_id)
+    errors = 0
+    last: dict[str, Any] = {}
+    credit = asyncio.Semaphore(window)
+
+    async def reader() -> None:
+        nonlocal errors, last
+        for _ in texts:
+            a = json.loads(await ws.recv())
+            credit.release()
+            if "error" in a:
+                errors += 1
+            last = a
+
+    t0 = time.perf_counter()
+    task = asyncio.create_task(reader())
+    for text in texts:
+        await credit.acquire()
+        await ws.send(text)
+    await task
+    dt = time.perf_counter() - t0
+    await ws.close()
+    return {
+        "samples_s": len(samples) / dt,
+        "messages_s": len(texts) / dt,
+        "errors": errors,
+        "n_samples": last.get("n_samples"),
+        "run_id": last.get("run_id"),
+    }
+
+
+# --- (b), (c) paced sessions -----------------------------------------------------------------
+
+
+async def paced(
+    server: LiveServer,
+    plan_id: str,
+    samples: Sequence[Sample],
+    *,
+    rate_hz: float,
+    start_at: float,
+) -> dict[str, Any]:
+    """Single-sample messages at ``rate_hz`` from ``start_at`` (perf_counter), timed."""
+    texts = [batch_text(samples[i : i + 1]) for i in range(len(samples))]
+    ws = await _open(server, plan_id)
+    sent_at: list[float] = [0.0] * len(texts)
+    rtt_ms: list[float] = []
+    server_ms: list[float] = []
+    errors: list[str] = []
+    watchdog: list[str] = []
+    last: dict[str, Any] = {}
+
+    async def reader() -> None:
+        nonlocal last
+        k = 0
+        while k < len(texts):
+            a = json.loads(await ws.recv())
+            if a.get("watchdog"):  # an unsolicited STOP, not an answer
+                watchdog.append(str(a.get("reason")))
+                continue
+            rtt_ms.append((time.perf_counter() - sent_at[k]) * 1e3)
+            if "server_ms" in a:
+                server_ms.append(a["server_ms"])
+            if "error" in a:
+                errors.append(a["error"])
+            last = a
+            k += 1
+
+    task = asyncio.create_task(reader())
+    await asyncio.sleep(max(0.0, start_at - time.perf_counter()))
+    period = 1.0 / rate_hz
+    t0 = time.perf_counter()
+    for i, text in enumerate(texts):
+        due = t0 + i * period
+        delay = due - time.perf_counter()
+        if delay > 0.0005:
+            await asyncio.sleep(delay)
+        sent_at[i] = time.perf_counter()
+        await ws.send(text)
+    send_s = time.perf_counter() - t0
+    await task
+    await ws.close()
+    return {
+        "rtt_ms": rtt_ms,
+        "server_ms": server_ms,
+        "errors": errors,
+        "watchdog": watchdog,
+        "send_rate_hz": len(texts) / send_s,
+        "n_samples": last.get("n_samples"),
+        "run_id": last.get("run_id"),
+        "stop": last.get("stop"),
+        "reason": last.get("reason"),
+    }
+
+
+async def sessions(
+    server: LiveServer,
+    plan_id: str,
+    samples: Sequence[Sample],
+    *,
+    n: int,
+    rate_hz: float,
+    duration_s: float,
+) -> list[dict[str, Any]]:
+    count = int(duration_s * rate_hz)
+    start_at = time.perf_counter() + 1.0  # every session connected before the first sample
+    return await asyncio.gather(
+        *(
+            paced(
+                server,
+                plan_id,
+                _cycled(samples, count, t_shift_s=0.0),
+                rate_hz=rate_hz,
+                start_at=start_at + k / (n * rate_hz),  # interleaved, not all at once
+            )
+            for k in range(n)
+        )
+    )
+
+
+# --- the run ---------------------------------------------------------------------------------
+
+
+def _setup(server: LiveServer) -> tuple[str, list[Sample], httpx.Client]:
+    http = httpx.Client(headers=AUTH, timeout=120)
+    scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()
+    path = scan["ground_truth"]["default_path"]
+    body = {
+        "scan_id": scan["id"],
+        "entry_mm": path["entry_mm"],
+        "target_mm": path["target_mm"],
+        "recognition": {"stop_at": None},  # recognize the whole way; stops change nothing here
+    }
+    plan = http.post(server.url("/api/plans"), json=body).json()
+    return plan["id"], plan_stream(plan_simulation(PHANTOM, plan), plan), http
+
+
+def _run(coro: Any) -> Any:
+    """Run the client on uvloop when it is there (it is with uvicorn[standard])."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        return runner.run(coro)
+
+
+def _stored(http: httpx.Client, server: LiveServer, run_id: str) -> int:
+    r = http.get(server.url(f"/api/runs/{run_id}"), params={"samples": "true"})
+    r.raise_for_status()
+    body = r.json()
+    return len(body["samples"]["t_s"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration-s", type=float, default=60.0, help="(c) length of the sessions")
+    ap.add_argument("--latency-s", type=float, default=20.0, help="(b) length of the 1 kHz run")
+    ap.add_argument("--sessions", type=int, default=8, help="(c) concurrent sessions")
+    ap.add_argument("--rate-hz", type=float, default=1000.0)
+    ap.add_argument("--window", type=int, default=256, help="(a) messages in flight")
+    ap.add_argument("--quick", action="store_true", help="short runs: (b) 5 s, (c) 10 s")
+    ap.add_argument("--only", choices=["a", "b", "c"], action="append", help="run only these")
+    args = ap.parse_args()
+    if args.quick:
+        args.duration_s = min(args.duration_s, 10.0)
+        args.latency_s = min(args.latency_s, 5.0)
+    parts = set(args.only or ["a", "b", "c"])
+    results: list[Result] = []
+    with (
+        tempfile.TemporaryDirectory(prefix="bench-live-") as tmp,
+        LiveServer(Path(tmp), timing=True) as server,
+    ):
+        plan_id, samples, http = _setup(server)
+        if "a" in parts:
+            for batch, n in ((100, 100_000), (10, 50_000), (1, 20_000)):
+                r = _run(
+                    throughput(
+                        server, plan_id, _cycled(samples, n), batch=batch, window=args.window
+                    )
+                )
+                stored = _stored(http, server, r["run_id"])
+                res = Result(
+                    f"(a) one session, batches of {batch}" + (" (pipelined)" if batch == 1 else ""),
+                    {
+                        "samples/s": f"{r['samples_s']:,.0f}",
+                        "messages/s": f"{r['messages_s']:,.0f}",
+                        "stored": f"{stored}/{n}",
+                        "errors": str(r["errors"]),
+                    },
+                )
+                res.ok = stored == n and r["errors"] == 0
+                if batch == 10:
+                    res.ok = res.ok and r["samples_s"] >= 7000
+                results.append(res)
+        if "b" in parts:
+            n = int(args.latency_s * args.rate_hz)
+            r = _run(
+                paced(
+                    server,
+                    plan_id,
+                    _cycled(samples, n),
+                    rate_hz=args.rate_hz,
+                    start_at=time.perf_counter() + 0.5,
+                )
+            )
+            rtt, srv = r["rtt_ms"], r["server_ms"]
+            res = Result(
+                f"(b) 1 session, {args.rate_hz:.0f} Hz single samples, {args.latency_s:g} s",
+                {
+                    "sent Hz": f"{r['send_rate_hz']:.0f}",
+                    "rtt p50/p99/max ms": f"{_q(rtt, 0.5):.2f}/{_q(rtt, 0.99):.2f}/{max(rtt):.2f}",
+                    "server p50/p99/max ms": (
+                        f"{_q(srv, 0.5):.2f}/{_q(srv, 0.99):.2f}/{max(srv):.2f}"
+                    ),
+                    "errors": str(len(r["errors"])),
+                },
+            )
+            res.ok = _q(srv, 0.99) <= 2.0 and not r["errors"]
+            results.append(res)
+        if "c" in parts:
+            runs = _run(
+                sessions(
+                    server,
+                    plan_id,
+                    samples,
+                    n=args.sessions,
+                    rate_hz=args.rate_hz,
+                    duration_s=args.duration_s,
+                )
+            )
+            count = int(args.duration_s * args.rate_hz)
+            stored_c = [_stored(http, server, r["run_id"]) for r in runs]
+            rtt = [v for r in runs for v in r["rtt_ms"]]
+            srv = [v for r in runs for v in r["server_ms"]]
+            errors = sum(len(r["errors"]) for r in runs)
+            stalls = sum(len(r["watchdog"]) for r in runs)
+            res = Result(
+                f"(c) {args.sessions} sessions x {args.rate_hz:.0f} Hz, {args.duration_s:g} s",
+                {
+                    "sent Hz (min)": f"{min(r['send_rate_hz'] for r in runs):.0f}",
+                    "stored": f"{sum(stored_c)}/{count * len(runs)}",
+                    "rtt p50/p99/max ms": f"{_q(rtt, 0.5):.2f}/{_q(rtt, 0.99):.2f}/{max(rtt):.2f}",
+                    "server p50/p99/max ms": (
+                        f"{_q(srv, 0.5):.2f}/{_q(srv, 0.99):.2f}/{max(srv):.2f}"
+                    ),
+                    "errors": str(errors),
+                    "stall stops": str(stalls),
+                },
+            )
+            res.ok = all(s == count for s in stored_c) and errors == 0
+            results.append(res)
+        http.close()
+    print(
+        f"\nbench_live: uvicorn on 127.0.0.1, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
+    )
+    for res in results:
+        print(f"{'PASS' if res.ok else 'MISS'}  {res.name}")
+        for k, v in res.figures.items():
+            print(f"      {k:<24} {v}")
+
+
+if __name__ == "__main__":
+    main()
