@@ -65,16 +65,33 @@ def _ray(
     return o, d / norm
 
 
+def _box(within_mm: tuple[object, object] | None) -> tuple[np.ndarray, np.ndarray] | None:
+    if within_mm is None:
+        return None
+    lo = np.asarray(within_mm[0], dtype=np.float64).reshape(-1)
+    hi = np.asarray(within_mm[1], dtype=np.float64).reshape(-1)
+    if lo.shape != (3,) or hi.shape != (3,) or np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        raise InvalidParameters("within_mm must be two corners (lo, hi) of three numbers each")
+    return lo, hi
+
+
 def _nearest_on_ray(
-    points: np.ndarray, o: np.ndarray, u: np.ndarray, r: float
+    points: np.ndarray,
+    o: np.ndarray,
+    u: np.ndarray,
+    r: float,
+    box: tuple[np.ndarray, np.ndarray] | None,
 ) -> tuple[int, float, float] | None:
     """(row, t, off-ray distance) of the smallest-t point within ``r`` of the ray, or None."""
     if points.shape[0] == 0:
         return None
-    d = points.astype(np.float64) - o
+    p = points.astype(np.float64)
+    d = p - o
     t = d @ u
     off2 = np.einsum("ij,ij->i", d, d) - t * t
     ok = (t >= 0.0) & (off2 <= r * r)
+    if box is not None:
+        ok &= np.all((p >= box[0]) & (p <= box[1]), axis=1)
     if not np.any(ok):
         return None
     rows = np.flatnonzero(ok)
@@ -88,6 +105,7 @@ def pick_point(
     ray_direction: object,
     *,
     max_distance_mm: float,
+    within_mm: tuple[object, object] | None = None,
 ) -> Pick | None:
     """The point nearest the ray's origin among those within ``max_distance_mm`` of the ray.
 
@@ -101,6 +119,10 @@ def pick_point(
         Direction of the ray; any non-zero length.
     max_distance_mm : float
         Largest distance of a picked point from the ray (mm); about a displayed point's size.
+    within_mm : (array_like, array_like), optional
+        Corners ``(lo, hi)``, each shape (3,), of a box (mm): only points inside it can be
+        picked (the part of the cloud shown when the view cuts some of it away). Infinite
+        corners are allowed.
 
     Returns
     -------
@@ -117,7 +139,7 @@ def pick_point(
     pts = np.asarray(points_mm)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InvalidParameters(f"points_mm must have shape (N, 3), got {pts.shape}")
-    hit = _nearest_on_ray(pts, o, u, max_distance_mm)
+    hit = _nearest_on_ray(pts, o, u, max_distance_mm, _box(within_mm))
     if hit is None:
         return None
     k, t, off = hit
@@ -158,6 +180,7 @@ def pick_in_index(
     ray_direction: object,
     *,
     max_distance_mm: float,
+    within_mm: tuple[object, object] | None = None,
 ) -> Pick | None:
     """``pick_point`` on an indexed cloud, reading only the grid cells along the ray.
 
@@ -165,7 +188,7 @@ def pick_in_index(
     ----------
     index : CloudIndex
     ray_origin_mm, ray_direction : array_like, shape (3,)
-    max_distance_mm : float
+    max_distance_mm, within_mm
         As in ``pick_point``.
 
     Returns
@@ -187,7 +210,14 @@ def pick_in_index(
     cell = index.cell_mm
     lo = index.lo_mm
     hi = lo + index.dims * cell
-    span = ray_box_interval(o, u, lo - r, hi + r)
+    box = _box(within_mm)
+    if box is not None:
+        lo_b, hi_b = np.maximum(lo, box[0]), np.minimum(hi, box[1])
+        if np.any(lo_b > hi_b):
+            return None
+    else:
+        lo_b, hi_b = lo, hi
+    span = ray_box_interval(o, u, lo_b - r, hi_b + r)
     if span is None:
         return None
     t0, t1 = span
@@ -222,7 +252,7 @@ def pick_in_index(
         rows = np.arange(int(lengths.sum())) + np.repeat(
             begin - (np.cumsum(lengths) - lengths), lengths
         )
-        hit = _nearest_on_ray(index.points_mm[rows], o, u, r)
+        hit = _nearest_on_ray(index.points_mm[rows], o, u, r, box)
         if hit is not None and (best is None or hit[1] < best[1]):
             best = (int(rows[hit[0]]), hit[1], hit[2])
     if best is None:

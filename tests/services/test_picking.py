@@ -138,3 +138,16 @@ def test_bad_rays_are_refused(two_plates, origin, direction, radius, message):
 def test_bad_points_are_refused():
     with pytest.raises(InvalidParameters, match=r"shape \(N, 3\)"):
         pick_point(np.zeros((4, 2)), (0, 0, 0), (0, 0, 1), max_distance_mm=0.1)
+
+
+def test_points_cut_away_cannot_be_picked(two_plates, two_plates_index):
+    """With the upper plate hidden (only z <= 3 kept), a ray from above reaches the lower one."""
+    keep = ((-np.inf, -np.inf, -np.inf), (np.inf, np.inf, 3.0))
+    for pick_fn, pts in ((pick_point, two_plates), (pick_in_index, two_plates_index)):
+        pick = pick_fn(pts, (0.2, 0.2, 30.0), (0, 0, -1), max_distance_mm=0.05, within_mm=keep)
+        assert pick is not None
+        assert pick.point_mm[2] == pytest.approx(1.0)
+        gone = ((5.0, 5.0, 5.0), (6.0, 6.0, 6.0))  # a box beside the ray
+        assert (
+            pick_fn(pts, (0.2, 0.2, 30.0), (0, 0, -1), max_distance_mm=0.05, within_mm=gone) is None
+        )
