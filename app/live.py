@@ -619,25 +619,35 @@ class RunManager:
         return lr
 
     async def _feed(self, lr: LiveRun, stream: Any, opts: schemas.DemoRunIn) -> None:
+        """Send the stream on a wall-clock schedule (``speed`` x real time), as a robot would.
+
+        Like a robot, the feeder keeps streaming while earlier samples are being stored: it
+        does not wait for each commit, so a slow disk never looks like a stalled sensor.
+        """
         tick = 0.01
-        per_tick = opts.rate_hz * opts.speed * tick
-        owed = 0.0
+        rate = opts.rate_hz * opts.speed
+        pending: set[asyncio.Task[dict[str, Any]]] = set()
+        start, sent = time.monotonic(), 0
         try:
             while not lr.rec.stopped:
-                owed += per_tick
-                n = int(owed)
-                owed -= n
+                n = int((time.monotonic() - start) * rate) - sent
                 batch = [s for _, s in zip(range(n), stream, strict=False)]
                 if batch:
-                    await self.ingest(lr, batch)
+                    task = asyncio.create_task(self.ingest(lr, batch))
+                    pending.add(task)
+                    task.add_done_callback(pending.discard)
+                    sent += len(batch)
                 if len(batch) < n:
                     break
                 await asyncio.sleep(tick)
-        except (DomainError, asyncio.CancelledError):
+        except asyncio.CancelledError:
             pass
         except Exception:
             log.exception("demo run %s failed", lr.id)
         finally:
+            for result in await asyncio.gather(*pending, return_exceptions=True):
+                if isinstance(result, Exception) and not isinstance(result, DomainError):
+                    log.error("demo run %s: storing samples failed: %r", lr.id, result)
             self.release(lr)
 
 
