@@ -47,6 +47,8 @@ _RAS_FROM_LPS = np.array([-1.0, -1.0, 1.0])
 _ORIENTATION_LPS = [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0]
 _ORIENTATION_RAS = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
 _BOUNDARY_NAMES = ("B1", "B2", "B3", "B4")
+MAX_ABS_MM = 1e6
+"""Largest accepted coordinate as written (a kilometre in mm): far beyond any scan."""
 
 
 @dataclass(frozen=True)
@@ -192,7 +194,8 @@ def path_to_markups(
 
 
 def _unit_scale(units: object) -> float:
-    code = units[0] if isinstance(units, Sequence) and not isinstance(units, str) else units
+    is_code = isinstance(units, Sequence) and not isinstance(units, str) and len(units) > 0
+    code = units[0] if is_code else units  # type: ignore[index]
     if units is None or code == "mm":
         return 1.0
     if code == "um":
@@ -209,6 +212,10 @@ def _position(cp: Mapping[str, Any], k: int) -> np.ndarray:
     p = np.asarray(pos, dtype=np.float64)
     if not np.all(np.isfinite(p)):
         raise InvalidPath(f"Line control point {k}: position must be finite, got {pos!r}")
+    if np.max(np.abs(p)) > MAX_ABS_MM:
+        raise InvalidPath(
+            f"Line control point {k}: position {pos!r} is outside +-{MAX_ABS_MM:g} mm"
+        )
     return p
 
 
@@ -230,8 +237,8 @@ def path_from_markups(doc: Mapping[str, Any]) -> SlicerLine:
     ------
     InvalidPath
         No ``markups`` list, no Line markup, fewer than two defined control points, a position
-        that is not three finite numbers, an unknown coordinate system or unit, or entry and
-        target at the same place.
+        that is not three finite numbers within :data:`MAX_ABS_MM`, an unknown coordinate
+        system or unit, or entry and target at the same place.
     """
     if not isinstance(doc, Mapping) or not isinstance(doc.get("markups"), list):
         raise InvalidPath("a Slicer markups file needs a 'markups' list")

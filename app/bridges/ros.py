@@ -66,6 +66,10 @@ ROSTOPIC_HEADER = (
     "field.wrench.torque.z",
 )
 WRENCH_LOG_HEADER = ("t_s", "depth_mm", "fx", "fy", "fz", "tx", "ty", "tz")
+MAX_ABS_WRENCH = 1e6
+"""Largest accepted force (N) or torque (N m) component, as the live endpoint's."""
+MAX_ABS_DEPTH_MM = 1e6
+"""Largest accepted |depth| (mm)."""
 
 
 class InvalidRecording(DomainError):
@@ -121,6 +125,15 @@ def _finish(
         raise InvalidRecording(f"{what} holds no wrench sample")
     if not (np.all(np.isfinite(t_abs)) and np.all(np.isfinite(wrench))):
         raise InvalidRecording(f"{what} has non-finite times or wrench values")
+    if np.max(np.abs(wrench)) > MAX_ABS_WRENCH:
+        raise InvalidRecording(
+            f"{what} has a wrench component beyond +-{MAX_ABS_WRENCH:g} N (or N m): "
+            "not a drilling sensor's reading (wrong units?)"
+        )
+    if depth is not None and np.any(
+        np.isinf(depth) | (np.abs(np.nan_to_num(depth)) > MAX_ABS_DEPTH_MM)
+    ):
+        raise InvalidRecording(f"{what} has a depth beyond +-{MAX_ABS_DEPTH_MM:g} mm")
     order = np.argsort(t_abs, kind="stable")
     t_abs, wrench = t_abs[order], wrench[order]
     depth = None if depth is None else depth[order]
@@ -275,7 +288,9 @@ def read_wrench_bag(
                     value: Any = reader.deserialize(raw, conn.msgtype)
                     depth_v.append(float(value.data))
     except AnyReaderError as exc:
-        raise InvalidRecording(f"{Path(path).name!r} is not a readable ROS bag: {exc}") from None
+        # rosbags names the file with its full path: keep the server's folders out of it
+        why = str(exc).replace(str(p.parent) + "/", "").replace(str(Path(path).parent) + "/", "")
+        raise InvalidRecording(f"{Path(path).name!r} is not a readable ROS bag: {why}") from None
     except (KeyError, ValueError, AttributeError) as exc:
         raise InvalidRecording(
             f"{Path(path).name!r}: a message could not be read ({exc})"

@@ -276,6 +276,13 @@ def test_recording_upload_errors(client: TestClient, plan: dict[str, Any]) -> No
     r = client.post(url, files={"file": ("x.bag", b"garbage", "application/octet-stream")})
     assert r.status_code == 422
     assert "not a readable ROS bag" in r.json()["detail"]
+    huge = ",".join(ros.WRENCH_LOG_HEADER) + "\n0,0,0,0,1e300,0,0,0\n0.1,0,0,0,1e300,0,0,0\n"
+    r = client.post(url, files={"file": ("x.csv", huge.encode(), "text/csv")})
+    assert r.status_code == 422
+    assert "beyond +-1e+06 N" in r.json()["detail"]
+    r = client.post(url, files={"file": ("x.db3", b"garbage" * 9, "application/octet-stream")})
+    assert r.status_code == 422
+    assert "/" not in r.json()["detail"]  # the server's folders stay out of the message
     r = client.post("/api/plans/nope/identify-recording", files={"file": ("x.csv", b"1", "t")})
     assert r.status_code == 404
 

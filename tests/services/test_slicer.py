@@ -144,6 +144,8 @@ def test_import_skips_undefined_points_and_takes_the_first_line() -> None:
         (_slicer_written_line([[0.0, 0.0, "a"], [1.0, 1.0, 1.0]]), "must be numbers"),
         (_slicer_written_line([[0.0, 0.0, 1e400], [1.0, 1.0, 1.0]]), "finite"),
         (_slicer_written_line([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]), "coincide"),
+        (_slicer_written_line([[0.0, 0.0, 0.0], [1e308, 1.0, 1.0]]), "outside"),
+        (_slicer_written_line([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], coordinateUnits=[]), "'mm'"),
         (_slicer_written_line([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], coordinateSystem="IJK"), "LPS"),
         (_slicer_written_line([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], coordinateUnits="in"), "'mm'"),
     ],
