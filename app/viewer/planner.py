@@ -147,7 +147,7 @@ class Planner:
         self._plan_paths: dict[str, ScrewPath] = {}
         self._view_dir: np.ndarray | None = None
 
-        self._build_gui()
+        self._build_gui(max_points)
         server.scene.on_click()(self._on_click)
         server.on_client_connect(self._on_connect)
         self.refresh_lists()
@@ -164,15 +164,24 @@ class Planner:
 
     # --- GUI -------------------------------------------------------------------------------
 
-    def _build_gui(self) -> None:
+    def _build_gui(self, max_points: int) -> None:
         gui = self.server.gui
         gui.configure_theme(control_width="large", show_share_button=False)
+        gui.main_panel.dock_right()  # the canvas keeps the rest: the scene is not behind the panel
         d, rec, mat = schemas.DrillIn(), schemas.RecognitionIn(), schemas.MaterialIn()
         self.g_status = gui.add_markdown("")
         with gui.add_folder("Scan"):
             self.g_scan = gui.add_dropdown("Scan", (NO_SCAN,))
             self.g_scan_info = gui.add_markdown("")
             self.g_refresh = gui.add_button("Refresh scans and plans", icon=viser.Icon.REFRESH)
+            self.g_budget = gui.add_number(
+                "Points shown (max)",
+                max_points,
+                min=10_000,
+                max=5_000_000,
+                step=10_000,
+                hint="Fewer points draw faster on a slow graphics card",
+            )
             self.g_cut_axis = gui.add_dropdown(
                 "Cut away", CUT_AXES, hint="Hide the points beyond a plane to see inside"
             )
@@ -228,6 +237,7 @@ class Planner:
             self.g_live = gui.add_markdown("No live run.")
 
         self.g_scan.on_update(self._guarded(self._on_scan_chosen))
+        self.g_budget.on_update(self._guarded(self._on_budget))
         self.g_cut_axis.on_update(self._guarded(self._on_cut_axis))
         self.g_cut.on_update(self._guarded(self._on_cut))
         self.g_plan.on_update(self._guarded(self._on_plan_chosen))
@@ -317,26 +327,35 @@ class Planner:
             index = self.store.index(scan_id)
             self.scan_id = scan_id
             self.index = index
-            self.cloud = display_subsample(index, self.max_points)
             lo, hi = (np.asarray(b, dtype=np.float64) for b in row.meta["bounds_mm"])
             self.lo_mm, self.hi_mm = lo, hi
-            # the ray may pass between displayed points: pick within about a point's size
-            self.pick_radius_mm = max(1.6 * self.cloud.spacing_mm, 1e-3)
+            self._subsample()
             self.scene.show_frame(lo, hi)
             self._set_cut_range()
             self._show_cloud()
             self._clear_path()
             self.refresh_lists()
             _assign(self.g_scan, self._label_of(self._scan_labels, scan_id))
-            self.g_scan_info.content = (
-                f"{row.n_points:,} points, {self.cloud.n_points:,} shown "
-                f"(colour: local density, dark red porous to ivory dense). "
-                f"Bounds {np.round(lo, 2).tolist()} to {np.round(hi, 2).tolist()} mm."
-            )
+            self._scan_info()
             self._view_dir = None
             self._aim_cameras()
             self.message = ""
             self._update_status()
+
+    def _subsample(self) -> None:
+        self.cloud = display_subsample(self.index, self.max_points)
+        # the ray may pass between displayed points: pick within about a point's size
+        self.pick_radius_mm = max(1.6 * self.cloud.spacing_mm, 1e-3)
+
+    def _scan_info(self) -> None:
+        if self.cloud is None:
+            return
+        lo, hi = np.round(self.lo_mm, 2).tolist(), np.round(self.hi_mm, 2).tolist()
+        self.g_scan_info.content = (
+            f"{self.cloud.n_total:,} points, {self.cloud.n_points:,} shown "
+            f"(colour: local density, dark red porous to ivory dense). "
+            f"Bounds {lo} to {hi} mm."
+        )
 
     # --- the cut-away ----------------------------------------------------------------------
 
@@ -371,6 +390,16 @@ class Planner:
     def _show_cloud(self) -> None:
         if self.cloud is not None:
             self.scene.show_cloud(self.cloud, keep=self.keep_box())
+
+    def _on_budget(self, event: Any) -> None:
+        if event.client is None:
+            return
+        with self._lock:
+            self.max_points = int(self.g_budget.value)
+            if self.scan_id is not None:
+                self._subsample()
+                self._show_cloud()
+                self._scan_info()
 
     def _on_cut_axis(self, event: Any) -> None:
         if event.client is None:
@@ -416,10 +445,7 @@ class Planner:
     # --- picking ---------------------------------------------------------------------------
 
     def _on_click(self, event: viser.SceneClickEvent) -> None:
-        try:
-            self.pick(event.ray_origin, event.ray_direction)
-        except DomainError as exc:
-            self._say(str(exc))
+        self._guarded(lambda e: self.pick(e.ray_origin, e.ray_direction))(event)
 
     def pick(
         self, ray_origin_mm: tuple[float, float, float], ray_direction: tuple[float, float, float]

@@ -313,7 +313,7 @@ def side_view(
     size = max(path.length_mm, float(np.max(np.asarray(hi_mm) - np.asarray(lo_mm))))
     up = -(path.axis - path.axis[k] * e)
     up = up / np.linalg.norm(up)
-    return mid + e * size * 1.4, mid, up, k
+    return mid + e * size * 1.9, mid, up, k
 
 
 def _v(x: object) -> np.ndarray:
@@ -495,7 +495,8 @@ class PlannerScene:
         """Rings at ``B1..B4`` and dots at the predicted switch positions, labelled in mm.
 
         Boundary labels sit on one side of the path (``side``, a unit vector), switch labels
-        on the other.
+        on the other, each text running away from the path when ``side`` points to the
+        screen's left (as in the planner's side view, where ``side = axis x view``).
         """
         self._drop(f"{self.ROOT}/markers")
         if path is None:
@@ -521,7 +522,7 @@ class PlannerScene:
                     label,
                     m.text,
                     position=_v(np.asarray(m.position_mm) + side * r * 1.35),
-                    anchor="center-left",
+                    anchor="center-right",
                 ),
             )
         for m in switches:
@@ -541,7 +542,7 @@ class PlannerScene:
             self._put(
                 label,
                 self.scene.add_label(
-                    label, m.text, position=_v(at - side * r * 0.1), anchor="center-right"
+                    label, m.text, position=_v(at - side * r * 0.1), anchor="center-left"
                 ),
             )
 
@@ -589,7 +590,7 @@ class PlannerScene:
                     position=_v(
                         (side_direction(path.axis) if side is None else side) * -diameter_mm * 0.4
                     ),
-                    anchor="center-right",
+                    anchor="center-left",
                 ),
             )
             return

@@ -299,6 +299,19 @@ def test_a_click_beside_the_bone_picks_nothing(planner, scan):
     assert "No bone under the cursor" in planner.g_status.content
 
 
+def test_display_budget_can_be_changed(planner, scan):
+    planner.max_points = 50_000
+    try:
+        planner._subsample()
+        planner._show_cloud()
+        assert planner.scene.nodes["/planner/cloud"].points.shape == (50_000, 3)
+        assert planner.pick_radius_mm == pytest.approx(1.6 * planner.cloud.spacing_mm)
+    finally:
+        planner.max_points = 300_000
+        planner._subsample()
+        planner._show_cloud()
+
+
 def test_cut_away_hides_points_and_they_cannot_be_picked(planner, scan):
     (x0, y0, z0), (x1, y1, z1) = scan["bounds_mm"]
     planner.set_cut("z", 5.0)

@@ -1,0 +1,175 @@
+"""The 3D planner in a real browser: two clicks on the WebGL cloud, Simulate, a plan in the API.
+
+Headless Debian chromium renders WebGL through SwiftShader (``--enable-unsafe-swiftshader``),
+slowly: the viewer shows 60 k points here (``app.state.viewer_max_points``) to keep frames
+under a second. The fixtures are this file's own (the app with viser on, a chromium with
+SwiftShader), so they do not clash with the frontend tests' session fixtures.
+"""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+
+from app.config import Settings
+from app.main import create_app
+from tests.app.conftest import AUTH, TOKEN
+
+sync_api = pytest.importorskip("playwright.sync_api")
+
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--enable-unsafe-swiftshader",  # WebGL on the CPU
+]
+VIEWPORT = {"width": 1000, "height": 700}
+
+pytestmark = pytest.mark.slow
+
+
+def _free_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def _wait(cond: Callable[[], Any], timeout_s: float = 30.0, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"{what}: not met within {timeout_s} s")
+
+
+@pytest.fixture(scope="module")
+def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
+    """The app (demo phantom and plan seeded) on a real uvicorn, viser on its own free port."""
+    api_sock = _free_socket()
+    viser_sock = _free_socket()
+    viser_port = viser_sock.getsockname()[1]
+    viser_sock.close()  # viser binds it itself
+    settings = Settings(
+        data_dir=tmp_path_factory.mktemp("viewer-e2e"),
+        token=TOKEN,
+        demo=True,
+        viser_port=viser_port,
+        port=api_sock.getsockname()[1],
+    )
+    app = create_app(settings)
+    app.state.viewer_max_points = 60_000
+    srv = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", log_level="warning", ws="websockets-sansio")
+    )
+    thread = threading.Thread(target=srv.run, kwargs={"sockets": [api_sock]}, daemon=True)
+    thread.start()
+    _wait(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
+    if not srv.started:
+        pytest.fail("uvicorn did not start")
+    yield f"http://127.0.0.1:{settings.port}", app
+    srv.should_exit = True
+    thread.join(timeout=15)
+    api_sock.close()
+
+
+@pytest.fixture(scope="module")
+def swiftshader_browser() -> Iterator[Any]:
+    exe = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(exe).exists():
+        pytest.skip("Debian chromium is not installed (apt-get install chromium)")
+    with sync_api.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_browser):
+    base, app = planner_app
+    viewer = app.state.viewer
+    planner = viewer.planner
+    page = swiftshader_browser.new_page(viewport=VIEWPORT)
+    page.set_default_timeout(30_000)
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        page.goto(viewer.url)
+        canvas = page.locator("canvas").first
+        canvas.wait_for()
+        _wait(lambda: viewer.server.get_clients(), what="the browser connects to viser")
+        page.get_by_text("Click the bone").first.wait_for()
+        box = canvas.bounding_box()
+        assert box is not None
+        cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        assert planner.entry is None
+
+        # the camera was aimed at the cloud on connect: its centre pixel is bone
+        page.mouse.click(cx, cy)
+        _wait(lambda: planner.entry is not None, what="the first click sets the entry")
+        page.get_by_text("Entry picked at").first.wait_for()
+
+        client = next(iter(viewer.server.get_clients().values()))
+        before = np.array(client.camera.position)
+        page.get_by_role("button", name="Flip view").click()
+        _wait(
+            lambda: np.linalg.norm(np.array(client.camera.position) - before) > 1.0,
+            what="the camera moves to the other side",
+        )
+        time.sleep(1.0)  # let a frame render from there
+        page.mouse.click(cx + 40, cy + 25)
+        _wait(lambda: planner.target is not None, what="the second click sets the target")
+        page.get_by_text("Target picked at").first.wait_for()
+
+        page.get_by_role("button", name="Simulate").click()
+        page.get_by_text("Simulated and stored as plan").first.wait_for()
+
+        entry, target = planner.entry, planner.target
+        (_, _, z0), (_, _, z1) = planner.lo_mm, planner.hi_mm
+        assert entry[2] == pytest.approx(z0, abs=0.1)  # the near cortex, seen from below
+        assert target[2] == pytest.approx(z1, abs=0.1)  # the far one, after the flip
+        with httpx.Client(base_url=base, headers=AUTH, timeout=30) as api:
+            plans = api.get("/api/plans").json()
+        ours = [
+            p
+            for p in plans
+            if np.allclose(p["entry_mm"], entry, atol=1e-6)
+            and np.allclose(p["target_mm"], target, atol=1e-6)
+        ]
+        assert len(ours) == 1, [p["name"] for p in plans]
+        summary = ours[0]["simulation_summary"]
+        assert all(v is not None for v in summary["boundaries_mm"].values())
+        assert (
+            ours[0]["id"][:8] in page.get_by_text("Simulated and stored as plan").first.inner_text()
+        )
+
+        close = page.locator(".mantine-Notification-closeButton")  # "software WebGL" notice
+        for i in range(close.count()):
+            close.nth(i).click()
+        time.sleep(3.0)  # the side view's frame
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "viewer_e2e.png"))
+        link = page.get_by_role("link", name="page in the web app")
+        assert link.get_attribute("href") == f"{base}/#/plans/{ours[0]['id']}"
+        link.scroll_into_view_if_needed()
+        time.sleep(1.0)
+        page.screenshot(path=str(ARTIFACTS / "viewer_e2e_panel.png"))
+    finally:
+        page.close()
+    assert not errors, f"uncaught errors in the page: {errors}"
