@@ -282,7 +282,7 @@ def test_igtl_publishes_state_and_tip_of_a_live_run(tmp_path: Path) -> None:
                 "scan_id": scan["id"],
                 "entry_mm": path["entry_mm"],
                 "target_mm": path["target_mm"],
-                # the demo runs 20x faster than real time, the stall watchdog on wall time:
+                # the demo runs 10x faster than real time, the stall watchdog on wall time:
                 # a loaded machine must not fake a stall
                 "recognition": {"stall_timeout_s": 10.0},
             },
@@ -306,13 +306,15 @@ def test_igtl_publishes_state_and_tip_of_a_live_run(tmp_path: Path) -> None:
             while pub.n_clients < 1 and time.monotonic() < deadline:
                 time.sleep(0.01)
             assert pub.n_clients == 1
-            run_id = c.post(f"/api/plans/{plan['id']}/demo-run", json={"speed": 20.0}).json()[
+            run_id = c.post(f"/api/plans/{plan['id']}/demo-run", json={"speed": 10.0}).json()[
                 "run_id"
             ]
             states_seen: set[int] = set()
             final: dict[str, Any] = {}
             deadline = time.monotonic() + 60
-            ended = False
+            ended, next_check = False, 0.0
+            # pyigtl keeps the newest message per device: poll faster than a state lasts
+            # (cortex 1 is ~0.3 s at 10x), ask the app whether the run ended less often
             while time.monotonic() < deadline:
                 for m in client.get_latest_messages():
                     final[m.device_name] = m
@@ -320,11 +322,13 @@ def test_igtl_publishes_state_and_tip_of_a_live_run(tmp_path: Path) -> None:
                         states_seen.add(json.loads(m.string)["state"])
                 if ended:
                     break
-                run = c.get(f"/api/runs/{run_id}", params={"samples": False}).json()
-                if not run["active"]:
-                    ended = True
-                    time.sleep(0.2)  # the last ticks after the run ended
-                time.sleep(0.02)
+                if time.monotonic() > next_check:
+                    run = c.get(f"/api/runs/{run_id}", params={"samples": False}).json()
+                    next_check = time.monotonic() + 0.25
+                    if not run["active"]:
+                        ended = True
+                        time.sleep(0.2)  # the last ticks after the run ended
+                time.sleep(0.005)
         finally:
             client.stop()
             c.portal.call(pub.stop)  # type: ignore[union-attr]
