@@ -25,6 +25,13 @@ class Settings(BaseSettings):
     port: int = 8000
     viser_host: str = "127.0.0.1"
     viser_port: int = Field(default=8080, ge=0, le=65535, description="0 turns the 3D viewer off.")
+    viewer_max_points: int = Field(
+        default=1_000_000, ge=1000, le=50_000_000, description="Points the 3D viewer shows at most."
+    )
+    igtl_host: str = "127.0.0.1"
+    igtl_port: int = Field(
+        default=0, ge=0, le=65535, description="OpenIGTLink publisher of state and tip; 0 = off."
+    )
     demo: bool = Field(default=True, description="Store the demo phantom and a demo plan at start.")
     watch_hz: float = Field(default=30.0, gt=0, le=200, description="Watcher message rate.")
     stall_check_s: float = Field(default=0.01, gt=0, description="Watchdog period of live runs.")

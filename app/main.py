@@ -130,15 +130,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         manager.start()
         viewer: Any = None
         if settings.viser_port:
+            from app.viewer import start_viewer
+
             try:
-                from app.viewer import start_viewer
-            except ImportError:  # the viewer is optional
-                start_viewer = None
-            if start_viewer is not None:
                 viewer = await run_in_threadpool(start_viewer, app, settings)
+            except Exception:  # the API stays up without its 3D viewer
+                where = f"{settings.viser_host}:{settings.viser_port}"
+                log.exception("the 3D viewer could not start on %s", where)
+        igtl: Any = None
+        if settings.igtl_port:
+            from app.bridges.igtl import start_publisher
+
+            igtl = await start_publisher(manager, host=settings.igtl_host, port=settings.igtl_port)
         try:
             yield
         finally:
+            if igtl is not None:
+                await igtl.stop()
             if viewer is not None:
                 await run_in_threadpool(viewer.stop)
             await manager.stop()

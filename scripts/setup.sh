@@ -27,6 +27,14 @@ _need_root_pkg "libusb-1.0.so.0" "libusb-1.0-0"
 if [[ "$PROFILE" == "dev" ]]; then
     # The browser tests drive Debian's chromium through Playwright; never a downloaded browser.
     _need_root_pkg "/usr/bin/chromium" "chromium"
+    # The persistence tests also run on a throwaway PostgreSQL (tests/app/test_postgres.py).
+    if ! bash "$ROOT/scripts/postgres.sh" available >/dev/null 2>&1; then
+        if [[ "$(id -u)" == "0" ]]; then
+            bash "$ROOT/scripts/postgres.sh" install >&2 || echo "setup: PostgreSQL could not be installed; its tests will skip" >&2
+        else
+            echo "setup: PostgreSQL not found; its tests will skip (sudo apt-get install postgresql)" >&2
+        fi
+    fi
 fi
 
 PY="${PYTHON:-}"

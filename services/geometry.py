@@ -10,7 +10,10 @@ import numpy as np
 
 from services.errors import InvalidParameters, InvalidPath
 
-__all__ = ["Drill", "ScrewPath", "as_xyz", "orthonormal_frame"]
+__all__ = ["MAX_COORD_MM", "Drill", "ScrewPath", "as_xyz", "orthonormal_frame"]
+
+MAX_COORD_MM = 1e6
+"""Largest coordinate accepted for a path point (1 km): beyond it lengths lose their meaning."""
 
 
 def as_xyz(v: object) -> tuple[float, float, float]:
@@ -69,6 +72,10 @@ class ScrewPath:
             raise InvalidPath("entry_mm and target_mm must each be three numbers [x, y, z]")
         if not (np.all(np.isfinite(e)) and np.all(np.isfinite(t))):
             raise InvalidPath("entry_mm and target_mm must be finite (no NaN or inf)")
+        if np.max(np.abs(np.r_[e, t])) > MAX_COORD_MM:
+            raise InvalidPath(
+                f"entry_mm and target_mm must lie within +-{MAX_COORD_MM:g} mm of the image origin"
+            )
         if float(np.linalg.norm(t - e)) < 1e-6:
             raise InvalidPath("entry_mm and target_mm coincide: the path has no direction")
         object.__setattr__(self, "entry_mm", tuple(float(v) for v in e))

@@ -60,7 +60,7 @@ def start_viewer(
             manager=app.state.manager,
             settings=settings,
             loop=_app_loop(),
-            max_points=getattr(app.state, "viewer_max_points", max_points),
+            max_points=getattr(app.state, "viewer_max_points", settings.viewer_max_points),
             poll_hz=poll_hz,
         )
     except Exception:
