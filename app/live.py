@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import queue
@@ -22,7 +23,8 @@ from collections import deque
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
-from sqlalchemy import insert, update
+from sqlalchemy import Boolean, Float, insert, update
+from sqlalchemy.engine import Engine
 
 from app import planning, schemas
 from app.db import PlanRow, RunRow, SampleRow, TransitionRow, utcnow
@@ -44,15 +46,38 @@ MAX_ABS_DEPTH_MM = 1e6
 """Largest accepted |depth_mm| (mm)."""
 
 
+SAMPLE_COLUMNS: tuple[str, ...] = (
+    "run_id",
+    "seq",
+    "t_s",
+    "depth_mm",
+    "fx",
+    "fy",
+    "fz",
+    "tx",
+    "ty",
+    "tz",
+    "est_depth_mm",
+    "thrust_n",
+    "state",
+    "stop",
+)
+"""The order of the values in a sample row of a :class:`WriteJob` (``run_samples`` columns)."""
+
+
 class WriteJob:
-    """Rows of one message (or one watchdog stop) for the writer; ``done`` once committed."""
+    """Rows of one message (or one watchdog stop) for the writer; ``done`` once committed.
+
+    ``samples`` are tuples in :data:`SAMPLE_COLUMNS` order, ``transitions`` dicts of
+    ``run_transitions`` columns, ``run_update`` the run's new column values.
+    """
 
     __slots__ = ("done", "run_id", "run_update", "samples", "transitions")
 
     def __init__(
         self,
         run_id: str,
-        samples: list[dict[str, Any]],
+        samples: list[tuple[Any, ...]],
         transitions: list[dict[str, Any]],
         run_update: dict[str, Any],
     ) -> None:
@@ -73,6 +98,145 @@ def _settle(futures: list[asyncio.Future[None]], exc: BaseException | None) -> N
             f.set_exception(exc)
 
 
+class _CoreSink:
+    """Any SQLAlchemy database: one Core transaction per group."""
+
+    def __init__(self, engine: Engine) -> None:
+        self._engine = engine
+
+    def write(
+        self,
+        samples: list[tuple[Any, ...]],
+        transitions: list[dict[str, Any]],
+        updates: dict[str, dict[str, Any]],
+    ) -> None:
+        with self._engine.begin() as conn:
+            if samples:
+                rows = [dict(zip(SAMPLE_COLUMNS, r, strict=True)) for r in samples]
+                conn.execute(insert(SampleRow), rows)
+            if transitions:
+                conn.execute(insert(TransitionRow), transitions)
+            for run_id, values in updates.items():
+                conn.execute(update(RunRow).where(RunRow.id == run_id).values(**values))
+
+    def close(self) -> None:
+        pass
+
+
+class _SqliteSink:
+    """A SQLite file through the writer's own DBAPI connection.
+
+    About a tenth of Core's cost per transaction (0.03 against 0.3 ms for a one-sample
+    message), which is most of a live answer's latency. The writer's connection does no
+    automatic checkpoint, which would put a WAL checkpoint (several ms, fsyncs) in front of
+    some answers; a checkpointer thread with its own connection runs passive checkpoints
+    instead, concurrently with the writes.
+    """
+
+    CHECKPOINT_S = 0.25
+
+    def __init__(self, engine: Engine) -> None:
+        dialect = engine.dialect
+        self._procs = {  # the dialect's own, e.g. a datetime to SQLite's text form
+            c.name: c.type.dialect_impl(dialect).bind_processor(dialect)
+            for c in RunRow.__table__.columns
+        }
+        cols = ", ".join(SAMPLE_COLUMNS)
+        marks = ", ".join("?" * len(SAMPLE_COLUMNS))
+        self._insert_samples = f"INSERT INTO {SampleRow.__tablename__} ({cols}) VALUES ({marks})"
+        self._transition_cols = tuple(
+            c.name for c in TransitionRow.__table__.columns if c.name != "id"
+        )
+        cols = ", ".join(self._transition_cols)
+        marks = ", ".join("?" * len(self._transition_cols))
+        self._insert_transitions = (
+            f"INSERT INTO {TransitionRow.__tablename__} ({cols}) VALUES ({marks})"
+        )
+        self._raws: list[Any] = []
+        self._db = self._connect(engine)
+        self._db.execute("PRAGMA wal_autocheckpoint=0")
+        self._checkpoint_db = self._connect(engine)
+        self._stop = threading.Event()
+        self._checkpointer = threading.Thread(
+            target=self._checkpoints, name="bonedrill-checkpoint", daemon=True
+        )
+        self._checkpointer.start()
+
+    @staticmethod
+    def fits(engine: Engine) -> bool:
+        """A SQLite file whose sample and transition columns take Python values as they are."""
+        url = engine.url
+        if url.get_backend_name() != "sqlite" or url.database in (None, "", ":memory:"):
+            return False
+        for table in (SampleRow.__table__, TransitionRow.__table__):
+            for c in table.columns:
+                # sqlite3 stores a bool as 0/1 by itself, and a float (or, with REAL affinity,
+                # an int) as REAL: the only processing these columns would get
+                if isinstance(c.type, Boolean | Float):
+                    continue
+                if c.type.dialect_impl(engine.dialect).bind_processor(engine.dialect):
+                    return False
+        return True
+
+    def _connect(self, engine: Engine) -> Any:
+        raw = engine.raw_connection()  # through the engine's hooks: WAL, synchronous, FKs
+        db = raw.driver_connection
+        if db is None:
+            raise RuntimeError("the SQLite engine gave no DBAPI connection")
+        raw.detach()  # the writer's own, never back to the pool
+        self._raws.append(raw)
+        db.isolation_level = None  # transactions by hand
+        return db
+
+    def write(
+        self,
+        samples: list[tuple[Any, ...]],
+        transitions: list[dict[str, Any]],
+        updates: dict[str, dict[str, Any]],
+    ) -> None:
+        db = self._db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            if samples:
+                db.executemany(self._insert_samples, samples)
+            if transitions:
+                cols = self._transition_cols
+                db.executemany(
+                    self._insert_transitions, [tuple(t[c] for c in cols) for t in transitions]
+                )
+            for run_id, values in updates.items():
+                names = sorted(values)
+                params = []
+                for n in names:
+                    to_db = self._procs[n]
+                    params.append(values[n] if to_db is None else to_db(values[n]))
+                sets = ", ".join(f"{n} = ?" for n in names)
+                db.execute(
+                    f"UPDATE {RunRow.__tablename__} SET {sets} WHERE id = ?", [*params, run_id]
+                )
+            db.execute("COMMIT")
+        except BaseException:
+            with contextlib.suppress(Exception):
+                db.execute("ROLLBACK")
+            raise
+
+    def _checkpoints(self) -> None:
+        while not self._stop.wait(self.CHECKPOINT_S):
+            try:
+                self._checkpoint_db.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            except Exception:  # a busy or failing checkpoint is retried next time
+                log.debug("WAL checkpoint failed", exc_info=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._checkpointer.join(timeout=10)
+        with contextlib.suppress(Exception):
+            self._checkpoint_db.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        for raw in self._raws:
+            with contextlib.suppress(Exception):
+                raw.close()
+
+
 class RunWriter:
     """A single writer thread with group commit (SQLite allows one writer at a time anyway).
 
@@ -83,7 +247,10 @@ class RunWriter:
     """
 
     def __init__(self, store: Store) -> None:
-        self._store = store
+        engine = store.engine
+        self._sink: _CoreSink | _SqliteSink = (
+            _SqliteSink(engine) if _SqliteSink.fits(engine) else _CoreSink(engine)
+        )
         self._q: queue.SimpleQueue[WriteJob | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._loop, name="bonedrill-writer", daemon=True)
         self._thread.start()
@@ -100,6 +267,7 @@ class RunWriter:
     def close(self) -> None:
         self._q.put(None)
         self._thread.join(timeout=10)
+        self._sink.close()
 
     def _loop(self) -> None:
         while True:
@@ -125,17 +293,11 @@ class RunWriter:
         for j in jobs:
             updates.setdefault(j.run_id, {}).update(j.run_update)
         now = utcnow()
+        for values in updates.values():
+            values["updated_at"] = now
         error: Exception | None = None
         try:
-            with self._store.engine.begin() as conn:
-                if samples:
-                    conn.execute(insert(SampleRow), samples)
-                if transitions:
-                    conn.execute(insert(TransitionRow), transitions)
-                for run_id, values in updates.items():
-                    if values:
-                        values["updated_at"] = now
-                        conn.execute(update(RunRow).where(RunRow.id == run_id).values(**values))
+            self._sink.write(samples, transitions, updates)
         except Exception as exc:  # the futures carry it to the connections
             log.exception("writing %d samples failed", len(samples))
             error = exc
@@ -335,6 +497,11 @@ class RunManager:
     # --- lifecycle -----------------------------------------------------------------------
 
     def start(self) -> None:
+        # What is alive at start (modules, routes, the store) is never garbage, yet a full
+        # collection walks all of it (180k objects: 20-100 ms with the event loop stopped,
+        # answers and the stall watchdog waiting). Frozen, it is left out of collections.
+        gc.collect()
+        gc.freeze()
         self._tasks = [
             asyncio.create_task(self._watchdog(), name="bonedrill-watchdog"),
             asyncio.create_task(self._broadcast(), name="bonedrill-broadcast"),
@@ -448,7 +615,7 @@ class RunManager:
                     f"t {last!r} s (time must increase)"
                 )
             last = s.t_s
-        rows: list[dict[str, Any]] = []
+        rows: list[tuple[Any, ...]] = []
         transitions: list[dict[str, Any]] = []
         ev: RecognizerEvent | None = None
         run_id = lr.id
@@ -462,22 +629,7 @@ class RunManager:
             w = s.wrench
             state = int(ev.state)
             rows.append(
-                {
-                    "run_id": run_id,
-                    "seq": seq,
-                    "t_s": s.t_s,
-                    "depth_mm": s.depth_mm,
-                    "fx": w[0],
-                    "fy": w[1],
-                    "fz": w[2],
-                    "tx": w[3],
-                    "ty": w[4],
-                    "tz": w[5],
-                    "est_depth_mm": ev.depth_mm,
-                    "thrust_n": ev.thrust_n,
-                    "state": state,
-                    "stop": ev.stop,
-                }
+                (run_id, seq, s.t_s, s.depth_mm, *w, ev.depth_mm, ev.thrust_n, state, ev.stop)
             )
             if state != state_before:
                 transitions.append(_transition(run_id, seq, ev, "state"))
