@@ -516,6 +516,7 @@ class RunManager:
         for t in self._tasks + [lr.task for lr in self.runs.values() if lr.task is not None]:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
+        gc.unfreeze()  # what start froze may be garbage now (an app of a test, say)
 
     # --- opening runs --------------------------------------------------------------------
 
