@@ -59,6 +59,53 @@ class Result:
     note: str = ""
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system, all threads) of process ``pid`` so far (s); NaN off Linux."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class _Cpu:
+    """CPU used by the server process and by this client during a ``with`` block."""
+
+    def __init__(self, server: LiveServer) -> None:
+        if server.proc is None:
+            raise RuntimeError("the server is not running")
+        self.pid = server.proc.pid
+
+    def __enter__(self) -> _Cpu:
+        self.server0, self.client0, self.wall0 = (
+            _cpu_s(self.pid),
+            time.process_time(),
+            time.perf_counter(),
+        )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server_s = _cpu_s(self.pid) - self.server0
+        self.client_s = time.process_time() - self.client0
+        self.wall_s = time.perf_counter() - self.wall0
+
+    def figures(self, n_messages: int, n_samples: int) -> dict[str, str]:
+        return {
+            "server CPU us/message": f"{self.server_s / n_messages * 1e6:.0f}",
+            "server CPU us/sample": f"{self.server_s / n_samples * 1e6:.1f}",
+            "server / client cores": (
+                f"{self.server_s / self.wall_s:.2f} / {self.client_s / self.wall_s:.2f}"
+            ),
+        }
+
+
+def _pcts(values: Sequence[float]) -> str:
+    """``p50/p99/max`` in ms, or n/a (a server without the timing)."""
+    if not values:
+        return "n/a"
+    return f"{_q(values, 0.5):.2f}/{_q(values, 0.99):.2f}/{max(values):.2f}"
+
+
 def _q(values: Sequence[float], p: float) -> float:
     v = sorted(values)
     return v[min(len(v) - 1, int(round(p * (len(v) - 1))))] if v else float("nan")
@@ -264,11 +311,9 @@ def main() -> None:
         plan_id, samples, http = _setup(server)
         if "a" in parts:
             for batch, n in ((100, 100_000), (10, 50_000), (1, 20_000)):
-                r = _run(
-                    throughput(
-                        server, plan_id, _cycled(samples, n), batch=batch, window=args.window
-                    )
-                )
+                stream = _cycled(samples, n)
+                with _Cpu(server) as cpu:
+                    r = _run(throughput(server, plan_id, stream, batch=batch, window=args.window))
                 stored = _stored(http, server, r["run_id"])
                 res = Result(
                     f"(a) one session, batches of {batch}" + (" (pipelined)" if batch == 1 else ""),
@@ -277,7 +322,8 @@ def main() -> None:
                         "messages/s": f"{r['messages_s']:,.0f}",
                         "stored": f"{stored}/{n}",
                         "errors": str(r["errors"]),
-                    },
+                    }
+                    | cpu.figures(-(-n // batch), n),
                 )
                 res.ok = stored == n and r["errors"] == 0
                 if batch == 10:
@@ -285,40 +331,42 @@ def main() -> None:
                 results.append(res)
         if "b" in parts:
             n = int(args.latency_s * args.rate_hz)
-            r = _run(
-                paced(
-                    server,
-                    plan_id,
-                    _cycled(samples, n),
-                    rate_hz=args.rate_hz,
-                    start_at=time.perf_counter() + 0.5,
+            stream = _cycled(samples, n)
+            with _Cpu(server) as cpu:
+                r = _run(
+                    paced(
+                        server,
+                        plan_id,
+                        stream,
+                        rate_hz=args.rate_hz,
+                        start_at=time.perf_counter() + 0.5,
+                    )
                 )
-            )
             rtt, srv = r["rtt_ms"], r["server_ms"]
             res = Result(
                 f"(b) 1 session, {args.rate_hz:.0f} Hz single samples, {args.latency_s:g} s",
                 {
                     "sent Hz": f"{r['send_rate_hz']:.0f}",
-                    "rtt p50/p99/max ms": f"{_q(rtt, 0.5):.2f}/{_q(rtt, 0.99):.2f}/{max(rtt):.2f}",
-                    "server p50/p99/max ms": (
-                        f"{_q(srv, 0.5):.2f}/{_q(srv, 0.99):.2f}/{max(srv):.2f}"
-                    ),
+                    "rtt p50/p99/max ms": _pcts(rtt),
+                    "server p50/p99/max ms": _pcts(srv),
                     "errors": str(len(r["errors"])),
-                },
+                }
+                | cpu.figures(n, n),
             )
-            res.ok = _q(srv, 0.99) <= 2.0 and not r["errors"]
+            res.ok = bool(srv) and _q(srv, 0.99) <= 2.0 and not r["errors"]
             results.append(res)
         if "c" in parts:
-            runs = _run(
-                sessions(
-                    server,
-                    plan_id,
-                    samples,
-                    n=args.sessions,
-                    rate_hz=args.rate_hz,
-                    duration_s=args.duration_s,
+            with _Cpu(server) as cpu:
+                runs = _run(
+                    sessions(
+                        server,
+                        plan_id,
+                        samples,
+                        n=args.sessions,
+                        rate_hz=args.rate_hz,
+                        duration_s=args.duration_s,
+                    )
                 )
-            )
             count = int(args.duration_s * args.rate_hz)
             stored_c = [_stored(http, server, r["run_id"]) for r in runs]
             rtt = [v for r in runs for v in r["rtt_ms"]]
@@ -330,13 +378,12 @@ def main() -> None:
                 {
                     "sent Hz (min)": f"{min(r['send_rate_hz'] for r in runs):.0f}",
                     "stored": f"{sum(stored_c)}/{count * len(runs)}",
-                    "rtt p50/p99/max ms": f"{_q(rtt, 0.5):.2f}/{_q(rtt, 0.99):.2f}/{max(rtt):.2f}",
-                    "server p50/p99/max ms": (
-                        f"{_q(srv, 0.5):.2f}/{_q(srv, 0.99):.2f}/{max(srv):.2f}"
-                    ),
+                    "rtt p50/p99/max ms": _pcts(rtt),
+                    "server p50/p99/max ms": _pcts(srv),
                     "errors": str(errors),
                     "stall stops": str(stalls),
-                },
+                }
+                | cpu.figures(count * len(runs), count * len(runs)),
             )
             res.ok = all(s == count for s in stored_c) and errors == 0
             results.append(res)

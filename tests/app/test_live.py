@@ -533,3 +533,44 @@ def test_a_demo_run_faster_than_real_time_reaches_stop(client, plan):
     assert run["active"] is False
     stored = get_run(client, run_id)
     assert len(stored["samples"]["t_s"]) == stored["n_samples"] == run["n_samples"]
+
+
+def test_the_sqlite_and_the_core_writers_store_the_same_rows(
+    client, plan, samples, data_dir, monkeypatch
+):
+    """SQLite goes through the writer's own DBAPI connection, other databases through Core."""
+    import sqlite3
+
+    from app import live as live_module
+
+    part = samples[:1500]
+    with live(client, plan["id"]) as ws:
+        fast = stream(ws, part, batch=100)[-1]["run_id"]
+    monkeypatch.setattr(live_module._SqliteSink, "fits", staticmethod(lambda engine: False))
+    with TestClient(create_app(make_settings(data_dir))) as core_client:
+        core_client.headers.update(AUTH)
+        writer = core_client.app.state.manager.writer  # type: ignore[attr-defined]
+        assert type(writer._sink).__name__ == "_CoreSink"
+        with live(core_client, plan["id"]) as ws:
+            core = stream(ws, part, batch=100)[-1]["run_id"]
+    db = sqlite3.connect(data_dir / "bonedrill.sqlite3")
+    try:
+        rows = {
+            r: db.execute(
+                "SELECT * FROM run_samples WHERE run_id = ? ORDER BY seq", (r,)
+            ).fetchall()
+            for r in (fast, core)
+        }
+        runs = {
+            r: db.execute(
+                "SELECT n_samples, state, stop, reason, updated_at FROM runs WHERE id = ?", (r,)
+            ).fetchone()
+            for r in (fast, core)
+        }
+    finally:
+        db.close()
+    assert len(rows[fast]) == len(part)
+    assert [row[1:] for row in rows[fast]] == [row[1:] for row in rows[core]]
+    assert runs[fast][:4] == runs[core][:4] == (len(part), 1, 0, None)
+    # the same text form of the time, as SQLAlchemy writes it
+    assert len(runs[fast][4]) == len(runs[core][4]) == len("2024-01-01 00:00:00.000000")
