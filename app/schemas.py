@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
@@ -19,6 +19,15 @@ def _finite(v: float) -> float:
 
 
 Finite = Annotated[float, AfterValidator(_finite)]
+
+
+def _utc(v: datetime) -> datetime:
+    # SQLite hands stored datetimes back without their zone; they are all UTC.
+    return v if v.tzinfo is not None else v.replace(tzinfo=UTC)
+
+
+UtcDatetime = Annotated[datetime, AfterValidator(_utc)]
+"""A datetime with its zone (OpenAPI ``date-time`` needs one)."""
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3, description="[x, y, z] in mm")]
 Matrix4 = Annotated[
     list[Annotated[list[Finite], Field(min_length=4, max_length=4)]],
@@ -35,6 +44,41 @@ class Health(BaseModel):
     version: str
 
 
+class ErrorOut(BaseModel):
+    """Every error answer: a sentence naming the problem."""
+
+    detail: str
+
+
+class ValidationItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str | None = None
+
+
+class ValidationErrorOut(ErrorOut):
+    """A request that does not match its schema (422): the sentence, and pydantic's list."""
+
+    errors: list[ValidationItem] | None = None
+
+
+def _error(description: str, model: type[BaseModel] = ErrorOut) -> dict[str, Any]:
+    return {"model": model, "description": description}
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: _error("unreadable input (a corrupt or unsupported scan file, for example)"),
+    401: _error("no bearer token"),
+    403: _error("a wrong bearer token"),
+    404: _error("an id that names nothing stored"),
+    409: _error("clashes with what is stored"),
+    413: _error("the request body is larger than the upload limit"),
+    415: _error("a file of an unsupported type"),
+    422: _error("invalid parameters or body", ValidationErrorOut),
+}
+"""The documented error answers of the secured routers (``APIRouter(responses=...)``)."""
+
+
 # --- scans -----------------------------------------------------------------------------------
 
 
@@ -42,7 +86,7 @@ class ScanOut(BaseModel):
     id: str
     name: str
     kind: Literal["volume", "cloud", "phantom"]
-    created_at: datetime
+    created_at: UtcDatetime
     original_filename: str | None
     sha256: str
     n_points: int
@@ -99,13 +143,18 @@ _REC = recognizer.RecognizerSettings()
 
 class DrillIn(Strict):
     diameter_mm: Finite = Field(default=_DR.diameter_mm, gt=0, le=20)
-    vertex_angle_deg: Finite = Field(default=_DR.vertex_angle_deg, gt=0, lt=180)
-    feed_mm_s: Finite = Field(default=_DR.feed_mm_s, gt=0, le=50)
+    # No drill point is sharper than 10 degrees; a near-zero angle overflows the cone's
+    # 1/tan(angle/2) into inf and NaN depths.
+    vertex_angle_deg: Finite = Field(default=_DR.vertex_angle_deg, ge=10, lt=180)
+    # The switch prediction replays the curve at 1 kHz: path / feed seconds of samples, so a
+    # creeping feed (1e-4 mm/s: 6 minutes of CPU for one request) would starve the live runs.
+    feed_mm_s: Finite = Field(default=_DR.feed_mm_s, ge=0.05, le=50)
     spindle_rpm: Finite = Field(default=_DR.spindle_rpm, ge=0, le=100_000)
 
 
 class SimulationIn(Strict):
-    step_mm: Finite = Field(default=0.05, gt=0, le=1)
+    # 1 um is far below any scan's point spacing; smaller steps only make huge arrays.
+    step_mm: Finite = Field(default=0.05, ge=0.001, le=1)
     a: Finite = Field(default=0.5, gt=0, lt=1)
     layer_rule: Literal["point", "tip"] = "point"
     x_start_mm: Finite = Field(default=-1.0, ge=-50, le=0)
@@ -154,7 +203,7 @@ class PlanIn(PlanParams):
 
 class PlanOut(PlanIn):
     id: str
-    created_at: datetime
+    created_at: UtcDatetime
     bone_T_image: Matrix4 | None = None
     entry_bone_mm: list[float] | None = None
     target_bone_mm: list[float] | None = None
@@ -310,8 +359,8 @@ class RunOut(BaseModel):
     id: str
     plan_id: str
     source: str
-    created_at: datetime
-    updated_at: datetime
+    created_at: UtcDatetime
+    updated_at: UtcDatetime
     active: bool
     n_samples: int
     state: int

@@ -19,7 +19,7 @@ from app.deps import ManagerDep, SimsDep, StoreDep
 from app.store import Store, safe_filename
 from services import identify, slicer
 
-router = APIRouter(tags=["interop"])
+router = APIRouter(tags=["interop"], responses=schemas.ERROR_RESPONSES)
 
 REPLAY_BATCH = 5000
 """Samples per recognizer batch when a recording is replayed."""

@@ -17,7 +17,7 @@ from app.errors import validation_detail
 from app.store import Conflict, Store, new_id
 from services import force, identify
 
-router = APIRouter(prefix="/api/plans", tags=["plans"])
+router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
 
 
 def _aware(dt: datetime) -> datetime:

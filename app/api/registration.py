@@ -9,7 +9,9 @@ from app import schemas
 from app.deps import StoreDep
 from services import registration
 
-router = APIRouter(prefix="/api/registration", tags=["registration"])
+router = APIRouter(
+    prefix="/api/registration", tags=["registration"], responses=schemas.ERROR_RESPONSES
+)
 
 
 @router.post("")

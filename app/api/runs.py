@@ -15,7 +15,7 @@ from services import recognizer
 from services.force import KeyParameters
 from services.recognizer import DrillState
 
-router = APIRouter(tags=["runs"])
+router = APIRouter(tags=["runs"], responses=schemas.ERROR_RESPONSES)
 
 
 def run_out(

@@ -15,7 +15,7 @@ from app.deps import StoreDep
 from app.store import safe_filename
 from services.phantom import PhantomSpec
 
-router = APIRouter(prefix="/api/scans", tags=["scans"])
+router = APIRouter(prefix="/api/scans", tags=["scans"], responses=schemas.ERROR_RESPONSES)
 
 SUFFIXES = (".npy", ".npz", ".tif", ".tiff", ".zip", ".ply", ".pcd", ".nii", ".nii.gz", ".dcm")
 
