@@ -2,9 +2,12 @@
 
 - ``RunWriter``: one thread writes every accepted sample, transition and run update, many
   messages per transaction (group commit). A message is answered only after its samples are
-  committed, so whatever a client has been told is in the database.
-- ``LiveRun``: one run's recognizer and bookkeeping. ``ingest`` validates a whole message
-  first, so a malformed sample changes nothing.
+  committed, so whatever a client has been told is in the database. SQLite is written through
+  the writer's own DBAPI connection, with WAL checkpoints on a thread of their own; other
+  databases through SQLAlchemy Core.
+- ``LiveRun``: one run's recognizer and bookkeeping. ``RunManager.submit_samples`` validates a
+  whole message first, so a malformed sample changes nothing, then recognizes it at once (no
+  ``await`` in between: on the event loop nothing interleaves) and queues it for the writer.
 - ``RunManager``: opens, resumes (from memory, or by replaying the stored samples after a
   restart), runs the stall watchdog and the watcher broadcast, and drives demo runs.
 """
