@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from services import force, phantom, recognizer
+from services import force, identify, phantom, recognizer
 from services.geometry import Drill
 
 
@@ -298,6 +298,25 @@ class IdentifyOut(BaseModel):
     converged: bool
     message: str
     a_fixed: float
+
+    @classmethod
+    def fields_of(cls, fit: identify.MaterialFit) -> dict[str, Any]:
+        """The fields of a core fit result (subclasses add their own)."""
+        return {
+            "material": MaterialIn(
+                **dict(zip(identify.PARAMETER_NAMES, fit.material.as_tuple(), strict=True))
+            ),
+            "layers": {
+                name: LayerFitOut(
+                    rmse_N=lf.rmse_n, r2=lf.r2, n=lf.n, fitted=lf.fitted, reason=lf.reason
+                )
+                for name, lf in fit.layers.items()
+            },
+            "rmse_N": fit.rmse_n,
+            "converged": fit.converged,
+            "message": fit.message,
+            "a_fixed": fit.a_fixed,
+        }
 
 
 # --- registration --------------------------------------------------------------------------

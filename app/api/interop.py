@@ -173,20 +173,7 @@ async def _read(
 
 def _identify_out(fit: identify.MaterialFit, rec: ros.WrenchRecording) -> IdentifyRecordingOut:
     return IdentifyRecordingOut(
-        material=schemas.MaterialIn(
-            **dict(zip(identify.PARAMETER_NAMES, fit.material.as_tuple(), strict=True))
-        ),
-        layers={
-            name: schemas.LayerFitOut(
-                rmse_N=lf.rmse_n, r2=lf.r2, n=lf.n, fitted=lf.fitted, reason=lf.reason
-            )
-            for name, lf in fit.layers.items()
-        },
-        rmse_N=fit.rmse_n,
-        converged=fit.converged,
-        message=fit.message,
-        a_fixed=fit.a_fixed,
-        recording=_recording_out(rec),
+        **IdentifyRecordingOut.fields_of(fit), recording=_recording_out(rec)
     )
 
 

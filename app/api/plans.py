@@ -194,23 +194,7 @@ async def identify_material(
         return identify.fit_material(plan_result(store, sims, row), c, layer_rule=rule)
 
     fit = await run_in_threadpool(work)
-    return schemas.IdentifyOut(
-        material=schemas.MaterialIn(
-            **dict(
-                zip(("K_p1", "K_s", "K_p2", "E_p1", "E_p2"), fit.material.as_tuple(), strict=True)
-            )
-        ),
-        layers={
-            name: schemas.LayerFitOut(
-                rmse_N=lf.rmse_n, r2=lf.r2, n=lf.n, fitted=lf.fitted, reason=lf.reason
-            )
-            for name, lf in fit.layers.items()
-        },
-        rmse_N=fit.rmse_n,
-        converged=fit.converged,
-        message=fit.message,
-        a_fixed=fit.a_fixed,
-    )
+    return schemas.IdentifyOut(**schemas.IdentifyOut.fields_of(fit))
 
 
 def export_doc(store: Store, row: PlanRow) -> schemas.ExportDoc:
