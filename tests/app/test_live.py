@@ -360,6 +360,35 @@ def test_a_run_of_another_plan_is_refused(client, phantom_scan, plan, reference)
     assert "belongs to plan" in exc.reason
 
 
+def test_two_resumes_at_once_after_a_restart_one_wins(plan, reference, data_dir):
+    """open_run runs in worker threads; a run replayed from the database is taken once."""
+    import threading
+
+    from app.store import Conflict
+
+    with TestClient(create_app(make_settings(data_dir))) as restarted:
+        manager = restarted.app.state.manager  # type: ignore[attr-defined]
+        barrier = threading.Barrier(2)
+        outcomes: list[str] = []
+
+        def resume() -> None:
+            barrier.wait()
+            try:
+                manager.open_run(plan["id"], run_id=reference["run_id"])
+                outcomes.append("taken")
+            except Conflict as exc:
+                outcomes.append(str(exc))
+
+        threads = [threading.Thread(target=resume) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=30)
+        manager.release(manager.runs[reference["run_id"]])
+    assert sorted(outcomes)[-1] == "taken"
+    assert "already streaming" in sorted(outcomes)[0]
+
+
 def test_a_second_connection_to_a_streaming_run_is_refused(client, plan, samples):
     with live(client, plan["id"]) as ws:
         a = stream(ws, samples[:10], batch=10)[0]
@@ -477,6 +506,18 @@ def test_watchers_get_a_hello_then_the_state_at_the_watch_rate(client, phantom_s
     assert again["run"]["run_id"] == run_id
     assert again["run"]["connected"] is False
     assert 0 < len(again["history"]) <= 6000
+
+
+def test_a_watchers_hello_leaves_the_trace_to_the_broadcast(client, reference):
+    manager = client.app.state.manager
+    lr = manager.runs[reference["run_id"]]
+    time.sleep(0.1)  # the broadcast has sent what the run had (the run is idle, not dirty)
+    assert not lr.dirty
+    lr.pending_trace = [(1.0, 2.0), (1.1, 2.5)]
+    hello = manager.hello(run_id=lr.id)
+    assert hello["run"]["trace"] == []
+    assert lr.pending_trace == [(1.0, 2.0), (1.1, 2.5)]  # still for every watcher's next message
+    lr.pending_trace = []
 
 
 # --- the stored run --------------------------------------------------------------------------
