@@ -59,7 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     if app.state.token_generated:
         print(f"access token (set BONEDRILL_TOKEN to choose one): {app.state.token}", flush=True)
     print(f"data directory: {os.path.abspath(settings.data_dir)}  (Ctrl-C stops)", flush=True)
-    uvicorn.run(app, host=host, port=port, log_level="info", ws_max_size=16 * 1024 * 1024)
+    uvicorn.run(
+        app,
+        host=host,
+        port=port,
+        log_level="info",
+        ws_max_size=16 * 1024 * 1024,
+        # a robot whose link dies without a close frees its run for a resume within ~10 s
+        ws_ping_interval=5.0,
+        ws_ping_timeout=5.0,
+    )
     return 0
 
 

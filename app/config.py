@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     )
     demo: bool = Field(default=True, description="Store the demo phantom and a demo plan at start.")
     watch_hz: float = Field(default=30.0, gt=0, le=200, description="Watcher message rate.")
+    live_timing: bool = Field(
+        default=False, description="Add server_ms (arrival to committed answer) to live answers."
+    )
     stall_check_s: float = Field(default=0.01, gt=0, description="Watchdog period of live runs.")
 
     @property

@@ -38,6 +38,9 @@ from services.recognizer import DrillState, Recognizer, RecognizerEvent, Sample
 
 log = logging.getLogger("bonedrill.live")
 
+MAX_IDLE_RUNS = 64
+"""Released runs kept in memory (the current run of each plan always is)."""
+
 MAX_BATCH = 20_000
 """Most samples accepted in one message."""
 MAX_ABS_WRENCH = 1e6
@@ -598,6 +601,20 @@ class RunManager:
         lr.connected = False
         lr.notify = None
         lr.dirty = True
+        self._forget_idle_runs()
+
+    def _forget_idle_runs(self) -> None:
+        """Keep at most MAX_IDLE_RUNS released runs in memory; a resume replays the others."""
+        idle = [
+            r
+            for r in self.runs.values()
+            if not r.connected
+            and (r.task is None or r.task.done())
+            and self.plan_current.get(r.plan_id) != r.id
+        ]
+        idle.sort(key=lambda r: r.last_arrival)
+        for r in idle[: max(0, len(idle) - MAX_IDLE_RUNS)]:
+            del self.runs[r.id]
 
     # --- samples -------------------------------------------------------------------------
 

@@ -51,18 +51,27 @@ class UploadLimit:
             return
         seen = 0
         started = False
+        too_large = False
 
         async def counting_receive() -> Message:
-            nonlocal seen
+            nonlocal seen, too_large
             msg = await receive()
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.max_bytes:
+                    too_large = True
                     raise _TooLarge
             return msg
 
         async def tracking_send(msg: Message) -> None:
             nonlocal started
+            if too_large:
+                # The app caught _TooLarge (FastAPI's form parser turns any error into "400
+                # There was an error parsing the body"): answer 413 instead of its answer.
+                if not started:
+                    started = True
+                    await self._refuse(send)
+                return
             if msg["type"] == "http.response.start":
                 started = True
             await send(msg)
@@ -163,6 +172,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.token = token
     app.state.token_generated = settings.token is None
+    app.state.live_timing = settings.live_timing
     errors.install(app)
 
     health = APIRouter(tags=["health"])

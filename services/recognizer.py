@@ -285,7 +285,10 @@ def _fast_sample(d: dict[str, Any]) -> Sample | None:
 def _sample_number(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise InvalidSample(f"sample field {name} must be a number, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an int too large for a float
+        raise InvalidSample(f"sample field {name} is out of range, got {value!r}") from None
     if not math.isfinite(v):
         raise InvalidSample(f"sample field {name} must be finite, got {value!r}")
     return v
