@@ -288,7 +288,7 @@ def _sample_number(name: str, value: object) -> float:
     try:
         v = float(value)
     except OverflowError:  # an int too large for a float
-        raise InvalidSample(f"sample field {name} is out of range, got {value!r}") from None
+        raise InvalidSample(f"sample field {name} is out of range for a float") from None
     if not math.isfinite(v):
         raise InvalidSample(f"sample field {name} must be finite, got {value!r}")
     return v

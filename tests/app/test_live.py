@@ -226,7 +226,7 @@ BAD_MESSAGES = {
     "time a boolean": (lambda t: json.dumps({"t": True, "wrench": [0] * 6}), "number"),
     "time too large for a float": (
         lambda t: '{"t": 1' + "0" * 400 + ', "wrench": [0, 0, 0, 0, 0, 0]}',
-        "not usable",
+        "out of range",
     ),
     "absurd force": (lambda t: json.dumps({"t": t, "wrench": [1e300, 0, 0, 0, 0, 0]}), "outside"),
     "time going backwards": (lambda t: json.dumps(_good(t - 0.5)), "time must increase"),
