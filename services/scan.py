@@ -38,6 +38,7 @@ import io
 import math
 import os
 import re
+import tokenize
 import warnings
 import zipfile
 import zlib
@@ -52,6 +53,7 @@ from services.errors import InvalidScan
 
 __all__ = [
     "HU_SOFT_TISSUE_FLOOR",
+    "MAX_EXPANSION",
     "MAX_VOXELS",
     "SLICE_SPACING_RTOL",
     "InvalidScan",
@@ -78,6 +80,12 @@ _SLICE_SPACING_ATOL_MM = 1e-3
 _SLAB_VOXELS = 1 << 20
 #: Largest total uncompressed size of a zip of slices (guards against zip bombs).
 _MAX_ZIP_BYTES = 16 * 2**30
+#: Most a compressed scan (zip member, .npz, .nii.gz, compressed TIFF or DICOM pixel data) may
+#: unpack to per stored byte, once it unpacks to more than ``_EXPANSION_FLOOR_BYTES``; checked on
+#: the sizes the file declares, before inflating. Decompression bombs reach 1000:1, CT and
+#: Micro-CT data rarely 20:1.
+MAX_EXPANSION = 200
+_EXPANSION_FLOOR_BYTES = 256 * 2**20
 #: Integer histograms use one bin per value up to this span, then equal-width groups.
 _MAX_INT_SPAN = 1 << 20
 
@@ -227,6 +235,19 @@ def _check_voxel_count(shape: Sequence[int], what: str) -> None:
         raise InvalidScan(
             f"{what} has {n:.3g} voxels (shape {tuple(shape)}); at most {MAX_VOXELS:.3g} "
             "are accepted: crop or downsample it first"
+        )
+
+
+def _check_expansion(unpacked_bytes: int, stored_bytes: int, what: str) -> None:
+    """Refuse a decompression bomb by its declared sizes (see :data:`MAX_EXPANSION`)."""
+    if unpacked_bytes <= _EXPANSION_FLOOR_BYTES:
+        return
+    ratio = unpacked_bytes / max(stored_bytes, 1)
+    if ratio > MAX_EXPANSION:
+        raise InvalidScan(
+            f"{what} would unpack {stored_bytes / 2**20:.3g} MiB into "
+            f"{unpacked_bytes / 2**30:.3g} GiB ({ratio:.0f}:1); more than {MAX_EXPANSION}:1 is "
+            "refused as a decompression bomb"
         )
 
 
@@ -391,11 +412,21 @@ def _zip_members(zf: zipfile.ZipFile, what: str) -> list[_Member]:
     total = sum(i.file_size for i in files)
     if total > _MAX_ZIP_BYTES:
         raise InvalidScan(f"{what} unpacks to {total / 2**30:.1f} GiB; at most 16 GiB accepted")
+    _check_expansion(total, sum(i.compress_size for i in files), what)
+    for i in files:
+        _check_expansion(i.file_size, i.compress_size, f"{what}: member {i.filename!r}")
 
     def opener(info: zipfile.ZipInfo) -> Callable[[], IO[bytes]]:
         def read() -> IO[bytes]:
             try:
-                return io.BytesIO(zf.read(info))
+                # In chunks: one zf.read() inflates up to 2 GiB in a single call before it
+                # cuts the data to the member's declared size, whatever the header says.
+                buf = io.BytesIO()
+                with zf.open(info) as fh:
+                    while chunk := fh.read(1 << 20):
+                        buf.write(chunk)
+                buf.seek(0)
+                return buf
             except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
                 raise InvalidScan(
                     f"{what}: member {info.filename!r} is truncated or corrupt ({exc})"
@@ -685,6 +716,10 @@ def _dicom_pixels(member: _Member, rows: int, cols: int) -> np.ndarray:
     ds = _read_dicom(member, stop_before_pixels=False)
     if "PixelData" not in ds:
         raise InvalidScan(f"{member.name!r} has no pixel data")
+    bits = int(ds.get("BitsAllocated", 16) or 16)
+    _check_expansion(
+        rows * cols * max(1, bits // 8), len(ds.PixelData), f"{member.name!r}: pixel data"
+    )
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -802,6 +837,11 @@ def _read_tiff(member: _Member) -> tuple[np.ndarray, tuple[float, float, float] 
                         "scan is needed"
                     )
                 _check_voxel_count(shape, f"TIFF {member.name!r}")
+                _check_expansion(
+                    math.prod(shape) * np.dtype(series.dtype).itemsize,
+                    fh.seek(0, io.SEEK_END),
+                    f"TIFF {member.name!r}",
+                )
                 data = np.asarray(series.asarray())
                 spacing = _imagej_spacing(tif)
         except InvalidScan:
@@ -872,13 +912,26 @@ def _npy_header(fh: IO[bytes], name: str) -> tuple[tuple[int, ...], np.dtype[Any
     fh.seek(0)
     try:
         version = np.lib.format.read_magic(fh)
-        if version == (1, 0):
-            shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
-        elif version == (2, 0):
-            shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
-        else:
-            raise InvalidScan(f"{name}: .npy format version {version} (structured) not supported")
-    except (ValueError, EOFError, OSError) as exc:
+        # A header is parsed with ast.literal_eval (SyntaxError, RecursionError) and, for an
+        # old one, numpy's tokenizer (TokenError) with a UserWarning.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:
+                raise InvalidScan(
+                    f"{name}: .npy format version {version} (structured) not supported"
+                )
+    except (
+        ValueError,
+        SyntaxError,
+        RecursionError,
+        tokenize.TokenError,
+        EOFError,
+        OSError,
+    ) as exc:
         raise InvalidScan(f"{name} has a truncated or corrupt .npy header ({exc})") from exc
     if dtype.hasobject:
         raise InvalidScan(
@@ -925,7 +978,9 @@ def _load_npz(path: Path) -> _Loaded:
                 raise InvalidScan(
                     f"{what} holds several arrays {arrays[:5]}; name the volume 'volume'"
                 )
-            with zf.open(f"{key}.npy") as fh:
+            info = zf.getinfo(f"{key}.npy")
+            _check_expansion(info.file_size, info.compress_size, f"{what}: array {key!r}")
+            with zf.open(info) as fh:
                 shape, _, _ = _npy_header(fh, f"{what}:{key}")
             _check_voxel_count(shape, what)
         with np.load(path, allow_pickle=False) as npz:
@@ -972,6 +1027,11 @@ def _load_nifti(path: Path) -> _Loaded:
         if len(shape) > 3:
             raise InvalidScan(f"{what} is {len(shape)}-D (shape {shape}); a 3-D volume is needed")
         _check_voxel_count(shape, what)
+        _check_expansion(
+            math.prod(shape) * np.dtype(img.get_data_dtype()).itemsize,
+            path.stat().st_size,
+            what,
+        )
         data = np.asanyarray(img.dataobj).reshape(shape)
         header = img.header
         pixdim = np.abs(np.asarray(header["pixdim"][1:4], dtype=np.float64))
@@ -980,7 +1040,8 @@ def _load_nifti(path: Path) -> _Loaded:
     except InvalidScan:
         raise
     except (nib.filebasedimages.ImageFileError, ValueError, EOFError, OSError, zlib.error) as exc:
-        raise InvalidScan(f"{what} is not a readable NIfTI file ({exc})") from exc
+        reason = str(exc).replace(str(path), what)  # nibabel names the full path
+        raise InvalidScan(f"{what} is not a readable NIfTI file ({reason})") from exc
     scale = _NIFTI_UNITS_MM.get(unit)
     spacing = None
     if scale is not None and np.isfinite(pixdim).all() and (pixdim > 0).all():
