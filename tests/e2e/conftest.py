@@ -88,14 +88,25 @@ def plan(api: httpx.Client, phantom: dict[str, Any]) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="session")
-def browser() -> Iterator[Any]:
+def playwright_driver() -> Iterator[Any]:
+    """The one Playwright of the session: its sync API allows only one at a time."""
+    with sync_api.sync_playwright() as pw:
+        yield pw
+
+
+@pytest.fixture(scope="session")
+def chromium_exe() -> str:
     exe = shutil.which("chromium") or "/usr/bin/chromium"
     if not Path(exe).exists():
         pytest.skip("Debian chromium is not installed (apt-get install chromium)")
-    with sync_api.sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+    return exe
+
+
+@pytest.fixture(scope="session")
+def browser(playwright_driver: Any, chromium_exe: str) -> Iterator[Any]:
+    b = playwright_driver.chromium.launch(executable_path=chromium_exe, args=CHROMIUM_ARGS)
+    yield b
+    b.close()
 
 
 @pytest.fixture(scope="session")

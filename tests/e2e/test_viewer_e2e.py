@@ -8,7 +8,6 @@ SwiftShader), so they do not clash with the frontend tests' session fixtures.
 
 from __future__ import annotations
 
-import shutil
 import socket
 import threading
 import time
@@ -91,14 +90,10 @@ def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str,
 
 
 @pytest.fixture(scope="module")
-def swiftshader_browser() -> Iterator[Any]:
-    exe = shutil.which("chromium") or "/usr/bin/chromium"
-    if not Path(exe).exists():
-        pytest.skip("Debian chromium is not installed (apt-get install chromium)")
-    with sync_api.sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+def swiftshader_browser(playwright_driver: Any, chromium_exe: str) -> Iterator[Any]:
+    b = playwright_driver.chromium.launch(executable_path=chromium_exe, args=CHROMIUM_ARGS)
+    yield b
+    b.close()
 
 
 def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_browser):
