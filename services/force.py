@@ -327,7 +327,8 @@ def simulate(
     slot = np.clip(np.ceil(x_star), -1, m).astype(np.int64) + 1
     b2 = boundaries.B2 if boundaries.B2 is not None else np.inf
     b3 = boundaries.B3 if boundaries.B3 is not None else np.inf
-    point_layer = np.searchsorted(np.array([b2, b3], dtype=np.float32), near.s_mm, side="right")
+    # 0 cortical 1, 1 cancellous, 2 cortical 2: how many of B2, B3 lie at or before s
+    point_layer = (near.s_mm >= b2).view(np.int8) + (near.s_mm >= b3).view(np.int8)
     slot *= 3
     slot += point_layer
     flat = np.bincount(slot, weights=near.weights, minlength=3 * (m + 2))[3 : 3 * (m + 1)]

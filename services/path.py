@@ -229,6 +229,9 @@ def _empty_near(weighted: bool) -> NearPoints:
     return NearPoints(s_mm=z, r_mm=z, weights=z if weighted else None)
 
 
+_FINE_BINS = 8
+
+
 def density_profile(
     near: NearPoints, depth_mm: np.ndarray, *, radius_mm: float, step_mm: float
 ) -> np.ndarray:
@@ -252,24 +255,26 @@ def density_profile(
     Each point is shared between the two nearest bin centres in proportion to its distance
     (linear, "cloud-in-cell" binning) instead of falling wholly into one bin. The total weight
     is the same, but a path along a voxel axis whose bin edges coincide with the voxel layers
-    no longer flips whole layers between neighbouring bins on rounding.
+    no longer flips whole layers between neighbouring bins on rounding. For speed the points
+    are first counted in bins of ``dx / 8`` and those are shared out (a position error of at
+    most ``dx / 16``).
     """
     m = depth_mm.size
-    u = near.s_mm - np.float32(depth_mm[0])
-    u *= np.float32(1.0 / step_mm)
-    lo = np.floor(u)
-    frac = u - lo
-    # bin index + 1, with everything outside [0, m) parked in the two end slots
-    slot = np.clip(lo, -1, m).astype(np.int64)
+    fine = _FINE_BINS
+    u = near.s_mm - np.float32(depth_mm[0] - 0.5 * step_mm / fine)
+    u *= np.float32(fine / step_mm)
+    # fine bin + 1, with everything outside [0, m * fine) parked in the two end slots
+    np.clip(u, -1, m * fine, out=u)
+    slot = np.floor(u).astype(np.int64)
     slot += 1
-    w = near.weights
-    if w is not None:
-        frac *= w
-    whole = np.bincount(slot, weights=w, minlength=m + 2)
-    upper = np.bincount(slot, weights=frac, minlength=m + 2)
-    counts = whole - upper
-    counts[1:] += upper[:-1]
-    return counts[1 : m + 1] / (math.pi * radius_mm**2 * step_mm)
+    hist = np.bincount(slot, weights=near.weights, minlength=m * fine + 2)[1:-1]
+    # fine bin k's centre lies at k / fine in units of coarse bins from x_0
+    pos = np.arange(m * fine) / fine
+    lo = np.floor(pos).astype(np.int64)
+    frac = pos - lo
+    counts = np.bincount(lo, weights=hist * (1 - frac), minlength=m + 1)
+    counts += np.bincount(lo + 1, weights=hist * frac, minlength=m + 1)
+    return counts[:m] / (math.pi * radius_mm**2 * step_mm)
 
 
 @dataclass(frozen=True)
