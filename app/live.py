@@ -41,8 +41,10 @@ log = logging.getLogger("bonedrill.live")
 MAX_IDLE_RUNS = 64
 """Released runs kept in memory (the current run of each plan always is)."""
 
-MAX_BATCH = 20_000
-"""Most samples accepted in one message."""
+MAX_BATCH = 2_000
+"""Most samples accepted in one message (2 s at 1 kHz). A message is recognized in one go on
+the event loop, 10-15 us a sample, and stored in one job: beside messages of 20 000 another
+session's answers took 0.8 s (p99), beside 2000 0.2 s; the stall timeout is 0.1 s."""
 MAX_ABS_WRENCH = 1e6
 """Largest accepted force (N) or torque (N m) component: far beyond any drilling sensor, and
 small enough that the recognizer's sums of them stay finite and exact to 1e-9 N."""
@@ -497,6 +499,8 @@ class RunManager:
         self.plan_watchers: dict[str, set[asyncio.Queue[dict[str, Any]]]] = {}
         self.run_watchers: dict[str, set[asyncio.Queue[dict[str, Any]]]] = {}
         self._tasks: list[asyncio.Task[None]] = []
+        self._stop_notices: set[asyncio.Task[None]] = set()
+        """Watchdog stops being stored and told (kept referenced until done)."""
         self._open_lock = threading.Lock()
         """open_run runs in worker threads: two resumes of one run must not both succeed."""
 
@@ -517,7 +521,7 @@ class RunManager:
         for lr in list(self.runs.values()):
             if lr.task is not None:
                 lr.task.cancel()
-        for t in self._tasks:
+        for t in self._tasks + list(self._stop_notices):
             t.cancel()
         for t in self._tasks + [lr.task for lr in self.runs.values() if lr.task is not None]:
             with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -687,15 +691,30 @@ class RunManager:
     # --- background: watchdog and watchers -----------------------------------------------
 
     async def _watchdog(self) -> None:
+        due = time.monotonic()
+        skipped = False
         while True:
-            await asyncio.sleep(self.stall_check_s)
+            due += self.stall_check_s
+            await asyncio.sleep(max(0.0, due - time.monotonic()))
+            now = time.monotonic()
+            if now - due > self.stall_check_s and not skipped:
+                # The event loop itself was held up: samples may wait unread in the sockets.
+                # Judge one period later, once they have been read (never twice in a row, so
+                # a loop that is always late still gets its stalls stopped).
+                due, skipped = now, True
+                continue
+            skipped = False
             for lr in list(self.runs.values()):
                 if not lr.connected or lr.rec.stopped or lr.last_t is None or not lr.drilling:
                     continue
                 await self.check_stall(lr)
 
     async def check_stall(self, lr: LiveRun) -> None:
-        """Stop the run when its stream has stalled; tell its client once that is stored."""
+        """Stop the run when its stream has stalled; tell its client once that is stored.
+
+        Storing and telling go on in a task of their own: a client that stopped reading blocks
+        its own answers, never the watchdog (and with it every other run's stall stop).
+        """
         if lr.last_t is None or lr.rec.stopped:
             return
         t_now = lr.last_t + (time.monotonic() - lr.last_arrival)
@@ -710,12 +729,26 @@ class RunManager:
             [_transition(lr.id, lr.n_samples, ev, "stop", watchdog=True)],
             {"stop": True, "reason": ev.reason},
         )
-        await self.writer.submit(job)
-        if lr.notify is not None:
-            msg = lr.answer(ev, 0)
-            msg["watchdog"] = True
+        done = self.writer.submit(job)
+        msg = lr.answer(ev, 0)
+        msg["watchdog"] = True
+        task = asyncio.create_task(self._tell_stop(done, lr.notify, msg))
+        self._stop_notices.add(task)
+        task.add_done_callback(self._stop_notices.discard)
+
+    @staticmethod
+    async def _tell_stop(
+        done: asyncio.Future[None],
+        notify: Callable[[dict[str, Any]], Awaitable[None]] | None,
+        msg: dict[str, Any],
+    ) -> None:
+        try:
+            await done
+        except Exception:  # the writer logged it; the client is told nothing unstored
+            return
+        if notify is not None:
             with contextlib.suppress(Exception):
-                await lr.notify(msg)
+                await notify(msg)
 
     def subscribe(
         self, *, plan_id: str | None = None, run_id: str | None = None

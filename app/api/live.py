@@ -23,6 +23,9 @@ log = logging.getLogger("bonedrill.live")
 _Pending = tuple[float, "asyncio.Future[None] | None", dict[str, Any]]
 """A message's arrival (perf_counter, s), its commit (None for a refused message), its answer."""
 _encoder = json.JSONEncoder(allow_nan=False, default=float)
+MAX_MESSAGE_BYTES = 1024 * 1024
+"""Largest message read: twice a batch of MAX_BATCH samples at full float precision (about
+0.5 MB); a larger one is refused before it is parsed, which would hold up every session."""
 
 
 def _dumps(msg: dict[str, Any]) -> str:
@@ -107,6 +110,11 @@ def _handle(
 ) -> tuple[asyncio.Future[None] | None, dict[str, Any]]:
     """Recognize one message now; its commit to wait for (None if refused) and its answer."""
     try:
+        if len(data) > MAX_MESSAGE_BYTES:
+            raise InvalidSample(
+                f"a message of {len(data) / 2**20:.1f} MB is larger than the "
+                f"{MAX_MESSAGE_BYTES / 2**20:.0f} MB accepted; send smaller batches"
+            )
         return manager.submit_samples(lr, parse_samples(_loads(data)))
     except DomainError as exc:
         return None, {
@@ -114,6 +122,7 @@ def _handle(
             "run_id": lr.id,
             "stop": lr.rec.stopped,
             "state": int(lr.rec.state),
+            "n_samples": lr.n_samples,  # where the run is: a reconnected robot goes on from here
         }
 
 
