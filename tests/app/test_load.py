@@ -1,0 +1,207 @@
+"""Load, pass/fail: 8 sessions at 1 kHz for 60 s and 4 watchers on a real uvicorn.
+
+Each session is a robot drilling hole after hole: it opens a run, streams the phantom plan's
+wrench stream (spec section 9) in real time as single-sample messages (1000 a second, sent on
+its own clock whatever the answers do), and when the stream ends opens the next run, until
+60 s have passed. The sessions start at different depths of the stream. Four watchers follow
+the plan's current run. Pass: every sample sent is stored, exactly, in its run; no error and
+no stall STOP; every watcher gets its ~30 messages a second; the round trip (send to answer)
+has p99 < 100 ms (generous: the machine is shared). ``bench/bench_live.py`` measures the same
+load in detail; this is the test that fails when it breaks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from websockets.asyncio.client import connect
+
+from services.recognizer import Sample
+from tests.app.uvicorn_server import (
+    AUTH,
+    LiveServer,
+    plan_simulation,
+    plan_stream,
+    sample_json,
+)
+
+PHANTOM = {"seed": 5, "lateral_mm": 5.0}
+N_SESSIONS = 8
+N_WATCHERS = 4
+DURATION_S = 60.0
+RATE_HZ = 1000.0
+TICK_S = 0.005
+"""The sessions' clock: every tick each sends the messages that have come due."""
+P99_MS = 100.0
+
+
+@dataclass
+class Session:
+    runs: list[tuple[str, int, list[float]]] = field(default_factory=list)
+    """(run id, samples sent, their t) of each run."""
+    latency_s: list[float] = field(default_factory=list)
+    server_ms: list[float] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    stall_stops: list[str] = field(default_factory=list)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    with LiveServer(tmp_path_factory.mktemp("load"), timing=True) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def plan(server: LiveServer) -> dict[str, Any]:
+    with httpx.Client(headers=AUTH, timeout=60) as http:
+        r = http.post(server.url("/api/scans/phantom"), json=PHANTOM)
+        assert r.status_code == 201, r.text
+        scan = r.json()
+        path = scan["ground_truth"]["default_path"]
+        r = http.post(server.url("/api/plans"), json={"scan_id": scan["id"], **path})
+        assert r.status_code == 201, r.text
+        return r.json()
+
+
+async def _one_run(
+    server: LiveServer, plan_id: str, todo: Sequence[Sample], t_end: float, out: Session
+) -> None:
+    """One run: ``todo`` in real time (or until ``t_end``), every answer awaited at the end."""
+    async with connect(
+        server.ws_url(f"/api/plans/{plan_id}/live"), compression=None, max_queue=None
+    ) as ws:
+        sent_at: list[float] = []
+        n_answers = 0
+        run_id = ""
+
+        async def reader() -> None:
+            nonlocal n_answers, run_id
+            while True:
+                a = json.loads(await ws.recv())
+                if a.get("watchdog"):  # an unsolicited STOP, not an answer
+                    out.stall_stops.append(str(a.get("reason")))
+                    continue
+                if "error" in a:
+                    out.errors.append(a["error"])
+                run_id = a["run_id"]
+                out.latency_s.append(time.perf_counter() - sent_at[n_answers])
+                out.server_ms.append(a.get("server_ms", float("nan")))
+                n_answers += 1
+
+        reading = asyncio.create_task(reader())
+        t0 = time.perf_counter()
+        i = 0
+        while i < len(todo) and time.perf_counter() < t_end:
+            due = min(len(todo), int((time.perf_counter() - t0) * RATE_HZ) + 1)
+            while i < due:
+                sent_at.append(time.perf_counter())
+                await ws.send(json.dumps(sample_json(todo[i])))
+                i += 1
+            await asyncio.sleep(TICK_S)
+        deadline = time.perf_counter() + 10
+        while n_answers < i and time.perf_counter() < deadline:
+            await asyncio.sleep(0.01)
+        reading.cancel()
+        out.runs.append((run_id, i, [s.t_s for s in todo[:i]]))
+        if n_answers < i:
+            out.errors.append(f"run {run_id}: {i - n_answers} messages unanswered")
+
+
+async def _session(
+    server: LiveServer,
+    plan_id: str,
+    samples: Sequence[Sample],
+    *,
+    offset: int,
+    t_end: float,
+    out: Session,
+) -> None:
+    """Runs back to back until ``t_end`` (perf_counter); the first starts at ``offset``."""
+    todo = samples[offset:]
+    while time.perf_counter() < t_end - 1.0:
+        await _one_run(server, plan_id, todo, t_end, out)
+        todo = samples
+
+
+async def _watcher(server: LiveServer, plan_id: str, t_end: float) -> list[float]:
+    """Arrival times of the plan watcher's messages until ``t_end``."""
+    arrivals: list[float] = []
+    async with connect(server.ws_url(f"/api/plans/{plan_id}/watch"), compression=None) as ws:
+        while time.perf_counter() < t_end:
+            try:
+                json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+            except TimeoutError:
+                continue
+            arrivals.append(time.perf_counter())
+    return arrivals
+
+
+@pytest.mark.slow
+def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
+    server: LiveServer, plan: dict[str, Any]
+) -> None:
+    samples = plan_stream(plan_simulation(PHANTOM, plan), plan)
+    sessions = [Session() for _ in range(N_SESSIONS)]
+
+    async def run() -> list[list[float]]:
+        t_start = time.perf_counter()
+        t_end = t_start + DURATION_S
+        watchers = [
+            asyncio.create_task(_watcher(server, plan["id"], t_end)) for _ in range(N_WATCHERS)
+        ]
+        await asyncio.gather(
+            *(
+                _session(
+                    server,
+                    plan["id"],
+                    samples,
+                    offset=k * len(samples) // N_SESSIONS,
+                    t_end=t_end,
+                    out=s,
+                )
+                for k, s in enumerate(sessions)
+            )
+        )
+        return list(await asyncio.gather(*watchers))
+
+    watched = asyncio.run(run())
+
+    lat_ms = np.concatenate([np.asarray(s.latency_s) for s in sessions]) * 1e3
+    srv_ms = np.concatenate([np.asarray(s.server_ms) for s in sessions])
+    n_sent = sum(n for s in sessions for _, n, _ in s.runs)
+    n_runs = sum(len(s.runs) for s in sessions)
+    p50, p99 = np.percentile(lat_ms, [50, 99])
+    s50, s99 = np.nanpercentile(srv_ms, [50, 99])
+    rates = [len(a) / DURATION_S for a in watched]
+    gaps = [float(np.max(np.diff(a))) for a in watched if len(a) > 1]
+    errors = [e for s in sessions for e in s.errors]
+    stalls = [e for s in sessions for e in s.stall_stops]
+    print(
+        f"{N_SESSIONS} sessions x {RATE_HZ:.0f} Hz x {DURATION_S:.0f} s: {n_sent} samples in "
+        f"{n_runs} runs; round trip p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {lat_ms.max():.1f} "
+        f"ms; server p50 {s50:.2f} ms, p99 {s99:.2f} ms; {len(errors)} errors, {len(stalls)} "
+        f"stall stops; watchers {min(rates):.1f}-{max(rates):.1f} msg/s, longest gap "
+        f"{max(gaps) * 1e3:.0f} ms"
+    )
+    assert not errors, errors[:5]
+    assert not stalls, stalls[:5]
+    assert n_sent >= 0.95 * N_SESSIONS * RATE_HZ * DURATION_S
+    with httpx.Client(headers=AUTH, timeout=120) as http:
+        for s in sessions:
+            for run_id, n, t_s in s.runs:
+                r = http.get(server.url(f"/api/runs/{run_id}"))
+                assert r.status_code == 200, r.text
+                stored = r.json()
+                assert stored["n_samples"] == n, (run_id, stored["n_samples"], n)
+                assert stored["samples"]["t_s"] == t_s
+    assert min(rates) > 20, rates
+    assert max(gaps) < 1.0, gaps
+    assert p99 < P99_MS
