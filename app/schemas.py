@@ -6,7 +6,7 @@ import math
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from services import force, identify, phantom, recognizer
 from services.geometry import Drill
@@ -350,6 +350,18 @@ class DemoRunIn(Strict):
     noise_n: Finite = Field(default=0.05, ge=0, le=5)
     vibration_n: Finite = Field(default=0.2, ge=0, le=5)
     bias_n: Finite = Field(default=1.3, ge=-50, le=50)
+
+    @model_validator(mode="after")
+    def _bounded_rate(self) -> DemoRunIn:
+        if self.rate_hz * self.speed > MAX_DEMO_SAMPLES_S:
+            raise ValueError(
+                f"rate_hz x speed must stay <= {MAX_DEMO_SAMPLES_S:g} samples/s "
+                f"(got {self.rate_hz * self.speed:g}): a demo must not starve live robots"
+            )
+        return self
+
+
+MAX_DEMO_SAMPLES_S = 100_000
 
 
 class DemoRunOut(BaseModel):

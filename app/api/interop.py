@@ -21,7 +21,7 @@ from services import identify, slicer
 
 router = APIRouter(tags=["interop"], responses=schemas.ERROR_RESPONSES)
 
-REPLAY_BATCH = 5000
+REPLAY_BATCH = 500  # ~8 ms of recognizer work: the event loop stays free for live robots
 """Samples per recognizer batch when a recording is replayed."""
 
 

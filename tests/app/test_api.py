@@ -371,3 +371,9 @@ def test_websocket_token_checked(client, plan):
     with client.websocket_connect(f"/api/plans/{plan['id']}/live?token={TOKEN}") as ws:
         ws.send_json({"t": 0.0, "depth_mm": -1.0, "wrench": [0, 0, 0, 0, 0, 0]})
         assert ws.receive_json()["state"] == 1
+
+
+def test_demo_run_rate_is_bounded(client, plan):
+    r = client.post(f"/api/plans/{plan['id']}/demo-run", json={"rate_hz": 20000, "speed": 100})
+    assert r.status_code == 422
+    assert "rate_hz x speed" in r.json()["detail"]
