@@ -170,23 +170,11 @@ class IgtlPublisher:
         """The STRING and TRANSFORM messages of a run's current state (pyigtl messages)."""
         import pyigtl
 
-        ev = lr.last_event
         geom = self.geometry(lr.plan_id)
-        msg = {
-            "run_id": lr.id,
-            "plan_id": lr.plan_id,
-            "source": lr.source,
-            "t": None if ev is None else ev.t_s,
-            "depth_mm": None if ev is None else ev.depth_mm,
-            "thrust_N": None if ev is None else ev.thrust_n,
-            "state": int(lr.rec.state),
-            "state_name": lr.rec.state.label,
-            "switch_positions": lr.rec.switch_positions,
-            "stop": lr.rec.stopped,
-            "reason": lr.rec.reason,
-            "n_samples": lr.n_samples,
-            "frame": geom.frame,
-        }
+        # the watchers' state message, without its trace, plus the frame of the tip
+        msg = lr.state_message([])
+        del msg["trace"], msg["type"]
+        msg["frame"] = geom.frame
         for k, v in msg.items():
             if isinstance(v, float) and not math.isfinite(v):
                 msg[k] = None

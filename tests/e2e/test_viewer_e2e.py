@@ -23,20 +23,12 @@ import uvicorn
 from app.config import Settings
 from app.main import create_app
 from tests.app.conftest import AUTH, TOKEN
+from tests.e2e.conftest import CHROMIUM_ARGS as PAGE_CHROMIUM_ARGS
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--enable-unsafe-swiftshader",  # WebGL on the CPU
-]
+CHROMIUM_ARGS = [*PAGE_CHROMIUM_ARGS, "--enable-unsafe-swiftshader"]  # WebGL on the CPU
 VIEWPORT = {"width": 1000, "height": 700}
 
 pytestmark = pytest.mark.slow
