@@ -9,15 +9,20 @@ from services.scan import load_scan, volume_to_cloud
 from tests.conftest import TEST_DATA, shared_data
 
 
-def test_clinical_ct_path_across_the_tibia_finds_both_cortices():
-    """A medio-lateral path across the left tibia's shaft (slice z = -1381.9 mm)."""
-    volume = load_scan(shared_data("bonelab_clinicalCT_lowerleg"))
-    cloud = volume_to_cloud(volume)
-    index = CloudIndex(cloud)
-    path = ScrewPath((-150.0, 75.0, -1381.9), (-100.0, 75.0, -1381.9))
-    # 0.84 mm pixels: the step and the segmentation window follow the scan's resolution
-    r = simulate(index, path, drill=Drill(diameter_mm=3.0), step_mm=0.5, w_seg_mm=1.0)
-    print(r.boundaries, r.key)
+@pytest.fixture(scope="module")
+def ct_index() -> CloudIndex:
+    return CloudIndex(volume_to_cloud(load_scan(shared_data("bonelab_clinicalCT_lowerleg"))))
+
+
+@pytest.mark.parametrize("y_mm", [72.0, 74.0, 75.0, 76.0])
+def test_clinical_ct_path_across_the_tibia_finds_both_cortices(ct_index, y_mm):
+    """Medio-lateral paths across the left tibia's shaft (slice z = -1381.9 mm)."""
+    index = ct_index
+    path = ScrewPath((-150.0, y_mm, -1381.9), (-100.0, y_mm, -1381.9))
+    # 0.84 mm pixels: a step no finer than a pixel and a window of about two (a finer step
+    # aliases the pixel rows, see simulate's warning)
+    r = simulate(index, path, drill=Drill(diameter_mm=3.0), step_mm=1.0, w_seg_mm=2.0)
+    print(y_mm, r.boundaries, r.key)
     assert r.boundaries.found == ("B1", "B2", "B3", "B4")
     assert 1.0 <= r.key.h_p1 <= 10.0
     assert 1.0 <= r.key.h_p2 <= 10.0
