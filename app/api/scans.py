@@ -84,11 +84,14 @@ def upload_scan(
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{label} must be finite")
     staging = store.staging_dir()
     target = staging / name
-    with target.open("wb") as out:
-        shutil.copyfileobj(file.file, out, 1 << 20)
-    if target.stat().st_size == 0:
+    try:
+        with target.open("wb") as out:
+            shutil.copyfileobj(file.file, out, 1 << 20)
+        if target.stat().st_size == 0:
+            raise HTTPException(status.HTTP_400_BAD_REQUEST, f"file {name!r} is empty")
+    except BaseException:  # nothing half-written stays behind (add_scan_file cleans up after)
         shutil.rmtree(staging, ignore_errors=True)
-        raise HTTPException(status.HTTP_400_BAD_REQUEST, f"file {name!r} is empty")
+        raise
     row = store.add_scan_file(
         staging,
         target,
