@@ -18,11 +18,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app import __version__, errors, schemas
 from app.api import interop, live, plans, registration, runs, scans
 from app.config import Settings
-from app.db import PlanRow, utcnow
 from app.deps import require_token
 from app.live import RunManager, RunWriter
-from app.planning import SimulationCache, summary_of
-from app.store import Store, new_id
+from app.planning import SimulationCache
+from app.store import Store
 from services.phantom import PhantomSpec
 
 log = logging.getLogger("bonedrill")
@@ -106,18 +105,13 @@ def seed_demo(store: Store, sims: SimulationCache) -> None:
         return
     row = store.add_phantom(PhantomSpec())
     path = row.meta["ground_truth"]["default_path"]
-    params = schemas.PlanParams(entry_mm=path["entry_mm"], target_mm=path["target_mm"])
-    result = sims.get(store.index(row.id), row.id, params)
-    store.add_plan(
-        PlanRow(
-            id=new_id(),
-            scan_id=row.id,
-            name="demo: straight through the phantom",
-            created_at=utcnow(),
-            params=params.model_dump(),
-            simulation=summary_of(result),
-        )
+    body = schemas.PlanIn(
+        scan_id=row.id,
+        name="demo: straight through the phantom",
+        entry_mm=path["entry_mm"],
+        target_mm=path["target_mm"],
     )
+    plans.create_plan(body, store, sims)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
