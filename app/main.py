@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import secrets
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -26,6 +27,28 @@ from services.phantom import PhantomSpec
 
 log = logging.getLogger("bonedrill")
 FRONTEND = Path(__file__).resolve().parents[1] / "frontend"
+
+
+class RedactTokens(logging.Filter):
+    """Mask ``token=...`` in log records: uvicorn logs websocket paths with their query."""
+
+    _PATTERN = re.compile(r"(token=)[^&\s\"']+")
+
+    def _clean(self, v: object) -> object:
+        return self._PATTERN.sub(r"\1***", v) if isinstance(v, str) else v
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.msg = self._clean(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(self._clean(a) for a in record.args)
+        return True
+
+
+def _redact_server_logs() -> None:
+    for name in ("uvicorn.error", "uvicorn.access", "bonedrill", "bonedrill.live"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactTokens) for f in logger.filters):
+            logger.addFilter(RedactTokens())
 
 
 class _TooLarge(Exception):
@@ -118,6 +141,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application; its lifespan opens the store and starts the background work."""
     settings = settings or Settings()
     token = settings.token or secrets.token_urlsafe(24)
+    _redact_server_logs()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -74,3 +74,35 @@ def test_token_is_never_logged(client, caplog):
         client.get("/api/scans", headers={"Authorization": "Bearer guess"})
     assert TOKEN not in caplog.text
     assert "guess" not in caplog.text
+
+
+def test_uvicorn_logs_of_websocket_paths_do_not_show_the_token(tmp_path):
+    """uvicorn logs '"WebSocket /path?token=..." [accepted]' at INFO: the token is masked."""
+    import io
+
+    import uvicorn
+
+    from app.main import create_app
+    from tests.app.conftest import make_settings
+
+    app = create_app(make_settings(tmp_path))
+    uvicorn.Config(app, log_level="info")  # installs uvicorn's logging configuration
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    log = logging.getLogger("uvicorn.error")
+    log.addHandler(handler)
+    try:
+        log.info(
+            '%s - "WebSocket %s" [accepted]', "127.0.0.1:5", f"/api/plans/p/live?token={TOKEN}"
+        )
+        logging.getLogger("uvicorn.access").addHandler(handler)
+        logging.getLogger("uvicorn.access").info(
+            '%s - "%s %s HTTP/%s" %d', "127.0.0.1:5", "GET", f"/x?a=1&token={TOKEN}&b=2", "1.1", 200
+        )
+    finally:
+        log.removeHandler(handler)
+        logging.getLogger("uvicorn.access").removeHandler(handler)
+    text = stream.getvalue()
+    assert "token=***" in text
+    assert TOKEN not in text
+    assert "&b=2" in text
