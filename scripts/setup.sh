@@ -10,7 +10,8 @@ _need_root_pkg() {
     # $1: a shared library or a command to look for, $2: the Debian package that provides it
     local probe="$1" pkg="$2"
     if [[ "$probe" == /* ]]; then [[ -e "$probe" ]] && return 0
-    elif ldconfig -p 2>/dev/null | grep -q "$probe"; then return 0
+    # (grep reads to the end: with -q it could close the pipe early and pipefail would say "missing")
+    elif ldconfig -p 2>/dev/null | grep -F "$probe" >/dev/null; then return 0
     fi
     if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null; then
         echo "setup: installing Debian package $pkg (needed for $probe)" >&2
