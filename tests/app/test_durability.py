@@ -165,7 +165,8 @@ def test_kill_9_mid_run_keeps_every_acknowledged_sample_and_the_run_resumes(
         return run_id, acked, sent, n_answers
 
     run_id, acked, sent, n_answers = asyncio.run(until_killed())
-    assert killed.is_set()
+    # the client sees the connection drop before the killing thread has reaped the process
+    assert killed.wait(timeout=30), "the server was not killed while the run was streaming"
     assert server.proc is None
     t0 = time.perf_counter()
     server.start()
