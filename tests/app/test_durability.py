@@ -26,7 +26,14 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from services.recognizer import Sample
-from tests.app.uvicorn_server import AUTH, LiveServer, batch_text, plan_simulation, plan_stream
+from tests.app.uvicorn_server import (
+    AUTH,
+    LiveServer,
+    batch_text,
+    plan_simulation,
+    plan_stream,
+    send_windowed,
+)
 
 PHANTOM = {"seed": 4, "lateral_mm": 5.0}
 BATCH = 10
@@ -39,21 +46,7 @@ def _ws(url: str) -> Any:
 
 async def _send_fast(ws: ClientConnection, samples: Sequence[Sample]) -> list[dict[str, Any]]:
     """As fast as the server answers, 8 messages in flight; the answers in order."""
-    texts = [batch_text(samples[i : i + BATCH]) for i in range(0, len(samples), BATCH)]
-    credit = asyncio.Semaphore(8)
-    answers: list[dict[str, Any]] = []
-
-    async def reader() -> None:
-        while len(answers) < len(texts):
-            answers.append(json.loads(await ws.recv()))
-            credit.release()
-
-    task = asyncio.create_task(reader())
-    for text in texts:
-        await credit.acquire()
-        await ws.send(text)
-    await asyncio.wait_for(task, 120)
-    return answers
+    return await send_windowed(ws, samples, batch=BATCH, window=8, timeout_s=120)
 
 
 @pytest.fixture(scope="module")

@@ -28,6 +28,7 @@ from tests.app.uvicorn_server import (
     batch_text,
     plan_simulation,
     plan_stream,
+    send_windowed,
 )
 
 PHANTOM = {"seed": 2, "lateral_mm": 5.0}
@@ -39,25 +40,13 @@ WINDOW = 8
 # --- client helpers ----------------------------------------------------------------------------
 
 
+def _no_stall_stop(a: dict[str, Any]) -> None:
+    assert not a.get("watchdog"), f"a stall stop while streaming at full rate: {a}"
+
+
 async def _send_all(ws: ClientConnection, samples: Sequence[Sample]) -> list[dict[str, Any]]:
     """Stream ``samples`` in batches with ``WINDOW`` messages in flight; the answers in order."""
-    texts = [batch_text(samples[i : i + BATCH]) for i in range(0, len(samples), BATCH)]
-    credit = asyncio.Semaphore(WINDOW)
-    answers: list[dict[str, Any]] = []
-
-    async def reader() -> None:
-        while len(answers) < len(texts):
-            a = json.loads(await ws.recv())
-            assert not a.get("watchdog"), f"a stall stop while streaming at full rate: {a}"
-            answers.append(a)
-            credit.release()
-
-    task = asyncio.create_task(reader())
-    for text in texts:
-        await credit.acquire()
-        await ws.send(text)
-    await task
-    return answers
+    return await send_windowed(ws, samples, batch=BATCH, window=WINDOW, check=_no_stall_stop)
 
 
 def stream(url: str, samples: Sequence[Sample]) -> list[dict[str, Any]]:

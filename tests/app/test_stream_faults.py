@@ -37,6 +37,7 @@ from tests.app.uvicorn_server import (
     plan_simulation,
     plan_stream,
     sample_json,
+    send_windowed,
 )
 
 PHANTOM = {"seed": 3, "lateral_mm": 5.0}
@@ -63,21 +64,7 @@ async def _send_all(
     ws: ClientConnection, samples: Sequence[Sample], *, batch: int = BATCH
 ) -> list[dict[str, Any]]:
     """``samples`` in messages of ``batch``, ``WINDOW`` in flight; the answers, in order."""
-    texts = [batch_text(samples[i : i + batch]) for i in range(0, len(samples), batch)]
-    credit = asyncio.Semaphore(WINDOW)
-    answers: list[dict[str, Any]] = []
-
-    async def reader() -> None:
-        while len(answers) < len(texts):
-            answers.append(await _recv(ws))
-            credit.release()
-
-    task = asyncio.create_task(reader())
-    for text in texts:
-        await credit.acquire()
-        await ws.send(text)
-    await asyncio.wait_for(task, 60)
-    return answers
+    return await send_windowed(ws, samples, batch=batch, window=WINDOW, timeout_s=60)
 
 
 def _states(answers: Sequence[dict[str, Any]]) -> list[int]:

@@ -24,6 +24,7 @@ carries ``server_ms``, the time from the message's arrival to its answer.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import signal
@@ -34,7 +35,7 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlencode
@@ -54,6 +55,7 @@ __all__ = [
     "plan_simulation",
     "plan_stream",
     "sample_json",
+    "send_windowed",
 ]
 
 
@@ -192,6 +194,38 @@ def batch_text(samples: Sequence[Sample]) -> str:
     if len(samples) == 1:
         return json.dumps(sample_json(samples[0]))
     return json.dumps({"samples": [sample_json(s) for s in samples]})
+
+
+async def send_windowed(
+    ws: Any,
+    samples: Sequence[Sample],
+    *,
+    batch: int = 10,
+    window: int = 8,
+    timeout_s: float = 120.0,
+    check: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Stream ``samples`` in messages of ``batch``, ``window`` of them in flight (as fast as the
+    server answers, without waiting for each answer); the answers, in order. ``check`` is
+    called on every answer as it arrives."""
+    texts = [batch_text(samples[i : i + batch]) for i in range(0, len(samples), batch)]
+    credit = asyncio.Semaphore(window)
+    answers: list[dict[str, Any]] = []
+
+    async def reader() -> None:
+        while len(answers) < len(texts):
+            a = json.loads(await ws.recv())
+            if check is not None:
+                check(a)
+            answers.append(a)
+            credit.release()
+
+    task = asyncio.create_task(reader())
+    for text in texts:
+        await credit.acquire()
+        await ws.send(text)
+    await asyncio.wait_for(task, timeout_s)
+    return answers
 
 
 def plan_simulation(phantom: dict[str, Any], plan: dict[str, Any]) -> SimulationResult:
