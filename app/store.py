@@ -19,7 +19,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from sqlalchemy import delete, func, select
@@ -43,6 +43,8 @@ class Conflict(RuntimeError):
 def new_id() -> str:
     return uuid.uuid4().hex
 
+
+_Row = TypeVar("_Row", ScanRow, PlanRow, RunRow)
 
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -234,12 +236,16 @@ class Store:
         self._remember(scan_id, index)
         return row
 
-    def scan(self, scan_id: str) -> ScanRow:
+    def _get(self, model: type[_Row], key: str, what: str) -> _Row:
+        """The row of ``model`` with primary key ``key``; NotFound naming ``what`` otherwise."""
         with self.sessions() as s:
-            row = s.get(ScanRow, scan_id)
+            row = s.get(model, key)
         if row is None:
-            raise NotFound(f"no scan with id {scan_id!r}")
+            raise NotFound(f"no {what} with id {key!r}")
         return row
+
+    def scan(self, scan_id: str) -> ScanRow:
+        return self._get(ScanRow, scan_id, "scan")
 
     def scans(self) -> list[ScanRow]:
         with self.sessions() as s:
@@ -279,11 +285,7 @@ class Store:
         return row
 
     def plan(self, plan_id: str) -> PlanRow:
-        with self.sessions() as s:
-            row = s.get(PlanRow, plan_id)
-        if row is None:
-            raise NotFound(f"no plan with id {plan_id!r}")
-        return row
+        return self._get(PlanRow, plan_id, "plan")
 
     def plans(self, scan_id: str | None = None) -> list[PlanRow]:
         q = select(PlanRow).order_by(PlanRow.created_at, PlanRow.id)
@@ -309,11 +311,7 @@ class Store:
         return row
 
     def run(self, run_id: str) -> RunRow:
-        with self.sessions() as s:
-            row = s.get(RunRow, run_id)
-        if row is None:
-            raise NotFound(f"no run with id {run_id!r}")
-        return row
+        return self._get(RunRow, run_id, "run")
 
     def runs(self, plan_id: str) -> list[RunRow]:
         with self.sessions() as s:
