@@ -21,6 +21,7 @@ from app.api import interop, live, plans, registration, runs, scans
 from app.config import Settings
 from app.deps import require_token
 from app.live import RunManager, RunWriter
+from app.openapi import add_body_schemas
 from app.planning import SimulationCache
 from app.store import Store
 from services.phantom import PhantomSpec
@@ -186,6 +187,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="Plan a screw path on a Micro-CT bone model, simulate the drilling thrust "
         "force, and recognise the drilling state live (Jin et al.).",
         lifespan=lifespan,
+        # /docs and /redoc are served with local assets (app/api/frontend_assets.py)
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.token = token
@@ -205,9 +209,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (scans.router, plans.router, registration.router, runs.router, interop.router):
         app.include_router(r, dependencies=secured)
     app.include_router(live.router)  # websockets check ?token= themselves
-    from app.api import frontend_assets  # the page's plot library, from the plotly wheel
+    from app.api import frontend_assets  # plot library and API docs assets, from wheels
 
     app.include_router(frontend_assets.router)
+    add_body_schemas(app, [schemas.IdentifyIn])  # read by hand: JSON, CSV or multipart
     if FRONTEND.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")
     app.add_middleware(UploadLimit, max_bytes=settings.max_upload_bytes)
