@@ -539,7 +539,7 @@ def test_bad_spacing_is_refused(tmp_path: Path, spacing: object, word: str) -> N
 
 
 def test_too_many_voxels_refused_before_allocation(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(scan, "MAX_VOXELS", 100)
+    monkeypatch.setattr(scan.volume, "MAX_VOXELS", 100)
     with pytest.raises(InvalidScan, match="voxels"):
         volume_from_array(np.zeros((5, 5, 5)), spacing_mm=1)
     with pytest.raises(InvalidScan, match="voxels"):
@@ -656,7 +656,7 @@ def test_intensity_weights_are_value_over_threshold() -> None:
 
 
 def test_slabbed_reconstruction_matches_argwhere(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(scan, "_SLAB_VOXELS", 700)  # many slabs, some empty
+    monkeypatch.setattr(scan.reconstruct, "_SLAB_VOXELS", 700)  # many slabs, some empty
     rng = np.random.default_rng(3)
     data = rng.integers(0, 1000, size=(23, 17, 19)).astype(np.int32)
     data[5:9] = 0
