@@ -99,6 +99,22 @@ def _dicom_float(ds: Any, keyword: str, name: str) -> float | None:
     return out
 
 
+def _dicom_int(ds: Any, keyword: str, name: str, default: int) -> int:
+    value = ds.get(keyword)
+    if value is None or value == "":
+        return default
+    try:
+        return int(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidScan(f"{name!r}: {keyword} is not a whole number ({value!r})") from exc
+
+
+#: Largest in-plane drift of the slice positions, per mm along the normal, before a series is
+#: refused as tilted (gantry tilt) or sheared: about 0.06 degrees.
+GANTRY_TILT_TOL = 1e-3
+_TILT_ATOL_MM = 0.02
+
+
 @dataclass(frozen=True)
 class _Slice:
     member: Member
@@ -109,29 +125,87 @@ class _Slice:
     instance: int | None
     slope: float
     intercept: float
+    pixel_spacing: tuple[float, ...] | None = None
+    frame: int | None = None  # index in a multi-frame file; None for a single-frame file
+
+
+def _group(ds: Any, keyword: str) -> Any:
+    """The first item of a functional-group sequence ``keyword`` of ``ds``, or None."""
+    seq = ds.get(keyword) if ds is not None else None
+    if not seq:
+        return None
+    return seq[0]
+
+
+def _frames_of(m: Member, ds: Any, n_frames: int) -> list[_Slice]:
+    """The frames of an enhanced multi-frame image, each with its own position."""
+    per = ds.get("PerFrameFunctionalGroupsSequence")
+    if per is None or len(per) != n_frames:
+        raise InvalidScan(
+            f"{m.name!r} is a multi-frame DICOM ({n_frames} frames) without per-frame "
+            "positions (PerFrameFunctionalGroupsSequence); give the series as single slices"
+        )
+    shared = _group(ds, "SharedFunctionalGroupsSequence")
+    out = []
+    for f, fg in enumerate(per):
+        where = f"{m.name} frame {f + 1}"
+
+        def item(keyword: str, fg: Any = fg) -> Any:
+            own = _group(fg, keyword)
+            return own if own is not None else _group(shared, keyword)
+
+        pos = item("PlanePositionSequence")
+        ori = item("PlaneOrientationSequence")
+        meas = item("PixelMeasuresSequence")
+        trans = item("PixelValueTransformationSequence")
+        slope = _dicom_float(trans, "RescaleSlope", where) if trans is not None else None
+        intercept = _dicom_float(trans, "RescaleIntercept", where) if trans is not None else None
+        ps = None if meas is None else _dicom_floats(meas, "PixelSpacing", 2, where)
+        out.append(
+            _Slice(
+                member=m,
+                rows=int(ds.Rows),
+                cols=int(ds.Columns),
+                position=None
+                if pos is None
+                else _dicom_floats(pos, "ImagePositionPatient", 3, where),
+                orientation=None
+                if ori is None
+                else _dicom_floats(ori, "ImageOrientationPatient", 6, where),
+                instance=f + 1,
+                slope=1.0 if slope is None else slope,
+                intercept=0.0 if intercept is None else intercept,
+                pixel_spacing=None if ps is None else tuple(float(v) for v in ps),
+                frame=f,
+            )
+        )
+    return out
 
 
 def _dicom_slices(members: list[Member], what: str) -> tuple[list[_Slice], Any]:
     slices: list[_Slice] = []
     first_ds = None
     series: set[str] = set()
-    headers: list[tuple[Member, Any]] = []
     for m in members:
         ds = _read_dicom(m, stop_before_pixels=True)
-        headers.append((m, ds))
         if first_ds is None:
             first_ds = ds
-        if int(ds.get("NumberOfFrames", 1) or 1) > 1:
-            raise InvalidScan(
-                f"{m.name!r} is a multi-frame DICOM; only single-frame slices are supported"
-            )
-        if int(ds.get("SamplesPerPixel", 1) or 1) != 1:
+        n_frames = _dicom_int(ds, "NumberOfFrames", m.name, 1)
+        if _dicom_int(ds, "SamplesPerPixel", m.name, 1) != 1:
             raise InvalidScan(f"{m.name!r} is a colour DICOM image; a greyscale scan is needed")
         if "SeriesInstanceUID" in ds:
             series.add(str(ds.SeriesInstanceUID))
-        instance = ds.get("InstanceNumber")
+        if n_frames > 1:
+            if len(members) > 1:
+                raise InvalidScan(
+                    f"{what}: {m.name!r} is a multi-frame DICOM among other files; give it alone"
+                )
+            slices.extend(_frames_of(m, ds, n_frames))
+            continue
+        instance = _dicom_int(ds, "InstanceNumber", m.name, -1)
         slope = _dicom_float(ds, "RescaleSlope", m.name)
         intercept = _dicom_float(ds, "RescaleIntercept", m.name)
+        ps = _dicom_floats(ds, "PixelSpacing", 2, m.name)
         slices.append(
             _Slice(
                 member=m,
@@ -139,17 +213,15 @@ def _dicom_slices(members: list[Member], what: str) -> tuple[list[_Slice], Any]:
                 cols=int(ds.Columns),
                 position=_dicom_floats(ds, "ImagePositionPatient", 3, m.name),
                 orientation=_dicom_floats(ds, "ImageOrientationPatient", 6, m.name),
-                instance=None if instance in (None, "") else int(instance),
+                instance=None if instance == -1 else instance,
                 slope=1.0 if slope is None else slope,
                 intercept=0.0 if intercept is None else intercept,
+                pixel_spacing=None if ps is None else tuple(float(v) for v in ps),
             )
         )
     if len(series) > 1:
         raise InvalidScan(f"{what} holds {len(series)} DICOM series; give one series at a time")
-    pixel_spacings = {
-        None if (ps := _dicom_floats(ds_ps, "PixelSpacing", 2, m.name)) is None else tuple(ps)
-        for m, ds_ps in headers
-    }
+    pixel_spacings = {s.pixel_spacing for s in slices}
     if len(pixel_spacings) > 1:
         raise InvalidScan(
             f"{what}: slices with different PixelSpacing {sorted(map(str, pixel_spacings))}"
@@ -165,40 +237,91 @@ def _dicom_slices(members: list[Member], what: str) -> tuple[list[_Slice], Any]:
     return slices, first_ds
 
 
-def _order_dicom_slices(
-    slices: list[_Slice], what: str
-) -> tuple[list[_Slice], float | None, tuple[float, float, float] | None]:
-    """Slices in order along the normal, their gap in mm (None if unknown) and the origin."""
+def _slice_name(s: _Slice) -> str:
+    return s.member.name if s.frame is None else f"{s.member.name} frame {s.frame + 1}"
+
+
+def _names(slices: list[_Slice]) -> str:
+    names = [repr(_slice_name(s)) for s in slices[:5]]
+    more = f" and {len(slices) - 5} more" if len(slices) > 5 else ""
+    return ", ".join(names) + more
+
+
+@dataclass(frozen=True)
+class _Ordered:
+    slices: list[_Slice]
+    gap_mm: float | None
+    origin_mm: tuple[float, float, float] | None
+    directions_lps: np.ndarray | None  # columns: row, column, normal
+    corner_lps_mm: np.ndarray | None
+    warnings: tuple[str, ...] = ()
+
+
+def _order_dicom_slices(slices: list[_Slice], what: str) -> _Ordered:
+    """Slices in order along the normal, their gap, the origin and the patient geometry."""
     origin: tuple[float, float, float] | None
-    if all(s.position is not None and s.orientation is not None for s in slices):
+    with_pos = [s for s in slices if s.position is not None]
+    with_ori = [s for s in slices if s.orientation is not None]
+    if with_pos and len(with_pos) != len(slices):
+        lacking = [s for s in slices if s.position is None]
+        raise InvalidScan(
+            f"{what}: {len(lacking)} of {len(slices)} slices lack ImagePositionPatient "
+            f"({_names(lacking)}); their place in the volume is unknown, so the series is refused"
+        )
+    if with_ori and len(with_ori) != len(slices):
+        lacking = [s for s in slices if s.orientation is None]
+        raise InvalidScan(
+            f"{what}: {len(lacking)} of {len(slices)} slices lack ImageOrientationPatient "
+            f"({_names(lacking)}); the series is refused"
+        )
+    if with_pos and with_ori:
         iops = [s.orientation for s in slices if s.orientation is not None]
         positions = [s.position for s in slices if s.position is not None]
         iop = iops[0]
         for s, other in zip(slices[1:], iops[1:], strict=True):
             if not np.allclose(other, iop, atol=1e-4):
                 raise InvalidScan(
-                    f"{what}: slices of different orientations ({s.member.name!r}); "
+                    f"{what}: slices of different orientations ({_slice_name(s)!r}); "
                     "give one series at a time"
                 )
         row, col = iop[:3], iop[3:]
-        normal = np.cross(row, col)
-        norm = float(np.linalg.norm(normal))
-        if not norm > 0.5:
+        nr, nc = float(np.linalg.norm(row)), float(np.linalg.norm(col))
+        if not (nr > 0.5 and nc > 0.5):
             raise InvalidScan(f"{what}: ImageOrientationPatient is degenerate {iop.tolist()}")
-        row, col, normal = row / np.linalg.norm(row), col / np.linalg.norm(col), normal / norm
+        row, col = row / nr, col / nc
+        if abs(float(row @ col)) > 1e-3:
+            raise InvalidScan(
+                f"{what}: ImageOrientationPatient rows and columns are not perpendicular "
+                f"{iop.tolist()}"
+            )
+        normal = np.cross(row, col)
+        normal /= float(np.linalg.norm(normal))
         proj = np.array([float(p @ normal) for p in positions])
         order = np.argsort(proj, kind="stable")
         ordered = [slices[i] for i in order]
         p0 = positions[int(order[0])]
         origin = (float(p0 @ row), float(p0 @ col), float(p0 @ normal))
+        directions = np.column_stack([row, col, normal])
         if len(ordered) == 1:
-            return ordered, None, origin
+            return _Ordered(ordered, None, origin, directions, p0)
+        offsets = np.array([positions[int(i)] - p0 for i in order])
+        along = offsets @ normal
+        lateral = float(np.max(np.linalg.norm(offsets - np.outer(along, normal), axis=1)))
+        span = float(along[-1])
+        if lateral > max(_TILT_ATOL_MM, GANTRY_TILT_TOL * span):
+            angle = math.degrees(math.atan2(lateral, span))
+            raise InvalidScan(
+                f"{what}: the slice positions drift {lateral:.3g} mm sideways over "
+                f"{span:.4g} mm ({angle:.2f} degrees off the slice normal): a gantry-tilted or "
+                "sheared series, which is not supported; resample it to an orthogonal grid "
+                "first"
+            )
         gaps = np.diff(proj[order])
         dup = int(np.argmin(gaps))
         if gaps[dup] <= _SLICE_SPACING_ATOL_MM:
             raise InvalidScan(
-                f"{what}: two slices at the same position ({ordered[dup].member.name!r} and "
-                f"{ordered[dup + 1].member.name!r})"
+                f"{what}: two slices at the same position ({_slice_name(ordered[dup])!r} and "
+                f"{_slice_name(ordered[dup + 1])!r})"
             )
         gap = float((proj[order][-1] - proj[order][0]) / (len(ordered) - 1))
         worst = float(np.max(np.abs(gaps - gap)))
@@ -207,7 +330,11 @@ def _order_dicom_slices(
                 f"{what}: non-uniform slice spacing (gaps from {gaps.min():.4g} to "
                 f"{gaps.max():.4g} mm; missing slices?)"
             )
-        return ordered, gap, origin
+        return _Ordered(ordered, gap, origin, directions, p0)
+    unknown = (
+        "the slices carry no ImagePositionPatient/ImageOrientationPatient: the patient frame "
+        "is unknown and taken as LPS, and the slice order comes from InstanceNumber"
+    )
     if all(s.instance is not None for s in slices):
         ordered = sorted(slices, key=lambda s: s.instance or 0)
         numbers = [s.instance for s in ordered]
@@ -221,23 +348,45 @@ def _order_dicom_slices(
             if first_position is None
             else (float(first_position[0]), float(first_position[1]), float(first_position[2]))
         )
-        return ordered, None, origin
+        return _Ordered(ordered, None, origin, None, None, (unknown,))
     if len(slices) == 1:
-        return slices, None, None
+        return _Ordered(slices, None, None, None, None, (unknown,))
     raise InvalidScan(
         f"{what}: slices have neither ImagePositionPatient/ImageOrientationPatient nor "
         "InstanceNumber; cannot order them"
     )
 
 
-def _dicom_pixels(member: Member, rows: int, cols: int) -> np.ndarray:
+def _check_decoder(ds: Any, name: str) -> None:
+    """Refuse, naming it, a compressed transfer syntax this server cannot decode."""
+    from pydicom.pixels import get_decoder
+
+    ts = ds.file_meta.get("TransferSyntaxUID")
+    if ts is None or not ts.is_compressed:
+        return
+    try:
+        available = get_decoder(ts).is_available
+    except NotImplementedError:
+        available = False
+    if not available:
+        raise InvalidScan(
+            f"{name!r}: the server lacks a decoder for {ts.name} ({ts}); ask the administrator "
+            "to install pylibjpeg with its libjpeg, openjpeg and rle plugins, or send the series "
+            "uncompressed"
+        )
+
+
+def _dicom_pixels(member: Member, rows: int, cols: int, n_frames: int = 1) -> np.ndarray:
     ds = _read_dicom(member, stop_before_pixels=False)
     if "PixelData" not in ds:
         raise InvalidScan(f"{member.name!r} has no pixel data")
-    bits = int(ds.get("BitsAllocated", 16) or 16)
+    bits = _dicom_int(ds, "BitsAllocated", member.name, 16)
     _check_expansion(
-        rows * cols * max(1, bits // 8), len(ds.PixelData), f"{member.name!r}: pixel data"
+        rows * cols * max(1, bits // 8) * n_frames,
+        len(ds.PixelData),
+        f"{member.name!r}: pixel data",
     )
+    _check_decoder(ds, member.name)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -246,28 +395,41 @@ def _dicom_pixels(member: Member, rows: int, cols: int) -> np.ndarray:
         raise InvalidScan(
             f"{member.name!r}: pixel data is truncated or cannot be decoded ({exc})"
         ) from exc
-    if arr.shape != (rows, cols):
-        raise InvalidScan(f"{member.name!r}: pixel data has shape {arr.shape}, not {rows}x{cols}")
+    expected = (rows, cols) if n_frames == 1 else (n_frames, rows, cols)
+    if arr.shape != expected:
+        shape = "x".join(map(str, expected))
+        raise InvalidScan(f"{member.name!r}: pixel data has shape {arr.shape}, not {shape}")
     return arr
 
 
 def _load_dicom_series(members: list[Member], what: str) -> Loaded:
     slices, first = _dicom_slices(members, what)
-    ordered, gap, origin = _order_dicom_slices(slices, what)
+    geo = _order_dicom_slices(slices, what)
+    ordered, gap, origin = geo.slices, geo.gap_mm, geo.origin_mm
     rows, cols = ordered[0].rows, ordered[0].cols
     _check_voxel_count((len(ordered), rows, cols), what)
     name = ordered[0].member.name
-    pixel = _dicom_floats(first, "PixelSpacing", 2, name)
+    ps = ordered[0].pixel_spacing
+    multi = ordered[0].frame is not None
+    notes = list(geo.warnings)
     if gap is None:
         # No positions to measure the gap: SpacingBetweenSlices, or for a lone slice its
         # thickness, is the best the file offers.
         gap = _dicom_float(first, "SpacingBetweenSlices", name)
         if gap is None and len(ordered) == 1:
             gap = _dicom_float(first, "SliceThickness", name)
+    if len(ordered) == 1:
+        notes.append(
+            f"a single DICOM slice: loaded as a one-slice slab ({gap:g} mm thick); a drilling "
+            "plan needs the whole series"
+            if gap is not None
+            else "a single DICOM slice: loaded as a one-slice slab; a drilling plan needs the "
+            "whole series"
+        )
     spacing = None
-    if pixel is not None and gap is not None:
+    if ps is not None and gap is not None:
         # PixelSpacing is (row spacing = along y, column spacing = along x).
-        spacing = _as_spacing((pixel[1], pixel[0], gap), what=f"{what}: DICOM spacing")
+        spacing = _as_spacing((ps[1], ps[0], gap), what=f"{what}: DICOM spacing")
     units: Literal["raw", "HU"] = "HU" if str(first.get("Modality", "")).upper() == "CT" else "raw"
     slopes = np.array([s.slope for s in ordered])
     intercepts = np.array([s.intercept for s in ordered])
@@ -275,11 +437,17 @@ def _load_dicom_series(members: list[Member], what: str) -> Loaded:
     integral = bool(
         (slopes == np.round(slopes)).all() and (intercepts == np.round(intercepts)).all()
     )
-    first_arr = _dicom_pixels(ordered[0].member, rows, cols)
+    frames = _dicom_pixels(ordered[0].member, rows, cols, len(ordered)) if multi else None
+    first_arr = frames[ordered[0].frame or 0] if frames is not None else None
+    if first_arr is None:
+        first_arr = _dicom_pixels(ordered[0].member, rows, cols)
     dtype = first_arr.dtype if not rescale else (np.int32 if integral else np.float32)
     out = np.empty((len(ordered), rows, cols), dtype=dtype)
     for k, s in enumerate(ordered):
-        arr = first_arr if k == 0 else _dicom_pixels(s.member, rows, cols)
+        if frames is not None:
+            arr = frames[s.frame or 0]
+        else:
+            arr = first_arr if k == 0 else _dicom_pixels(s.member, rows, cols)
         if not rescale:
             out[k] = arr
         elif integral:
@@ -290,7 +458,16 @@ def _load_dicom_series(members: list[Member], what: str) -> Loaded:
         info = np.iinfo(np.int16)
         if out.min() >= info.min and out.max() <= info.max:
             out = out.astype(np.int16)
-    return Loaded(out, spacing, origin, units)
+    return Loaded(
+        out,
+        spacing,
+        origin,
+        units,
+        directions_lps=geo.directions_lps,
+        corner_lps_mm=geo.corner_lps_mm,
+        frame_source="dicom" if geo.directions_lps is not None else "assumed",
+        warnings=tuple(notes),
+    )
 
 
 def sniff(path: object, head: bytes) -> bool:

@@ -35,6 +35,7 @@ from services.scan.volume import (
     Volume,
     _as_origin,
     _as_spacing,
+    patient_transform,
     volume_from_array,
 )
 
@@ -182,11 +183,20 @@ def load_volume(
     final_spacing = spacing or loaded.spacing_mm
     if final_spacing is None:
         raise InvalidScan(f"{p.name} does not say its voxel size; give spacing_mm (mm)")
+    final_origin = origin or loaded.origin_mm or (0.0, 0.0, 0.0)
+    patient_T_image = None
+    if loaded.directions_lps is not None and loaded.corner_lps_mm is not None:
+        patient_T_image = patient_transform(
+            loaded.directions_lps, loaded.corner_lps_mm, final_origin
+        )
     return volume_from_array(
         loaded.data,
         spacing_mm=final_spacing,
-        origin_mm=origin or loaded.origin_mm or (0.0, 0.0, 0.0),
+        origin_mm=final_origin,
         units=loaded.units,
+        patient_T_image=patient_T_image,
+        frame_source=loaded.frame_source if patient_T_image is not None else "assumed",
+        warnings=loaded.warnings,
     )
 
 

@@ -19,7 +19,7 @@ from typing import IO, Any, Literal
 import numpy as np
 
 from services.errors import InvalidScan
-from services.scan.volume import _check_expansion
+from services.scan.volume import FrameSource, _check_expansion
 
 _ZIP_MAGIC = b"PK\x03\x04"
 #: Largest total uncompressed size of a zip of slices (guards against zip bombs).
@@ -50,6 +50,12 @@ class Loaded:
     spacing_mm: tuple[float, float, float] | None = None
     origin_mm: tuple[float, float, float] | None = None
     units: Literal["raw", "HU"] = "raw"
+    #: Unit vectors, as columns, of the image x, y and z axes in patient LPS (None: unknown).
+    directions_lps: np.ndarray | None = None
+    #: Patient LPS position of voxel (0, 0, 0)'s centre, mm (with ``directions_lps``).
+    corner_lps_mm: np.ndarray | None = None
+    frame_source: FrameSource = "assumed"
+    warnings: tuple[str, ...] = ()
 
 
 def _natural_key(name: str) -> list[Any]:

@@ -67,8 +67,49 @@ def _imagej_spacing(tif: Any) -> tuple[float, float, float] | None:
         return None
 
 
+def _ome_spacing(tif: Any) -> tuple[float, float, float] | None:
+    """``(sx, sy, sz)`` in mm from OME-XML ``Pixels`` PhysicalSize{X,Y,Z} (default unit um)."""
+    if not getattr(tif, "is_ome", False):
+        return None
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.fromstring(tif.ome_metadata or "")
+    except ET.ParseError:
+        return None
+    pixels = next((el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"), None)
+    if pixels is None:
+        return None
+    sizes = []
+    for axis in "XYZ":
+        value = pixels.get(f"PhysicalSize{axis}")
+        scale = _LENGTH_UNITS_MM.get(pixels.get(f"PhysicalSize{axis}Unit", "µm").lower())
+        if value is None or scale is None:
+            return None
+        try:
+            sizes.append(float(value) * scale)
+        except ValueError:
+            return None
+    try:
+        return _as_spacing(sizes)
+    except InvalidScan:
+        return None
+
+
+def _compression_name(page: Any) -> str:
+    comp = getattr(page, "compression", None)
+    return str(getattr(comp, "name", comp))
+
+
+def _no_decoder(name: str, compression: str, exc: Exception) -> InvalidScan:
+    return InvalidScan(
+        f"TIFF {name!r}: the server lacks a decoder for {compression} compression ({exc}); "
+        "ask the administrator to install imagecodecs, or send the scan uncompressed"
+    )
+
+
 def _read_tiff(member: Member) -> tuple[np.ndarray, tuple[float, float, float] | None]:
-    """A 2-D or 3-D greyscale array from one TIFF file, and its ImageJ spacing if any."""
+    """A 2-D or 3-D greyscale array from one TIFF file, and its ImageJ or OME spacing if any."""
     import tifffile
 
     with member.open() as fh:
@@ -101,8 +142,16 @@ def _read_tiff(member: Member) -> tuple[np.ndarray, tuple[float, float, float] |
                     fh.seek(0, io.SEEK_END),
                     f"TIFF {member.name!r}",
                 )
-                data = np.asarray(series.asarray())
-                spacing = _imagej_spacing(tif)
+                compression = _compression_name(tif.pages[0])
+                try:
+                    data = np.asarray(series.asarray())
+                except ImportError as exc:  # tifffile imports its codecs (imagecodecs) lazily
+                    raise _no_decoder(member.name, compression, exc) from exc
+                except ValueError as exc:
+                    if "imagecodecs" in str(exc) or "requires" in str(exc):
+                        raise _no_decoder(member.name, compression, exc) from exc
+                    raise
+                spacing = _imagej_spacing(tif) or _ome_spacing(tif)
         except InvalidScan:
             raise
         except (

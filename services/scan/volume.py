@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -37,6 +37,9 @@ MAX_EXPANSION = 200
 _EXPANSION_FLOOR_BYTES = 256 * 2**20
 
 
+#: Where a volume's ``patient_T_image`` came from: the DICOM geometry, the NIfTI sform/qform, or
+#: nowhere (identity assumed: TIFF, NumPy, point clouds, files without orientation).
+FrameSource = Literal["dicom", "nifti", "assumed"]
 SpacingLike = float | Sequence[float] | np.ndarray
 
 
@@ -56,12 +59,24 @@ class Volume:
     origin_mm : tuple of 3 floats
         Centre of voxel (0, 0, 0) in mm, ``(x, y, z)``.
     units : {"raw", "HU"}
+    patient_T_image : ndarray, shape (4, 4)
+        Maps image-frame points (mm, homogeneous) to the patient frame, LPS in mm (the DICOM
+        convention): ``p_lps = patient_T_image @ [x, y, z, 1]``. Identity when unknown.
+    frame_source : {"dicom", "nifti", "assumed"}
+        Where ``patient_T_image`` came from; ``"assumed"``: the file says nothing of the
+        patient's orientation and the image frame is taken as LPS.
+    warnings : tuple of str
+        Plain sentences about what was read but may surprise (a single slice, a header that
+        disagrees with itself).
     """
 
     data: np.ndarray
     spacing_mm: tuple[float, float, float]
     origin_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     units: Literal["raw", "HU"] = "raw"
+    patient_T_image: np.ndarray = field(default_factory=lambda: np.eye(4))
+    frame_source: FrameSource = "assumed"
+    warnings: tuple[str, ...] = ()
 
     @property
     def voxel_volume_mm3(self) -> float:
@@ -206,6 +221,9 @@ def volume_from_array(
     spacing_mm: SpacingLike,
     origin_mm: Sequence[float] = (0.0, 0.0, 0.0),
     units: Literal["raw", "HU"] = "raw",
+    patient_T_image: np.ndarray | None = None,
+    frame_source: FrameSource = "assumed",
+    warnings: Sequence[str] = (),
 ) -> Volume:
     """A validated :class:`Volume` from an array.
 
@@ -219,6 +237,10 @@ def volume_from_array(
     origin_mm : 3 floats
         Centre of voxel (0, 0, 0) in mm, ``(x, y, z)``.
     units : {"raw", "HU"}
+    patient_T_image : ndarray, shape (4, 4), optional
+        Image frame -> patient LPS (mm); default identity (see :class:`Volume`).
+    frame_source : {"dicom", "nifti", "assumed"}
+    warnings : sequence of str
 
     Returns
     -------
@@ -253,4 +275,45 @@ def volume_from_array(
     _check_voxel_count(arr.shape, "the volume")
     arr = np.ascontiguousarray(_numeric_data(arr, "the volume"))
     _check_finite(arr, "the volume")
-    return Volume(data=arr, spacing_mm=spacing, origin_mm=origin, units=units)
+    if frame_source not in ("dicom", "nifti", "assumed"):
+        raise InvalidScan(f"frame_source must be dicom, nifti or assumed, got {frame_source!r}")
+    return Volume(
+        data=arr,
+        spacing_mm=spacing,
+        origin_mm=origin,
+        units=units,
+        patient_T_image=np.eye(4) if patient_T_image is None else as_transform(patient_T_image),
+        frame_source=frame_source,
+        warnings=tuple(str(w) for w in warnings),
+    )
+
+
+def as_transform(value: object, *, what: str = "patient_T_image") -> np.ndarray:
+    """A validated 4x4 affine (finite, last row 0 0 0 1, invertible 3x3), float64 copy."""
+    try:
+        m = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidScan(f"{what} must be a 4x4 matrix of numbers") from exc
+    if m.shape != (4, 4) or not np.isfinite(m).all():
+        raise InvalidScan(f"{what} must be a 4x4 matrix of finite numbers, got shape {m.shape}")
+    if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0), atol=1e-9):
+        raise InvalidScan(f"{what}: last row must be 0 0 0 1, got {m[3].tolist()}")
+    if abs(float(np.linalg.det(m[:3, :3]))) < 1e-9:
+        raise InvalidScan(f"{what}: the 3x3 part is singular")
+    return m
+
+
+def patient_transform(
+    directions_lps: np.ndarray, corner_lps_mm: np.ndarray, origin_mm: Sequence[float]
+) -> np.ndarray:
+    """``patient_T_image`` from the axes' directions and voxel (0, 0, 0)'s patient position.
+
+    The image point ``origin_mm`` (voxel (0, 0, 0)'s centre) maps to ``corner_lps_mm`` and a
+    step along image axis ``a`` moves along column ``a`` of ``directions_lps``:
+    ``p = corner + D (x - origin)``.
+    """
+    d = np.asarray(directions_lps, dtype=np.float64)
+    m = np.eye(4)
+    m[:3, :3] = d
+    m[:3, 3] = np.asarray(corner_lps_mm, dtype=np.float64) - d @ np.asarray(origin_mm, float)
+    return m
