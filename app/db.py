@@ -16,6 +16,9 @@ from sqlalchemy import (
     Text,
     create_engine,
     event,
+    inspect,
+    text,
+    update,
 )
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -41,6 +44,10 @@ class ScanRow(Base):
     n_points: Mapped[int] = mapped_column(Integer)
     meta: Mapped[dict[str, Any]] = mapped_column(JSON)
     """bounds_mm, spacing_mm, origin_mm, threshold, units, point_volume_mm3, phantom spec/truth."""
+    patient_T_image: Mapped[list[Any]] = mapped_column("patient_t_image", JSON)
+    """4x4 image frame -> patient LPS (mm), rows; identity when the file says nothing."""
+    frame_source: Mapped[str] = mapped_column(String(16), default="assumed")
+    """Where patient_T_image came from: dicom | nifti | assumed."""
 
 
 class PlanRow(Base):
@@ -135,4 +142,37 @@ def make_engine(url: str) -> Engine:
     else:
         engine = create_engine(url, pool_pre_ping=True)
     Base.metadata.create_all(engine)
+    _migrate_scan_frames(engine)
     return engine
+
+
+IDENTITY_4X4: list[list[float]] = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+]
+
+
+def _migrate_scan_frames(engine: Engine) -> None:
+    """Give a database made before scans had frames its two columns; old rows: identity, assumed.
+
+    Those rows were stored with the image frame taken as patient LPS, which is what identity
+    and ``assumed`` say; nothing stored changes meaning.
+    """
+    columns = {c["name"] for c in inspect(engine).get_columns("scans")}
+    with engine.begin() as conn:
+        if "patient_t_image" not in columns:
+            conn.execute(text("ALTER TABLE scans ADD COLUMN patient_t_image JSON"))
+        if "frame_source" not in columns:
+            conn.execute(text("ALTER TABLE scans ADD COLUMN frame_source VARCHAR(16)"))
+        conn.execute(
+            update(ScanRow.__table__)  # type: ignore[arg-type]
+            .where(ScanRow.__table__.c.patient_t_image.is_(None))
+            .values(patient_t_image=IDENTITY_4X4)
+        )
+        conn.execute(
+            update(ScanRow.__table__)  # type: ignore[arg-type]
+            .where(ScanRow.__table__.c.frame_source.is_(None))
+            .values(frame_source="assumed")
+        )

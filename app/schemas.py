@@ -101,6 +101,16 @@ class ScanOut(BaseModel):
     ground_truth: dict[str, Any] | None = Field(
         default=None, description="phantoms only: the layer surfaces"
     )
+    patient_T_image: list[list[float]] = Field(
+        description="4x4 rows: image frame -> patient LPS (mm), the DICOM convention"
+    )
+    frame_source: Literal["dicom", "nifti", "assumed"] = Field(
+        description="where patient_T_image came from; 'assumed': the file has no patient "
+        "orientation and the image frame is taken as LPS (left-right not verified)"
+    )
+    warnings: list[str] = Field(
+        default_factory=list, description="what was read but may surprise (plain sentences)"
+    )
 
 
 _PH = phantom.PhantomSpec()

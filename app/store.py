@@ -26,7 +26,16 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import PlanRow, RunRow, SampleRow, ScanRow, TransitionRow, make_engine, utcnow
+from app.db import (
+    IDENTITY_4X4,
+    PlanRow,
+    RunRow,
+    SampleRow,
+    ScanRow,
+    TransitionRow,
+    make_engine,
+    utcnow,
+)
 from services import phantom, scan
 from services.errors import DomainError
 from services.path import CloudIndex
@@ -73,6 +82,7 @@ def cloud_meta(cloud: scan.PointCloud, volume: scan.Volume | None) -> dict[str, 
         "units": None if volume is None else volume.units,
         "threshold": cloud.threshold,
         "point_volume_mm3": cloud.point_volume_mm3,
+        "warnings": [] if volume is None else list(volume.warnings),
     }
 
 
@@ -217,6 +227,8 @@ class Store:
         (staging / "meta.json").write_text(json.dumps(meta))
         final = self.scans_dir / scan_id
         staging.rename(final)
+        # A phantom and a ready cloud have no patient: identity, marked assumed.
+        frame = volume if volume is not None and kind == "volume" else None
         row = ScanRow(
             id=scan_id,
             name=name,
@@ -225,6 +237,10 @@ class Store:
             sha256=sha256,
             n_points=cloud.n_points,
             meta=meta,
+            patient_T_image=(
+                IDENTITY_4X4 if frame is None else np.asarray(frame.patient_T_image).tolist()
+            ),
+            frame_source="assumed" if frame is None else frame.frame_source,
             created_at=utcnow(),
         )
         try:
@@ -246,6 +262,11 @@ class Store:
 
     def scan(self, scan_id: str) -> ScanRow:
         return self._get(ScanRow, scan_id, "scan")
+
+    def patient_T_image(self, scan_id: str) -> np.ndarray:
+        """The scan's 4x4 image -> patient LPS transform (identity for old or assumed rows)."""
+        row = self.scan(scan_id)
+        return np.asarray(row.patient_T_image or IDENTITY_4X4, dtype=np.float64)
 
     def scans(self) -> list[ScanRow]:
         with self.sessions() as s:

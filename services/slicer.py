@@ -7,12 +7,13 @@ The file follows Slicer's markups schema v1.0.3 (:data:`SCHEMA_URL`), as Slicer 
 
 Choices fixed here:
 
-- **Frames.** The image frame *is* the LPS patient frame: a DICOM series' image frame is the
-  patient frame for an axial series (see :mod:`services.scan`), which is the frame Slicer's
-  files use by default. Export writes image-frame coordinates unchanged with
-  ``"coordinateSystem": "LPS"`` (or negates x and y for ``"RAS"``); import reads either
-  system and maps RAS to LPS by negating x and y. Units ``mm`` and ``um`` are read (``um``
-  divided by 1000), also in the DICOM code form ``["mm", "UCUM", "millimeter"]``.
+- **Frames.** A markup is in the patient frame (LPS, the DICOM convention, or RAS, as
+  Slicer's scene is), never in bonedrill's image frame: export maps the image-frame path
+  through the scan's ``patient_T_image`` (see :mod:`services.scan`) to LPS, and negates x and
+  y for ``"RAS"``; import reads either system, maps RAS to LPS by negating x and y, then
+  brings the points back to the image frame with the inverse of ``patient_T_image``. Units
+  ``mm`` and ``um`` are read (``um`` divided by 1000), also in the DICOM code form
+  ``["mm", "UCUM", "millimeter"]``.
 - **Line.** ``markups[0]`` is a Line with two control points: the entry (label ``entry``,
   id ``"1"``) and the target (label ``target``, id ``"2"``). Import takes the first Line
   markup of the file and its first two *defined* control points, in file order, as entry and
@@ -35,7 +36,14 @@ import numpy as np
 from services.errors import InvalidPath
 from services.geometry import ScrewPath, as_xyz
 
-__all__ = ["SCHEMA_URL", "SlicerLine", "path_from_markups", "path_to_markups"]
+__all__ = [
+    "SCHEMA_URL",
+    "SlicerLine",
+    "image_to_patient",
+    "path_from_markups",
+    "path_to_markups",
+    "patient_to_image",
+]
 
 SCHEMA_URL = (
     "https://raw.githubusercontent.com/slicer/slicer/main/Modules/Loadable/Markups/"
@@ -58,13 +66,42 @@ class SlicerLine:
     Attributes
     ----------
     path : ScrewPath
-        Entry and target in the image (LPS) frame, mm.
+        Entry and target in the image frame, mm.
+    entry_lps_mm, target_lps_mm : ndarray, shape (3,)
+        The same points as the file has them, in patient LPS (mm).
     name : str
         The markup's name ("" when the file has none).
     """
 
     path: ScrewPath
     name: str
+    entry_lps_mm: np.ndarray
+    target_lps_mm: np.ndarray
+
+
+def _transform(patient_T_image: np.ndarray | None) -> np.ndarray:
+    if patient_T_image is None:
+        return np.eye(4)
+    m = np.asarray(patient_T_image, dtype=np.float64)
+    if m.shape != (4, 4) or not np.isfinite(m).all():
+        raise InvalidPath("patient_T_image must be a finite 4x4 matrix")
+    if not np.allclose(m[3], (0, 0, 0, 1)) or abs(float(np.linalg.det(m[:3, :3]))) < 1e-9:
+        raise InvalidPath("patient_T_image must be an invertible affine (last row 0 0 0 1)")
+    return m
+
+
+def image_to_patient(points_mm: np.ndarray, patient_T_image: np.ndarray | None) -> np.ndarray:
+    """Image-frame points ``(..., 3)`` in mm -> patient LPS (mm)."""
+    m = _transform(patient_T_image)
+    p = np.asarray(points_mm, dtype=np.float64)
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def patient_to_image(points_lps_mm: np.ndarray, patient_T_image: np.ndarray | None) -> np.ndarray:
+    """Patient LPS points ``(..., 3)`` in mm -> the image frame (mm)."""
+    m = _transform(patient_T_image)
+    p = np.asarray(points_lps_mm, dtype=np.float64)
+    return np.linalg.solve(m[:3, :3], (p - m[:3, 3]).T).T
 
 
 def _control_point(
@@ -106,13 +143,14 @@ def path_to_markups(
     name: str = "screw path",
     boundaries_mm: Mapping[str, float | None] | None = None,
     coordinate_system: Literal["LPS", "RAS"] = "LPS",
+    patient_T_image: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """The path as a Slicer markups document (a JSON-ready dict, schema v1.0.3).
 
     Parameters
     ----------
     path : ScrewPath
-        Entry and target in the image frame (mm), taken as LPS.
+        Entry and target in the image frame (mm).
     name : str
         Name of the Line markup as Slicer shows it.
     boundaries_mm : mapping of "B1".."B4" to depth (mm) or None, optional
@@ -120,6 +158,9 @@ def path_to_markups(
         markup named ``"<name> boundaries"``. None or no finite value: no second markup.
     coordinate_system : {"LPS", "RAS"}
         System of the written positions (LPS unchanged, RAS with x and y negated).
+    patient_T_image : ndarray, shape (4, 4), optional
+        The scan's image -> patient LPS transform; None means identity (a scan whose frame
+        is assumed).
 
     Returns
     -------
@@ -135,6 +176,11 @@ def path_to_markups(
         raise InvalidPath(f"coordinate_system must be 'LPS' or 'RAS', got {coordinate_system!r}")
     flip = _RAS_FROM_LPS if coordinate_system == "RAS" else np.ones(3)
     orientation = _ORIENTATION_RAS if coordinate_system == "RAS" else _ORIENTATION_LPS
+    m = _transform(patient_T_image)
+
+    def written(p_image: np.ndarray) -> np.ndarray:
+        return image_to_patient(p_image, m) * flip
+
     line = {
         "type": "Line",
         "name": name,
@@ -145,8 +191,8 @@ def path_to_markups(
         "labelFormat": "%N-%d",
         "lastUsedControlPointNumber": 2,
         "controlPoints": [
-            _control_point("1", "entry", path.entry * flip, orientation, "screw path entry E"),
-            _control_point("2", "target", path.target * flip, orientation, "screw path target T"),
+            _control_point("1", "entry", written(path.entry), orientation, "screw path entry E"),
+            _control_point("2", "target", written(path.target), orientation, "screw path target T"),
         ],
         "measurements": [
             {
@@ -168,7 +214,7 @@ def path_to_markups(
             continue
         if not math.isfinite(depth):
             raise InvalidPath(f"boundary {key} depth must be finite, got {depth!r}")
-        p = path.point_at(float(depth)) * flip
+        p = written(path.point_at(float(depth)))
         points.append(
             _control_point(
                 str(len(points) + 1), key, p, orientation, f"depth {float(depth):.3f} mm"
@@ -219,19 +265,24 @@ def _position(cp: Mapping[str, Any], k: int) -> np.ndarray:
     return p
 
 
-def path_from_markups(doc: Mapping[str, Any]) -> SlicerLine:
+def path_from_markups(
+    doc: Mapping[str, Any], *, patient_T_image: np.ndarray | None = None
+) -> SlicerLine:
     """The screw path of a Slicer markups document's first Line markup.
 
     Parameters
     ----------
     doc : mapping
         A parsed ``.mrk.json`` (schema v1.0.x).
+    patient_T_image : ndarray, shape (4, 4), optional
+        The scan's image -> patient LPS transform (None: identity); the file's patient
+        points are brought into the image frame with its inverse.
 
     Returns
     -------
     SlicerLine
-        Entry = the Line's first defined control point, target = the second, in the LPS
-        (image) frame and mm.
+        Entry = the Line's first defined control point, target = the second, in the image
+        frame and mm (and as read, in LPS).
 
     Raises
     ------
@@ -264,6 +315,13 @@ def path_from_markups(doc: Mapping[str, Any]) -> SlicerLine:
             f"the Line markup needs two defined control points (entry, target), has {len(defined)}"
         )
     flip = _RAS_FROM_LPS if system == "RAS" else np.ones(3)
-    entry, target = (_position(cp, k) * scale * flip for k, cp in defined[:2])
+    entry_lps, target_lps = (_position(cp, k) * scale * flip for k, cp in defined[:2])
+    m = _transform(patient_T_image)
+    entry, target = patient_to_image(np.stack([entry_lps, target_lps]), m)
     name = line.get("name", "")
-    return SlicerLine(path=ScrewPath(as_xyz(entry), as_xyz(target)), name=str(name or ""))
+    return SlicerLine(
+        path=ScrewPath(as_xyz(entry), as_xyz(target)),
+        name=str(name or ""),
+        entry_lps_mm=entry_lps,
+        target_lps_mm=target_lps,
+    )

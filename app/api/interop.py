@@ -78,7 +78,7 @@ def export_slicer(
     store: StoreDep,
     coordinate_system: Annotated[Literal["LPS", "RAS"], Query()] = "LPS",
 ) -> Response:
-    """The plan's path as a Slicer Line markup, with the found boundaries as a point list."""
+    """The plan's path as a Slicer Line markup (patient frame), with the found boundaries."""
     row = store.plan(plan_id)
     params = schemas.PlanParams.model_validate(row.params)
     boundaries = (row.simulation or {}).get("boundaries_mm") or {}
@@ -87,6 +87,7 @@ def export_slicer(
         name=row.name or f"plan {plan_id[:8]}",
         boundaries_mm=boundaries,
         coordinate_system=coordinate_system,
+        patient_T_image=store.patient_T_image(row.scan_id),
     )
     return Response(
         json.dumps(doc, indent=2, allow_nan=False),
@@ -98,7 +99,9 @@ def export_slicer(
 @router.post("/api/plans/import-slicer", status_code=status.HTTP_201_CREATED)
 def import_slicer(body: SlicerImportIn, store: StoreDep, sims: SimsDep) -> schemas.PlanOut:
     """A new plan on a scan from a Slicer Line markup (entry = first point, target = second)."""
-    line = slicer.path_from_markups(body.document)
+    line = slicer.path_from_markups(
+        body.document, patient_T_image=store.patient_T_image(body.scan_id)
+    )
     plan_in = schemas.PlanIn(
         scan_id=body.scan_id,
         name=(body.name if body.name is not None else line.name)[:255],

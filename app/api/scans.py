@@ -10,7 +10,7 @@ import numpy as np
 from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile, status
 
 from app import schemas
-from app.db import ScanRow
+from app.db import IDENTITY_4X4, ScanRow
 from app.deps import StoreDep
 from app.store import safe_filename
 from services.phantom import PhantomSpec
@@ -37,6 +37,9 @@ def scan_out(row: ScanRow) -> schemas.ScanOut:
         units=m.get("units"),
         point_volume_mm3=m.get("point_volume_mm3"),
         ground_truth=m.get("ground_truth"),
+        patient_T_image=row.patient_T_image or IDENTITY_4X4,
+        frame_source=row.frame_source or "assumed",  # type: ignore[arg-type]
+        warnings=m.get("warnings") or [],
     )
 
 

@@ -12,9 +12,12 @@ For every run that received samples since the last tick it sends, at ``rate_hz``
   complete a right-handed frame, and the translation is ``E + depth u``.
 
 Frames: when the plan is registered (``bone_T_image``), the tip is in the bone (tracker /
-robot) frame, ``"frame": "bone"``; otherwise in the image frame written as Slicer's RAS
-(x and y negated: the image frame is LPS, see :mod:`services.slicer`), ``"frame": "RAS"``,
-so the tip moves along the Line markup exported for the same plan.
+robot) frame, ``"frame": "bone"``; otherwise in the patient frame written as Slicer's RAS: the
+image-frame tip is mapped through the scan's ``patient_T_image`` to LPS, then x and y are
+negated, so the tip moves along the Line markup exported for the same plan (see
+:mod:`services.slicer`). ``"frame"`` is ``"RAS"`` when the scan's file gave its patient
+orientation (DICOM, NIfTI) and ``"RAS-assumed"`` when it did not (TIFF, NumPy, clouds,
+phantoms: the image frame is taken as LPS, left and right unverified).
 
 Meant for one drilling at a time: with several live runs, the devices carry the last one
 published. Off by default: the app starts it only when a port is configured (see
@@ -51,15 +54,20 @@ _MAX_BUFFER = 1 << 20  # bytes queued for a slow client before its messages are 
 
 @dataclass(frozen=True)
 class PlanGeometry:
-    """What the tip transform needs of a plan: its path and, when registered, bone_T_image."""
+    """What the tip transform needs of a plan: its path, its scan's patient_T_image and, when
+    registered, bone_T_image."""
 
     entry_mm: np.ndarray
     axis: np.ndarray
     bone_T_image: np.ndarray | None
+    patient_T_image: np.ndarray | None = None
+    frame_source: str = "assumed"
 
     @property
     def frame(self) -> str:
-        return "RAS" if self.bone_T_image is None else "bone"
+        if self.bone_T_image is not None:
+            return "bone"
+        return "RAS-assumed" if self.frame_source == "assumed" else "RAS"
 
 
 def tip_matrix(geom: PlanGeometry, depth_mm: float) -> np.ndarray:
@@ -68,16 +76,26 @@ def tip_matrix(geom: PlanGeometry, depth_mm: float) -> np.ndarray:
     Returns
     -------
     ndarray, shape (4, 4)
-        In the bone frame when registered, else in RAS (the image frame with x, y negated).
+        In the bone frame when registered, else in patient RAS (``patient_T_image`` then x
+        and y negated). Always a proper rigid pose: the z axis is the drilling direction in
+        the output frame, even when ``patient_T_image`` mirrors the image (a NIfTI stored
+        radiologically).
     """
-    e1, e2, n = orthonormal_frame(geom.axis)
+    tip_image = geom.entry_mm + depth_mm * geom.axis
+    if geom.bone_T_image is not None:
+        e1, e2, n = orthonormal_frame(geom.axis)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2] = e1, e2, n
+        m[:3, 3] = tip_image
+        return geom.bone_T_image @ m
+    patient = np.eye(4) if geom.patient_T_image is None else geom.patient_T_image
+    to_ras = _RAS_FROM_LPS @ patient
+    axis = to_ras[:3, :3] @ geom.axis
+    e1, e2, n = orthonormal_frame(axis / np.linalg.norm(axis))
     m = np.eye(4)
     m[:3, 0], m[:3, 1], m[:3, 2] = e1, e2, n
-    m[:3, 3] = geom.entry_mm + depth_mm * geom.axis
-    if geom.bone_T_image is not None:
-        return geom.bone_T_image @ m
-    # LPS -> RAS negates x and y: a rotation by pi about z, so the pose stays a rigid one.
-    return _RAS_FROM_LPS @ m
+    m[:3, 3] = to_ras[:3, :3] @ tip_image + to_ras[:3, 3]
+    return m
 
 
 class IgtlPublisher:
@@ -158,7 +176,14 @@ class IgtlPublisher:
             row = self.manager.store.plan(plan_id)
             path = planning.path_of(schemas.PlanParams.model_validate(row.params))
             bone = None if row.bone_T_image is None else np.asarray(row.bone_T_image, float)
-            geom = PlanGeometry(path.entry, path.axis, bone)
+            scan_row = self.manager.store.scan(row.scan_id)
+            geom = PlanGeometry(
+                path.entry,
+                path.axis,
+                bone,
+                self.manager.store.patient_T_image(row.scan_id),
+                scan_row.frame_source or "assumed",
+            )
             self._geometry[plan_id] = geom
         return geom
 

@@ -355,9 +355,32 @@ def test_igtl_publishes_state_and_tip_of_a_live_run(tmp_path: Path) -> None:
 def test_igtl_tip_without_registration_is_in_ras() -> None:
     from app.bridges import igtl
 
+    # An assumed frame (identity): LPS -> RAS negates x and y, and the name says assumed.
     geom = igtl.PlanGeometry(np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.6, 0.8]), None)
-    assert geom.frame == "RAS"
+    assert geom.frame == "RAS-assumed"
     m = igtl.tip_matrix(geom, 5.0)
     np.testing.assert_allclose(m[:3, 3], [-1.0, -(2.0 + 3.0), 3.0 + 4.0])
     np.testing.assert_allclose(m[:3, 2], [0.0, -0.6, 0.8])
+    assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0)
+
+
+def test_igtl_tip_goes_through_patient_T_image() -> None:
+    """A prone series (IOP -1,0,0,0,-1,0) and a mirrored NIfTI: the tip lands where the
+    patient is, computed here by hand, and the pose stays a proper rotation."""
+    from app.bridges import igtl
+
+    entry, axis, depth = np.array([10.0, 20.0, 30.0]), np.array([0.0, 0.6, 0.8]), 5.0
+    tip_image = entry + depth * axis
+    prone = np.diag([-1.0, -1.0, 1.0, 1.0])
+    prone[:3, 3] = [100.0, 50.0, -20.0]
+    geom = igtl.PlanGeometry(entry, axis, None, prone, "dicom")
+    assert geom.frame == "RAS"
+    m = igtl.tip_matrix(geom, depth)
+    lps = np.array([-tip_image[0] + 100.0, -tip_image[1] + 50.0, tip_image[2] - 20.0])
+    np.testing.assert_allclose(m[:3, 3], [-lps[0], -lps[1], lps[2]], atol=1e-12)
+    np.testing.assert_allclose(m[:3, 2], [0.0, 0.6, 0.8], atol=1e-12)  # two flips cancel
+    mirror = np.diag([1.0, -1.0, 1.0, 1.0])  # det -1: x_ras = -x, y_ras = -y * -1 = y
+    m = igtl.tip_matrix(igtl.PlanGeometry(entry, axis, None, mirror, "nifti"), depth)
+    np.testing.assert_allclose(m[:3, 3], [-tip_image[0], tip_image[1], tip_image[2]])
+    np.testing.assert_allclose(m[:3, 2], [0.0, 0.6, 0.8], atol=1e-12)
     assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0)
