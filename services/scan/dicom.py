@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
 from services.errors import InvalidScan
 from services.scan.sources import Loaded, Member
 from services.scan.volume import _as_spacing, _check_expansion, _check_voxel_count
+
+_T = TypeVar("_T")
 
 #: Largest relative difference between DICOM slice gaps before a series is refused.
 SLICE_SPACING_RTOL = 0.01
@@ -74,7 +77,7 @@ def _read_dicom(member: Member, *, stop_before_pixels: bool) -> Any:
     return ds
 
 
-def _dicom_floats(ds: Any, keyword: str, n: int, name: str) -> np.ndarray | None:
+def _dicom_floats_unchecked(ds: Any, keyword: str, n: int, name: str) -> np.ndarray | None:
     if keyword not in ds or ds[keyword].value is None or ds[keyword].value == "":
         return None
     try:
@@ -86,7 +89,7 @@ def _dicom_floats(ds: Any, keyword: str, n: int, name: str) -> np.ndarray | None
     return arr
 
 
-def _dicom_float(ds: Any, keyword: str, name: str) -> float | None:
+def _dicom_float_unchecked(ds: Any, keyword: str, name: str) -> float | None:
     value = ds.get(keyword)
     if value is None or value == "":
         return None
@@ -99,7 +102,7 @@ def _dicom_float(ds: Any, keyword: str, name: str) -> float | None:
     return out
 
 
-def _dicom_int(ds: Any, keyword: str, name: str, default: int) -> int:
+def _dicom_int_unchecked(ds: Any, keyword: str, name: str, default: int) -> int:
     value = ds.get(keyword)
     if value is None or value == "":
         return default
@@ -107,6 +110,23 @@ def _dicom_int(ds: Any, keyword: str, name: str, default: int) -> int:
         return int(value)
     except (TypeError, ValueError) as exc:
         raise InvalidScan(f"{name!r}: {keyword} is not a whole number ({value!r})") from exc
+
+
+def _quiet(fn: Callable[..., _T]) -> Callable[..., _T]:
+    """pydicom warns while it converts a malformed value (``IS '1A'``); the value is checked
+    here and refused with a message, so the warning is noise (and an error under pytest)."""
+
+    def call(*args: Any) -> _T:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return fn(*args)
+
+    return call
+
+
+_dicom_floats = _quiet(_dicom_floats_unchecked)
+_dicom_float = _quiet(_dicom_float_unchecked)
+_dicom_int = _quiet(_dicom_int_unchecked)
 
 
 #: Largest in-plane drift of the slice positions, per mm along the normal, before a series is
@@ -376,6 +396,11 @@ def _check_decoder(ds: Any, name: str) -> None:
         )
 
 
+def _syntax_name(ds: Any) -> str:
+    ts = ds.file_meta.get("TransferSyntaxUID")
+    return "its transfer syntax" if ts is None else str(ts.name)
+
+
 def _dicom_pixels(member: Member, rows: int, cols: int, n_frames: int = 1) -> np.ndarray:
     ds = _read_dicom(member, stop_before_pixels=False)
     if "PixelData" not in ds:
@@ -393,7 +418,8 @@ def _dicom_pixels(member: Member, rows: int, cols: int, n_frames: int = 1) -> np
             arr = np.asarray(ds.pixel_array)
     except (ValueError, RuntimeError, NotImplementedError, AttributeError, TypeError) as exc:
         raise InvalidScan(
-            f"{member.name!r}: pixel data is truncated or cannot be decoded ({exc})"
+            f"{member.name!r}: pixel data cannot be decoded: truncated, corrupt, or a variant "
+            f"of {_syntax_name(ds)} the installed decoders do not handle ({exc})"
         ) from exc
     expected = (rows, cols) if n_frames == 1 else (n_frames, rows, cols)
     if arr.shape != expected:

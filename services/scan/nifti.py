@@ -37,6 +37,10 @@ def _load_nifti(path: Path) -> Loaded:
     what = path.name
     try:
         img: Any = nib.load(str(path), mmap=False)
+        if not isinstance(img, nib.Nifti1Image | nib.Nifti2Image):
+            raise InvalidScan(
+                f"{what} is a {type(img).__name__}, not a NIfTI-1/2 volume; convert it first"
+            )
         shape = tuple(int(s) for s in img.shape)
         while len(shape) > 3 and shape[-1] == 1:
             shape = shape[:-1]
@@ -56,7 +60,16 @@ def _load_nifti(path: Path) -> Loaded:
         coded = int(header["sform_code"]) > 0 or int(header["qform_code"]) > 0
     except InvalidScan:
         raise
-    except (nib.filebasedimages.ImageFileError, ValueError, EOFError, OSError, zlib.error) as exc:
+    except (
+        nib.filebasedimages.ImageFileError,
+        ValueError,
+        EOFError,
+        OSError,
+        zlib.error,
+        TypeError,
+        KeyError,
+        IndexError,
+    ) as exc:
         reason = str(exc).replace(str(path), what)  # nibabel names the full path
         raise InvalidScan(f"{what} is not a readable NIfTI file ({reason})") from exc
     scale = _NIFTI_UNITS_MM.get(unit)
