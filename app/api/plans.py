@@ -210,6 +210,9 @@ def export_doc(store: Store, row: PlanRow) -> schemas.ExportDoc:
             "n_points": scan.n_points,
             "spacing_mm": scan.meta.get("spacing_mm"),
             "phantom_spec": scan.meta.get("phantom_spec"),
+            # the plan's points are in the image frame; this maps them to patient LPS (mm)
+            "patient_T_image": store.patient_T_image(scan.id).tolist(),
+            "frame_source": scan.frame_source or "assumed",
         },
         path_bone=None
         if row.bone_T_image is None

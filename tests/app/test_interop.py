@@ -435,3 +435,94 @@ def test_slicer_import_of_a_line_drawn_in_slicer(
     assert r.status_code == 404
     r = client.get("/api/plans/nope/slicer.mrk.json")
     assert r.status_code == 404
+
+
+# --- patient frames (issue 13) -------------------------------------------------------------
+
+_LPS_RAS = np.array([-1.0, -1.0, 1.0])
+
+
+def test_scan_answers_carry_their_frame(client: TestClient, phantom_scan: dict[str, Any]) -> None:
+    assert phantom_scan["frame_source"] == "assumed"
+    np.testing.assert_array_equal(phantom_scan["patient_T_image"], np.eye(4))
+    data = (Path(__file__).parents[1] / "data" / "test25a.nii").read_bytes()
+    r = client.post("/api/scans", files={"file": ("test25a.nii", data)})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["frame_source"] == "nifti"
+    assert (
+        client.get(f"/api/scans/{body['id']}").json()["patient_T_image"]
+        == (body["patient_T_image"])
+    )
+
+
+def test_slicer_export_and_import_are_in_the_patient_frame(client: TestClient) -> None:
+    """The issue's case: test25a.nii's voxel (12, 12, 0) is at RAS (7.055, 7.633, 1.717) by
+    nibabel's affine; a plan there must be exported at that place, not mirrored."""
+    import nibabel as nib
+
+    path = Path(__file__).parents[1] / "data" / "test25a.nii"
+    img: Any = nib.load(path)
+    affine = np.asarray(img.affine)
+    scan = client.post("/api/scans", files={"file": ("test25a.nii", path.read_bytes())}).json()
+    origin, spacing = np.asarray(scan["origin_mm"]), np.asarray(scan["spacing_mm"])
+    vox_entry, vox_target = np.array([12.0, 12.0, 0.0]), np.array([12.0, 12.0, 24.0])
+    entry, target = origin + vox_entry * spacing, origin + vox_target * spacing
+    r = client.post(
+        "/api/plans",
+        json={"scan_id": scan["id"], "entry_mm": entry.tolist(), "target_mm": target.tolist()},
+    )
+    assert r.status_code == 201, r.text
+    plan = r.json()
+    exported = client.get(f"/api/plans/{plan['id']}/export").json()
+    assert exported["scan"]["patient_T_image"] == scan["patient_T_image"]
+    assert exported["scan"]["frame_source"] == "nifti"
+    want_ras = np.array([affine @ [*vox_entry, 1.0], affine @ [*vox_target, 1.0]])[:, :3]
+    assert want_ras[0] == pytest.approx([7.055, 7.633, 1.717], abs=1e-3)
+    for system, flip in (("LPS", _LPS_RAS), ("RAS", np.ones(3))):
+        doc = client.get(
+            f"/api/plans/{plan['id']}/slicer.mrk.json", params={"coordinate_system": system}
+        ).json()
+        pts = np.array([cp["position"] for cp in doc["markups"][0]["controlPoints"]])
+        np.testing.assert_allclose(pts, want_ras * flip, atol=0.01, err_msg=system)
+        back = client.post(
+            "/api/plans/import-slicer", json={"scan_id": scan["id"], "document": doc}
+        )
+        assert back.status_code == 201, back.text
+        np.testing.assert_allclose(back.json()["entry_mm"], entry, atol=1e-6)
+        np.testing.assert_allclose(back.json()["target_mm"], target, atol=1e-6)
+
+
+def test_old_databases_get_identity_assumed_frames(tmp_path: Path) -> None:
+    """A database made before scans had frames: the columns appear, old rows identity/assumed."""
+    import sqlalchemy as sa
+
+    from app.db import ScanRow, make_engine
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    old = sa.create_engine(url)
+    with old.begin() as conn:
+        conn.execute(
+            sa.text(
+                "CREATE TABLE scans (id VARCHAR(32) PRIMARY KEY, name VARCHAR(255), "
+                "kind VARCHAR(16), created_at DATETIME, original_filename VARCHAR(255), "
+                "sha256 VARCHAR(64), n_points INTEGER, meta JSON)"
+            )
+        )
+        conn.execute(
+            sa.text(
+                "INSERT INTO scans VALUES ('a', 'old', 'volume', '2026-01-01 00:00:00', "
+                "'x.npy', 'ff', 3, '{}')"
+            )
+        )
+    old.dispose()
+    engine = make_engine(url)
+    try:
+        with sa.orm.Session(engine) as s:
+            row = s.get(ScanRow, "a")
+            assert row is not None
+            assert row.frame_source == "assumed"
+            np.testing.assert_array_equal(row.patient_T_image, np.eye(4))
+    finally:
+        engine.dispose()
+    make_engine(url).dispose()  # a second start finds the columns and changes nothing
