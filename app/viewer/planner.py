@@ -39,6 +39,7 @@ from app.viewer.scene import (
     display_subsample,
     layer_pieces,
     path_markers,
+    patient_camera,
     section_axis,
     side_direction,
     side_view,
@@ -146,6 +147,8 @@ class Planner:
         self._live_key: tuple[Any, ...] | None = None
         self._plan_paths: dict[str, ScrewPath] = {}
         self._view_dir: np.ndarray | None = None
+        self._patient_T_image = np.eye(4)
+        self._frame_known = False  # the scan's file gave its patient orientation
 
         self._build_gui(max_points)
         server.scene.on_click()(self._on_click)
@@ -331,6 +334,11 @@ class Planner:
             self.lo_mm, self.hi_mm = lo, hi
             self._subsample()
             self.scene.show_frame(lo, hi)
+            self._patient_T_image = self.store.patient_T_image(scan_id)
+            self._frame_known = (row.frame_source or "assumed") != "assumed"
+            self.scene.show_orientation(
+                self._patient_T_image, lo, hi, assumed=not self._frame_known
+            )
             self._set_cut_range()
             self._show_cloud()
             self._clear_path()
@@ -743,6 +751,8 @@ class Planner:
     # --- cameras ---------------------------------------------------------------------------
 
     def _camera(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._view_dir is None and self._frame_known:
+            return patient_camera(self._patient_T_image, self.lo_mm, self.hi_mm)
         return camera_view(self.lo_mm, self.hi_mm, view_dir=self._view_dir)
 
     def _aim(self, client: viser.ClientHandle) -> None:

@@ -298,6 +298,63 @@ def camera_view(
     return centre - d * radius * 2.2, centre, up
 
 
+#: Patient LPS axes and the anatomical letter of their + and - ends.
+_LPS_LETTERS = (("L", "R"), ("P", "A"), ("S", "I"))
+
+
+def orientation_labels(
+    patient_T_image: np.ndarray, lo_mm: np.ndarray, hi_mm: np.ndarray
+) -> list[tuple[str, np.ndarray]]:
+    """Anatomical letters (R/L/A/P/S/I) at the six faces of the box ``[lo, hi]``.
+
+    The image frame's +x, -x, +y, ... ends each get the letter of the patient direction they
+    point to most (``patient_T_image`` columns are the image axes in LPS), as Slicer labels
+    its views; an oblique axis gets two letters, the main one first (e.g. ``"LA"``).
+
+    Returns
+    -------
+    list of (str, ndarray shape (3,))
+        Letter and image-frame position (mm), for +x, -x, +y, -y, +z, -z.
+    """
+    m = np.asarray(patient_T_image, dtype=np.float64)[:3, :3]
+    lo, hi = np.asarray(lo_mm, dtype=np.float64), np.asarray(hi_mm, dtype=np.float64)
+    centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-3)
+    out = []
+    for a in range(3):
+        d = m[:, a] / np.linalg.norm(m[:, a])
+        order = np.argsort(-np.abs(d))
+        for sign in (1.0, -1.0):
+            letters = [
+                _LPS_LETTERS[k][0 if sign * d[k] > 0 else 1]
+                for k in order[:2]
+                if abs(d[k]) > 0.3 or k == order[0]
+            ]
+            pos = centre.copy()
+            pos[a] += sign * half[a] * 1.15
+            out.append(("".join(letters), pos))
+    return out
+
+
+def patient_camera(
+    patient_T_image: np.ndarray, lo_mm: np.ndarray, hi_mm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera ``(position, look_at, up)`` of Slicer's axial view, in the image frame.
+
+    It looks from the patient's feet towards the head (along +S) with the anterior up, so
+    the patient's right is on the screen's left (the radiological convention): for an axial
+    CT the image looks as it does in Slicer, whatever the scan's orientation.
+    """
+    m = np.asarray(patient_T_image, dtype=np.float64)[:3, :3]
+    inv = np.linalg.inv(m)
+    view = inv @ np.array([0.0, 0.0, 1.0])  # superior
+    up = inv @ np.array([0.0, -1.0, 0.0])  # anterior (LPS y points posterior)
+    view, up = view / np.linalg.norm(view), up / np.linalg.norm(up)
+    lo, hi = np.asarray(lo_mm, dtype=np.float64), np.asarray(hi_mm, dtype=np.float64)
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    return centre - view * radius * 2.2, centre, up
+
+
 def side_view(
     path: ScrewPath, lo_mm: np.ndarray, hi_mm: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -416,6 +473,23 @@ class PlannerScene:
                 anchor="bottom-left",
             ),
         )
+
+    def show_orientation(
+        self, patient_T_image: np.ndarray, lo_mm: np.ndarray, hi_mm: np.ndarray, *, assumed: bool
+    ) -> None:
+        """R/L/A/P/S/I at the box faces; marked as assumed when the file gave no orientation."""
+        self._drop(f"{self.ROOT}/orientation")
+        for k, (text, pos) in enumerate(orientation_labels(patient_T_image, lo_mm, hi_mm)):
+            name = f"{self.ROOT}/orientation/{k}_{text}"
+            shown = f"{text}?" if assumed else text
+            self._put(
+                name, self.scene.add_label(name, shown, position=_v(pos), anchor="center-center")
+            )
+        if assumed:
+            name = f"{self.ROOT}/orientation/assumed"
+            note = "patient orientation not in the file: left/right not verified"
+            at = _v(np.asarray(hi_mm, dtype=np.float64))
+            self._put(name, self.scene.add_label(name, note, position=at, anchor="bottom-left"))
 
     # --- the planned path --------------------------------------------------------------------
 
