@@ -1,8 +1,17 @@
-"""Ready point clouds: ``.ply`` / ``.pcd`` read and written via open3d."""
+"""Ready point clouds: ``.ply`` via plyfile, ``.pcd`` via open3d.
+
+PLY goes through plyfile (pure Python on numpy, 150 kB): it reads the records at numpy speed
+and raises on a file shorter than its header announces. PCD goes through open3d, which has no
+such check (it pads a truncated file with zeros or leftovers and only prints a warning), so
+the PCD header is read here and the record count checked against the file's size or lines.
+See the README section "Point-cloud files and open3d" for the measurements behind the split.
+"""
 
 from __future__ import annotations
 
+import gc
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -12,57 +21,6 @@ from services.scan.sources import _read_head
 from services.scan.volume import PathLike, PointCloud
 
 _CLOUD_SUFFIXES = (".ply", ".pcd")
-
-
-def _ply_header(path: Path) -> tuple[str, int, int | None, int]:
-    """``(format, vertex count, vertex row bytes or None, header bytes)`` of a PLY file."""
-    sizes = {
-        "char": 1,
-        "int8": 1,
-        "uchar": 1,
-        "uint8": 1,
-        "short": 2,
-        "int16": 2,
-        "ushort": 2,
-        "uint16": 2,
-        "int": 4,
-        "int32": 4,
-        "uint": 4,
-        "uint32": 4,
-        "float": 4,
-        "float32": 4,
-        "double": 8,
-        "float64": 8,
-    }
-    head = _read_head(path, 1 << 16)
-    end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0:
-        raise InvalidScan(f"{path.name} is not a PLY file (no 'ply ... end_header' header)")
-    header_len = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
-    fmt = ""
-    count: int | None = None
-    row: int | None = 0
-    first_element = True
-    current = ""
-    for raw in head[:end].decode("ascii", "replace").splitlines():
-        words = raw.split()
-        if not words:
-            continue
-        if words[0] == "format" and len(words) > 1:
-            fmt = words[1]
-        elif words[0] == "element" and len(words) == 3:
-            if current == "vertex":
-                break
-            current = words[1]
-            if current == "vertex":
-                count = int(words[2]) if words[2].isdigit() else None
-                row = 0 if first_element else None
-            first_element = False
-        elif words[0] == "property" and current == "vertex" and row is not None:
-            row = None if words[1] == "list" else row + sizes.get(words[1], 0)
-    if count is None:
-        raise InvalidScan(f"{path.name}: PLY header has no 'element vertex N'")
-    return fmt, count, row, header_len
 
 
 def _data_lines(path: Path, offset: int) -> int:
@@ -105,33 +63,83 @@ def _pcd_header(path: Path) -> tuple[str, int, int | None, int]:
     raise InvalidScan(f"{path.name} is not a PCD file (no 'POINTS N' ... 'DATA' header)")
 
 
-def _expected_points(path: Path) -> int:
-    """Points announced by the header; raises InvalidScan when the file is visibly truncated.
-
-    open3d fills the records a truncated file lacks with zeros or leftovers and only prints a
-    warning, so the record count is checked here against the file's size or its lines.
-    """
-    if path.suffix.lower() == ".ply":
-        fmt, count, row, header_len = _ply_header(path)
-        binary = fmt.startswith("binary")
-    else:
-        fmt, count, row, header_len = _pcd_header(path)
-        binary = fmt == "binary"
-        if fmt not in ("ascii", "binary"):
-            return count  # binary_compressed: open3d checks the compressed sizes itself
-    if binary and row:
+def _pcd_expected_points(path: Path) -> int:
+    """Points the PCD header announces; raises InvalidScan when the file is visibly truncated."""
+    fmt, count, row, header_len = _pcd_header(path)
+    if fmt not in ("ascii", "binary"):
+        return count  # binary_compressed: open3d checks the compressed sizes itself
+    if fmt == "binary" and row:
         size = path.stat().st_size
         if size < header_len + count * row:
             raise InvalidScan(
                 f"{path.name} is truncated ({size} bytes; the header announces {count} points)"
             )
-    elif not binary and _data_lines(path, header_len) < count:
+    elif fmt == "ascii" and _data_lines(path, header_len) < count:
         raise InvalidScan(f"{path.name} is truncated (fewer records than the {count} announced)")
     return count
 
 
+def _read_ply(p: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    # plyfile wraps the stream of an ASCII file in a TextIOWrapper it never closes; it is
+    # collected (closing nothing that is still open) as the read returns: keep its
+    # ResourceWarning out of the log.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResourceWarning)
+        vertices, problem = _parse_ply(p)
+        gc.collect()
+    if problem is not None:
+        raise InvalidScan(problem)
+    assert vertices is not None
+    fields = vertices.dtype.names or ()
+    if not {"x", "y", "z"} <= set(fields):
+        raise InvalidScan(f"{p.name}: PLY vertices need x, y and z (they have {list(fields)})")
+    points = np.column_stack([vertices["x"], vertices["y"], vertices["z"]]).astype(np.float32)
+    weights = None
+    if "weights" in fields:
+        weights = np.ascontiguousarray(vertices["weights"], dtype=np.float32)
+    return points, weights
+
+
+def _parse_ply(p: Path) -> tuple[np.ndarray | None, str | None]:
+    """The vertex records, or None and why they cannot be read."""
+    from plyfile import PlyData, PlyElementParseError, PlyHeaderParseError, PlyParseError
+
+    try:
+        with p.open("rb") as fh:
+            ply = PlyData.read(fh)
+        names = [e.name for e in ply.elements]
+        if "vertex" not in names:
+            return None, f"{p.name}: PLY file has no 'element vertex' (it has {names})"
+        return np.asarray(ply["vertex"].data), None
+    except PlyHeaderParseError as exc:
+        return None, f"{p.name} is not a PLY file ({exc})"
+    except PlyElementParseError as exc:
+        return None, f"{p.name} is truncated or corrupt ({exc})"
+    except (PlyParseError, ValueError, TypeError, OSError, EOFError, MemoryError) as exc:
+        return None, f"{p.name} is not a readable PLY file ({exc})"
+
+
+def _read_pcd(p: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    import open3d as o3d
+
+    expected = _pcd_expected_points(p)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pc = o3d.t.io.read_point_cloud(p)
+    if "positions" not in pc.point or pc.is_empty():
+        raise InvalidScan(f"{p.name} holds no readable points (empty, truncated or corrupt)")
+    points = np.ascontiguousarray(pc.point.positions.numpy(), dtype=np.float32).reshape(-1, 3)
+    if points.shape[0] != expected:
+        raise InvalidScan(
+            f"{p.name} is truncated: the header announces {expected} points, {points.shape[0]} read"
+        )
+    weights = None
+    if "weights" in pc.point:
+        weights = np.ascontiguousarray(pc.point.weights.numpy(), dtype=np.float32).reshape(-1)
+    return points, weights
+
+
 def load_point_cloud(path: PathLike, *, point_volume_mm3: float | None = None) -> PointCloud:
-    """Load a ready point cloud (``.ply`` or ``.pcd``) via open3d.
+    """Load a ready point cloud (``.ply`` via plyfile or ``.pcd`` via open3d).
 
     Parameters
     ----------
@@ -150,8 +158,6 @@ def load_point_cloud(path: PathLike, *, point_volume_mm3: float | None = None) -
     InvalidScan
         A nonexistent, empty, truncated or unreadable file, no points, NaN coordinates.
     """
-    import open3d as o3d
-
     p = Path(path)
     if point_volume_mm3 is not None and not (
         math.isfinite(point_volume_mm3) and point_volume_mm3 > 0
@@ -163,28 +169,20 @@ def load_point_cloud(path: PathLike, *, point_volume_mm3: float | None = None) -
         raise InvalidScan(f"{p.name}: a point cloud must be .ply or .pcd")
     if p.stat().st_size == 0:
         raise InvalidScan(f"{p.name} is an empty file")
-    expected = _expected_points(p)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pc = o3d.t.io.read_point_cloud(p)
-    if "positions" not in pc.point or pc.is_empty():
-        raise InvalidScan(f"{p.name} holds no readable points (empty, truncated or corrupt)")
-    points = np.ascontiguousarray(pc.point.positions.numpy(), dtype=np.float32).reshape(-1, 3)
-    if points.shape[0] != expected:
-        raise InvalidScan(
-            f"{p.name} is truncated: the header announces {expected} points, {points.shape[0]} read"
-        )
+    points, weights = _read_ply(p) if p.suffix.lower() == ".ply" else _read_pcd(p)
+    if points.shape[0] == 0:
+        raise InvalidScan(f"{p.name} holds no points")
     if not np.isfinite(points).all():
         raise InvalidScan(f"{p.name} has NaN or infinite coordinates")
-    weights = None
-    if "weights" in pc.point:
-        weights = np.ascontiguousarray(pc.point.weights.numpy(), dtype=np.float32).reshape(-1)
-        if weights.shape[0] != points.shape[0] or not np.isfinite(weights).all():
-            raise InvalidScan(f"{p.name}: weights must be one finite number per point")
+    if weights is not None and (
+        weights.shape[0] != points.shape[0] or not np.isfinite(weights).all()
+    ):
+        raise InvalidScan(f"{p.name}: weights must be one finite number per point")
     return PointCloud(points_mm=points, weights=weights, point_volume_mm3=point_volume_mm3)
 
 
 def write_point_cloud(cloud: PointCloud, path: PathLike, *, ascii: bool = False) -> None:
-    """Write a cloud as ``.ply`` or ``.pcd``, weights as a ``weights`` attribute.
+    """Write a cloud as ``.ply`` (plyfile) or ``.pcd`` (open3d), weights as ``weights``.
 
     Parameters
     ----------
@@ -193,19 +191,34 @@ def write_point_cloud(cloud: PointCloud, path: PathLike, *, ascii: bool = False)
     path : str or path-like
         Ending in ``.ply`` or ``.pcd``.
     ascii : bool
-        Text records instead of binary (larger, but readable).
+        Text records instead of binary (larger and, for PLY, much slower: about 10 s per
+        100k points; for small exports a human reads).
     """
-    import open3d as o3d
-
     p = Path(path)
     if p.suffix.lower() not in _CLOUD_SUFFIXES:
         raise InvalidScan(f"{p.name}: a point cloud is written as .ply or .pcd")
     if cloud.n_points == 0:
         raise InvalidScan("the point cloud is empty; nothing to write")
+    pts = np.ascontiguousarray(cloud.points_mm, dtype=np.float32).reshape(-1, 3)
+    if p.suffix.lower() == ".ply":
+        from plyfile import PlyData, PlyElement
+
+        fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+        if cloud.weights is not None:
+            fields.append(("weights", "<f4"))
+        rec = np.empty(pts.shape[0], dtype=fields)
+        rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+        if cloud.weights is not None:
+            rec["weights"] = np.asarray(cloud.weights, dtype=np.float32).reshape(-1)
+        try:
+            PlyData([PlyElement.describe(rec, "vertex")], text=ascii).write(str(p))
+        except OSError as exc:
+            raise InvalidScan(f"could not write the point cloud to {p.name} ({exc})") from exc
+        return
+    import open3d as o3d
+
     pc = o3d.t.geometry.PointCloud()
-    pc.point.positions = o3d.core.Tensor.from_numpy(
-        np.ascontiguousarray(cloud.points_mm, dtype=np.float32).reshape(-1, 3)
-    )
+    pc.point.positions = o3d.core.Tensor.from_numpy(pts)
     if cloud.weights is not None:
         pc.point.weights = o3d.core.Tensor.from_numpy(
             np.ascontiguousarray(cloud.weights, dtype=np.float32).reshape(-1, 1)

@@ -787,3 +787,20 @@ def test_bad_point_cloud_files_are_refused(tmp_path: Path) -> None:
         load_point_cloud(good, point_volume_mm3=-1.0)
     with pytest.raises(InvalidScan, match="empty"):
         write_point_cloud(PointCloud(np.zeros((0, 3), np.float32)), tmp_path / "z.ply")
+
+
+@pytest.mark.parametrize("ascii", [False, True])
+def test_ply_written_by_open3d_reads_back(tmp_path: Path, ascii: bool) -> None:
+    """Clouds stored before PLY moved to plyfile were written by open3d: they still load."""
+    import open3d as o3d
+
+    pts = np.random.default_rng(8).uniform(-20, 20, (300, 3)).astype(np.float32)
+    w = np.linspace(0.1, 1.0, 300, dtype=np.float32)
+    pc = o3d.t.geometry.PointCloud()
+    pc.point.positions = o3d.core.Tensor.from_numpy(pts)
+    pc.point.weights = o3d.core.Tensor.from_numpy(w.reshape(-1, 1))
+    assert o3d.t.io.write_point_cloud(str(tmp_path / "o.ply"), pc, write_ascii=ascii)
+    back = load_point_cloud(tmp_path / "o.ply")
+    np.testing.assert_allclose(back.points_mm, pts, atol=1e-5)
+    assert back.weights is not None
+    np.testing.assert_allclose(back.weights, w, atol=1e-6)
