@@ -801,6 +801,7 @@ def test_ply_written_by_open3d_reads_back(tmp_path: Path, ascii: bool) -> None:
     pc.point.weights = o3d.core.Tensor.from_numpy(w.reshape(-1, 1))
     assert o3d.t.io.write_point_cloud(str(tmp_path / "o.ply"), pc, write_ascii=ascii)
     back = load_point_cloud(tmp_path / "o.ply")
-    np.testing.assert_allclose(back.points_mm, pts, atol=1e-5)
+    # open3d writes ASCII coordinates with 4 decimals (<= 5e-5 mm off); binary is exact
+    np.testing.assert_allclose(back.points_mm, pts, atol=6e-5 if ascii else 0)
     assert back.weights is not None
-    np.testing.assert_allclose(back.weights, w, atol=1e-6)
+    np.testing.assert_allclose(back.weights, w, atol=6e-5 if ascii else 0)
