@@ -116,3 +116,23 @@ def test_ome_tiff_physical_size_gives_the_spacing(tmp_path: Path) -> None:
     v = load_volume(tmp_path / "x.ome.tif")
     assert v.spacing_mm == pytest.approx((0.0195, 0.020, 0.039))
     assert v.frame_source == "assumed"
+
+
+@pytest.mark.parametrize("syntax", ["JPEG2000Lossless", "RLELossless"])
+def test_a_real_ct_series_compressed_loads_voxel_for_voxel(tmp_path: Path, syntax: str) -> None:
+    """The clinical CT slices re-encoded by pydicom (openjpeg / rle plugins) load identically."""
+    import pydicom.uid
+
+    src = Path(__file__).parents[1] / "data" / "clinicalct_3slices"
+    for f in sorted(src.iterdir()):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = pydicom.dcmread(f, force=True)
+        if "TransferSyntaxUID" not in ds.file_meta:  # these files have no meta header
+            ds.file_meta.TransferSyntaxUID = pydicom.uid.ImplicitVRLittleEndian
+        ds.compress(getattr(pydicom.uid, syntax))
+        ds.save_as(tmp_path / f.name, enforce_file_format=True)
+    plain, packed = load_volume(src), load_volume(tmp_path)
+    np.testing.assert_array_equal(packed.data, plain.data)
+    np.testing.assert_allclose(packed.patient_T_image, plain.patient_T_image)
+    assert packed.spacing_mm == plain.spacing_mm
