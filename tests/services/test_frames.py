@@ -507,3 +507,18 @@ def test_enhanced_multiframe_ct_loads_like_its_series(
     assert vol.spacing_mm == pytest.approx(series.spacing_mm)
     np.testing.assert_allclose(vol.patient_T_image, series.patient_T_image, atol=1e-9)
     assert vol.origin_mm == pytest.approx(series.origin_mm)
+
+
+def test_an_origin_override_keeps_the_voxels_where_the_patient_is() -> None:
+    """A caller's origin_mm moves the image frame, not the anatomy: voxel (i, j, k) still maps
+    to IPP_k + i sx row + j sy col (pydicom's CT5N series, read by hand)."""
+    from pydicom.data import get_testdata_file
+
+    folder = Path(str(get_testdata_file("CT_small.dcm"))).parent / "dicomdirtests/98892001/CT5N"
+    st = _read_series(sorted(folder.iterdir()))
+    vol = load_volume(folder, origin_mm=(1.0, 2.0, 3.0))
+    assert vol.origin_mm == (1.0, 2.0, 3.0)
+    ijk = np.array([[0, 0, 0], [15, 0, 2], [3, 9, 4]], dtype=float)
+    got = _transform(vol.patient_T_image, np.array(vol.origin_mm) + ijk * vol.spacing_mm)
+    want = st.p0 + (ijk * st.spacing) @ st.directions.T
+    np.testing.assert_allclose(got, want, atol=1e-6)
