@@ -107,6 +107,18 @@ def _ds(v: float) -> str:
     return f"{v:.10g}"
 
 
+def _save(ds: pydicom.Dataset, stored: np.ndarray, path: Path) -> None:
+    """Write ``ds`` with ``stored`` as its 16-bit pixel data, explicit VR little endian."""
+    ds.PixelData = stored.tobytes()
+    ds["PixelData"].VR = "OW"
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = ds.SOPClassUID
+    meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds.file_meta = meta
+    ds.save_as(path, enforce_file_format=True)
+
+
 def _write_dicom(
     folder: Path,
     st: Stack,
@@ -133,14 +145,7 @@ def _write_dicom(
         for kw in ("SliceLocation", "SmallestImagePixelValue", "LargestImagePixelValue"):
             if kw in ds:
                 delattr(ds, kw)
-        ds.PixelData = stored.astype("<i2").tobytes()
-        ds["PixelData"].VR = "OW"
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = ds.SOPClassUID
-        meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds.file_meta = meta
-        ds.save_as(folder / f"slice{k:04d}.dcm", enforce_file_format=True)
+        _save(ds, stored.astype("<i2"), folder / f"slice{k:04d}.dcm")
     return folder
 
 
@@ -494,14 +499,7 @@ def test_enhanced_multiframe_ct_loads_like_its_series(
         frames.append(fg)
     ds.PerFrameFunctionalGroupsSequence = Sequence(frames)
     stored = np.rint((st.hu[order] - st.intercept) / st.slope).astype("<i2")
-    ds.PixelData = stored.tobytes()
-    ds["PixelData"].VR = "OW"
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = ds.SOPClassUID
-    meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds.file_meta = meta
-    ds.save_as(tmp_path / "enhanced.dcm", enforce_file_format=True)
+    _save(ds, stored, tmp_path / "enhanced.dcm")
     vol = load_volume(tmp_path / "enhanced.dcm")
     np.testing.assert_array_equal(vol.data, series.data)
     assert vol.spacing_mm == pytest.approx(series.spacing_mm)
