@@ -539,7 +539,7 @@ def test_bad_spacing_is_refused(tmp_path: Path, spacing: object, word: str) -> N
 
 
 def test_too_many_voxels_refused_before_allocation(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(scan, "MAX_VOXELS", 100)
+    monkeypatch.setattr(scan.volume, "MAX_VOXELS", 100)
     with pytest.raises(InvalidScan, match="voxels"):
         volume_from_array(np.zeros((5, 5, 5)), spacing_mm=1)
     with pytest.raises(InvalidScan, match="voxels"):
@@ -656,7 +656,7 @@ def test_intensity_weights_are_value_over_threshold() -> None:
 
 
 def test_slabbed_reconstruction_matches_argwhere(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(scan, "_SLAB_VOXELS", 700)  # many slabs, some empty
+    monkeypatch.setattr(scan.reconstruct, "_SLAB_VOXELS", 700)  # many slabs, some empty
     rng = np.random.default_rng(3)
     data = rng.integers(0, 1000, size=(23, 17, 19)).astype(np.int32)
     data[5:9] = 0
@@ -787,3 +787,21 @@ def test_bad_point_cloud_files_are_refused(tmp_path: Path) -> None:
         load_point_cloud(good, point_volume_mm3=-1.0)
     with pytest.raises(InvalidScan, match="empty"):
         write_point_cloud(PointCloud(np.zeros((0, 3), np.float32)), tmp_path / "z.ply")
+
+
+@pytest.mark.parametrize("ascii", [False, True])
+def test_ply_written_by_open3d_reads_back(tmp_path: Path, ascii: bool) -> None:
+    """Clouds stored before PLY moved to plyfile were written by open3d: they still load."""
+    import open3d as o3d
+
+    pts = np.random.default_rng(8).uniform(-20, 20, (300, 3)).astype(np.float32)
+    w = np.linspace(0.1, 1.0, 300, dtype=np.float32)
+    pc = o3d.t.geometry.PointCloud()
+    pc.point.positions = o3d.core.Tensor.from_numpy(pts)
+    pc.point.weights = o3d.core.Tensor.from_numpy(w.reshape(-1, 1))
+    assert o3d.t.io.write_point_cloud(str(tmp_path / "o.ply"), pc, write_ascii=ascii)
+    back = load_point_cloud(tmp_path / "o.ply")
+    # open3d writes ASCII coordinates with 4 decimals (<= 5e-5 mm off); binary is exact
+    np.testing.assert_allclose(back.points_mm, pts, atol=6e-5 if ascii else 0)
+    assert back.weights is not None
+    np.testing.assert_allclose(back.weights, w, atol=6e-5 if ascii else 0)
