@@ -17,7 +17,8 @@ Choices fixed here:
   field.header.stamp,field.header.frame_id,field.wrench.force.x,...``; times in integer ns)
   and this project's wrench log ``t_s,depth_mm,fx,fy,fz,tx,ty,tz``.
 - **Uploads.** A ROS 2 bag folder is uploaded as a ``.zip`` of it (``metadata.yaml`` and its
-  storage files); members with absolute or ``..`` paths make the archive refused.
+  storage files); members with absolute or ``..`` paths, a corrupt archive (bad CRC, truncated)
+  or a decompression bomb (the scan loader's guard) make the archive refused with a 400.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -33,12 +36,15 @@ from typing import Any
 
 import numpy as np
 
-from services.errors import DomainError
+from services.errors import DomainError, InvalidScan
 from services.recognizer import Sample
+from services.scan import _check_expansion
 
 __all__ = [
     "BAG_SUFFIXES",
     "CSV_SUFFIXES",
+    "MAX_BAG_ZIP_BYTES",
+    "InvalidArchive",
     "InvalidRecording",
     "WrenchRecording",
     "read_recording",
@@ -70,6 +76,8 @@ MAX_ABS_WRENCH = 1e6
 """Largest accepted force (N) or torque (N m) component, as the live endpoint's."""
 MAX_ABS_DEPTH_MM = 1e6
 """Largest accepted |depth| (mm)."""
+MAX_BAG_ZIP_BYTES = 16 * 2**30
+"""Largest total a zipped bag may unpack to (as a zipped scan's)."""
 
 
 class InvalidRecording(DomainError):
@@ -162,20 +170,48 @@ def _finish(
 # --- bags ----------------------------------------------------------------------------------
 
 
+class InvalidArchive(InvalidRecording, InvalidScan):
+    """A zipped bag that cannot be unpacked: not a zip, corrupt, unsafe or a bomb (400)."""
+
+
 def _safe_extract(archive: Path, into: Path) -> Path:
-    """Extract a zipped ROS 2 bag folder; the folder that holds ``metadata.yaml``."""
+    """Extract a zipped ROS 2 bag folder; the folder that holds ``metadata.yaml``.
+
+    Before anything is written, the members' paths are checked (no absolute or ``..`` path)
+    and their declared sizes go through the scan loader's decompression-bomb guard (the same
+    :data:`services.scan.MAX_EXPANSION` rule as a zipped scan) and its total cap. zipfile
+    never inflates a member past its declared size, and checks each member's CRC.
+    """
     try:
         zf = zipfile.ZipFile(archive)
-    except zipfile.BadZipFile:
-        raise InvalidRecording(f"{archive.name!r} is not a zip archive") from None
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise InvalidArchive(f"{archive.name!r} is not a readable zip archive ({exc})") from None
     with zf:
+        files = [i for i in zf.infolist() if not i.is_dir()]
         for info in zf.infolist():
             p = PurePosixPath(info.filename.replace("\\", "/"))
-            if p.is_absolute() or ".." in p.parts:
-                raise InvalidRecording(
+            if p.is_absolute() or ".." in p.parts or re.match(r"^[A-Za-z]:", p.as_posix()):
+                raise InvalidArchive(
                     f"zip member {info.filename!r} has an absolute or '..' path: refused"
                 )
-        zf.extractall(into)
+        total = sum(i.file_size for i in files)
+        if total > MAX_BAG_ZIP_BYTES:
+            raise InvalidArchive(
+                f"{archive.name!r} unpacks to {total / 2**30:.1f} GiB; at most "
+                f"{MAX_BAG_ZIP_BYTES / 2**30:.0f} GiB accepted"
+            )
+        what = f"the zipped bag {archive.name!r}"
+        try:
+            _check_expansion(total, sum(i.compress_size for i in files), what)
+            for i in files:
+                _check_expansion(i.file_size, i.compress_size, f"{what}: member {i.filename!r}")
+        except InvalidScan as exc:
+            raise InvalidArchive(str(exc)) from None
+        try:
+            zf.extractall(into)
+        except (zipfile.BadZipFile, EOFError, zlib.error, NotImplementedError) as exc:
+            # a bad CRC, a truncated member, an unknown compression method
+            raise InvalidArchive(f"{archive.name!r} is corrupt: {exc}") from None
     metas = sorted(into.rglob("metadata.yaml"), key=lambda m: len(m.parts))
     if metas:
         return metas[0].parent

@@ -528,3 +528,87 @@ def test_server_is_healthy_after_the_hostile_uploads(client: TestClient, data_di
 def test_there_are_at_least_thirty_kinds() -> None:
     assert len({c.id for c in CASES}) == len(CASES) >= 30
     assert gzip  # the .nii.gz bomb is a hand-made gzip stream
+
+
+# --- zipped ROS bags (POST /api/plans/{id}/identify-recording) -------------------------------
+
+
+def _bad_crc_zip() -> bytes:
+    """A well-formed zip of one member whose stored CRC-32 does not match its data."""
+    good = _zip({"bag/metadata.yaml": b"rosbag2_bagfile_information: {}\n" * 50})
+    info = zipfile.ZipFile(io.BytesIO(good)).infolist()[0]
+    wrong = struct.pack("<I", info.CRC ^ 0xFFFFFFFF)
+    return good.replace(struct.pack("<I", info.CRC), wrong)
+
+
+ROS_CASES = [
+    Hostile("ros-not-a-zip", "run.zip", lambda: b"not a zip at all" * 10, 400, ("not a readable",)),
+    Hostile(
+        "ros-truncated-zip",
+        "run.zip",
+        lambda: _zip({"bag/a.db3": np.random.default_rng(0).bytes(9000)})[:3000],
+        400,
+        ("not a readable", "corrupt"),
+    ),
+    Hostile("ros-bad-crc", "run.zip", _bad_crc_zip, 400, ("crc",)),
+    Hostile(
+        "ros-zip-bomb-3.5-gb",
+        "run.zip",
+        lambda: _raw_zip([("bag/b.db3", _zeros_deflate(BOMB_BYTES), BOMB_BYTES)]),
+        400,
+        ("bomb",),
+    ),
+    Hostile(
+        "ros-zip-declares-20-gb",
+        "run.zip",
+        lambda: _raw_zip([(f"bag/s{i}.db3", _zeros_deflate(1000), 4 * GB) for i in range(5)]),
+        400,
+        ("gib",),
+    ),
+    Hostile(
+        "ros-zip-bomb-understated-size",
+        "run.zip",
+        lambda: _raw_zip([("bag/b.db3", _zeros_deflate(BOMB_BYTES), 2000)]),
+        400,
+        ("crc", "corrupt"),
+    ),
+    Hostile(
+        "ros-zip-dotdot-path", "run.zip", lambda: _zip({"../metadata.yaml": b"x"}), 400, ("'..'",)
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def ros_plan(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[TestClient, Path, str]]:
+    data = tmp_path_factory.mktemp("hostile-ros") / "data"
+    with TestClient(create_app(make_settings(data))) as c:
+        c.headers.update(AUTH)
+        scan = c.post("/api/scans/phantom", json={"seed": 1, "lateral_mm": 6.0}).json()
+        path = scan["ground_truth"]["default_path"]
+        body = {"scan_id": scan["id"], "entry_mm": path["entry_mm"], "target_mm": path["target_mm"]}
+        r = c.post("/api/plans", json=body)
+        assert r.status_code == 201, r.text
+        yield c, data, r.json()["id"]
+
+
+@pytest.mark.parametrize("case", ROS_CASES, ids=[c.id for c in ROS_CASES])
+def test_hostile_bag_zip_is_refused_before_it_fills_the_disk(
+    ros_plan: tuple[TestClient, Path, str], case: Hostile
+) -> None:
+    client, data_dir, plan_id = ros_plan
+    body = case.make()
+    before = _disk(data_dir)
+    rss0 = _rss_bytes()
+    t0 = time.perf_counter()
+    r = client.post(f"/api/plans/{plan_id}/identify-recording", files={"file": (case.name, body)})
+    dt = time.perf_counter() - t0
+    growth = _rss_bytes() - rss0
+    print(f"{case.id}: {len(body)} bytes -> {r.status_code} in {dt * 1e3:.0f} ms: {r.text[:160]}")
+    assert r.status_code == case.code, r.text
+    detail = r.json()["detail"]
+    assert any(w in detail.lower() for w in case.words), detail
+    assert str(data_dir.parent) not in detail, "the answer shows the server's directories"
+    assert _disk(data_dir) == before
+    assert list((data_dir / "tmp").iterdir()) == []
+    assert dt < 5.0, f"{case.id} took {dt:.1f} s"
+    assert growth < MAX_GROWTH_BYTES, f"{case.id} grew the process by {growth / MB:.0f} MB"
