@@ -10,6 +10,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote_plus
 
 from fastapi import APIRouter, Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
@@ -29,18 +30,36 @@ log = logging.getLogger("bonedrill")
 FRONTEND = Path(__file__).resolve().parents[1] / "frontend"
 
 
-class RedactTokens(logging.Filter):
-    """Mask ``token=...`` in log records: uvicorn logs websocket paths with their query."""
+def _is_token_key(raw_key: str) -> bool:
+    # As the server reads a query (starlette: parse_qsl, percent-decoding and '+' as a space),
+    # in any letter case: '?%74oken=', '?to%6Ben=' and '?TOKEN=' are all masked.
+    return unquote_plus(raw_key).strip().lower() == "token"
 
-    _PATTERN = re.compile(r"(token=)[^&\s\"']+")
+
+def redact_tokens(text: str) -> str:
+    """``text`` with the value of every query parameter that decodes to ``token`` as ``***``."""
+
+    def mask(m: re.Match[str]) -> str:
+        return f"{m[1]}{m[2]}=***" if _is_token_key(m[2]) else m[0]
+
+    return _QUERY_PAIR.sub(mask, text)
+
+
+_QUERY_PAIR = re.compile(r"([?&;])([^=&;?#\s\"']*)=([^&;#\s\"']*)")
+
+
+class RedactTokens(logging.Filter):
+    """Mask the token in log records: uvicorn logs websocket paths with their query."""
 
     def _clean(self, v: object) -> object:
-        return self._PATTERN.sub(r"\1***", v) if isinstance(v, str) else v
+        return redact_tokens(v) if isinstance(v, str) else v
 
     def filter(self, record: logging.LogRecord) -> bool:
         record.msg = self._clean(record.msg)
         if isinstance(record.args, tuple):
             record.args = tuple(self._clean(a) for a in record.args)
+        elif isinstance(record.args, dict):
+            record.args = {k: self._clean(v) for k, v in record.args.items()}
         return True
 
 
@@ -120,6 +139,50 @@ class UploadLimit:
             }
         )
         await send({"type": "http.response.body", "body": body})
+
+
+PAGE_CSP = (
+    "default-src 'self'; script-src 'self'; "
+    # plotly sets inline styles on the plot's elements
+    "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; connect-src 'self'; "
+    "object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+)
+"""The page's Content-Security-Policy: its own scripts only (plotly is served from here)."""
+DOCS_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline' https:; "
+    "style-src 'self' 'unsafe-inline' https:; img-src 'self' data: https:; "
+    "object-src 'none'; base-uri 'none'; frame-ancestors 'none'"
+)
+"""For FastAPI's /docs and /redoc: an inline start script and the UI's files from a CDN."""
+_DOCS_PATHS = ("/docs", "/redoc")
+
+
+class SecurityHeaders:
+    """CSP, X-Frame-Options, nosniff and Referrer-Policy on every HTTP answer (page and API)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        path = scope.get("path", "")
+        csp = DOCS_CSP if path.startswith(_DOCS_PATHS) else PAGE_CSP
+        extra = [
+            (b"content-security-policy", csp.encode()),
+            (b"x-frame-options", b"DENY"),
+            (b"x-content-type-options", b"nosniff"),
+            (b"referrer-policy", b"no-referrer"),
+        ]
+
+        async def with_headers(msg: Message) -> None:
+            if msg["type"] == "http.response.start":
+                have = {k.lower() for k, _ in msg.get("headers", [])}
+                msg["headers"] = [*msg.get("headers", []), *(h for h in extra if h[0] not in have)]
+            await send(msg)
+
+        await self.app(scope, receive, with_headers)
 
 
 def seed_demo(store: Store, sims: SimulationCache) -> None:
@@ -211,6 +274,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if FRONTEND.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")
     app.add_middleware(UploadLimit, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(SecurityHeaders)  # outermost: the 413 refusals carry them too
     return app
 
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import math
+import re
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from services import force, identify, phantom, recognizer
@@ -187,6 +190,11 @@ class RecognitionIn(Strict):
     stall_timeout_s: Finite = Field(default=_REC.stall_timeout_s, gt=0, le=10)
 
 
+MAX_PATH_MM = 300.0
+"""Longest accepted screw path (entry to target, mm): longer than any bone a screw crosses, and
+it bounds the work of one simulation and its switch prediction (issue 14)."""
+
+
 class PlanParams(Strict):
     entry_mm: Vec3
     target_mm: Vec3
@@ -194,6 +202,16 @@ class PlanParams(Strict):
     simulation: SimulationIn = Field(default_factory=SimulationIn)
     material: MaterialIn = Field(default_factory=MaterialIn)
     recognition: RecognitionIn = Field(default_factory=RecognitionIn)
+
+    @model_validator(mode="after")
+    def _bounded_path(self) -> PlanParams:
+        length_mm = math.dist(self.entry_mm, self.target_mm)
+        if length_mm > MAX_PATH_MM:
+            raise ValueError(
+                f"the path from entry_mm to target_mm is {length_mm:.1f} mm long; at most "
+                f"{MAX_PATH_MM:.0f} mm is accepted"
+            )
+        return self
 
 
 class PlanIn(PlanParams):
@@ -404,6 +422,42 @@ class RunOut(BaseModel):
     samples: RunSamplesOut | None = None
 
 
+ID_PATTERN = r"^[0-9a-f]{32}$"
+"""Ids of scans, plans and runs: 32 lowercase hex digits (``uuid4().hex``)."""
+MAX_REGISTRATION_BYTES = 64 * 1024
+"""Largest accepted ``registration`` field of an imported plan, as compact JSON (1,000
+fiducials' residuals take about 20 KB)."""
+_RIGID_TOL = 1e-6
+
+
+def _check_rigid(m: list[list[float]]) -> None:
+    a = np.asarray(m, dtype=np.float64)
+    r = a[:3, :3]
+    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], rtol=0, atol=_RIGID_TOL):
+        raise ValueError("bone_T_image must end with the row [0, 0, 0, 1]")
+    err = float(np.abs(r.T @ r - np.eye(3)).max())
+    if err > _RIGID_TOL:
+        raise ValueError(
+            f"bone_T_image is not rigid: its rotation part is not orthonormal (R^T R differs "
+            f"from I by {err:.3g}); scaling and shear are refused"
+        )
+    if np.linalg.det(r) < 0:
+        raise ValueError("bone_T_image is a reflection (det -1), not a rotation: refused")
+
+
+def _finite_json(v: Any, where: str, depth: int = 0) -> None:
+    if depth > 8:
+        raise ValueError(f"{where} is nested too deeply (at most 8 levels)")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"{where} holds a non-finite number (NaN or inf)")
+    if isinstance(v, dict):
+        for k, x in v.items():
+            _finite_json(x, f"{where}.{k}", depth + 1)
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            _finite_json(x, f"{where}[{i}]", depth + 1)
+
+
 class ExportDoc(BaseModel):
     """The versioned plan document: everything needed to reproduce the plan."""
 
@@ -416,3 +470,34 @@ class ExportDoc(BaseModel):
     path_bone: dict[str, Any] | None = Field(
         default=None, description="entry/target in the bone frame when registered"
     )
+
+
+class ImportDoc(ExportDoc):
+    """An exported plan document as ``POST /api/plans/import`` accepts it.
+
+    Beyond the export's form: the plan's and scan's ids are 32 lowercase hex digits (they
+    become file names, header values and database keys), ``registration`` is at most
+    :data:`MAX_REGISTRATION_BYTES` of JSON with finite numbers, and ``bone_T_image`` is rigid
+    (orthonormal rotation, det +1, last row ``[0, 0, 0, 1]``).
+    """
+
+    @model_validator(mode="after")
+    def _trusted_fields(self) -> ImportDoc:
+        p = self.plan
+        for name, value in (("plan.id", p.id), ("plan.scan_id", p.scan_id)):
+            if not re.fullmatch(ID_PATTERN, value):
+                raise ValueError(
+                    f"{name} must be 32 lowercase hex digits (as exported), got {value[:40]!r}"
+                    + ("..." if len(value) > 40 else "")
+                )
+        if p.registration is not None:
+            _finite_json(p.registration, "plan.registration")
+            size = len(json.dumps(p.registration, separators=(",", ":"), allow_nan=False))
+            if size > MAX_REGISTRATION_BYTES:
+                raise ValueError(
+                    f"plan.registration is {size} bytes of JSON; at most "
+                    f"{MAX_REGISTRATION_BYTES} are accepted"
+                )
+        if p.bone_T_image is not None:
+            _check_rigid(p.bone_T_image)
+        return self

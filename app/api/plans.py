@@ -14,6 +14,7 @@ from app import planning, plots, schemas
 from app.db import PlanRow, utcnow
 from app.deps import SimsDep, StoreDep
 from app.errors import validation_detail
+from app.http import content_disposition
 from app.store import Conflict, Store, new_id
 from services import force, identify
 
@@ -224,12 +225,12 @@ def export_plan(plan_id: str, store: StoreDep) -> Response:
     return Response(
         doc.model_dump_json(indent=2),
         media_type="application/json",
-        headers={"Content-Disposition": f'attachment; filename="plan-{plan_id}.json"'},
+        headers={"Content-Disposition": content_disposition(f"plan-{doc.plan.id}.json")},
     )
 
 
 @router.post("/import", status_code=status.HTTP_201_CREATED)
-def import_plan(doc: schemas.ExportDoc, store: StoreDep, sims: SimsDep) -> schemas.PlanOut:
+def import_plan(doc: schemas.ImportDoc, store: StoreDep, sims: SimsDep) -> schemas.PlanOut:
     """Store a plan from its exported document (same id; it exports again identically)."""
     p = doc.plan
     scan = store.scan(p.scan_id)

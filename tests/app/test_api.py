@@ -158,7 +158,7 @@ def test_export_import_round_trip(client, plan, data_dir):
         s3 = c2.post("/api/scans/phantom", json={"seed": 2, "lateral_mm": 4.0}).json()
         d3 = json.loads(json.dumps(d2))
         d3["plan"]["scan_id"] = s3["id"]
-        d3["plan"]["id"] = "another"
+        d3["plan"]["id"] = "0123456789abcdef" * 2  # a valid new id (import checks its form)
         r = c2.post("/api/plans/import", json=d3)
         assert r.status_code == 409
         assert "checksum" in r.json()["detail"]
