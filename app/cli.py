@@ -32,11 +32,43 @@ def _summary() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from app.serving import ServerLimits, raise_fd_limit, uvicorn_options
+
     parser = argparse.ArgumentParser(prog="bonedrill", description=__doc__)
     sub = parser.add_subparsers(dest="cmd")
-    serve = sub.add_parser("serve", help="start the server (the default)")
-    serve.add_argument("--host", default=None)
-    serve.add_argument("--port", type=int, default=None)
+    serve = sub.add_parser(
+        "serve",
+        help="start the server (the default)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    serve.add_argument(
+        "--host", default=argparse.SUPPRESS, help="default: BONEDRILL_HOST, else 127.0.0.1"
+    )
+    serve.add_argument(
+        "--port", type=int, default=argparse.SUPPRESS, help="default: BONEDRILL_PORT, else 8000"
+    )
+    lim = ServerLimits()
+    serve.add_argument(
+        "--header-timeout",
+        type=float,
+        default=lim.header_timeout_s,
+        help="s a request's line and headers may take (slowloris)",
+    )
+    serve.add_argument(
+        "--max-pending",
+        type=int,
+        default=lim.max_pending,
+        help="connections still sending headers; past it the oldest is closed",
+    )
+    serve.add_argument(
+        "--limit-concurrency",
+        type=int,
+        default=lim.limit_concurrency,
+        help="connections + tasks; past it HTTP requests get 503",
+    )
+    serve.add_argument(
+        "--timeout-keep-alive", type=int, default=lim.timeout_keep_alive_s, help="idle s"
+    )
     sub.add_parser("summary", help="print the demo phantom's key parameters and exit")
     args = parser.parse_args(argv)
     if args.cmd == "summary":
@@ -51,6 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings()
     host = getattr(args, "host", None) or settings.host
     port = getattr(args, "port", None) or settings.port
+    defaults = ServerLimits()
+    limits = ServerLimits(
+        header_timeout_s=getattr(args, "header_timeout", defaults.header_timeout_s),
+        max_pending=getattr(args, "max_pending", defaults.max_pending),
+        limit_concurrency=getattr(args, "limit_concurrency", defaults.limit_concurrency),
+        timeout_keep_alive_s=getattr(args, "timeout_keep_alive", defaults.timeout_keep_alive_s),
+    )
+    raise_fd_limit()
     app = create_app(settings)
     base = f"http://{host}:{port}"
     print(f"bonedrill {base}/  (API docs {base}/docs)", flush=True)
@@ -59,16 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     if app.state.token_generated:
         print(f"access token (set BONEDRILL_TOKEN to choose one): {app.state.token}", flush=True)
     print(f"data directory: {os.path.abspath(settings.data_dir)}  (Ctrl-C stops)", flush=True)
-    uvicorn.run(
-        app,
-        host=host,
-        port=port,
-        log_level="info",
-        ws_max_size=16 * 1024 * 1024,
-        # a robot whose link dies without a close frees its run for a resume within ~10 s
-        ws_ping_interval=5.0,
-        ws_ping_timeout=5.0,
-    )
+    uvicorn.run(app, host=host, port=port, log_level="info", **uvicorn_options(limits))
     return 0
 
 
