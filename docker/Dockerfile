@@ -2,11 +2,16 @@
 # Build from the repository root:  docker build -f docker/Dockerfile -t bonedrill .
 # See docker/README.md for running it (and docker/compose.yml).
 
+# Python 3.11 in both stages: the version CI runs and constraints.txt was frozen with
+# (pyproject.toml accepts 3.11-3.13).
+
 # --- builder: the package and its dependencies in a virtual environment ---------------------
 FROM python:3.11-slim AS builder
 
+# PIP_CONSTRAINT: the same versions as scripts/setup.sh installs (constraints.txt)
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_CONSTRAINT=/src/constraints.txt \
     PYTHONDONTWRITEBYTECODE=1
 
 RUN python -m venv /opt/venv
@@ -14,11 +19,11 @@ ENV PATH=/opt/venv/bin:$PATH
 
 WORKDIR /src
 # Dependencies first (cached while only the code changes), then the code.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY services ./services
 COPY app ./app
 # The bridges (ROS bags, OpenIGTLink, Net F/T) and PostgreSQL's driver are included.
-# The local project is installed; its versions are bounded in pyproject.toml.
+# The local project is installed; its dependencies' versions are those of constraints.txt.
 # hadolint ignore=DL3013
 RUN pip install ".[bridges,postgres]"
 
