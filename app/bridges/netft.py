@@ -7,7 +7,8 @@ ft_sequence, status, Fx, Fy, Fz, Tx, Ty, Tz) in counts; dividing by the calibrat
 per force / torque (default 1e6 per N and N m, as the NetFT library assumes) gives N and N m.
 
 :func:`run_bridge` reads that stream and forwards the wrenches to
-``/api/plans/{plan_id}/live?token=...`` in batches (every 10 ms by default), with the robot's
+``/api/plans/{plan_id}/live?token=...`` in batches (every 10 ms by default, split into messages
+of at most :data:`MAX_BATCH` samples, the app's limit), with the robot's
 tip depth when a depth source is given (UDP datagrams with the depth in mm, as text ``"3.21"``
 or JSON ``{"depth_mm": 3.21}``; the latest value goes with every sample), else without depth
 so the recognizer integrates the plan's feed. It prints every state change and the STOP.
@@ -20,6 +21,10 @@ Choices fixed here:
   within the clock's resolution, since times must increase).
 - **Order.** A record whose ``rdt_sequence`` is not after the previous one (a duplicate or a
   late UDP packet) is dropped; a gap counts as lost packets (``BridgeReport.n_lost``).
+- **Reconnect.** websockets' reconnecting ``connect``: a dropped connection (server restart,
+  network) is reopened with ``?run_id=`` and the app resumes the run; unanswered messages are
+  resent first, in order, then what the sensor sent meanwhile. A refusal (bad token, unknown
+  plan, run taken) is not retried: its close code and reason end the bridge, non-zero exit.
 - **End.** The bridge stops on Ctrl-C, after ``duration_s``, when the sensor has been silent
   for ``idle_timeout_s``, or (with ``exit_on_stop``) on the first STOP; it then sends the RDT
   stop command, forwards what it holds and waits for the answers.
@@ -42,15 +47,18 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
-from urllib.parse import quote, urlencode, urlsplit, urlunsplit
+from urllib.parse import parse_qsl, quote, urlencode, urlsplit, urlunsplit
 
 from services.recognizer import Sample
 
 __all__ = [
+    "MAX_BATCH",
     "RDT_PORT",
+    "RETRY_CLOSE_CODES",
     "BridgeConfig",
     "BridgeReport",
     "RdtEmulator",
@@ -261,6 +269,15 @@ def live_url(server: str, plan_id: str, token: str, *, run_id: str | None = None
     return urlunsplit((scheme, parts.netloc, path, urlencode(query), ""))
 
 
+MAX_BATCH = 2_000
+"""Most samples in one message, as the app accepts (``app.live.MAX_BATCH``)."""
+RETRY_CLOSE_CODES = frozenset({1001, 1006, 1011, 1012, 1013, 1014})
+"""Close codes after which the bridge reconnects and resumes the run (going away, abnormal
+closure, server error or restart, try again later, bad gateway), as 4409 on a resume (the app
+has not yet seen the old connection go); any other code (1000, a refusal such as 1008, 4404 or
+4409 on a new run) ends it."""
+
+
 @dataclass(frozen=True)
 class BridgeConfig:
     """Where the sensor and the app are, and how to forward.
@@ -278,7 +295,10 @@ class BridgeConfig:
     rate_hz : float or None
         The box's RDT output rate; gives sample times from the sequence numbers.
     batch_s : float
-        Forwarding period (s): the samples gathered in it go as one message.
+        Forwarding period (s): the samples gathered in it go in messages of at most
+        ``max_batch`` samples.
+    max_batch : int
+        Most samples per message (the app refuses more than :data:`MAX_BATCH`).
     depth_host, depth_port : str, int or None
         A UDP address to listen on for the robot's tip depth (mm); None: no depth.
     idle_timeout_s : float
@@ -289,6 +309,10 @@ class BridgeConfig:
         End on the first STOP answer.
     connect_timeout_s : float
         How long the first RDT record may take before the bridge gives up.
+    reconnect_timeout_s : float
+        How long the bridge tries to reach the app (at start, or after the connection
+        dropped) before it gives up; meanwhile the sensor's samples are kept and sent, in
+        order, once the run is resumed.
     """
 
     sensor_host: str
@@ -298,17 +322,30 @@ class BridgeConfig:
     counts_per_torque: float = 1e6
     rate_hz: float | None = None
     batch_s: float = 0.01
+    max_batch: int = MAX_BATCH
     depth_host: str = "127.0.0.1"
     depth_port: int | None = None
     idle_timeout_s: float = 1.0
     duration_s: float | None = None
     exit_on_stop: bool = False
     connect_timeout_s: float = 5.0
+    reconnect_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.max_batch <= MAX_BATCH:
+            raise ValueError(f"max_batch must be in 1..{MAX_BATCH}, got {self.max_batch}")
+        if not self.batch_s > 0:
+            raise ValueError(f"batch_s must be > 0, got {self.batch_s}")
 
 
 @dataclass
 class BridgeReport:
-    """What a bridge session did."""
+    """What a bridge session did.
+
+    ``failure`` is None when the bridge ended as asked (sensor silent, duration, STOP,
+    Ctrl-C); else it says why it could not go on (the app's close code and reason, no record
+    from the sensor, the app unreachable), and :func:`main` exits non-zero.
+    """
 
     run_id: str | None = None
     n_records: int = 0
@@ -318,11 +355,18 @@ class BridgeReport:
     n_lost: int = 0
     n_dropped: int = 0
     n_errors: int = 0
+    n_reconnects: int = 0
+    n_resent: int = 0
+    n_already_stored: int = 0
+    n_unanswered: int = 0
     last_answer: dict[str, Any] | None = None
     states: list[tuple[int, str]] = field(default_factory=list)
     stop: bool = False
     reason: str | None = None
     ended_by: str = ""
+    close_code: int | None = None
+    close_reason: str | None = None
+    failure: str | None = None
 
 
 class _RdtProtocol(asyncio.DatagramProtocol):
@@ -348,12 +392,28 @@ class _DepthProtocol(asyncio.DatagramProtocol):
             self.bridge.depth_mm = depth
 
 
+def _with_run_id(url: str, run_id: str) -> str:
+    parts = urlsplit(url)
+    query = [(k, v) for k, v in parse_qsl(parts.query, keep_blank_values=True) if k != "run_id"]
+    return urlunsplit(parts._replace(query=urlencode([*query, ("run_id", run_id)])))
+
+
+def _close_text(code: int | None, reason: str | None) -> str:
+    return f"code {code}" + (f": {reason}" if reason else "") if code is not None else "no close"
+
+
 class _Bridge:
     def __init__(self, cfg: BridgeConfig, report: BridgeReport, say: Callable[[str], None]) -> None:
         self.cfg = cfg
         self.report = report
         self.say = say
         self.pending: list[dict[str, Any]] = []
+        # Sent, not yet answered, oldest first; resent in order after a reconnect. Answers
+        # come one per message, in order, so the oldest is the one an answer is about.
+        self.unacked: deque[list[dict[str, Any]]] = deque()
+        self.n_acked = 0  # samples of ours the app answered for
+        self.base: int | None = None  # the run's sample count before our first sample
+        self.send_lock = asyncio.Lock()
         self.depth_mm: float | None = None
         self.first_seq: int | None = None
         self.last_seq: int | None = None  # unwrapped
@@ -361,9 +421,12 @@ class _Bridge:
         self.t0 = time.monotonic()
         self.last_arrival: float | None = None
         self.first_record = asyncio.Event()
+        self.connected = asyncio.Event()
         self.done = asyncio.Event()
         self.ended_by = ""
         self.ws: Any = None
+        self.disconnected_at: float | None = time.monotonic()
+        self.close_retries = 0
 
     def on_record(self, data: bytes) -> None:
         rec = parse_record(data)
@@ -398,20 +461,40 @@ class _Bridge:
         self.pending.append({"t": t, "depth_mm": self.depth_mm, "wrench": list(w)})
         self.first_record.set()
 
-    def end(self, why: str) -> None:
+    def end(self, why: str, *, failure: bool = False) -> None:
         if not self.done.is_set():
             self.ended_by = why
+            if failure and self.report.failure is None:
+                self.report.failure = why
             self.done.set()
+
+    def _already_stored(self, msg: dict[str, Any], batch: list[dict[str, Any]]) -> bool:
+        """A resent message the app had stored before the drop (it refuses it as a repeat)."""
+        n = msg.get("n_samples")
+        return (
+            self.base is not None
+            and isinstance(n, int)
+            and n >= self.base + self.n_acked + len(batch)
+        )
 
     def on_answer(self, msg: dict[str, Any]) -> None:
         r = self.report
         r.n_answers += 1
+        batch = self.unacked.popleft() if self.unacked else []
+        r.run_id = msg.get("run_id", r.run_id)
         if "error" in msg:
+            if batch and self._already_stored(msg, batch):
+                self.n_acked += len(batch)
+                r.n_already_stored += len(batch)
+                return
             r.n_errors += 1
             self.say(f"error from the app: {msg['error']}")
             return
+        self.n_acked += len(batch)
+        self.close_retries = 0
+        if isinstance(msg.get("n_samples"), int):
+            self.base = msg["n_samples"] - self.n_acked
         r.last_answer = msg
-        r.run_id = msg.get("run_id", r.run_id)
         state = msg.get("state")
         if isinstance(state, int) and (not r.states or r.states[-1][0] != state):
             r.states.append((state, str(msg.get("state_name"))))
@@ -425,19 +508,57 @@ class _Bridge:
             if self.cfg.exit_on_stop:
                 self.end("stop")
 
-    async def send_pending(self) -> None:
-        if self.pending and self.ws is not None:
-            batch, self.pending = self.pending, []
-            await self.ws.send(json.dumps({"samples": batch}))
-            self.report.n_messages += 1
-            self.report.n_sent += len(batch)
+    async def _send(self, ws: Any, batch: list[dict[str, Any]]) -> None:
+        await ws.send(json.dumps({"samples": batch}))
+        self.report.n_messages += 1
 
-    async def receive(self, on_answer: Callable[[dict[str, Any]], None] | None) -> None:
-        async for raw in self.ws:
-            msg = json.loads(raw)
-            self.on_answer(msg)
-            if on_answer is not None:
-                on_answer(msg)
+    async def attach(self, ws: Any) -> None:
+        """A new connection: resend what the old one left unanswered, in order."""
+        from websockets.exceptions import ConnectionClosed
+
+        async with self.send_lock:
+            resend = list(self.unacked)
+            self.unacked.clear()
+            self.ws = ws
+            for i, batch in enumerate(resend):
+                self.unacked.append(batch)
+                try:
+                    await self._send(ws, batch)
+                except ConnectionClosed:
+                    self.unacked.extend(resend[i + 1 :])
+                    return
+                self.report.n_resent += len(batch)
+
+    async def send_pending(self) -> None:
+        """Send the samples gathered so far in messages of at most ``max_batch`` samples."""
+        from websockets.exceptions import ConnectionClosed
+
+        async with self.send_lock:
+            ws = self.ws
+            if not self.pending or ws is None:
+                return  # while disconnected the samples wait (and keep their order)
+            batch, self.pending = self.pending, []
+            size = self.cfg.max_batch
+            chunks = [batch[k : k + size] for k in range(0, len(batch), size)]
+            for i, chunk in enumerate(chunks):
+                self.unacked.append(chunk)
+                try:
+                    await self._send(ws, chunk)
+                except ConnectionClosed:  # resent after the reconnect, with the rest
+                    for rest in chunks[i + 1 :]:
+                        self.unacked.append(rest)
+                    return
+                self.report.n_sent += len(chunk)
+
+    async def receive(self, ws: Any, on_answer: Callable[[dict[str, Any]], None] | None) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        with contextlib.suppress(ConnectionClosed):
+            async for raw in ws:
+                msg = json.loads(raw)
+                self.on_answer(msg)
+                if on_answer is not None:
+                    on_answer(msg)
 
     async def forward(self) -> None:
         cfg = self.cfg
@@ -450,38 +571,128 @@ class _Bridge:
             last = self.last_arrival
             if cfg.idle_timeout_s and last is not None and now - last > cfg.idle_timeout_s:
                 self.end("sensor silent")
+            gone = self.disconnected_at
+            if gone is not None and now - gone > cfg.reconnect_timeout_s:
+                self.end(
+                    f"the app could not be reached for {cfg.reconnect_timeout_s:g} s",
+                    failure=True,
+                )
 
-    async def wait_end(self, receiver: asyncio.Task[None], stop: asyncio.Event | None) -> None:
+    def retry(self, exc: Exception) -> Exception | None:
+        """websockets' ``process_exception``: retry its retryable errors, for a while."""
+        from websockets.asyncio.client import process_exception
+
+        gone = self.disconnected_at
+        if gone is not None and time.monotonic() - gone > self.cfg.reconnect_timeout_s:
+            return exc
+        verdict = process_exception(exc)
+        if verdict is None:
+            self.say(f"the app is not reachable ({type(exc).__name__}: {exc}); retrying")
+        return verdict
+
+    async def sessions(
+        self,
+        connector: Any,
+        on_answer: Callable[[dict[str, Any]], None] | None,
+        start_sensor: Callable[[], Any],
+    ) -> None:
+        """Connect, and reconnect with ``?run_id=`` while the app's closes allow it."""
+        first = True
+        async for ws in connector:
+            self.disconnected_at = None
+            if not first:
+                self.report.n_reconnects += 1
+                self.say(f"reconnected: resuming run {self.report.run_id}")
+            await self.attach(ws)
+            self.connected.set()
+            if first:
+                await start_sensor()
+                first = False
+            await self.receive(ws, on_answer)
+            async with self.send_lock:
+                self.ws = None
+            code, reason = ws.close_code, ws.close_reason
+            r = self.report
+            r.close_code, r.close_reason = code, reason
+            if self.done.is_set():
+                return
+            if code not in RETRY_CLOSE_CODES:
+                self.say(f"the app closed the connection ({_close_text(code, reason)})")
+                self.end(
+                    f"the app closed the connection ({_close_text(code, reason)})", failure=True
+                )
+                return
+            self.disconnected_at = time.monotonic()
+            if r.run_id is None:
+                self.end(
+                    f"the connection dropped ({_close_text(code, reason)}) before the app named "
+                    "the run: nothing to resume",
+                    failure=True,
+                )
+                return
+            connector.uri = _with_run_id(self.cfg.url, r.run_id)
+            self.say(f"connection lost ({_close_text(code, reason)}); reconnecting to resume")
+            # a close after the handshake skips websockets' backoff: wait a little ourselves
+            self.close_retries += 1
+            await asyncio.sleep(min(0.05 * 2**self.close_retries, 2.0))
+
+    async def drain(self) -> None:
+        """Forward what is left and wait (10 s at most) for every answer."""
+        await self.send_pending()
+        deadline = time.monotonic() + 10.0
+        while self.unacked and self.ws is not None and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+
+    async def wait_end(self, sessions: asyncio.Task[None], waiters: set[Any]) -> None:
+        """Until an end condition; the first record must come soon after the connection."""
         cfg = self.cfg
         first = asyncio.create_task(self.first_record.wait())
-        await asyncio.wait(
-            {first, receiver}, timeout=cfg.connect_timeout_s, return_when=asyncio.FIRST_COMPLETED
-        )
-        if not first.done():
-            first.cancel()
-            self.end(f"no record from {cfg.sensor_host}:{cfg.sensor_port}")
-        waiters = {asyncio.create_task(self.done.wait()), receiver}
-        if stop is not None:
-            waiters.add(asyncio.create_task(stop.wait()))
+        connected = asyncio.create_task(self.connected.wait())
+        await asyncio.wait({connected, *waiters}, return_when=asyncio.FIRST_COMPLETED)
+        if connected.done():
+            await asyncio.wait(
+                {first, *waiters},
+                timeout=cfg.connect_timeout_s,
+                return_when=asyncio.FIRST_COMPLETED,
+            )
+            if not first.done() and not self.done.is_set():
+                self.end(f"no record from {cfg.sensor_host}:{cfg.sensor_port}", failure=True)
+        for t in (first, connected):
+            t.cancel()
         await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
-        if receiver.done():
-            self.end("the app closed the connection")
+        if sessions.done():
+            sessions.result()  # a refused handshake raises here
         self.end("stopped")
-        for w in waiters - {receiver}:
-            w.cancel()
 
-    async def drain(self, receiver: asyncio.Task[None]) -> None:
-        """Forward what is left and wait (10 s at most) for every answer."""
-        if not receiver.done():
-            await self.send_pending()
-        deadline = time.monotonic() + 10.0
-        while self.report.n_answers < self.report.n_messages and not receiver.done():
-            if time.monotonic() > deadline:
-                break
-            await asyncio.sleep(0.005)
-        receiver.cancel()
+    async def shut(
+        self,
+        sessions: asyncio.Task[None],
+        forwarder: asyncio.Task[None],
+        transports: list[asyncio.DatagramTransport],
+        waiters: set[Any],
+    ) -> None:
+        """Stop the sensor, forward what is left, wait for its answers, close the connection."""
+        forwarder.cancel()
+        if transports:  # the RDT stop request, then both sockets closed
+            with contextlib.suppress(OSError):
+                transports[0].sendto(pack_request(CMD_STOP, 0))
+        for transport in transports:
+            transport.close()
+        with contextlib.suppress(asyncio.CancelledError):
+            await forwarder
+        if not sessions.done():
+            with contextlib.suppress(Exception):
+                await self.drain()
+            ws = self.ws
+            if ws is not None:
+                with contextlib.suppress(Exception):
+                    await ws.close()
+            sessions.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
-            await receiver
+            await sessions
+        for w in waiters:
+            if w is not sessions:
+                w.cancel()
 
 
 async def run_bridge(
@@ -493,6 +704,13 @@ async def run_bridge(
     stop: asyncio.Event | None = None,
 ) -> BridgeReport:
     """Forward the sensor's RDT stream to the live websocket until an end condition.
+
+    The connection is websockets' reconnecting ``connect``: when it drops with a retryable
+    close (:data:`RETRY_CLOSE_CODES`, or no close at all), the bridge reconnects with
+    ``?run_id=`` and the app resumes the run; the messages left unanswered are resent first,
+    in order (one the app had already stored is refused as a repeat and counted in
+    ``n_already_stored``), then the samples gathered meanwhile. A refusal (bad token, unknown
+    plan, run taken) ends the bridge with the app's close code and reason in the report.
 
     Parameters
     ----------
@@ -509,44 +727,59 @@ async def run_bridge(
     Returns
     -------
     BridgeReport
-        Counts, the run id, the states seen, the STOP and why the bridge ended.
+        Counts, the run id, the states seen, the STOP, why the bridge ended and any failure.
+
+    Raises
+    ------
+    websockets.exceptions.InvalidStatus, InvalidURI, InvalidHandshake
+        The app refused the handshake (for example 403: a wrong token).
     """
     from websockets.asyncio.client import connect
 
     report = BridgeReport()
     bridge = _Bridge(cfg, report, say or (lambda s: print(s, flush=True)))
     loop = asyncio.get_running_loop()
-    async with connect(cfg.url, max_size=16 * 1024 * 1024, compression=None) as ws:
-        bridge.ws = ws
+    transports: list[asyncio.DatagramTransport] = []
+
+    async def start_sensor() -> None:
         transport, _ = await loop.create_datagram_endpoint(
             lambda: _RdtProtocol(bridge), remote_addr=(cfg.sensor_host, cfg.sensor_port)
         )
+        transports.append(transport)
         sock = transport.get_extra_info("socket")
         with contextlib.suppress(OSError, AttributeError):  # capped by net.core.rmem_max
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-        depth_transport = None
         if cfg.depth_port is not None:
-            depth_transport, _ = await loop.create_datagram_endpoint(
+            depth, _ = await loop.create_datagram_endpoint(
                 lambda: _DepthProtocol(bridge), local_addr=(cfg.depth_host, cfg.depth_port)
             )
-        receiver = asyncio.create_task(bridge.receive(on_answer))
-        forwarder = asyncio.create_task(bridge.forward())
-        try:
-            transport.sendto(pack_request(CMD_START, 0))
-            if ready is not None:
-                ready.set()
-            await bridge.wait_end(receiver, stop)
-        finally:
-            forwarder.cancel()
-            with contextlib.suppress(OSError):
-                transport.sendto(pack_request(CMD_STOP, 0))
-            transport.close()
-            if depth_transport is not None:
-                depth_transport.close()
-            with contextlib.suppress(asyncio.CancelledError):
-                await forwarder
-        await bridge.drain(receiver)
+            transports.append(depth)
+        transport.sendto(pack_request(CMD_START, 0))
+        if ready is not None:
+            ready.set()
+
+    connector = connect(
+        cfg.url,
+        max_size=16 * 1024 * 1024,
+        compression=None,
+        open_timeout=cfg.connect_timeout_s,
+        process_exception=bridge.retry,
+    )
+    sessions = asyncio.create_task(bridge.sessions(connector, on_answer, start_sensor))
+    forwarder = asyncio.create_task(bridge.forward())
+    waiters: set[asyncio.Future[Any]] = {sessions, asyncio.create_task(bridge.done.wait())}
+    if stop is not None:
+        waiters.add(asyncio.create_task(stop.wait()))
+    try:
+        await bridge.wait_end(sessions, waiters)
+    finally:
+        await bridge.shut(sessions, forwarder, transports, waiters)
     report.ended_by = bridge.ended_by
+    report.n_unanswered = sum(len(b) for b in bridge.unacked) + len(bridge.pending)
+    if report.n_unanswered:
+        report.failure = report.failure or (
+            f"{report.n_unanswered} samples were not answered by the app"
+        )
     return report
 
 
@@ -556,40 +789,75 @@ def _hostport(text: str) -> tuple[str, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``bonedrill-netft``: forward an ATI Net F/T sensor to a plan's live recognizer."""
-    p = argparse.ArgumentParser(prog="bonedrill-netft", description=main.__doc__)
+    """``bonedrill-netft``: forward an ATI Net F/T sensor to a plan's live recognizer.
+
+    Exits 0 when the bridge ended as asked (sensor silent, --duration, --exit-on-stop, Ctrl-C)
+    with every sample answered, 1 when it could not go on (the app's close code and reason are
+    printed), 2 on bad arguments.
+    """
+    d = BridgeConfig(sensor_host="", url="")
+    p = argparse.ArgumentParser(
+        prog="bonedrill-netft",
+        description=main.__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--sensor", required=True, help="the Net F/T box's IP address")
-    p.add_argument("--sensor-port", type=int, default=RDT_PORT)
+    p.add_argument("--sensor-port", type=int, default=d.sensor_port, help="RDT UDP port")
     p.add_argument("--server", default="http://127.0.0.1:8000", help="the bonedrill app")
     p.add_argument("--plan", required=True, help="plan id")
     p.add_argument("--run-id", default=None, help="resume this run instead of a new one")
-    p.add_argument("--token", default=os.environ.get("BONEDRILL_TOKEN"), help="or BONEDRILL_TOKEN")
-    p.add_argument("--cpf", type=float, default=1e6, help="counts per N (calibration)")
-    p.add_argument("--cpt", type=float, default=1e6, help="counts per N m (calibration)")
+    p.add_argument(
+        "--token",
+        default=argparse.SUPPRESS,
+        help="the app's token (default: the BONEDRILL_TOKEN environment variable)",
+    )
+    p.add_argument("--cpf", type=float, default=d.counts_per_force, help="counts per N")
+    p.add_argument("--cpt", type=float, default=d.counts_per_torque, help="counts per N m")
     p.add_argument("--rate-hz", type=float, default=None, help="the box's RDT rate (exact times)")
-    p.add_argument("--batch-ms", type=float, default=10.0)
+    p.add_argument("--batch-ms", type=float, default=d.batch_s * 1000.0, help="forwarding period")
+    p.add_argument(
+        "--max-batch", type=int, default=d.max_batch, help="most samples per message (app limit)"
+    )
     p.add_argument("--depth-udp", default=None, help="HOST:PORT to receive the tip depth (mm)")
-    p.add_argument("--idle-timeout", type=float, default=1.0, help="s of sensor silence; 0 never")
+    p.add_argument(
+        "--idle-timeout", type=float, default=d.idle_timeout_s, help="s of sensor silence; 0 never"
+    )
     p.add_argument("--duration", type=float, default=None, help="s, then stop")
-    p.add_argument("--exit-on-stop", action="store_true")
+    p.add_argument("--exit-on-stop", action="store_true", help="end on the first STOP")
+    p.add_argument(
+        "--connect-timeout", type=float, default=d.connect_timeout_s, help="s for the first record"
+    )
+    p.add_argument(
+        "--reconnect-timeout",
+        type=float,
+        default=d.reconnect_timeout_s,
+        help="s to keep trying to reach the app before giving up",
+    )
     a = p.parse_args(argv)
-    if not a.token:
+    token = getattr(a, "token", None) or os.environ.get("BONEDRILL_TOKEN")
+    if not token:
         p.error("--token or BONEDRILL_TOKEN is needed")
     depth_host, depth_port = _hostport(a.depth_udp) if a.depth_udp else ("127.0.0.1", None)
-    cfg = BridgeConfig(
-        sensor_host=a.sensor,
-        url=live_url(a.server, a.plan, a.token, run_id=a.run_id),
-        sensor_port=a.sensor_port,
-        counts_per_force=a.cpf,
-        counts_per_torque=a.cpt,
-        rate_hz=a.rate_hz,
-        batch_s=a.batch_ms / 1000.0,
-        depth_host=depth_host,
-        depth_port=depth_port,
-        idle_timeout_s=a.idle_timeout,
-        duration_s=a.duration,
-        exit_on_stop=a.exit_on_stop,
-    )
+    try:
+        cfg = BridgeConfig(
+            sensor_host=a.sensor,
+            url=live_url(a.server, a.plan, token, run_id=a.run_id),
+            sensor_port=a.sensor_port,
+            counts_per_force=a.cpf,
+            counts_per_torque=a.cpt,
+            rate_hz=a.rate_hz,
+            batch_s=a.batch_ms / 1000.0,
+            max_batch=a.max_batch,
+            depth_host=depth_host,
+            depth_port=depth_port,
+            idle_timeout_s=a.idle_timeout,
+            duration_s=a.duration,
+            exit_on_stop=a.exit_on_stop,
+            connect_timeout_s=a.connect_timeout,
+            reconnect_timeout_s=a.reconnect_timeout,
+        )
+    except ValueError as exc:
+        p.error(str(exc))
 
     async def session() -> BridgeReport:
         stop = asyncio.Event()
@@ -604,14 +872,24 @@ def main(argv: list[str] | None = None) -> int:
     try:
         report = asyncio.run(session())
     except (OSError, WebSocketException) as exc:
-        print(f"bonedrill-netft: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(
+            f"bonedrill-netft: cannot connect to the app: {type(exc).__name__}: {exc}",
+            file=sys.stderr,
+        )
         return 1
     print(
         f"run {report.run_id}: {report.n_sent} samples forwarded in {report.n_messages} "
-        f"messages, {report.n_lost} lost, ended: {report.ended_by}; "
-        f"stop={report.stop} reason={report.reason}",
+        f"messages ({report.n_reconnects} reconnects, {report.n_resent} resent), "
+        f"{report.n_lost} lost, ended: {report.ended_by}; stop={report.stop} "
+        f"reason={report.reason}",
         flush=True,
     )
+    if report.failure is not None:
+        print(f"bonedrill-netft: failed: {report.failure}", file=sys.stderr)
+        return 1
+    if report.n_errors:
+        print(f"bonedrill-netft: the app refused {report.n_errors} messages", file=sys.stderr)
+        return 1
     return 0
 
 

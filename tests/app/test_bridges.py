@@ -24,6 +24,7 @@ from app.bridges import netft
 from app.main import create_app
 from services import wrench_sim
 from services.force import SimulationResult
+from services.recognizer import Sample
 from tests.app.conftest import AUTH, TOKEN, make_settings
 
 FEED_MM_S = 2.5  # a quick plan: 12.5 mm of path in 5 s
@@ -361,3 +362,202 @@ def test_igtl_tip_without_registration_is_in_ras() -> None:
     np.testing.assert_allclose(m[:3, 3], [-1.0, -(2.0 + 3.0), 3.0 + 4.0])
     np.testing.assert_allclose(m[:3, 2], [0.0, -0.6, 0.8])
     assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0)
+
+
+# --- Net F/T bridge: batch limit, reconnect with resume, failures -------------------------------
+
+
+class CuttableProxy:
+    """A TCP relay on a free 127.0.0.1 port to ``port``; :meth:`cut` drops every connection
+    at once without a close frame, as a pulled cable or a crashed switch would."""
+
+    def __init__(self, port: int) -> None:
+        self.upstream = port
+        self.links: list[tuple[asyncio.StreamWriter, asyncio.StreamWriter]] = []
+        self.server: asyncio.Server | None = None
+        self.n_connections = 0
+
+    async def start(self) -> int:
+        self.server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
+        return int(self.server.sockets[0].getsockname()[1])
+
+    async def _serve(self, r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        self.n_connections += 1
+        ur, uw = await asyncio.open_connection("127.0.0.1", self.upstream)
+        self.links.append((w, uw))
+
+        async def pipe(src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+            with contextlib.suppress(OSError, asyncio.IncompleteReadError):
+                while data := await src.read(65536):
+                    dst.write(data)
+                    await dst.drain()
+            dst.close()
+
+        await asyncio.gather(pipe(r, uw), pipe(ur, w), return_exceptions=True)
+
+    def cut(self) -> None:
+        for a, b in self.links:
+            for w in (a, b):
+                transport = w.transport
+                if isinstance(transport, asyncio.Transport):
+                    transport.abort()
+        self.links.clear()
+
+    async def close(self) -> None:
+        self.cut()
+        if self.server is not None:
+            self.server.close()
+
+
+def test_bridge_splits_a_long_batch_to_the_apps_limit(
+    server: ThreadServer, http: httpx.Client, fast_plan: dict[str, Any]
+) -> None:
+    # 0.5 s of a 7 kHz sensor is 3,500 samples: the app refuses more than 2,000 per message
+    rate = 7000.0
+    samples = _samples(_truth(server, fast_plan), rate_hz=rate)[:7000]
+    answers: list[dict[str, Any]] = []
+    with netft.RdtEmulator(samples, port=0, rate_hz=rate, speed=1.0) as emulator:
+        cfg = netft.BridgeConfig(
+            sensor_host="127.0.0.1",
+            sensor_port=emulator.port,
+            url=netft.live_url(server.base, fast_plan["id"], TOKEN),
+            rate_hz=rate,
+            batch_s=0.5,
+            idle_timeout_s=0.5,
+        )
+        report = asyncio.run(netft.run_bridge(cfg, on_answer=answers.append, say=lambda _: None))
+    assert report.failure is None, report
+    assert report.n_errors == 0, [a for a in answers if "error" in a][:2]
+    sizes = [a["n_accepted"] for a in answers]
+    assert max(sizes) <= netft.MAX_BATCH
+    assert max(sizes) > 1000, sizes  # the batches were long, and split
+    assert sum(sizes) == report.n_sent == report.n_records
+    run = http.get(f"/api/runs/{report.run_id}").json()
+    assert run["n_samples"] == report.n_records
+
+
+def test_max_batch_is_the_apps_limit() -> None:
+    from app import live
+
+    assert netft.MAX_BATCH == live.MAX_BATCH
+    with pytest.raises(ValueError, match="max_batch"):
+        netft.BridgeConfig(sensor_host="h", url="ws://h", max_batch=live.MAX_BATCH + 1)
+
+
+def test_bridge_reconnects_and_resumes_the_run_after_a_dropped_connection(
+    server: ThreadServer, http: httpx.Client, fast_plan: dict[str, Any]
+) -> None:
+    samples = _samples(_truth(server, fast_plan))[:3000]  # 3 s at 1 kHz
+    lines: list[str] = []
+
+    async def session(sensor_port: int) -> tuple[netft.BridgeReport, CuttableProxy]:
+        proxy = CuttableProxy(server.port)
+        port = await proxy.start()
+        cfg = netft.BridgeConfig(
+            sensor_host="127.0.0.1",
+            sensor_port=sensor_port,
+            url=netft.live_url(f"http://127.0.0.1:{port}", fast_plan["id"], TOKEN),
+            rate_hz=RATE_HZ,
+            idle_timeout_s=0.5,
+            reconnect_timeout_s=20.0,
+        )
+        ready = asyncio.Event()
+
+        async def cutter() -> None:
+            await ready.wait()
+            await asyncio.sleep(1.0)  # a third of the way in
+            proxy.cut()
+
+        cut = asyncio.create_task(cutter())
+        report = await netft.run_bridge(cfg, say=lines.append, ready=ready)
+        await cut
+        await proxy.close()
+        return report, proxy
+
+    with netft.RdtEmulator(samples, port=0, rate_hz=RATE_HZ, speed=1.0) as emulator:
+        report, proxy = asyncio.run(session(emulator.port))
+    print(report, *lines, sep="\n")
+    assert report.failure is None, (report, lines)
+    assert report.ended_by == "sensor silent"
+    assert report.n_reconnects >= 1, lines
+    assert proxy.n_connections >= 2
+    assert any("reconnected: resuming run" in line for line in lines), lines
+    assert report.n_errors == 0, lines
+    assert report.n_unanswered == 0
+    # one run holds every record exactly once, in order: none lost at the drop, none doubled
+    run = http.get(f"/api/runs/{report.run_id}", params={"wrench": True}).json()
+    assert run["n_samples"] == report.n_records
+    t = np.asarray(run["samples"]["t_s"])
+    assert np.all(np.diff(t) > 0)
+    if report.n_lost == 0 and report.n_records == len(samples):
+        np.testing.assert_allclose(t, np.arange(len(samples)) / RATE_HZ, atol=1e-9)
+        np.testing.assert_allclose(
+            run["samples"]["wrench"], [s.wrench for s in samples], atol=0.51e-6
+        )
+
+
+def test_a_refusal_ends_the_bridge_with_the_apps_reason_and_a_non_zero_exit(
+    server: ThreadServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    samples = [
+        Sample(t_s=k / RATE_HZ, depth_mm=None, wrench=(0, 0, 1, 0, 0, 0)) for k in range(5000)
+    ]
+    with netft.RdtEmulator(samples, port=0, rate_hz=RATE_HZ) as emulator:
+        missing = "0123456789abcdef" * 2
+        code = netft.main(
+            [
+                "--sensor", "127.0.0.1", "--sensor-port", str(emulator.port),
+                "--server", server.base, "--plan", missing, "--token", TOKEN,
+                "--rate-hz", "1000", "--reconnect-timeout", "5",
+            ]
+        )  # fmt: skip
+    err = capsys.readouterr().err
+    print(err)
+    assert code == 1
+    assert "4404" in err
+    assert missing in err  # the app's reason: which plan was not found
+    # a wrong token: the handshake is refused (HTTP 403), not retried
+    with netft.RdtEmulator(samples, port=0, rate_hz=RATE_HZ) as emulator:
+        code = netft.main(
+            [
+                "--sensor", "127.0.0.1", "--sensor-port", str(emulator.port),
+                "--server", server.base, "--plan", missing, "--token", "wrong",
+                "--reconnect-timeout", "5",
+            ]
+        )  # fmt: skip
+    assert code == 1
+    assert "403" in capsys.readouterr().err
+
+
+def test_an_unreachable_app_is_a_failure_after_the_reconnect_timeout(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with contextlib.closing(socket.socket()) as probe:
+        probe.bind(("127.0.0.1", 0))
+        dead = probe.getsockname()[1]  # nobody listens there once closed
+    code = netft.main(
+        [
+            "--sensor", "127.0.0.1", "--server", f"http://127.0.0.1:{dead}",
+            "--plan", "p", "--token", "t", "--reconnect-timeout", "0.5",
+        ]
+    )  # fmt: skip
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "could not be reached" in err or "cannot connect" in err, err
+
+
+def test_netft_help_shows_the_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        netft.main(["--help"])
+    assert exc.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    for default in (
+        f"(default: {netft.RDT_PORT})",
+        "(default: http://127.0.0.1:8000)",
+        "(default: 10.0)",
+        f"(default: {netft.MAX_BATCH})",
+        "(default: 1.0)",
+        "(default: 30.0)",
+        "BONEDRILL_TOKEN",
+    ):
+        assert default in out, default
