@@ -561,3 +561,66 @@ def test_netft_help_shows_the_defaults(capsys: pytest.CaptureFixture[str]) -> No
         "BONEDRILL_TOKEN",
     ):
         assert default in out, default
+
+
+class FakeConnection:
+    """Records what the bridge sends; ``fail_after`` sends succeed, then the link is gone."""
+
+    def __init__(self, fail_after: int | None = None) -> None:
+        self.sent: list[list[dict[str, Any]]] = []
+        self.fail_after = fail_after
+
+    async def send(self, text: str) -> None:
+        from websockets.exceptions import ConnectionClosedError
+
+        if self.fail_after is not None and len(self.sent) >= self.fail_after:
+            raise ConnectionClosedError(None, None)
+        self.sent.append(json.loads(text)["samples"])
+
+
+def _answer(n_samples: int, n_accepted: int) -> dict[str, Any]:
+    return {"run_id": "r", "state": 1, "state_name": "non-contact", "stop": False,
+            "n_samples": n_samples, "n_accepted": n_accepted}  # fmt: skip
+
+
+def test_resend_after_a_drop_keeps_order_and_recognises_what_the_app_had_stored() -> None:
+    async def scenario() -> tuple[netft.BridgeReport, FakeConnection, FakeConnection]:
+        cfg = netft.BridgeConfig(sensor_host="h", url="ws://h/x?token=t", max_batch=4)
+        report = netft.BridgeReport()
+        bridge = netft._Bridge(cfg, report, say=lambda _: None)
+        bridge.pending = [{"t": k / 1000, "depth_mm": None, "wrench": [0] * 6} for k in range(10)]
+        first = FakeConnection(fail_after=2)  # the third message is not sent: the link drops
+        await bridge.attach(first)
+        await bridge.send_pending()
+        assert [len(b) for b in first.sent] == [4, 4]  # split to max_batch
+        bridge.on_answer(_answer(n_samples=4, n_accepted=4))  # the first message answered
+        # the app stored the second message but its answer was lost; the third never left
+        second = FakeConnection()
+        await bridge.attach(second)
+        bridge.pending = [{"t": 0.010, "depth_mm": None, "wrench": [0] * 6}]
+        await bridge.send_pending()
+        err = {"error": "sample 0: t ... (time must increase)", "run_id": "r", "n_samples": 8}
+        bridge.on_answer(err)  # the resent 2nd: already there
+        bridge.on_answer(_answer(n_samples=10, n_accepted=2))  # the 3rd
+        bridge.on_answer(_answer(n_samples=11, n_accepted=1))  # the new one
+        return report, first, second
+
+    report, first, second = asyncio.run(scenario())
+    ts = [[s["t"] for s in b] for b in second.sent]
+    assert ts == [[0.004, 0.005, 0.006, 0.007], [0.008, 0.009], [0.010]]  # in order, once each
+    assert report.n_resent == 6
+    assert report.n_already_stored == 4
+    assert report.n_errors == 0
+
+    # a refusal that is not a repeat is still an error
+    async def refused() -> netft.BridgeReport:
+        cfg = netft.BridgeConfig(sensor_host="h", url="ws://h/x?token=t")
+        report = netft.BridgeReport()
+        bridge = netft._Bridge(cfg, report, say=lambda _: None)
+        await bridge.attach(FakeConnection())
+        bridge.pending = [{"t": 0.0, "depth_mm": None, "wrench": [0] * 6}]
+        await bridge.send_pending()
+        bridge.on_answer({"error": "wrench: NaN", "run_id": "r", "n_samples": 0})
+        return report
+
+    assert asyncio.run(refused()).n_errors == 1
