@@ -118,8 +118,10 @@ def artifacts() -> Path:
 @pytest.fixture
 def page(browser: Any, server: str) -> Iterator[Any]:
     """A 1280x800 page that already holds the token; uncaught script errors fail the test."""
+    # bypass_csp: playwright's wait_for_function evaluates its predicate with new Function,
+    # which the page's CSP forbids; tests/e2e/test_csp.py runs the page with the CSP enforced.
     context = browser.new_context(
-        viewport=VIEWPORT, accept_downloads=True, base_url=server, locale="en-US"
+        viewport=VIEWPORT, accept_downloads=True, base_url=server, locale="en-US", bypass_csp=True
     )
     context.add_init_script(f"sessionStorage.setItem('bonedrill.token', {TOKEN!r});")
     pg = context.new_page()
