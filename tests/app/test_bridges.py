@@ -199,7 +199,9 @@ def test_bridge_forwards_the_emulated_sensor_into_a_live_run(
     assert report.n_sent == report.n_records
     assert report.n_errors == 0
     assert report.n_answers == report.n_messages
-    assert report.n_messages > len(samples) / RATE_HZ / 2.5 / 0.05  # batched, not one by one
+    # batched, not one by one, and within the app's limit (how many batches depends on the
+    # machine's load: a loaded forwarder wakes less often and sends longer batches)
+    assert report.n_records / netft.MAX_BATCH <= report.n_messages < report.n_records / 5
     # STOP at state 4 goes to the robot; the sensor streams on and recognition goes on
     assert [s for s, _ in report.states] == [1, 2, 3, 4, 5]
     assert report.stop
