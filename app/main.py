@@ -149,11 +149,12 @@ PAGE_CSP = (
 )
 """The page's Content-Security-Policy: its own scripts only (plotly is served from here)."""
 DOCS_CSP = (
-    "default-src 'self'; script-src 'self' 'unsafe-inline' https:; "
-    "style-src 'self' 'unsafe-inline' https:; img-src 'self' data: https:; "
+    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data:; worker-src 'self' blob:; "
     "object-src 'none'; base-uri 'none'; frame-ancestors 'none'"
 )
-"""For FastAPI's /docs and /redoc: an inline start script and the UI's files from a CDN."""
+"""For /docs and /redoc (Swagger UI and ReDoc, served from this server's own assets): their
+pages start with an inline script, and ReDoc runs its search in a blob: worker."""
 _DOCS_PATHS = ("/docs", "/redoc")
 
 
