@@ -152,3 +152,21 @@ def test_guarded_protocol_refuses_nonsense_limits() -> None:
     opts = uvicorn_options(LIMITS)
     assert opts["limit_concurrency"] == LIMITS.limit_concurrency
     assert opts["timeout_keep_alive"] == LIMITS.timeout_keep_alive_s
+
+
+def test_serve_help_shows_the_limits_and_their_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    from app.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["serve", "--help"])
+    assert exc.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    d = ServerLimits()
+    for flag, default in (
+        ("--header-timeout", d.header_timeout_s),
+        ("--max-pending", d.max_pending),
+        ("--limit-concurrency", d.limit_concurrency),
+        ("--timeout-keep-alive", d.timeout_keep_alive_s),
+    ):
+        assert flag in out
+        assert f"(default: {default})" in out, flag
