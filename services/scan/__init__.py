@@ -27,6 +27,7 @@ from services.scan.cloud_io import load_point_cloud, write_point_cloud
 from services.scan.dicom import SLICE_SPACING_RTOL
 from services.scan.readers import READERS, Reader, load_scan, load_volume, reader_for
 from services.scan.reconstruct import HU_SOFT_TISSUE_FLOOR, Weighting, volume_to_cloud
+from services.scan.sources import check_zip_listing
 from services.scan.threshold import otsu_threshold
 from services.scan.volume import (
     MAX_EXPANSION,
@@ -51,6 +52,7 @@ __all__ = [
     "SpacingLike",
     "Volume",
     "Weighting",
+    "check_zip_listing",
     "load_point_cloud",
     "load_scan",
     "load_volume",

@@ -98,7 +98,13 @@ def _unsafe_member_name(name: str) -> bool:
     )
 
 
-def _zip_members(zf: zipfile.ZipFile, what: str) -> list[Member]:
+def check_zip_listing(zf: zipfile.ZipFile, what: str) -> list[zipfile.ZipInfo]:
+    """The archive's files, after checking its listing before anything is inflated.
+
+    Refused (``InvalidScan``): a member with an absolute or ``..`` path, more than 16 GiB in
+    all, or declared sizes beyond the decompression-bomb rule (:data:`MAX_EXPANSION`) for the
+    whole archive or any member. zipfile never inflates a member past its declared size.
+    """
     infos = zf.infolist()
     for info in infos:
         if _unsafe_member_name(info.filename):
@@ -113,6 +119,11 @@ def _zip_members(zf: zipfile.ZipFile, what: str) -> list[Member]:
     _check_expansion(total, sum(i.compress_size for i in files), what)
     for i in files:
         _check_expansion(i.file_size, i.compress_size, f"{what}: member {i.filename!r}")
+    return files
+
+
+def _zip_members(zf: zipfile.ZipFile, what: str) -> list[Member]:
+    files = check_zip_listing(zf, what)
 
     def opener(info: zipfile.ZipInfo) -> Callable[[], IO[bytes]]:
         def read() -> IO[bytes]:
