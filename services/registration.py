@@ -8,23 +8,65 @@ SVD of the 3 x 3 cross-covariance, with the determinant sign fix that keeps the 
 with noise, or a mirrored point set).
 
 FRE is the RMS distance between the transformed image fiducials and their bone counterparts;
-TRE is the distance at target points that were not used for the fit.
+TRE is the distance at target points that were not used for the fit. FRE says little about TRE
+(Fitzpatrick, IEEE TMI 2001), so a registration is judged by :func:`check_registration`:
+
+- FRE against a warning level and a refusal level;
+- leave-one-out residuals naming the fiducial that stands out, and a search for a swapped pair;
+- the best-fit similarity scale (Umeyama 1991): far from 1 means mixed units (m against mm);
+- the configuration (nearly collinear, nearly coplanar, far from the target);
+- the expected TRE at the plan's points from the configuration and the fiducial localisation
+  error estimated from FRE (Fitzpatrick, West & Maurer, IEEE TMI 1998):
+  ``FLE^2 = FRE^2 N / (N - 2)``, ``<TRE^2(r)> = FLE^2 / N (1 + 1/3 sum_k d_k^2 / f_k^2)``.
+
+:func:`refine_with_surface` refines a paired-point result with points digitized on the exposed
+bone surface, by point-to-plane ICP (open3d) against the scan's bone surface, and refuses the
+refinement with a reason when it does not converge, finds too little of the surface or moves
+the plan's points more than a set limit. :func:`validate_rigid` checks a transform that comes
+from outside (an imported plan).
+
+Fiducials are numbered from 1 in every message (as on the page); index tuples are 0-based.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
+from scipy import stats
+from scipy.spatial import cKDTree
+from scipy.special import gammaln
 
 from services.errors import DomainError
 
-__all__ = ["InvalidFiducials", "Registration", "register_rigid"]
+__all__ = [
+    "Finding",
+    "InvalidFiducials",
+    "InvalidTransform",
+    "Registration",
+    "RegistrationCheck",
+    "SurfaceRefinement",
+    "TargetError",
+    "bone_surface",
+    "check_imported",
+    "check_registration",
+    "expected_tre",
+    "fle_from_fre",
+    "refine_with_surface",
+    "register_rigid",
+    "similarity_scale",
+    "validate_rigid",
+]
 
 
 class InvalidFiducials(DomainError):
     """Fiducial pairs from which no rigid transform can be found (too few, NaN, collinear...)."""
+
+
+class InvalidTransform(DomainError):
+    """A 4 x 4 matrix that is not a bounded proper rigid transform (or disagrees with its data)."""
 
 
 def _as_points(points: object, name: str) -> np.ndarray:
@@ -56,6 +98,22 @@ def _check_spread(p: np.ndarray, name: str, *, min_spread_mm: float, collinear_t
             f"for {extent_mm[0]:.3g} mm along it (ratio below {collinear_tol:g}); "
             "at least three fiducials off one line are needed"
         )
+
+
+def _kabsch(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Proper rotation and translation minimising ``sum |R p_i + t - q_i|^2`` (no checks)."""
+    p_mean, q_mean = p.mean(axis=0), q.mean(axis=0)
+    h = (p - p_mean).T @ (q - q_mean)
+    u, _, vt = np.linalg.svd(h)
+    # The sign fix: flip the axis of the smallest singular value when U V^T would reflect.
+    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return rot, q_mean - rot @ p_mean
+
+
+def _fre(p: np.ndarray, q: np.ndarray) -> float:
+    rot, t = _kabsch(p, q)
+    return float(np.sqrt(np.mean(np.sum((p @ rot.T + t - q) ** 2, axis=1))))
 
 
 @dataclass(frozen=True)
@@ -183,13 +241,7 @@ def register_rigid(
     for pts, name in ((p, "image_points"), (q, "bone_points")):
         _check_spread(pts, name, min_spread_mm=min_spread_mm, collinear_tol=collinear_tol)
 
-    p_mean, q_mean = p.mean(axis=0), q.mean(axis=0)
-    h = (p - p_mean).T @ (q - q_mean)
-    u, _, vt = np.linalg.svd(h)
-    # The sign fix: flip the axis of the smallest singular value when U V^T would reflect.
-    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
-    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    t = q_mean - rot @ p_mean
+    rot, t = _kabsch(p, q)
     bone_t_image = np.eye(4)
     bone_t_image[:3, :3] = rot
     bone_t_image[:3, 3] = t
@@ -200,4 +252,952 @@ def register_rigid(
         bone_T_image=bone_t_image,
         fre_mm=float(np.sqrt(np.mean(residuals**2))),
         residuals_mm=residuals,
+    )
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=np.float64)
+    a.flags.writeable = False
+    return a
+
+
+# --- scale ---------------------------------------------------------------------------------
+
+
+def similarity_scale(image_points: np.ndarray, bone_points: np.ndarray) -> float:
+    """Best-fit similarity scale ``s`` of ``p_bone = s R p_image + t`` (Umeyama 1991, eq. 42).
+
+    Parameters
+    ----------
+    image_points, bone_points : ndarray, shape (N, 3)
+        Paired fiducials (mm); the image set must not be coincident.
+
+    Returns
+    -------
+    float
+        ``s = trace(D S) / sigma_image^2``: 1 for a rigid pair, 1000 when the image points are
+        in metres and the bone points in millimetres.
+
+    Examples
+    --------
+    >>> img = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
+    >>> round(similarity_scale(img, 2.0 * img + 5.0), 9)
+    2.0
+    """
+    p = _as_points(image_points, "image_points")
+    q = _as_points(bone_points, "bone_points")
+    pc, qc = p - p.mean(axis=0), q - q.mean(axis=0)
+    var_p = float(np.sum(pc**2))
+    if var_p <= 0:
+        raise InvalidFiducials("image_points coincide: no scale can be found")
+    u, sv, vt = np.linalg.svd(pc.T @ qc)
+    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
+    return float((sv[0] + sv[1] + d * sv[2]) / var_p)
+
+
+_UNIT_RATIOS = (
+    (1000.0, "metres", "millimetres"),
+    (10.0, "centimetres", "millimetres"),
+    (25.4, "inches", "millimetres"),
+)
+
+
+def _scale_sentence(scale: float) -> str:
+    for ratio, big, small in _UNIT_RATIOS:
+        for s, side, other in ((ratio, "image", "bone"), (1.0 / ratio, "bone", "image")):
+            if abs(math.log(scale / s)) < math.log(1.1):
+                return (
+                    f"the {side} points look like {big} against {small} for the {other} points "
+                    f"(best-fit scale {scale:.4g}): enter both sets in millimetres"
+                )
+    return (
+        f"the two sets differ in size by {100 * (scale - 1):+.1f} % (best-fit scale {scale:.4g}): "
+        "check the scan's voxel spacing and the units of both sets"
+    )
+
+
+# --- TRE -----------------------------------------------------------------------------------
+
+
+def fle_from_fre(fre_mm: float, n_fiducials: int) -> float:
+    """RMS fiducial localisation error estimated from FRE: ``FLE^2 = FRE^2 N / (N - 2)``.
+
+    From ``<FRE^2> = (1 - 2/N) FLE^2`` for rigid registration in 3-D (Fitzpatrick, West and
+    Maurer 1998, eq. 10); ``FLE`` is the total of both sides (image and bone) per fiducial.
+
+    Examples
+    --------
+    >>> round(fle_from_fre(0.5, 6), 6)
+    0.612372
+    """
+    if n_fiducials < 3:
+        raise InvalidFiducials(f"at least 3 fiducials are needed, got {n_fiducials}")
+    if not (math.isfinite(fre_mm) and fre_mm >= 0):
+        raise InvalidFiducials(f"fre_mm must be finite and >= 0, got {fre_mm!r}")
+    return fre_mm * math.sqrt(n_fiducials / (n_fiducials - 2))
+
+
+@dataclass(frozen=True)
+class TargetError:
+    """Expected target registration error at points (Fitzpatrick and West 2001).
+
+    To first order the TRE vector at ``r`` is Gaussian with covariance
+    ``sigma^2 (I / N + [r]_x A^-1 [r]_x^T)``, ``sigma^2 = FLE^2 / 3`` per axis,
+    ``A = sum_i (|x_i|^2 I - x_i x_i^T)`` over the centred fiducials ``x_i`` and ``r`` relative
+    to their centroid; its trace is the 1998 formula ``<TRE^2>``.
+
+    Attributes
+    ----------
+    rms_mm : ndarray, shape (M,)
+        ``sqrt(<TRE^2>)`` at each point (mm).
+    mean_mm, p95_mm : ndarray, shape (M,)
+        Mean and 95th percentile of ``|TRE|`` (mm), from the covariance by a scaled chi-square
+        with the same first two moments (Satterthwaite).
+    covariance_mm2 : ndarray, shape (M, 3, 3)
+        Covariance of the TRE vector at each point (mm^2).
+    fle_mm : float
+        The fiducial localisation error used (mm).
+    """
+
+    rms_mm: np.ndarray
+    mean_mm: np.ndarray
+    p95_mm: np.ndarray
+    covariance_mm2: np.ndarray
+    fle_mm: float
+
+
+def expected_tre(fiducials_mm: np.ndarray, points_mm: np.ndarray, *, fle_mm: float) -> TargetError:
+    """Expected TRE at ``points_mm`` for fiducials ``fiducials_mm`` with RMS error ``fle_mm``.
+
+    Parameters
+    ----------
+    fiducials_mm : ndarray, shape (N, 3)
+        The fiducials in one frame (mm), not collinear.
+    points_mm : ndarray, shape (M, 3)
+        Targets in the same frame (mm).
+    fle_mm : float
+        RMS fiducial localisation error (mm), e.g. :func:`fle_from_fre`.
+
+    Returns
+    -------
+    TargetError
+
+    Examples
+    --------
+    >>> fid = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
+    >>> tre = expected_tre(fid, fid.mean(axis=0)[None], fle_mm=1.0)
+    >>> round(float(tre.rms_mm[0]), 6)  # at the centroid: FLE / sqrt(N)
+    0.5
+    """
+    x = _as_points(fiducials_mm, "fiducials_mm")
+    r = _as_points(points_mm, "points_mm")
+    if not (math.isfinite(fle_mm) and fle_mm >= 0):
+        raise InvalidFiducials(f"fle_mm must be finite and >= 0, got {fle_mm!r}")
+    n = x.shape[0]
+    centroid = x.mean(axis=0)
+    xc = x - centroid
+    a = np.sum(xc**2) * np.eye(3) - xc.T @ xc
+    if np.linalg.cond(a) > 1e12:
+        raise InvalidFiducials("the fiducials are collinear: the TRE is unbounded")
+    a_inv = np.linalg.inv(a)
+    rc = r - centroid
+    cross = np.zeros((r.shape[0], 3, 3))
+    cross[:, 0, 1], cross[:, 0, 2] = -rc[:, 2], rc[:, 1]
+    cross[:, 1, 0], cross[:, 1, 2] = rc[:, 2], -rc[:, 0]
+    cross[:, 2, 0], cross[:, 2, 1] = -rc[:, 1], rc[:, 0]
+    sigma2 = fle_mm**2 / 3.0
+    cov = sigma2 * (np.eye(3) / n + cross @ a_inv @ np.transpose(cross, (0, 2, 1)))
+    lam = np.clip(np.linalg.eigvalsh(cov), 0.0, None)
+    s1 = lam.sum(axis=1)
+    s2 = np.sum(lam**2, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g = np.where(s1 > 0, s2 / np.where(s1 > 0, s1, 1.0), 0.0)
+        dof = np.where(s2 > 0, s1**2 / np.where(s2 > 0, s2, 1.0), 3.0)
+    p95 = np.sqrt(g * stats.chi2.ppf(0.95, dof))
+    mean = np.sqrt(2.0 * g) * np.exp(gammaln((dof + 1) / 2) - gammaln(dof / 2))
+    return TargetError(
+        rms_mm=_frozen(np.sqrt(s1)),
+        mean_mm=_frozen(mean),
+        p95_mm=_frozen(p95),
+        covariance_mm2=_frozen(cov),
+        fle_mm=float(fle_mm),
+    )
+
+
+# --- checks --------------------------------------------------------------------------------
+
+Severity = Literal["note", "warning", "refuse"]
+FindingCode = Literal[
+    "fre_high",
+    "fre_refused",
+    "outlier",
+    "swapped",
+    "scale",
+    "near_collinear",
+    "near_coplanar",
+    "far_from_target",
+    "tre_high",
+    "few_fiducials",
+]
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One judgement on a registration, in a plain sentence.
+
+    ``severity``: ``"warning"`` is shown; ``"refuse"`` blocks storing on a plan (FRE above the
+    limit may be overridden by the caller, a scale mismatch may not).
+    """
+
+    code: FindingCode
+    severity: Severity
+    message: str
+    fiducials: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class RegistrationCheck:
+    """A paired-point registration and its judgement.
+
+    Attributes
+    ----------
+    registration : Registration
+    scale : float
+        Best-fit similarity scale (1 for consistent units).
+    leave_one_out_fre_mm : ndarray, shape (N,)
+        FRE of the other fiducials when fiducial ``i`` is left out (NaN when N < 4).
+    leave_one_out_error_mm : ndarray, shape (N,)
+        Distance at fiducial ``i`` under the transform fitted to the others (NaN when N < 4).
+    outlier : int or None
+        The fiducial that stands out (0-based), if any.
+    swapped : tuple of (int, int) or None
+        A pair whose exchange explains the error (0-based), if any.
+    extent_mm : ndarray, shape (3,)
+        RMS spread of the image fiducials along their principal axes, largest first (mm).
+    fle_mm : float
+        Fiducial localisation error estimated from FRE (mm).
+    tre : TargetError or None
+        Expected TRE at the given points (the plan's entry and target).
+    findings : tuple of Finding
+    """
+
+    registration: Registration
+    scale: float
+    leave_one_out_fre_mm: np.ndarray
+    leave_one_out_error_mm: np.ndarray
+    outlier: int | None
+    swapped: tuple[int, int] | None
+    extent_mm: np.ndarray
+    fle_mm: float
+    tre: TargetError | None
+    findings: tuple[Finding, ...] = field(default=())
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """Every warning and refusal, as plain sentences."""
+        return tuple(f.message for f in self.findings if f.severity != "note")
+
+    def refusals(self, *, accept_high_fre: bool = False) -> tuple[str, ...]:
+        """The reasons that block storing on a plan (``fre_refused`` waived on request)."""
+        return tuple(
+            f.message
+            for f in self.findings
+            if f.severity == "refuse" and not (accept_high_fre and f.code == "fre_refused")
+        )
+
+    @property
+    def flagged(self) -> tuple[int, ...]:
+        """Fiducials to highlight (0-based): the outlier or the swapped pair."""
+        out: list[int] = []
+        for f in self.findings:
+            if f.code in ("outlier", "swapped"):
+                out.extend(i for i in f.fiducials if i not in out)
+        return tuple(out)
+
+
+_MAX_LOO = 200  # leave-one-out costs N fits of N - 1 points: bounded work for big sets
+_SWAP_CANDIDATES = 6  # the pair search tries the fiducials with the largest residuals
+
+
+def _leave_one_out(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = p.shape[0]
+    fre = np.full(n, np.nan)
+    err = np.full(n, np.nan)
+    if n < 4 or n > _MAX_LOO:
+        return fre, err
+    keep = np.ones(n, dtype=bool)
+    for i in range(n):
+        keep[i] = False
+        rot, t = _kabsch(p[keep], q[keep])
+        fre[i] = math.sqrt(np.mean(np.sum((p[keep] @ rot.T + t - q[keep]) ** 2, axis=1)))
+        err[i] = float(np.linalg.norm(rot @ p[i] + t - q[i]))
+        keep[i] = True
+    return fre, err
+
+
+def check_registration(
+    image_points: np.ndarray,
+    bone_points: np.ndarray,
+    *,
+    targets_image: np.ndarray | None = None,
+    target_names: tuple[str, ...] | None = None,
+    warn_fre_mm: float = 1.0,
+    max_fre_mm: float = 2.0,
+    warn_tre_mm: float = 1.0,
+    outlier_min_mm: float = 0.5,
+    max_scale_error: float = 0.05,
+    shape_ratio: float = 0.1,
+    far_ratio: float = 2.0,
+) -> RegistrationCheck:
+    """Register paired fiducials and judge the result, with reasons.
+
+    Parameters
+    ----------
+    image_points, bone_points : ndarray, shape (N, 3)
+        Paired fiducials (mm), as for :func:`register_rigid`.
+    targets_image : ndarray, shape (M, 3), optional
+        Points where the registration matters (the plan's entry and target), image frame (mm):
+        the expected TRE is computed there and their distance from the fiducials judged.
+    target_names : tuple of str, optional
+        Names of the targets in messages (default "target 1", ...).
+    warn_fre_mm, max_fre_mm : float
+        FRE above ``warn_fre_mm`` is a warning, above ``max_fre_mm`` a refusal.
+    warn_tre_mm : float
+        Expected RMS TRE above it at a target is a warning.
+    outlier_min_mm : float
+        A fiducial is named as an outlier only when its leave-one-out error exceeds this (mm)
+        and four times the localisation error estimated from the others.
+    max_scale_error : float
+        ``|s - 1|`` above it (with a similarity fit that halves FRE) is a refusal.
+    shape_ratio : float
+        Spread ratios below it make a set nearly collinear (2nd/1st axis) or nearly coplanar
+        (3rd/1st axis).
+    far_ratio : float
+        A target farther from the fiducials' centroid than ``far_ratio`` times their RMS radius
+        is a warning.
+
+    Returns
+    -------
+    RegistrationCheck
+
+    Raises
+    ------
+    InvalidFiducials
+        As :func:`register_rigid` (too few, NaN, coincident, exactly collinear).
+    """
+    for name, v in (
+        ("warn_fre_mm", warn_fre_mm),
+        ("max_fre_mm", max_fre_mm),
+        ("warn_tre_mm", warn_tre_mm),
+        ("outlier_min_mm", outlier_min_mm),
+        ("max_scale_error", max_scale_error),
+        ("shape_ratio", shape_ratio),
+        ("far_ratio", far_ratio),
+    ):
+        if not (math.isfinite(v) and v > 0):
+            raise InvalidFiducials(f"{name} must be finite and > 0, got {v!r}")
+    reg = register_rigid(image_points, bone_points)
+    p = _as_points(image_points, "image_points")
+    q = _as_points(bone_points, "bone_points")
+    n = p.shape[0]
+    findings: list[Finding] = []
+    fre = reg.fre_mm
+
+    scale = similarity_scale(p, q)
+    scale_bad = False
+    if abs(scale - 1.0) > max_scale_error:
+        # does a similarity explain the error? (with noise-free data FRE may be tiny already)
+        pc, qc = p - p.mean(0), q - q.mean(0)
+        rot = reg.rotation
+        fre_sim = float(np.sqrt(np.mean(np.sum((scale * pc @ rot.T - qc) ** 2, axis=1))))
+        if fre_sim < 0.5 * fre or fre_sim < 1e-6 * max(1.0, float(np.abs(qc).max())):
+            scale_bad = True
+            findings.append(Finding("scale", "refuse", "Scale mismatch: " + _scale_sentence(scale)))
+
+    loo_fre, loo_err = _leave_one_out(p, q)
+    outlier: int | None = None
+    swapped: tuple[int, int] | None = None
+    if n >= 4 and not scale_bad and fre > 1e-9:
+        order = np.argsort(reg.residuals_mm)[::-1][: min(n, _SWAP_CANDIDATES)]
+        best_pair, best_swap_fre = None, math.inf
+        for a_i in range(len(order)):
+            for b_i in range(a_i + 1, len(order)):
+                i, j = int(order[a_i]), int(order[b_i])
+                qs = q.copy()
+                qs[[i, j]] = qs[[j, i]]
+                f = _fre(p, qs)
+                if f < best_swap_fre:
+                    best_pair, best_swap_fre = (min(i, j), max(i, j)), f
+        i_loo = int(np.nanargmin(loo_fre)) if np.isfinite(loo_fre).any() else None
+        best_loo = float(loo_fre[i_loo]) if i_loo is not None else math.inf
+        if best_pair is not None and best_swap_fre < 0.5 * fre and best_swap_fre < best_loo:
+            swapped = best_pair
+            i, j = best_pair
+            findings.append(
+                Finding(
+                    "swapped",
+                    "warning",
+                    f"Fiducials {i + 1} and {j + 1} look swapped: with their bone points "
+                    f"exchanged FRE drops from {fre:.2f} mm to {best_swap_fre:.2f} mm. Check "
+                    "the order of the bone points.",
+                    best_pair,
+                )
+            )
+        elif i_loo is not None and best_loo < 0.6 * fre:
+            m = n - 1  # fiducials left after removing i
+            fle_others = best_loo * math.sqrt(m / (m - 2))
+            if loo_err[i_loo] > max(outlier_min_mm, 4.0 * fle_others):
+                outlier = i_loo
+                findings.append(
+                    Finding(
+                        "outlier",
+                        "warning",
+                        f"Fiducial {i_loo + 1} stands out: it lies {loo_err[i_loo]:.2f} mm from "
+                        f"where the other {m} put it, and without it FRE drops from {fre:.2f} mm "
+                        f"to {best_loo:.2f} mm. Re-digitize it or leave it out.",
+                        (i_loo,),
+                    )
+                )
+
+    if fre > max_fre_mm:
+        findings.append(
+            Finding(
+                "fre_refused",
+                "refuse",
+                f"FRE {fre:.2f} mm is above the limit of {max_fre_mm:g} mm: the fiducials do not "
+                "match; the transform is not stored on a plan unless accepted explicitly.",
+            )
+        )
+    elif fre > warn_fre_mm:
+        findings.append(
+            Finding(
+                "fre_high",
+                "warning",
+                f"FRE {fre:.2f} mm is above {warn_fre_mm:g} mm: the fiducials match poorly.",
+            )
+        )
+
+    centred = p - p.mean(axis=0)
+    extent = np.linalg.svd(centred, compute_uv=False) / math.sqrt(n)
+    if extent[1] < shape_ratio * extent[0]:
+        findings.append(
+            Finding(
+                "near_collinear",
+                "warning",
+                f"The fiducials are nearly collinear ({extent[1]:.2f} mm across their line for "
+                f"{extent[0]:.2f} mm along it): the rotation about that line is poorly fixed. "
+                "Add fiducials off the line.",
+            )
+        )
+    elif n > 3 and extent[2] < shape_ratio * extent[0]:
+        findings.append(
+            Finding(
+                "near_coplanar",
+                "note",
+                f"The fiducials are nearly coplanar ({extent[2]:.2f} mm out of their plane for "
+                f"{extent[0]:.2f} mm in it): the error grows away from that plane.",
+            )
+        )
+    if n == 3:
+        findings.append(
+            Finding(
+                "few_fiducials",
+                "warning",
+                "Only 3 fiducials: FRE is then nearly always small and says little about the "
+                "error at the target. Use 4 or more, spread around the target.",
+            )
+        )
+
+    fle = fle_from_fre(fre, n)
+    tre = None
+    if targets_image is not None:
+        tgt = _as_points(targets_image, "targets_image")
+        names = target_names or tuple(f"target {k + 1}" for k in range(tgt.shape[0]))
+        if len(names) != tgt.shape[0]:
+            raise InvalidFiducials(f"{len(names)} target names for {tgt.shape[0]} targets")
+        tre = expected_tre(p, tgt, fle_mm=fle)
+        radius = float(np.sqrt(np.sum(extent**2)))
+        for k, name in enumerate(names):
+            dist = float(np.linalg.norm(tgt[k] - p.mean(axis=0)))
+            if dist > far_ratio * radius:
+                findings.append(
+                    Finding(
+                        "far_from_target",
+                        "warning",
+                        f"The {name} lies {dist:.1f} mm from the fiducials' centre, "
+                        f"{dist / radius:.1f} times their spread: the error grows with that "
+                        "distance. Place fiducials around it.",
+                    )
+                )
+            if tre.rms_mm[k] > warn_tre_mm:
+                findings.append(
+                    Finding(
+                        "tre_high",
+                        "warning",
+                        f"Expected error at the {name}: {tre.rms_mm[k]:.2f} mm RMS (95 % within "
+                        f"{tre.p95_mm[k]:.2f} mm), above {warn_tre_mm:g} mm.",
+                    )
+                )
+    return RegistrationCheck(
+        registration=reg,
+        scale=scale,
+        leave_one_out_fre_mm=_frozen(loo_fre),
+        leave_one_out_error_mm=_frozen(loo_err),
+        outlier=outlier,
+        swapped=swapped,
+        extent_mm=_frozen(extent),
+        fle_mm=fle,
+        tre=tre,
+        findings=tuple(findings),
+    )
+
+
+def tre_sentence(check: RegistrationCheck, target_names: tuple[str, ...]) -> str:
+    """What the expected TRE means, in one plain paragraph."""
+    n = check.registration.residuals_mm.shape[0]
+    head = (
+        f"FRE {check.registration.fre_mm:.2f} mm with {n} fiducials gives an estimated "
+        f"localisation error of {check.fle_mm:.2f} mm per fiducial."
+    )
+    if check.tre is None:
+        return head
+    parts = [
+        f"{name}: {check.tre.rms_mm[k]:.2f} mm RMS, 95 % of such registrations within "
+        f"{check.tre.p95_mm[k]:.2f} mm"
+        for k, name in enumerate(target_names)
+    ]
+    return (
+        head
+        + " Expected error of the registered position at the "
+        + "; at the ".join(parts)
+        + ". FRE alone does not tell how far off the target is; this estimate does, if the "
+        "fiducial errors are random and independent (a swapped or moved fiducial is not)."
+    )
+
+
+# --- imported transforms -------------------------------------------------------------------
+
+
+def validate_rigid(
+    matrix: object, *, max_translation_mm: float = 10_000.0, tol: float = 1e-6
+) -> np.ndarray:
+    """Check that ``matrix`` is a bounded proper rigid transform and return it as (4, 4).
+
+    Parameters
+    ----------
+    matrix : array_like, shape (4, 4)
+        Homogeneous transform ``[[R, t], [0, 0, 0, 1]]`` (mm).
+    max_translation_mm : float
+        Largest accepted ``|t|`` (mm): 10 m by default.
+    tol : float
+        Tolerance on ``R^T R = I``, ``det R = 1`` and the last row.
+
+    Returns
+    -------
+    ndarray, shape (4, 4), float64, read-only
+
+    Raises
+    ------
+    InvalidTransform
+        Wrong shape, NaN/inf, a last row other than ``0 0 0 1``, a rotation that is not
+        orthonormal (scaling, shear, collapse), a reflection, a translation out of bounds.
+
+    Examples
+    --------
+    >>> validate_rigid(np.eye(4)).shape
+    (4, 4)
+    """
+    try:
+        m = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidTransform("the transform must be a 4 x 4 matrix of numbers") from None
+    if m.shape != (4, 4):
+        raise InvalidTransform(f"the transform must be 4 x 4, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise InvalidTransform("the transform holds NaN or infinite entries")
+    if np.max(np.abs(m[3] - [0.0, 0.0, 0.0, 1.0])) > tol:
+        raise InvalidTransform(f"the last row must be 0 0 0 1, got {m[3].tolist()}")
+    rot = m[:3, :3]
+    ortho = float(np.max(np.abs(rot.T @ rot - np.eye(3))))
+    if ortho > tol:
+        sv = np.linalg.svd(rot, compute_uv=False)
+        raise InvalidTransform(
+            "the rotation is not orthonormal (it scales, shears or collapses points: singular "
+            f"values {', '.join(f'{v:.4g}' for v in sv)}; a rigid transform has 1, 1, 1)"
+        )
+    det = float(np.linalg.det(rot))
+    if abs(det - 1.0) > max(tol, 1e-9):
+        raise InvalidTransform(f"the rotation is a reflection (det {det:.4g}, must be +1)")
+    t = float(np.linalg.norm(m[:3, 3]))
+    if t > max_translation_mm:
+        raise InvalidTransform(
+            f"the translation is {t:.4g} mm long, beyond {max_translation_mm:g} mm: wrong units?"
+        )
+    return _frozen(m)
+
+
+def check_imported(
+    bone_T_image: object,
+    *,
+    image_points: np.ndarray | None = None,
+    bone_points: np.ndarray | None = None,
+    points_image: np.ndarray | None = None,
+    tol_mm: float = 0.01,
+) -> np.ndarray:
+    """Validate an imported transform and re-derive it from its fiducials where present.
+
+    Parameters
+    ----------
+    bone_T_image : array_like, shape (4, 4)
+        The transform stored in the document.
+    image_points, bone_points : ndarray, shape (N, 3), optional
+        The fiducials stored with it (mm).
+    points_image : ndarray, shape (M, 3), optional
+        Points where the stored and the re-derived transforms are compared (the plan's entry
+        and target, image frame, mm); default the image fiducials.
+    tol_mm : float
+        Largest accepted disagreement at those points (mm).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        The re-derived transform when fiducials are present, else the validated one.
+
+    Raises
+    ------
+    InvalidTransform
+        As :func:`validate_rigid`, or the stored transform disagrees with its own fiducials.
+    InvalidFiducials
+        Fiducials present but unusable.
+    """
+    m = validate_rigid(bone_T_image)
+    if image_points is None and bone_points is None:
+        return m
+    if image_points is None or bone_points is None:
+        raise InvalidTransform("the registration has image fiducials or bone fiducials, not both")
+    reg = register_rigid(image_points, bone_points)
+    pts = _as_points(image_points if points_image is None else points_image, "points_image")
+    stored = pts @ m[:3, :3].T + m[:3, 3]
+    derived = reg.transform(pts)
+    worst = float(np.max(np.linalg.norm(stored - derived, axis=1)))
+    if worst > tol_mm:
+        raise InvalidTransform(
+            f"the stored transform disagrees with its own fiducials by {worst:.3g} mm "
+            f"(more than {tol_mm:g} mm): the document was altered or is corrupt"
+        )
+    return reg.bone_T_image
+
+
+# --- surface refinement --------------------------------------------------------------------
+
+
+def bone_surface(
+    points_mm: np.ndarray,
+    *,
+    voxel_mm: float = 0.3,
+    lo_mm: np.ndarray | None = None,
+    hi_mm: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The outer surface of a solid bone cloud, with outward normals.
+
+    The cloud of a reconstructed scan fills the bone (one point per bone voxel). It is reduced
+    to a ``voxel_mm`` grid (open3d voxel down-sampling); a point is on the surface when the
+    centroid of its neighbours within ``1.9 voxel_mm`` is pulled away from it (for a point
+    inside, the neighbours surround it: offset ~0; on a flat face the offset is ~0.4 of the
+    radius). Normals come from the cloud (open3d PCA of the neighbourhood) and are turned to
+    point away from that centroid, i.e. out of the bone.
+
+    Parameters
+    ----------
+    points_mm : ndarray, shape (N, 3)
+        Bone points, image frame (mm).
+    voxel_mm : float
+        Grid of the surface (mm); at least the scan's point spacing.
+    lo_mm, hi_mm : ndarray, shape (3,), optional
+        Keep only the box between them (the region the digitized points cover).
+
+    Returns
+    -------
+    points : ndarray, shape (S, 3)
+    normals : ndarray, shape (S, 3)
+        Unit outward normals.
+    """
+    import open3d as o3d
+
+    if not (math.isfinite(voxel_mm) and voxel_mm > 0):
+        raise InvalidFiducials(f"voxel_mm must be finite and > 0, got {voxel_mm!r}")
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    if lo_mm is not None and hi_mm is not None:
+        inside = np.all((pts >= lo_mm) & (pts <= hi_mm), axis=1)
+        pts = pts[inside]
+    if pts.shape[0] < 10:
+        return np.empty((0, 3)), np.empty((0, 3))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc = pc.voxel_down_sample(voxel_mm)
+    grid = np.asarray(pc.points)
+    radius = 1.9 * voxel_mm
+    tree = cKDTree(grid)
+    dist, idx = tree.query(grid, k=33, distance_upper_bound=radius)
+    valid = np.isfinite(dist[:, 1:])
+    nb = np.where(valid[..., None], grid[np.minimum(idx[:, 1:], len(grid) - 1)], 0.0)
+    count = valid.sum(axis=1)
+    centroid = nb.sum(axis=1) / np.maximum(count, 1)[:, None]
+    away = grid - centroid
+    offset = np.linalg.norm(away, axis=1)
+    on_surface = (count >= 4) & (offset > 0.15 * radius)
+    surf = grid[on_surface]
+    if surf.shape[0] < 10:
+        return np.empty((0, 3)), np.empty((0, 3))
+    spc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surf))
+    spc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel_mm, max_nn=30))
+    normals = np.asarray(spc.normals)
+    flip = np.sum(normals * away[on_surface], axis=1) < 0
+    normals[flip] *= -1.0
+    return surf, normals
+
+
+@dataclass(frozen=True)
+class SurfaceRefinement:
+    """The result of refining a registration with digitized surface points.
+
+    Attributes
+    ----------
+    bone_T_image : ndarray, shape (4, 4)
+        The refined transform when ``accepted``, else the initial one.
+    initial_bone_T_image : ndarray, shape (4, 4)
+    accepted : bool
+    reason : str or None
+        Why the refinement was refused (plain sentence), None when accepted.
+    converged : bool
+        One more ICP iteration moves the plan's points by less than ``0.01 mm``.
+    fitness : float
+        Fraction of the digitized points with a surface point within the correspondence
+        distance (open3d's ``fitness``).
+    inlier_rmse_mm : float
+        RMS point-to-point distance of those inliers (open3d's ``inlier_rmse``, mm).
+    surface_rms_mm : float
+        RMS point-to-plane distance of the inliers after refinement (mm).
+    shift_mm : ndarray, shape (M,)
+        How far the refinement moves each plan point in the bone frame (mm).
+    n_points, n_surface : int
+        Digitized points used; scan surface points matched against.
+    warnings : tuple of str
+    """
+
+    bone_T_image: np.ndarray
+    initial_bone_T_image: np.ndarray
+    accepted: bool
+    reason: str | None
+    converged: bool
+    fitness: float
+    inlier_rmse_mm: float
+    surface_rms_mm: float
+    shift_mm: np.ndarray
+    n_points: int
+    n_surface: int
+    warnings: tuple[str, ...] = ()
+
+
+def _invert(m: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = m[:3, :3].T
+    out[:3, 3] = -m[:3, :3].T @ m[:3, 3]
+    return out
+
+
+def refine_with_surface(
+    bone_T_image: np.ndarray,
+    surface_points_bone: np.ndarray,
+    cloud_points_image: np.ndarray,
+    *,
+    points_image: np.ndarray,
+    point_names: tuple[str, ...] | None = None,
+    voxel_mm: float = 0.3,
+    max_correspondence_mm: float = 3.0,
+    max_shift_mm: float = 3.0,
+    min_fitness: float = 0.7,
+    max_iterations: int = 60,
+) -> SurfaceRefinement:
+    """Refine ``bone_T_image`` by point-to-plane ICP of surface points against the scan.
+
+    The digitized points (a pointer's tip on the exposed bone, bone frame) are moved by
+    ``image_T_bone`` onto the scan's bone surface (:func:`bone_surface`, image frame, normals
+    from the cloud); open3d's point-to-plane ICP (``open3d.pipelines.registration``) runs at
+    ``max_correspondence_mm`` and then at a third of it, from the paired-point transform.
+
+    Parameters
+    ----------
+    bone_T_image : ndarray, shape (4, 4)
+        The paired-point registration (start).
+    surface_points_bone : ndarray, shape (K, 3)
+        Digitized surface points, bone frame (mm), K >= 6.
+    cloud_points_image : ndarray, shape (N, 3)
+        The scan's bone points, image frame (mm).
+    points_image : ndarray, shape (M, 3)
+        The plan's points (entry, target), image frame (mm): their shift is reported and
+        bounded by ``max_shift_mm``.
+    point_names : tuple of str, optional
+        Names of ``points_image`` in messages (default "point 1", ...).
+    voxel_mm : float
+        Grid of the scan surface (mm).
+    max_correspondence_mm : float
+        Largest distance of a digitized point from the surface to count (first pass, mm).
+    max_shift_mm : float
+        Refuse when the refinement moves a plan point farther than this (mm).
+    min_fitness : float
+        Refuse when fewer than this fraction of the digitized points find the surface.
+    max_iterations : int
+        ICP iterations per pass.
+
+    Returns
+    -------
+    SurfaceRefinement
+        Refusals are results (``accepted=False`` with a reason), not exceptions.
+
+    Raises
+    ------
+    InvalidFiducials
+        Malformed input (shapes, NaN, fewer than 6 surface points, bad options).
+    """
+    import open3d as o3d
+
+    reg_o3d = o3d.pipelines.registration
+    start = validate_rigid(bone_T_image)
+    src = _as_points(surface_points_bone, "surface_points")
+    if src.shape[0] < 6:
+        raise InvalidFiducials(f"at least 6 surface points are needed, got {src.shape[0]}")
+    plan_pts = _as_points(points_image, "points_image")
+    names = point_names or tuple(f"point {k + 1}" for k in range(plan_pts.shape[0]))
+    for name, v in (
+        ("voxel_mm", voxel_mm),
+        ("max_correspondence_mm", max_correspondence_mm),
+        ("max_shift_mm", max_shift_mm),
+    ):
+        if not (math.isfinite(v) and v > 0):
+            raise InvalidFiducials(f"{name} must be finite and > 0, got {v!r}")
+    if not 0 < min_fitness <= 1:
+        raise InvalidFiducials(f"min_fitness must lie in (0, 1], got {min_fitness!r}")
+    if not 1 <= max_iterations <= 1000:
+        raise InvalidFiducials(f"max_iterations must lie in [1, 1000], got {max_iterations!r}")
+
+    image_t_bone = _invert(start)
+    src_image = src @ image_t_bone[:3, :3].T + image_t_bone[:3, 3]
+    margin = 2.0 * max_correspondence_mm + 2.0 * voxel_mm
+    surf, normals = bone_surface(
+        cloud_points_image,
+        voxel_mm=voxel_mm,
+        lo_mm=src_image.min(axis=0) - margin,
+        hi_mm=src_image.max(axis=0) + margin,
+    )
+
+    def refused(reason: str, *, fitness: float = 0.0, rmse: float = math.nan) -> SurfaceRefinement:
+        return SurfaceRefinement(
+            bone_T_image=start,
+            initial_bone_T_image=start,
+            accepted=False,
+            reason=reason,
+            converged=False,
+            fitness=fitness,
+            inlier_rmse_mm=rmse,
+            surface_rms_mm=math.nan,
+            shift_mm=_frozen(np.zeros(plan_pts.shape[0])),
+            n_points=int(src.shape[0]),
+            n_surface=int(surf.shape[0]),
+        )
+
+    if surf.shape[0] < 10:
+        return refused(
+            "No bone surface of the scan lies near the digitized points (within "
+            f"{margin:.1f} mm of where the registration puts them): they do not belong to this "
+            "scan, or the registration is far off."
+        )
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surf))
+    target.normals = o3d.utility.Vector3dVector(normals)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    estimation = reg_o3d.TransformationEstimationPointToPlane()
+    criteria = reg_o3d.ICPConvergenceCriteria(
+        relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=max_iterations
+    )
+    transform = image_t_bone
+    fine_mm = max(max_correspondence_mm / 3.0, 1.5 * voxel_mm)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        for dist in (max_correspondence_mm, fine_mm):
+            res = reg_o3d.registration_icp(source, target, dist, transform, estimation, criteria)
+            transform = np.asarray(res.transformation)
+        # one more iteration: a converged ICP no longer moves the plan's points
+        again = reg_o3d.registration_icp(
+            source,
+            target,
+            fine_mm,
+            transform,
+            estimation,
+            reg_o3d.ICPConvergenceCriteria(max_iteration=1),
+        )
+    fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+    refined = _invert(transform)
+    nxt = _invert(np.asarray(again.transformation))
+
+    def at(m: np.ndarray) -> np.ndarray:
+        return plan_pts @ m[:3, :3].T + m[:3, 3]
+
+    shift = np.linalg.norm(at(refined) - at(start), axis=1)
+    step = float(np.max(np.linalg.norm(at(nxt) - at(refined), axis=1)))
+    converged = step < 0.01
+
+    # point-to-plane residuals and how well the surface pins the six degrees of freedom
+    corr = np.asarray(res.correspondence_set)
+    warnings: list[str] = []
+    surface_rms = math.nan
+    if corr.shape[0] >= 6:
+        moved = src[corr[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
+        nrm = normals[corr[:, 1]]
+        d = np.sum((moved - surf[corr[:, 1]]) * nrm, axis=1)
+        surface_rms = float(np.sqrt(np.mean(d**2)))
+        jac = np.hstack([np.cross(moved - moved.mean(axis=0), nrm), nrm])
+        ev = np.linalg.eigvalsh(jac.T @ jac / corr.shape[0])
+        if ev[0] < 1e-3 * ev[-1]:
+            warnings.append(
+                "The digitized points lie on a nearly flat or symmetric patch: the surface does "
+                "not fix every direction (sliding along it); those come from the fiducials. "
+                "Digitize points on differently oriented faces."
+            )
+    result = SurfaceRefinement(
+        bone_T_image=_frozen(refined),
+        initial_bone_T_image=start,
+        accepted=True,
+        reason=None,
+        converged=converged,
+        fitness=fitness,
+        inlier_rmse_mm=rmse,
+        surface_rms_mm=surface_rms,
+        shift_mm=_frozen(shift),
+        n_points=int(src.shape[0]),
+        n_surface=int(surf.shape[0]),
+        warnings=tuple(warnings),
+    )
+    reason = None
+    if not converged:
+        reason = f"ICP did not converge: one more iteration still moves the plan by {step:.3f} mm."
+    elif fitness < min_fitness:
+        reason = (
+            f"Only {100 * fitness:.0f} % of the digitized points lie within {fine_mm:.2f} mm of "
+            f"the scan's bone surface (at least {100 * min_fitness:.0f} % needed): they do not "
+            "match this bone, or the start is too far off."
+        )
+    elif np.max(shift) > max_shift_mm:
+        k = int(np.argmax(shift))
+        reason = (
+            f"The refinement would move the {names[k]} by {shift[k]:.2f} mm, more than the "
+            f"limit of {max_shift_mm:g} mm: the paired-point registration and the surface "
+            "disagree; check the fiducials before trusting either."
+        )
+    if reason is None:
+        return result
+    return SurfaceRefinement(
+        **{
+            **result.__dict__,
+            "bone_T_image": start,
+            "accepted": False,
+            "reason": reason,
+        }
     )
