@@ -57,6 +57,7 @@ __all__ = [
     "refine_with_surface",
     "register_rigid",
     "similarity_scale",
+    "tre_sentence",
     "validate_rigid",
 ]
 
@@ -307,7 +308,7 @@ def _scale_sentence(scale: float) -> str:
         for s, side, other in ((ratio, "image", "bone"), (1.0 / ratio, "bone", "image")):
             if abs(math.log(scale / s)) < math.log(1.1):
                 return (
-                    f"the {side} points look like {big} against {small} for the {other} points "
+                    f"the {side} points look like {big} and the {other} points like {small} "
                     f"(best-fit scale {scale:.4g}): enter both sets in millimetres"
                 )
     return (
@@ -566,7 +567,8 @@ def check_registration(
         Expected RMS TRE above it at a target is a warning.
     outlier_min_mm : float
         A fiducial is named as an outlier only when its leave-one-out error exceeds this (mm)
-        and four times the localisation error estimated from the others.
+        and six times the localisation error estimated from the others (about 1 in 400
+        noise-only sets of 6 fiducials would pass that), and leaving it out halves FRE.
     max_scale_error : float
         ``|s - 1|`` above it (with a similarity fit that halves FRE) is a refusal.
     shape_ratio : float
@@ -585,80 +587,34 @@ def check_registration(
     InvalidFiducials
         As :func:`register_rigid` (too few, NaN, coincident, exactly collinear).
     """
-    for name, v in (
-        ("warn_fre_mm", warn_fre_mm),
-        ("max_fre_mm", max_fre_mm),
-        ("warn_tre_mm", warn_tre_mm),
-        ("outlier_min_mm", outlier_min_mm),
-        ("max_scale_error", max_scale_error),
-        ("shape_ratio", shape_ratio),
-        ("far_ratio", far_ratio),
-    ):
-        if not (math.isfinite(v) and v > 0):
-            raise InvalidFiducials(f"{name} must be finite and > 0, got {v!r}")
+    _positive(
+        warn_fre_mm=warn_fre_mm,
+        max_fre_mm=max_fre_mm,
+        warn_tre_mm=warn_tre_mm,
+        outlier_min_mm=outlier_min_mm,
+        max_scale_error=max_scale_error,
+        shape_ratio=shape_ratio,
+        far_ratio=far_ratio,
+    )
     reg = register_rigid(image_points, bone_points)
     p = _as_points(image_points, "image_points")
     q = _as_points(bone_points, "bone_points")
     n = p.shape[0]
-    findings: list[Finding] = []
     fre = reg.fre_mm
-
     scale = similarity_scale(p, q)
-    scale_bad = False
-    if abs(scale - 1.0) > max_scale_error:
-        # does a similarity explain the error? (with noise-free data FRE may be tiny already)
-        pc, qc = p - p.mean(0), q - q.mean(0)
-        rot = reg.rotation
-        fre_sim = float(np.sqrt(np.mean(np.sum((scale * pc @ rot.T - qc) ** 2, axis=1))))
-        if fre_sim < 0.5 * fre or fre_sim < 1e-6 * max(1.0, float(np.abs(qc).max())):
-            scale_bad = True
-            findings.append(Finding("scale", "refuse", "Scale mismatch: " + _scale_sentence(scale)))
-
+    findings = _scale_findings(p, q, reg, scale, max_scale_error)
+    scale_bad = bool(findings)
     loo_fre, loo_err = _leave_one_out(p, q)
     outlier: int | None = None
     swapped: tuple[int, int] | None = None
     if n >= 4 and not scale_bad and fre > 1e-9:
-        order = np.argsort(reg.residuals_mm)[::-1][: min(n, _SWAP_CANDIDATES)]
-        best_pair, best_swap_fre = None, math.inf
-        for a_i in range(len(order)):
-            for b_i in range(a_i + 1, len(order)):
-                i, j = int(order[a_i]), int(order[b_i])
-                qs = q.copy()
-                qs[[i, j]] = qs[[j, i]]
-                f = _fre(p, qs)
-                if f < best_swap_fre:
-                    best_pair, best_swap_fre = (min(i, j), max(i, j)), f
-        i_loo = int(np.nanargmin(loo_fre)) if np.isfinite(loo_fre).any() else None
-        best_loo = float(loo_fre[i_loo]) if i_loo is not None else math.inf
-        if best_pair is not None and best_swap_fre < 0.5 * fre and best_swap_fre < best_loo:
-            swapped = best_pair
-            i, j = best_pair
-            findings.append(
-                Finding(
-                    "swapped",
-                    "warning",
-                    f"Fiducials {i + 1} and {j + 1} look swapped: with their bone points "
-                    f"exchanged FRE drops from {fre:.2f} mm to {best_swap_fre:.2f} mm. Check "
-                    "the order of the bone points.",
-                    best_pair,
-                )
-            )
-        elif i_loo is not None and best_loo < 0.6 * fre:
-            m = n - 1  # fiducials left after removing i
-            fle_others = best_loo * math.sqrt(m / (m - 2))
-            if loo_err[i_loo] > max(outlier_min_mm, 4.0 * fle_others):
-                outlier = i_loo
-                findings.append(
-                    Finding(
-                        "outlier",
-                        "warning",
-                        f"Fiducial {i_loo + 1} stands out: it lies {loo_err[i_loo]:.2f} mm from "
-                        f"where the other {m} put it, and without it FRE drops from {fre:.2f} mm "
-                        f"to {best_loo:.2f} mm. Re-digitize it or leave it out.",
-                        (i_loo,),
-                    )
-                )
-
+        found = _pair_finding(p, q, reg, loo_fre, loo_err, outlier_min_mm)
+        if found is not None:
+            findings.append(found)
+            if found.code == "swapped":
+                swapped = (found.fiducials[0], found.fiducials[1])
+            else:
+                outlier = found.fiducials[0]
     if fre > max_fre_mm:
         findings.append(
             Finding(
@@ -676,38 +632,8 @@ def check_registration(
                 f"FRE {fre:.2f} mm is above {warn_fre_mm:g} mm: the fiducials match poorly.",
             )
         )
-
-    centred = p - p.mean(axis=0)
-    extent = np.linalg.svd(centred, compute_uv=False) / math.sqrt(n)
-    if extent[1] < shape_ratio * extent[0]:
-        findings.append(
-            Finding(
-                "near_collinear",
-                "warning",
-                f"The fiducials are nearly collinear ({extent[1]:.2f} mm across their line for "
-                f"{extent[0]:.2f} mm along it): the rotation about that line is poorly fixed. "
-                "Add fiducials off the line.",
-            )
-        )
-    elif n > 3 and extent[2] < shape_ratio * extent[0]:
-        findings.append(
-            Finding(
-                "near_coplanar",
-                "note",
-                f"The fiducials are nearly coplanar ({extent[2]:.2f} mm out of their plane for "
-                f"{extent[0]:.2f} mm in it): the error grows away from that plane.",
-            )
-        )
-    if n == 3:
-        findings.append(
-            Finding(
-                "few_fiducials",
-                "warning",
-                "Only 3 fiducials: FRE is then nearly always small and says little about the "
-                "error at the target. Use 4 or more, spread around the target.",
-            )
-        )
-
+    extent = np.linalg.svd(p - p.mean(axis=0), compute_uv=False) / math.sqrt(n)
+    findings.extend(_shape_findings(extent, n, shape_ratio))
     fle = fle_from_fre(fre, n)
     tre = None
     if targets_image is not None:
@@ -716,28 +642,8 @@ def check_registration(
         if len(names) != tgt.shape[0]:
             raise InvalidFiducials(f"{len(names)} target names for {tgt.shape[0]} targets")
         tre = expected_tre(p, tgt, fle_mm=fle)
-        radius = float(np.sqrt(np.sum(extent**2)))
-        for k, name in enumerate(names):
-            dist = float(np.linalg.norm(tgt[k] - p.mean(axis=0)))
-            if dist > far_ratio * radius:
-                findings.append(
-                    Finding(
-                        "far_from_target",
-                        "warning",
-                        f"The {name} lies {dist:.1f} mm from the fiducials' centre, "
-                        f"{dist / radius:.1f} times their spread: the error grows with that "
-                        "distance. Place fiducials around it.",
-                    )
-                )
-            if tre.rms_mm[k] > warn_tre_mm:
-                findings.append(
-                    Finding(
-                        "tre_high",
-                        "warning",
-                        f"Expected error at the {name}: {tre.rms_mm[k]:.2f} mm RMS (95 % within "
-                        f"{tre.p95_mm[k]:.2f} mm), above {warn_tre_mm:g} mm.",
-                    )
-                )
+        if not scale_bad:  # in mixed units, distances in the image frame mean nothing
+            findings.extend(_target_findings(p, tgt, names, tre, extent, warn_tre_mm, far_ratio))
     return RegistrationCheck(
         registration=reg,
         scale=scale,
@@ -750,6 +656,141 @@ def check_registration(
         tre=tre,
         findings=tuple(findings),
     )
+
+
+def _positive(**values: float) -> None:
+    for name, v in values.items():
+        if not (math.isfinite(v) and v > 0):
+            raise InvalidFiducials(f"{name} must be finite and > 0, got {v!r}")
+
+
+def _scale_findings(
+    p: np.ndarray, q: np.ndarray, reg: Registration, scale: float, max_scale_error: float
+) -> list[Finding]:
+    if abs(scale - 1.0) <= max_scale_error:
+        return []
+    # does a similarity explain the error? (noise-free data may already have a tiny FRE)
+    pc, qc = p - p.mean(0), q - q.mean(0)
+    fre_sim = float(np.sqrt(np.mean(np.sum((scale * pc @ reg.rotation.T - qc) ** 2, axis=1))))
+    if fre_sim < 0.5 * reg.fre_mm or fre_sim < 1e-6 * max(1.0, float(np.abs(qc).max())):
+        return [Finding("scale", "refuse", "Scale mismatch: " + _scale_sentence(scale) + ".")]
+    return []
+
+
+def _pair_finding(
+    p: np.ndarray,
+    q: np.ndarray,
+    reg: Registration,
+    loo_fre: np.ndarray,
+    loo_err: np.ndarray,
+    outlier_min_mm: float,
+) -> Finding | None:
+    """A swapped pair (exchanging two bone points halves FRE) or one fiducial that stands out."""
+    n, fre = p.shape[0], reg.fre_mm
+    order = np.argsort(reg.residuals_mm)[::-1][: min(n, _SWAP_CANDIDATES)]
+    best_pair, best_swap_fre = (0, 0), math.inf
+    for a_i in range(len(order)):
+        for b_i in range(a_i + 1, len(order)):
+            i, j = sorted((int(order[a_i]), int(order[b_i])))
+            qs = q.copy()
+            qs[[i, j]] = qs[[j, i]]
+            f = _fre(p, qs)
+            if f < best_swap_fre:
+                best_pair, best_swap_fre = (i, j), f
+    i_loo = int(np.nanargmin(loo_fre)) if np.isfinite(loo_fre).any() else -1
+    best_loo = float(loo_fre[i_loo]) if i_loo >= 0 else math.inf
+    if best_swap_fre < 0.5 * fre and best_swap_fre < best_loo:
+        i, j = best_pair
+        return Finding(
+            "swapped",
+            "warning",
+            f"Fiducials {i + 1} and {j + 1} look swapped: with their bone points exchanged FRE "
+            f"drops from {fre:.2f} mm to {best_swap_fre:.2f} mm. Check the order of the bone "
+            "points.",
+            best_pair,
+        )
+    if i_loo < 0 or best_loo >= 0.5 * fre:
+        return None
+    m = n - 1  # fiducials left without i
+    fle_others = best_loo * math.sqrt(m / (m - 2))
+    if loo_err[i_loo] <= max(outlier_min_mm, 6.0 * fle_others):
+        return None
+    return Finding(
+        "outlier",
+        "warning",
+        f"Fiducial {i_loo + 1} stands out: it lies {loo_err[i_loo]:.2f} mm from where the other "
+        f"{m} put it, and without it FRE drops from {fre:.2f} mm to {best_loo:.2f} mm. "
+        "Re-digitize it or leave it out.",
+        (i_loo,),
+    )
+
+
+def _shape_findings(extent: np.ndarray, n: int, shape_ratio: float) -> list[Finding]:
+    out = []
+    if extent[1] < shape_ratio * extent[0]:
+        out.append(
+            Finding(
+                "near_collinear",
+                "warning",
+                f"The fiducials are nearly collinear ({extent[1]:.2f} mm across their line for "
+                f"{extent[0]:.2f} mm along it): the rotation about that line is poorly fixed. "
+                "Add fiducials off the line.",
+            )
+        )
+    elif n > 3 and extent[2] < shape_ratio * extent[0]:
+        out.append(
+            Finding(
+                "near_coplanar",
+                "warning",
+                f"The fiducials are nearly coplanar ({extent[2]:.2f} mm out of their plane for "
+                f"{extent[0]:.2f} mm in it): the error grows away from that plane.",
+            )
+        )
+    if n == 3:
+        out.append(
+            Finding(
+                "few_fiducials",
+                "warning",
+                "Only 3 fiducials: FRE is then nearly always small and says little about the "
+                "error at the target. Use 4 or more, spread around the target.",
+            )
+        )
+    return out
+
+
+def _target_findings(
+    p: np.ndarray,
+    tgt: np.ndarray,
+    names: tuple[str, ...],
+    tre: TargetError,
+    extent: np.ndarray,
+    warn_tre_mm: float,
+    far_ratio: float,
+) -> list[Finding]:
+    out = []
+    radius = float(np.sqrt(np.sum(extent**2)))
+    for k, name in enumerate(names):
+        dist = float(np.linalg.norm(tgt[k] - p.mean(axis=0)))
+        if dist > far_ratio * radius:
+            out.append(
+                Finding(
+                    "far_from_target",
+                    "warning",
+                    f"The {name} lies {dist:.1f} mm from the fiducials' centre, "
+                    f"{dist / radius:.1f} times their spread: the error grows with that "
+                    "distance. Place fiducials around it.",
+                )
+            )
+        if tre.rms_mm[k] > warn_tre_mm:
+            out.append(
+                Finding(
+                    "tre_high",
+                    "warning",
+                    f"Expected error at the {name}: {tre.rms_mm[k]:.2f} mm RMS (95 % within "
+                    f"{tre.p95_mm[k]:.2f} mm), above {warn_tre_mm:g} mm.",
+                )
+            )
+    return out
 
 
 def tre_sentence(check: RegistrationCheck, target_names: tuple[str, ...]) -> str:
@@ -895,17 +936,22 @@ def bone_surface(
     points_mm: np.ndarray,
     *,
     voxel_mm: float = 0.3,
+    point_spacing_mm: float = 0.0,
+    close_mm: float = 1.0,
     lo_mm: np.ndarray | None = None,
     hi_mm: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The outer surface of a solid bone cloud, with outward normals.
 
-    The cloud of a reconstructed scan fills the bone (one point per bone voxel). It is reduced
-    to a ``voxel_mm`` grid (open3d voxel down-sampling); a point is on the surface when the
-    centroid of its neighbours within ``1.9 voxel_mm`` is pulled away from it (for a point
-    inside, the neighbours surround it: offset ~0; on a flat face the offset is ~0.4 of the
-    radius). Normals come from the cloud (open3d PCA of the neighbourhood) and are turned to
-    point away from that centroid, i.e. out of the bone.
+    The cloud of a reconstructed scan fills the bone (one point per bone voxel), pores and
+    trabecular spaces included, and a pointer touches only the outer surface: a digitized
+    point that starts a millimetre inside must not lock onto a pore. So the cloud is put on a
+    ``voxel_mm`` occupancy grid, closed morphologically (a ball of radius ``close_mm`` bridges
+    openings up to twice that), its enclosed cavities filled (``scipy.ndimage``), and the
+    boundary voxels kept. Normals come from the cloud (open3d PCA of the boundary points),
+    turned to point out of the filled bone (against the gradient of its smoothed occupancy).
+    Each boundary point is then moved out along its normal to the outermost scan point within
+    ``voxel_mm`` and half a scan voxel beyond (a voxel centre stands for a cube).
 
     Parameters
     ----------
@@ -913,6 +959,10 @@ def bone_surface(
         Bone points, image frame (mm).
     voxel_mm : float
         Grid of the surface (mm); at least the scan's point spacing.
+    point_spacing_mm : float
+        The scan's voxel edge (mm): the surface lies half of it beyond the outermost centres.
+    close_mm : float
+        Radius of the closing (mm): gaps narrower than twice it count as inside the bone.
     lo_mm, hi_mm : ndarray, shape (3,), optional
         Keep only the box between them (the region the digitized points cover).
 
@@ -923,37 +973,53 @@ def bone_surface(
         Unit outward normals.
     """
     import open3d as o3d
+    from scipy import ndimage
 
-    if not (math.isfinite(voxel_mm) and voxel_mm > 0):
-        raise InvalidFiducials(f"voxel_mm must be finite and > 0, got {voxel_mm!r}")
+    _positive(voxel_mm=voxel_mm, close_mm=close_mm)
+    if not (math.isfinite(point_spacing_mm) and point_spacing_mm >= 0):
+        raise InvalidFiducials(
+            f"point_spacing_mm must be finite and >= 0, got {point_spacing_mm!r}"
+        )
+    empty = np.empty((0, 3)), np.empty((0, 3))
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     if lo_mm is not None and hi_mm is not None:
-        inside = np.all((pts >= lo_mm) & (pts <= hi_mm), axis=1)
-        pts = pts[inside]
+        pts = pts[np.all((pts >= lo_mm) & (pts <= hi_mm), axis=1)]
     if pts.shape[0] < 10:
-        return np.empty((0, 3)), np.empty((0, 3))
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pc = pc.voxel_down_sample(voxel_mm)
-    grid = np.asarray(pc.points)
-    radius = 1.9 * voxel_mm
-    tree = cKDTree(grid)
-    dist, idx = tree.query(grid, k=33, distance_upper_bound=radius)
-    valid = np.isfinite(dist[:, 1:])
-    nb = np.where(valid[..., None], grid[np.minimum(idx[:, 1:], len(grid) - 1)], 0.0)
-    count = valid.sum(axis=1)
-    centroid = nb.sum(axis=1) / np.maximum(count, 1)[:, None]
-    away = grid - centroid
-    offset = np.linalg.norm(away, axis=1)
-    on_surface = (count >= 4) & (offset > 0.15 * radius)
-    surf = grid[on_surface]
-    if surf.shape[0] < 10:
-        return np.empty((0, 3)), np.empty((0, 3))
+        return empty
+    r_cells = max(1, int(math.ceil(close_mm / voxel_mm)))
+    pad = r_cells + 2
+    lo = pts.min(axis=0) - pad * voxel_mm
+    cells = np.floor((pts - lo) / voxel_mm).astype(np.int64)
+    shape = cells.max(axis=0) + pad + 1
+    if int(np.prod(shape)) > 60_000_000:
+        raise InvalidFiducials(
+            f"the surface grid would hold {int(np.prod(shape))} cells: the digitized points "
+            f"spread too far for a {voxel_mm:g} mm grid"
+        )
+    occ = np.zeros(tuple(shape), dtype=bool)
+    occ[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    ax = np.arange(-r_cells, r_cells + 1)
+    ball = (ax[:, None, None] ** 2 + ax[None, :, None] ** 2 + ax[None, None, :] ** 2) <= r_cells**2
+    solid = ndimage.binary_fill_holes(ndimage.binary_closing(occ, structure=ball))
+    boundary = solid & ~ndimage.binary_erosion(solid)
+    idx = np.argwhere(boundary)
+    if idx.shape[0] < 10:
+        return empty
+    surf = lo + (idx + 0.5) * voxel_mm
+    smooth = ndimage.gaussian_filter(solid.astype(np.float32), 1.0)
+    grad = np.stack(np.gradient(smooth), axis=-1)[idx[:, 0], idx[:, 1], idx[:, 2]]
     spc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surf))
     spc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel_mm, max_nn=30))
-    normals = np.asarray(spc.normals)
-    flip = np.sum(normals * away[on_surface], axis=1) < 0
-    normals[flip] *= -1.0
-    return surf, normals
+    normals = np.asarray(spc.normals).copy()
+    normals[np.sum(normals * grad, axis=1) > 0] *= -1.0
+    dist, near_i = cKDTree(pts).query(surf, k=64, distance_upper_bound=voxel_mm)
+    ok = np.isfinite(dist)
+    near = pts[np.minimum(near_i, len(pts) - 1)]
+    along = np.einsum("kjc,kc->kj", near - surf[:, None, :], normals)
+    out_mm = np.max(np.where(ok, along, -np.inf), axis=1)
+    # a boundary voxel with no scan point near it bridges a gap: its centre stays
+    shift = np.where(np.isfinite(out_mm), out_mm + 0.5 * point_spacing_mm, 0.0)
+    return surf + shift[:, None] * normals, normals
 
 
 @dataclass(frozen=True)
@@ -1013,6 +1079,7 @@ def refine_with_surface(
     points_image: np.ndarray,
     point_names: tuple[str, ...] | None = None,
     voxel_mm: float = 0.3,
+    point_spacing_mm: float = 0.0,
     max_correspondence_mm: float = 3.0,
     max_shift_mm: float = 3.0,
     min_fitness: float = 0.7,
@@ -1038,8 +1105,8 @@ def refine_with_surface(
         bounded by ``max_shift_mm``.
     point_names : tuple of str, optional
         Names of ``points_image`` in messages (default "point 1", ...).
-    voxel_mm : float
-        Grid of the scan surface (mm).
+    voxel_mm, point_spacing_mm : float
+        Grid of the scan surface and the scan's voxel edge (mm), see :func:`bone_surface`.
     max_correspondence_mm : float
         Largest distance of a digitized point from the surface to count (first pass, mm).
     max_shift_mm : float
@@ -1068,13 +1135,11 @@ def refine_with_surface(
         raise InvalidFiducials(f"at least 6 surface points are needed, got {src.shape[0]}")
     plan_pts = _as_points(points_image, "points_image")
     names = point_names or tuple(f"point {k + 1}" for k in range(plan_pts.shape[0]))
-    for name, v in (
-        ("voxel_mm", voxel_mm),
-        ("max_correspondence_mm", max_correspondence_mm),
-        ("max_shift_mm", max_shift_mm),
-    ):
-        if not (math.isfinite(v) and v > 0):
-            raise InvalidFiducials(f"{name} must be finite and > 0, got {v!r}")
+    _positive(
+        voxel_mm=voxel_mm,
+        max_correspondence_mm=max_correspondence_mm,
+        max_shift_mm=max_shift_mm,
+    )
     if not 0 < min_fitness <= 1:
         raise InvalidFiducials(f"min_fitness must lie in (0, 1], got {min_fitness!r}")
     if not 1 <= max_iterations <= 1000:
@@ -1086,6 +1151,7 @@ def refine_with_surface(
     surf, normals = bone_surface(
         cloud_points_image,
         voxel_mm=voxel_mm,
+        point_spacing_mm=point_spacing_mm,
         lo_mm=src_image.min(axis=0) - margin,
         hi_mm=src_image.max(axis=0) + margin,
     )
