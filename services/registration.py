@@ -1043,6 +1043,11 @@ class SurfaceRefinement:
         RMS point-to-point distance of those inliers (open3d's ``inlier_rmse``, mm).
     surface_rms_mm : float
         RMS point-to-plane distance of the inliers after refinement (mm).
+    slack : float
+        Worst displacement of a plan point per mm of RMS point-to-plane misfit (linearised):
+        a few for points on differently oriented faces, large when the surface lets the plan
+        slide (a flat patch, a cylinder). ``slack * surface_rms_mm / sqrt(n_points)`` is the
+        noise-only uncertainty of the refined plan point.
     shift_mm : ndarray, shape (M,)
         How far the refinement moves each plan point in the bone frame (mm).
     n_points, n_surface : int
@@ -1058,10 +1063,35 @@ class SurfaceRefinement:
     fitness: float
     inlier_rmse_mm: float
     surface_rms_mm: float
+    slack: float
     shift_mm: np.ndarray
     n_points: int
     n_surface: int
     warnings: tuple[str, ...] = ()
+
+
+def _surface_slack(moved: np.ndarray, normals: np.ndarray, at_mm: np.ndarray) -> float:
+    """How far the plan's points can move per mm of RMS point-to-plane misfit (worst case).
+
+    Linearised point-to-plane: a twist ``x = (w, v)`` changes residual ``i`` by
+    ``J_i x = ((p_i - c) x n_i) . w + n_i . v``; the RMS change is ``sqrt(x^T H x)`` with
+    ``H = J^T J / K``, and the displacement at ``r`` is ``G x = w x (r - c) + v``. The largest
+    ``|G x|`` for ``x^T H x = 1`` is ``sqrt(lambda_max(G H^-1 G^T))``: a large value means the
+    surface leaves a direction free (a flat patch lets the plan slide in its plane).
+    """
+    c = moved.mean(axis=0)
+    jac = np.hstack([np.cross(moved - c, normals), normals])
+    hess = jac.T @ jac / moved.shape[0]
+    h_inv = np.linalg.inv(hess + 1e-9 * np.trace(hess) * np.eye(6))  # free: huge, not 0
+    worst = 0.0
+    for r in at_mm - c:
+        g = np.hstack([-_skew(r), np.eye(3)])  # w x r = -[r]_x w
+        worst = max(worst, float(np.linalg.eigvalsh(g @ h_inv @ g.T)[-1]))
+    return math.sqrt(max(worst, 0.0))
+
+
+def _skew(r: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
 
 
 def _invert(m: np.ndarray) -> np.ndarray:
@@ -1084,6 +1114,7 @@ def refine_with_surface(
     max_shift_mm: float = 3.0,
     min_fitness: float = 0.7,
     max_iterations: int = 60,
+    max_slack: float = 6.0,
 ) -> SurfaceRefinement:
     """Refine ``bone_T_image`` by point-to-plane ICP of surface points against the scan.
 
@@ -1115,6 +1146,9 @@ def refine_with_surface(
         Refuse when fewer than this fraction of the digitized points find the surface.
     max_iterations : int
         ICP iterations per pass.
+    max_slack : float
+        Warn when the surface leaves the plan this free (see ``SurfaceRefinement.slack``; on
+        the phantom three faces give 3.5-4, its top face alone 8).
 
     Returns
     -------
@@ -1166,6 +1200,7 @@ def refine_with_surface(
             fitness=fitness,
             inlier_rmse_mm=rmse,
             surface_rms_mm=math.nan,
+            slack=math.inf,
             shift_mm=_frozen(np.zeros(plan_pts.shape[0])),
             n_points=int(src.shape[0]),
             n_surface=int(surf.shape[0]),
@@ -1213,18 +1248,18 @@ def refine_with_surface(
     # point-to-plane residuals and how well the surface pins the six degrees of freedom
     corr = np.asarray(res.correspondence_set)
     warnings: list[str] = []
-    surface_rms = math.nan
+    surface_rms, slack = math.nan, math.inf
     if corr.shape[0] >= 6:
         moved = src[corr[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
         nrm = normals[corr[:, 1]]
         d = np.sum((moved - surf[corr[:, 1]]) * nrm, axis=1)
         surface_rms = float(np.sqrt(np.mean(d**2)))
-        jac = np.hstack([np.cross(moved - moved.mean(axis=0), nrm), nrm])
-        ev = np.linalg.eigvalsh(jac.T @ jac / corr.shape[0])
-        if ev[0] < 1e-3 * ev[-1]:
+        slack = _surface_slack(moved, nrm, plan_pts)
+        if slack > max_slack:
             warnings.append(
                 "The digitized points lie on a nearly flat or symmetric patch: the surface does "
-                "not fix every direction (sliding along it); those come from the fiducials. "
+                "not fix every direction (the plan can slide along it, "
+                f"{slack:.0f} mm per mm of fit), those directions come from the fiducials. "
                 "Digitize points on differently oriented faces."
             )
     result = SurfaceRefinement(
@@ -1236,6 +1271,7 @@ def refine_with_surface(
         fitness=fitness,
         inlier_rmse_mm=rmse,
         surface_rms_mm=surface_rms,
+        slack=slack,
         shift_mm=_frozen(shift),
         n_points=int(src.shape[0]),
         n_surface=int(surf.shape[0]),
