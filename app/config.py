@@ -37,6 +37,12 @@ class Settings(BaseSettings):
     live_timing: bool = Field(
         default=False, description="Add server_ms (arrival to committed answer) to live answers."
     )
+    max_fre_mm: float = Field(
+        default=2.0,
+        gt=0,
+        le=50,
+        description="FRE above which a registration is not stored on a plan unless accepted.",
+    )
     stall_check_s: float = Field(default=0.01, gt=0, description="Watchdog period of live runs.")
 
     @property

@@ -169,6 +169,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             from app.bridges.igtl import start_publisher
 
             igtl = await start_publisher(manager, host=settings.igtl_host, port=settings.igtl_port)
+        app.state.igtl = igtl  # a new registration drops its cached plan frame
         try:
             yield
         finally:

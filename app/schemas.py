@@ -325,18 +325,81 @@ class IdentifyOut(BaseModel):
 class RegistrationIn(Strict):
     image_points: Annotated[list[Vec3], Field(min_length=1, max_length=1000)]
     bone_points: Annotated[list[Vec3], Field(min_length=1, max_length=1000)]
-    target_image_points: list[Vec3] | None = None
-    target_bone_points: list[Vec3] | None = None
+    target_image_points: list[Vec3] | None = Field(
+        default=None, max_length=1000, description="known targets, to measure the TRE there"
+    )
+    target_bone_points: list[Vec3] | None = Field(default=None, max_length=1000)
     plan_id: str | None = Field(default=None, description="store the transform on this plan")
+    accept_high_fre: bool = Field(
+        default=False,
+        description="store on the plan although FRE is above BONEDRILL_MAX_FRE_MM "
+        "(the plan then carries a red mark)",
+    )
+    surface_points: list[Vec3] | None = Field(
+        default=None,
+        min_length=6,
+        max_length=5000,
+        description="points digitized on the exposed bone surface, bone frame (mm): "
+        "refine by point-to-plane ICP against the plan's scan (needs plan_id)",
+    )
+    max_shift_mm: Finite = Field(
+        default=3.0, gt=0, le=20, description="refuse a refinement that moves entry or target more"
+    )
+
+
+class FindingOut(BaseModel):
+    code: str
+    severity: Literal["note", "warning", "refuse"]
+    message: str
+    fiducials: list[int] = Field(description="0-based indices of the fiducials concerned")
+
+
+class AtEntryTarget(BaseModel):
+    entry: float
+    target: float
+
+
+class RefinementOut(BaseModel):
+    """Surface refinement by point-to-plane ICP (open3d) against the scan's bone surface."""
+
+    accepted: bool
+    reason: str | None = Field(description="why the refinement was refused, when it was")
+    converged: bool
+    fitness: float = Field(description="fraction of the surface points within reach of the scan")
+    inlier_rmse_mm: float | None
+    surface_rms_mm: float | None = Field(description="RMS point-to-plane distance after ICP")
+    shift_mm: AtEntryTarget = Field(description="how far the refinement moves entry and target")
+    n_points: int
+    n_surface: int
+    paired_bone_T_image: list[list[float]] = Field(description="the paired-point transform")
+    warnings: list[str]
 
 
 class RegistrationOut(BaseModel):
     bone_T_image: list[list[float]]
     fre_mm: float
     residuals_mm: list[float]
-    tre_mm: float | None = Field(default=None, description="RMS error at the targets")
+    leave_one_out_error_mm: list[float | None] = Field(
+        description="distance at each fiducial from where the others put it (None when N < 4)"
+    )
+    flagged_fiducials: list[int] = Field(description="0-based: the outlier or a swapped pair")
+    scale: float = Field(description="best-fit similarity scale; 1 for consistent units")
+    fle_mm: float = Field(description="fiducial localisation error estimated from FRE")
+    tre_mm: AtEntryTarget | None = Field(
+        default=None, description="expected RMS TRE at the plan's entry and target (Fitzpatrick)"
+    )
+    tre_p95_mm: AtEntryTarget | None = Field(default=None, description="95th percentile of it")
+    tre_sentence: str | None = None
+    observed_tre_mm: float | None = Field(
+        default=None, description="RMS error measured at the given targets"
+    )
     target_errors_mm: list[float] | None = None
+    warnings: list[str]
+    findings: list[FindingOut]
+    refinement: RefinementOut | None = None
     plan_id: str | None = None
+    stored: bool = False
+    accepted_high_fre: bool = False
 
 
 # --- runs ----------------------------------------------------------------------------------

@@ -1110,6 +1110,7 @@ def refine_with_surface(
     point_names: tuple[str, ...] | None = None,
     voxel_mm: float = 0.3,
     point_spacing_mm: float = 0.0,
+    close_mm: float = 1.0,
     max_correspondence_mm: float = 3.0,
     max_shift_mm: float = 3.0,
     min_fitness: float = 0.7,
@@ -1136,8 +1137,9 @@ def refine_with_surface(
         bounded by ``max_shift_mm``.
     point_names : tuple of str, optional
         Names of ``points_image`` in messages (default "point 1", ...).
-    voxel_mm, point_spacing_mm : float
-        Grid of the scan surface and the scan's voxel edge (mm), see :func:`bone_surface`.
+    voxel_mm, point_spacing_mm, close_mm : float
+        Grid of the scan surface, the scan's voxel edge and the closing radius (mm), see
+        :func:`bone_surface`.
     max_correspondence_mm : float
         Largest distance of a digitized point from the surface to count (first pass, mm).
     max_shift_mm : float
@@ -1186,6 +1188,7 @@ def refine_with_surface(
         cloud_points_image,
         voxel_mm=voxel_mm,
         point_spacing_mm=point_spacing_mm,
+        close_mm=close_mm,
         lo_mm=src_image.min(axis=0) - margin,
         hi_mm=src_image.max(axis=0) + margin,
     )

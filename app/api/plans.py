@@ -15,7 +15,7 @@ from app.db import PlanRow, utcnow
 from app.deps import SimsDep, StoreDep
 from app.errors import validation_detail
 from app.store import Conflict, Store, new_id
-from services import force, identify
+from services import force, identify, registration
 
 router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
 
@@ -242,6 +242,15 @@ def import_plan(doc: schemas.ExportDoc, store: StoreDep, sims: SimsDep) -> schem
         p.model_dump(include=set(schemas.PlanParams.model_fields))
     )
     result = sims.get(store.index(p.scan_id), p.scan_id, params)
+    if p.bone_T_image is not None:  # issue 17: rigid, bounded, and agreeing with its fiducials
+        reg = p.registration or {}
+        paired = reg.get("method", "paired-point") == "paired-point"
+        registration.check_imported(
+            p.bone_T_image,
+            image_points=reg.get("image_points") if paired else None,
+            bone_points=reg.get("bone_points") if paired else None,
+            points_image=np.array([params.entry_mm, params.target_mm]),
+        )
     row = PlanRow(
         id=p.id,
         scan_id=p.scan_id,

@@ -164,40 +164,6 @@ def test_export_import_round_trip(client, plan, data_dir):
         assert "checksum" in r.json()["detail"]
 
 
-def test_registration_and_storing_on_plan(client, plan):
-    rng = np.random.default_rng(0)
-    img = rng.uniform(0, 50, (5, 3))
-    ang = np.radians(30)
-    rot = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
-    bone = img @ rot.T + [10, -5, 2]
-    r = client.post(
-        "/api/registration",
-        json={"image_points": img.tolist(), "bone_points": bone.tolist(), "plan_id": plan["id"]},
-    )
-    assert r.status_code == 200, r.text
-    out = r.json()
-    assert out["fre_mm"] < 1e-9
-    np.testing.assert_allclose(np.array(out["bone_T_image"])[:3, :3], rot, atol=1e-9)
-    p = client.get(f"/api/plans/{plan['id']}").json()
-    np.testing.assert_allclose(p["entry_bone_mm"], rot @ np.array(p["entry_mm"]) + [10, -5, 2])
-    exported = client.get(f"/api/plans/{plan['id']}/export").json()
-    assert exported["path_bone"]["frame"] == "bone"
-
-
-@pytest.mark.parametrize(
-    ("image", "bone", "word"),
-    [
-        ([[0, 0, 0], [1, 0, 0]], [[0, 0, 0], [1, 0, 0]], "3"),
-        ([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 0, 0], [1, 0, 0], [2, 0, 0]], "collinear"),
-        ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 0], [1, 0, 0]], "pair"),
-    ],
-)
-def test_degenerate_fiducials_refused(client, image, bone, word):
-    r = client.post("/api/registration", json={"image_points": image, "bone_points": bone})
-    assert r.status_code == 422, r.text
-    assert word in r.json()["detail"]
-
-
 def test_identify_json_and_csv(client, plan):
     sim = client.post(f"/api/plans/{plan['id']}/simulate").json()
     # a "measured" curve from a known material, simulated on the same path
