@@ -4,7 +4,7 @@
 import { api, askToken, download, ensureToken, forgetToken, upload } from "./js/api.js";
 import { forceFigure, plotlyReady } from "./js/plots.js";
 import { liveView } from "./js/live.js";
-import { registrationView } from "./js/registration.js";
+import { registrationSummary, registrationView } from "./js/registration.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
@@ -299,7 +299,7 @@ async function plansView(root, ctx) {
             scanName[p.scan_id] || p.scan_id.slice(0, 8),
             fmt(p.simulation_summary && p.simulation_summary.path_length_mm, 2),
             foundCount(p.simulation_summary),
-            p.registration ? `FRE ${fmt(p.registration.fre_mm, 2)} mm` : "no",
+            p.registration ? h("span", { class: p.registration.accepted_high_fre ? "bad" : null }, `FRE ${fmt(p.registration.fre_mm, 2)} mm${p.registration.accepted_high_fre ? " (above the limit)" : ""}`) : "no",
             fmtDate(p.created_at),
             h("a", { href: `#/plans/${p.id}/live` }, "Live monitor"),
           ]),
@@ -483,7 +483,7 @@ function pathCard(plan, summary) {
       ? kvTable([
           ["Entry", h("span", { class: "mono" }, fmtVec(plan.entry_bone_mm, 3))],
           ["Target", h("span", { class: "mono" }, fmtVec(plan.target_bone_mm, 3))],
-          ["Registration FRE", reg ? `${fmt(reg.fre_mm, 3)} mm (${reg.n_fiducials ?? "?"} fiducials)` : "\u2014"],
+          ["Registration", registrationSummary(reg)],
         ], { label: "path in the bone frame" })
       : h("p", { class: "muted small" }, "Not registered yet. ", h("a", { href: `#/registration?plan=${plan.id}` }, "Register fiducials"), " to see the path in the bone (robot) frame."),
   );

@@ -306,8 +306,16 @@ def test_registration_shows_fre_and_residuals_and_stores_on_the_plan(
     page.wait_for_selector("#reg-form")
     assert page.input_value("#reg-plan") == other["id"]
     page.click("#reg-example")
+    # example points are not stored on a plan without the explicit tick (issue 17)
     page.click("#reg-submit")
     page.wait_for_selector("#reg-fre")
+    assert "not stored" in page.inner_text("#reg-msg")
+    assert api.get(f"/api/plans/{other['id']}").json()["registration"] is None
+    page.check("#reg-example-ok")
+    page.click("#reg-submit")
+    page.wait_for_function(
+        "document.getElementById('reg-msg').textContent.includes('stored on the plan')"
+    )
     image = [[float(v) for v in ln.split()] for ln in page.input_value("#fid-image").splitlines()]
     bone = [[float(v) for v in ln.split()] for ln in page.input_value("#fid-bone").splitlines()]
     expected = api.post(
