@@ -350,3 +350,27 @@ def test_without_the_plot_library_the_server_svg_is_shown(page: Any, plan: dict[
     page.goto(f"/#/plans/{plan['id']}/live")
     page.wait_for_selector("#conn.on")
     assert "not available" in page.inner_text("#live-plot")
+
+
+def test_registration_refusal_names_and_highlights_the_swapped_pair(
+    page: Any, api: httpx.Client, phantom: dict[str, Any], artifacts: Path
+) -> None:
+    path = phantom["ground_truth"]["default_path"]
+    other = api.post(
+        "/api/plans", json={"scan_id": phantom["id"], "name": "swapped", **path}
+    ).json()
+    image = [[0, 0, 0], [20, 0, 2], [0, 20, 4], [20, 20, 12], [8, 8, 18], [15, 3, 9]]
+    bone = [[p[0] + 10.0, p[1] - 5.0, p[2] + 2.0] for p in image]
+    bone[1], bone[4] = bone[4], bone[1]
+    page.goto(f"/#/registration?plan={other['id']}")
+    page.wait_for_selector("#reg-form")
+    page.fill("#fid-image", "\n".join(" ".join(map(str, p)) for p in image))
+    page.fill("#fid-bone", "x,y,z\n" + "\n".join(",".join(map(str, p)) for p in bone))
+    page.click("#reg-submit")
+    page.wait_for_selector("#reg-msg.error")
+    assert "Not stored on the plan" in page.inner_text("#reg-msg")
+    page.wait_for_selector("tr.outlier")
+    assert page.locator("tr.outlier").count() == 2
+    assert "Fiducials 2 and 5 look swapped" in page.inner_text("#reg-warnings")
+    page.screenshot(path=artifacts / "registration-refused.png", full_page=True)
+    assert api.get(f"/api/plans/{other['id']}").json()["registration"] is None
