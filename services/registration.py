@@ -936,7 +936,7 @@ def bone_surface(
     points_mm: np.ndarray,
     *,
     voxel_mm: float = 0.3,
-    point_spacing_mm: float = 0.0,
+    point_spacing_mm: float | tuple[float, float, float] = 0.0,
     close_mm: float = 1.0,
     lo_mm: np.ndarray | None = None,
     hi_mm: np.ndarray | None = None,
@@ -959,8 +959,9 @@ def bone_surface(
         Bone points, image frame (mm).
     voxel_mm : float
         Grid of the surface (mm); at least the scan's point spacing.
-    point_spacing_mm : float
-        The scan's voxel edge (mm): the surface lies half of it beyond the outermost centres.
+    point_spacing_mm : float or (float, float, float)
+        The scan's voxel edge, or edges (x, y, z) (mm): the surface lies half a voxel beyond the
+        outermost centres, measured along the normal.
     close_mm : float
         Radius of the closing (mm): gaps narrower than twice it count as inside the bone.
     lo_mm, hi_mm : ndarray, shape (3,), optional
@@ -976,7 +977,8 @@ def bone_surface(
     from scipy import ndimage
 
     _positive(voxel_mm=voxel_mm, close_mm=close_mm)
-    if not (math.isfinite(point_spacing_mm) and point_spacing_mm >= 0):
+    spacing = np.broadcast_to(np.asarray(point_spacing_mm, dtype=np.float64), (3,))
+    if not np.all(np.isfinite(spacing) & (spacing >= 0)):
         raise InvalidFiducials(
             f"point_spacing_mm must be finite and >= 0, got {point_spacing_mm!r}"
         )
@@ -1018,7 +1020,8 @@ def bone_surface(
     along = np.einsum("kjc,kc->kj", near - surf[:, None, :], normals)
     out_mm = np.max(np.where(ok, along, -np.inf), axis=1)
     # a boundary voxel with no scan point near it bridges a gap: its centre stays
-    shift = np.where(np.isfinite(out_mm), out_mm + 0.5 * point_spacing_mm, 0.0)
+    half_mm = 0.5 * np.sqrt(np.sum((normals * spacing) ** 2, axis=1))
+    shift = np.where(np.isfinite(out_mm), out_mm + half_mm, 0.0)
     return surf + shift[:, None] * normals, normals
 
 
@@ -1109,7 +1112,7 @@ def refine_with_surface(
     points_image: np.ndarray,
     point_names: tuple[str, ...] | None = None,
     voxel_mm: float = 0.3,
-    point_spacing_mm: float = 0.0,
+    point_spacing_mm: float | tuple[float, float, float] = 0.0,
     close_mm: float = 1.0,
     max_correspondence_mm: float = 3.0,
     max_shift_mm: float = 3.0,
@@ -1149,8 +1152,10 @@ def refine_with_surface(
     max_iterations : int
         ICP iterations per pass.
     max_slack : float
-        Warn when the surface leaves the plan this free (see ``SurfaceRefinement.slack``; on
-        the phantom three faces give 3.5-4, its top face alone 8).
+        Refuse when the surface leaves the plan freer than this (see
+        ``SurfaceRefinement.slack``): on the phantom three faces give 3.5-4 and its top face
+        alone 8; two faces of the clinical CT's tibia shaft 8-10, where ICP drifted along the
+        shaft and made the target worse in 3 of 5 runs.
 
     Returns
     -------
@@ -1258,13 +1263,6 @@ def refine_with_surface(
         d = np.sum((moved - surf[corr[:, 1]]) * nrm, axis=1)
         surface_rms = float(np.sqrt(np.mean(d**2)))
         slack = _surface_slack(moved, nrm, plan_pts)
-        if slack > max_slack:
-            warnings.append(
-                "The digitized points lie on a nearly flat or symmetric patch: the surface does "
-                "not fix every direction (the plan can slide along it, "
-                f"{slack:.0f} mm per mm of fit), those directions come from the fiducials. "
-                "Digitize points on differently oriented faces."
-            )
     result = SurfaceRefinement(
         bone_T_image=_frozen(refined),
         initial_bone_T_image=start,
@@ -1281,14 +1279,21 @@ def refine_with_surface(
         warnings=tuple(warnings),
     )
     reason = None
-    if not converged:
-        reason = f"ICP did not converge: one more iteration still moves the plan by {step:.3f} mm."
-    elif fitness < min_fitness:
+    if fitness < min_fitness:
         reason = (
             f"Only {100 * fitness:.0f} % of the digitized points lie within {fine_mm:.2f} mm of "
             f"the scan's bone surface (at least {100 * min_fitness:.0f} % needed): they do not "
             "match this bone, or the start is too far off."
         )
+    elif not slack <= max_slack:
+        reason = (
+            "The digitized points lie on a nearly flat, cylindrical or symmetric patch: the "
+            f"surface does not pin the plan (it can slide {slack:.0f} mm per mm of fit, at most "
+            f"{max_slack:g} accepted), so ICP would drift along it. Digitize points on "
+            "differently oriented faces of the bone."
+        )
+    elif not converged:
+        reason = f"ICP did not converge: one more iteration still moves the plan by {step:.3f} mm."
     elif np.max(shift) > max_shift_mm:
         k = int(np.argmax(shift))
         reason = (

@@ -45,8 +45,11 @@ def _refine(
     index = store.index(row.scan_id)
     spacing = store.scan(row.scan_id).meta.get("spacing_mm")
     vol = index.cloud.point_volume_mm3
-    point_mm = float(vol) ** (1 / 3) if vol else 0.0
-    sp = [float(v) for v in spacing] if spacing else [point_mm or 0.3] * 3
+    if spacing:  # a reconstructed scan: its voxel edges
+        sp = (float(spacing[0]), float(spacing[1]), float(spacing[2]))
+    else:  # a ready cloud: a cube of its point volume, or nothing known
+        edge = float(vol) ** (1 / 3) if vol else 0.0
+        sp = (edge, edge, edge)
     return registration.refine_with_surface(
         paired,
         np.asarray(surface_points, dtype=np.float64),
@@ -55,7 +58,7 @@ def _refine(
         point_names=NAMES,
         voxel_mm=max(0.3, min(sp)),
         close_mm=max(1.0, 0.75 * max(sp)),
-        point_spacing_mm=point_mm,
+        point_spacing_mm=sp,
         max_shift_mm=max_shift_mm,
     )
 

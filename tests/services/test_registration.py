@@ -488,6 +488,7 @@ def test_icp_refinement_from_2mm_2deg_brings_the_target_within_half_a_mm(
         assert before > 1.5
         assert after <= 0.5
         assert ref.fitness > 0.9
+        assert ref.slack < 5.0  # three faces pin all six degrees of freedom
         # what the pointer noise allows: 0.1 mm per axis across the surface
         assert ref.surface_rms_mm == pytest.approx(0.1, abs=0.05)
         np.testing.assert_allclose(
@@ -527,8 +528,77 @@ def test_icp_refusals_say_why(phantom, cloud_points, plan_points):
     # top face only: the surface leaves the in-plane directions to the fiducials, and says so
     top_bone = _apply(BONE_T_IMAGE, _surface_truth(phantom, rng, 300, faces="top"))
     ref = refine_with_surface(BONE_T_IMAGE, top_bone, cloud_points, **kw)
-    assert any("flat" in w for w in ref.warnings)
+    assert not ref.accepted
+    assert "nearly flat" in (ref.reason or "")
+    assert ref.slack > 6.0
     with pytest.raises(InvalidFiducials, match="at least 6"):
         refine_with_surface(start, surface_bone[:5], cloud_points, **kw)
     with pytest.raises(InvalidTransform):
         refine_with_surface(np.eye(4) * 2, surface_bone, cloud_points, **kw)
+
+
+def test_icp_on_the_clinical_ct_tibia_shaft_is_refused_as_unpinned():
+    """Real scan (0.84 x 0.84 x 3 mm CT of the lower legs): 300 points on two faces of the
+    tibia shaft, from the 620 HU iso-surface (linear interpolation across each voxel pair, not
+    the voxel cloud the ICP matches against), 0.2 mm RMS noise, a 2 mm / 2 degree start.
+    A shaft is nearly a cylinder: the surface cannot pin sliding along it or turning about it,
+    and a run that drifted along it made the target worse. It must be refused, with the
+    reason, and leave the paired-point transform as it was."""
+    from scipy import ndimage
+
+    from services.scan import load_scan
+    from tests.conftest import shared_data
+
+    vol = load_scan(shared_data("bonelab_clinicalCT_lowerleg"))
+    cloud = volume_to_cloud(vol)
+    thr = float(cloud.threshold)
+    data = np.asarray(vol.data, dtype=np.float64)
+    (sx, sy, sz), (ox, oy, oz) = vol.spacing_mm, vol.origin_mm
+    lab, n = ndimage.label(data >= thr)
+    tibia = 1 + int(np.argmax(ndimage.sum(data >= thr, lab, range(1, n + 1))))
+    truth = []
+    for k in range(8, 38):
+        ys, xs = np.nonzero(lab[k] == tibia)
+        for j in np.unique(ys):  # the first crossing from the -x side of each row
+            i = xs[ys == j].min()
+            f = (thr - data[k, j, i - 1]) / (data[k, j, i] - data[k, j, i - 1])
+            truth.append((ox + (i - 1 + f) * sx, oy + j * sy, oz + k * sz))
+        for i in np.unique(xs):  # and from the -y side of each column
+            j = ys[xs == i].min()
+            f = (thr - data[k, j - 1, i]) / (data[k, j, i] - data[k, j - 1, i])
+            truth.append((ox + i * sx, oy + (j - 1 + f) * sy, oz + k * sz))
+    truth = np.array(truth)
+    ys, xs = np.nonzero(lab[23] == tibia)
+    col = round(xs.mean())
+    rows = ys[xs == col]
+    plan = np.array(
+        [
+            [ox + col * sx, oy + (rows.min() - 1) * sy, oz + 23 * sz],
+            [ox + col * sx, oy + (rows.max() + 1) * sy, oz + 23 * sz],
+        ]
+    )
+    rng = np.random.default_rng(14)
+    centre_bone = _apply(BONE_T_IMAGE, plan.mean(axis=0))
+    for _ in range(3):
+        pick = rng.choice(len(truth), 300, replace=False)
+        surface = _apply(BONE_T_IMAGE, truth[pick]) + rng.normal(0, 0.2 / math.sqrt(3), (300, 3))
+        start = _start_2mm_2deg(rng, centre_bone)
+        ref = refine_with_surface(
+            start,
+            surface,
+            np.asarray(cloud.points_mm),
+            points_image=plan,
+            point_names=NAMES,
+            voxel_mm=0.84,
+            close_mm=2.25,
+            point_spacing_mm=(sx, sy, sz),
+        )
+        print(
+            f"fitness {ref.fitness:.2f}, point-to-plane {ref.surface_rms_mm:.3f} mm, "
+            f"slack {ref.slack:.1f}: {ref.reason}"
+        )
+        assert not ref.accepted
+        assert ref.fitness > 0.95  # the points do lie on this bone: the surface is matched
+        assert ref.surface_rms_mm < 0.4
+        assert "cylindrical" in (ref.reason or "")
+        np.testing.assert_array_equal(ref.bone_T_image, start)
