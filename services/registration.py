@@ -1014,6 +1014,9 @@ def bone_surface(
     spc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel_mm, max_nn=30))
     normals = np.asarray(spc.normals).copy()
     normals[np.sum(normals * grad, axis=1) > 0] *= -1.0
+    # only the scan points in or next to boundary cells can be within voxel_mm of the surface
+    shell = ndimage.binary_dilation(boundary)[cells[:, 0], cells[:, 1], cells[:, 2]]
+    pts = pts[shell]
     dist, near_i = cKDTree(pts).query(surf, k=64, distance_upper_bound=voxel_mm)
     ok = np.isfinite(dist)
     near = pts[np.minimum(near_i, len(pts) - 1)]

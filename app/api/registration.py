@@ -101,8 +101,8 @@ def register(
         np.asarray(body.bone_points),
         targets_image=None if row is None else _plan_points(row),
         target_names=NAMES if row is not None else None,
-        warn_fre_mm=WARN_FRE_MM,
-        max_fre_mm=max(max_fre_mm, WARN_FRE_MM),
+        warn_fre_mm=min(WARN_FRE_MM, max_fre_mm),  # a stricter limit also lowers the warning
+        max_fre_mm=max_fre_mm,
     )
     reg = check.registration
     bone_t_image = np.asarray(reg.bone_T_image)
