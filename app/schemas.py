@@ -330,6 +330,10 @@ class RegistrationIn(Strict):
     )
     target_bone_points: list[Vec3] | None = Field(default=None, max_length=1000)
     plan_id: str | None = Field(default=None, description="store the transform on this plan")
+    store: bool = Field(
+        default=True,
+        description="false: judge against the plan (TRE at its entry and target) without storing",
+    )
     accept_high_fre: bool = Field(
         default=False,
         description="store on the plan although FRE is above BONEDRILL_MAX_FRE_MM "

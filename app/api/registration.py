@@ -148,7 +148,7 @@ def register(
         refinement=refinement,
         plan_id=body.plan_id,
     )
-    if row is None:
+    if row is None or not body.store:
         return out
     refusals = check.refusals(accept_high_fre=body.accept_high_fre)
     if refusals:

@@ -141,7 +141,8 @@ export async function registrationView(root, ctx) {
     }
     const body = { image_points: image, bone_points: bone };
     const held = planSel.value && isExample() && !exampleOk.checked;
-    if (planSel.value && !held) body.plan_id = planSel.value;
+    if (planSel.value) body.plan_id = planSel.value;
+    if (held) body.store = false; // judged against the plan, never stored without the tick
     if (acceptHigh.checked) body.accept_high_fre = true;
     if (surface.length) {
       if (!body.plan_id) {
@@ -170,8 +171,8 @@ export async function registrationView(root, ctx) {
         // refused on the plan: show why, and the analysis of the same points without storing
         say(msg, "error", why);
         try {
-          const { plan_id: _p, surface_points: _s, ...alone } = body;
-          clear(result, resultView(await api("/api/registration", { method: "POST", json: alone }), image, bone));
+          const judged = { ...body, store: false };
+          clear(result, resultView(await api("/api/registration", { method: "POST", json: judged }), image, bone));
         } catch {
           /* the refusal above says enough */
         }

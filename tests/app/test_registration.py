@@ -129,8 +129,13 @@ def test_a_swapped_pair_is_refused_on_a_plan_unless_accepted_then_marked(client,
     assert "Not stored" in detail
     assert "accept_high_fre" in detail
     assert client.get(f"/api/plans/{plan['id']}").json()["bone_T_image"] == before["bone_T_image"]
-    # without a plan the same answer names the pair
-    out = _post(client, img, bone).json()
+    # judged against the plan without storing, the same answer names the pair
+    r = _post(client, img, bone, plan_id=plan["id"], store=False)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["stored"] is False
+    assert out["tre_mm"]["target"] > 2.0
+    assert client.get(f"/api/plans/{plan['id']}").json()["bone_T_image"] == before["bone_T_image"]
     assert out["flagged_fiducials"] == [0, 3]
     assert any("Fiducials 1 and 4 look swapped" in w for w in out["warnings"])
     # stored on explicit acceptance, with the red mark on the plan

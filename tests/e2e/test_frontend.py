@@ -372,5 +372,7 @@ def test_registration_refusal_names_and_highlights_the_swapped_pair(
     page.wait_for_selector("tr.outlier")
     assert page.locator("tr.outlier").count() == 2
     assert "Fiducials 2 and 5 look swapped" in page.inner_text("#reg-warnings")
+    # judged against the plan without storing: the expected error at its target is shown
+    assert "target" in page.inner_text("#reg-tre")
     page.screenshot(path=artifacts / "registration-refused.png", full_page=True)
     assert api.get(f"/api/plans/{other['id']}").json()["registration"] is None
