@@ -353,7 +353,7 @@ class RegistrationIn(Strict):
 
 class FindingOut(BaseModel):
     code: str
-    severity: Literal["note", "warning", "refuse"]
+    severity: Literal["warning", "refuse"]
     message: str
     fiducials: list[int] = Field(description="0-based indices of the fiducials concerned")
 

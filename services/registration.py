@@ -21,8 +21,9 @@ TRE is the distance at target points that were not used for the fit. FRE says li
 
 :func:`refine_with_surface` refines a paired-point result with points digitized on the exposed
 bone surface, by point-to-plane ICP (open3d) against the scan's bone surface, and refuses the
-refinement with a reason when it does not converge, finds too little of the surface or moves
-the plan's points more than a set limit. :func:`validate_rigid` checks a transform that comes
+refinement with a reason when it finds too little of the surface, when the surface cannot pin
+the plan (a flat or cylindrical patch), when it does not converge or when it moves the plan's
+points more than a set limit. :func:`validate_rigid` checks a transform that comes
 from outside (an imported plan).
 
 Fiducials are numbered from 1 in every message (as on the page); index tuples are 0-based.
@@ -427,7 +428,7 @@ def expected_tre(fiducials_mm: np.ndarray, points_mm: np.ndarray, *, fle_mm: flo
 
 # --- checks --------------------------------------------------------------------------------
 
-Severity = Literal["note", "warning", "refuse"]
+Severity = Literal["warning", "refuse"]
 FindingCode = Literal[
     "fre_high",
     "fre_refused",
@@ -466,9 +467,10 @@ class RegistrationCheck:
     scale : float
         Best-fit similarity scale (1 for consistent units).
     leave_one_out_fre_mm : ndarray, shape (N,)
-        FRE of the other fiducials when fiducial ``i`` is left out (NaN when N < 4).
+        FRE of the other fiducials when fiducial ``i`` is left out (NaN when N < 4 or
+        N > 200: bounded work).
     leave_one_out_error_mm : ndarray, shape (N,)
-        Distance at fiducial ``i`` under the transform fitted to the others (NaN when N < 4).
+        Distance at fiducial ``i`` under the transform fitted to the others (NaN likewise).
     outlier : int or None
         The fiducial that stands out (0-based), if any.
     swapped : tuple of (int, int) or None
@@ -496,7 +498,7 @@ class RegistrationCheck:
     @property
     def warnings(self) -> tuple[str, ...]:
         """Every warning and refusal, as plain sentences."""
-        return tuple(f.message for f in self.findings if f.severity != "note")
+        return tuple(f.message for f in self.findings)
 
     def refusals(self, *, accept_high_fre: bool = False) -> tuple[str, ...]:
         """The reasons that block storing on a plan (``fre_refused`` waived on request)."""
