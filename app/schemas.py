@@ -373,6 +373,9 @@ class RefinementOut(BaseModel):
     inlier_rmse_mm: float | None
     surface_rms_mm: float | None = Field(description="RMS point-to-plane distance after ICP")
     shift_mm: AtEntryTarget = Field(description="how far the refinement moves entry and target")
+    uncertainty_mm: float | None = Field(
+        description="noise-only uncertainty of the refined entry/target (1 SD, worst direction)"
+    )
     n_points: int
     n_surface: int
     paired_bone_T_image: list[list[float]] = Field(description="the paired-point transform")

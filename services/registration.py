@@ -1077,6 +1077,13 @@ class SurfaceRefinement:
     n_surface: int
     warnings: tuple[str, ...] = ()
 
+    @property
+    def uncertainty_mm(self) -> float:
+        """Noise-only uncertainty of the refined plan points (mm, one standard deviation, worst
+        direction): ``slack * surface_rms_mm / sqrt(inliers)``; biases are not in it."""
+        inliers = max(1.0, self.fitness * self.n_points)
+        return float(self.slack * self.surface_rms_mm / math.sqrt(inliers))
+
 
 def _surface_slack(moved: np.ndarray, normals: np.ndarray, at_mm: np.ndarray) -> float:
     """How far the plan's points can move per mm of RMS point-to-plane misfit (worst case).

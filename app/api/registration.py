@@ -72,6 +72,7 @@ def _refinement_out(ref: registration.SurfaceRefinement) -> schemas.RefinementOu
         inlier_rmse_mm=_finite_or_none(ref.inlier_rmse_mm),
         surface_rms_mm=_finite_or_none(ref.surface_rms_mm),
         shift_mm=_pair(ref.shift_mm),
+        uncertainty_mm=_finite_or_none(ref.uncertainty_mm),
         n_points=ref.n_points,
         n_surface=ref.n_surface,
         paired_bone_T_image=np.asarray(ref.initial_bone_T_image).tolist(),
@@ -108,11 +109,17 @@ def register(
     bone_t_image = np.asarray(reg.bone_T_image)
     warnings = list(check.warnings)
     refinement = None
+    note = ""  # on the TRE sentence, when the surface refinement is accepted
     if row is not None and body.surface_points is not None:
         ref = _refine(store, row, bone_t_image, body.surface_points, body.max_shift_mm)
         refinement = _refinement_out(ref)
         if ref.accepted:
             bone_t_image = np.asarray(ref.bone_T_image)
+            note = (
+                " The transform is then refined on the bone surface: this estimate is that of the "
+                "fiducials alone; the surface fit has a noise-only uncertainty of "
+                f"{ref.uncertainty_mm:.2f} mm (biases of the scan surface not counted)."
+            )
         else:
             warnings.append(
                 f"Surface refinement refused: {ref.reason} The paired-point result stands."
@@ -135,7 +142,7 @@ def register(
         fle_mm=check.fle_mm,
         tre_mm=None if tre is None else _pair(tre.rms_mm),
         tre_p95_mm=None if tre is None else _pair(tre.p95_mm),
-        tre_sentence=registration.tre_sentence(check, NAMES) if tre is not None else None,
+        tre_sentence=None if tre is None else registration.tre_sentence(check, NAMES) + note,
         observed_tre_mm=observed,
         target_errors_mm=target_errors,
         warnings=warnings,

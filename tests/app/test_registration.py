@@ -244,6 +244,8 @@ def test_surface_refinement_on_the_plan_scan(client, plan, phantom_scan):
     assert before > 1.5
     assert after <= 0.5
     assert ref["shift_mm"]["target"] == pytest.approx(before, abs=0.5)
+    assert 0 < ref["uncertainty_mm"] < 0.1
+    assert "refined on the bone surface" in out["tre_sentence"]
     np.testing.assert_allclose(ref["paired_bone_T_image"], start, atol=1e-9)
     stored = client.get(f"/api/plans/{plan['id']}").json()
     assert stored["registration"]["method"] == "paired-point + surface ICP"
