@@ -229,7 +229,8 @@ function resultView(out, image, bone) {
             h("p", { class: ref.accepted ? "good" : "bad" }, ref.accepted ? "Accepted." : `Refused: ${ref.reason}`),
             h("p", { class: "small" },
               `Fitness ${fmt(100 * ref.fitness, 0)} % of ${ref.n_points} points, inlier RMSE ${fmt(ref.inlier_rmse_mm, 3)} mm, `
-              + `point-to-plane ${fmt(ref.surface_rms_mm, 3)} mm; moves the entry ${fmt(ref.shift_mm.entry, 2)} mm and the target ${fmt(ref.shift_mm.target, 2)} mm.`))
+              + `point-to-plane ${fmt(ref.surface_rms_mm, 3)} mm; moves the entry ${fmt(ref.shift_mm.entry, 2)} mm and the target ${fmt(ref.shift_mm.target, 2)} mm`
+              + (ref.accepted && ref.uncertainty_mm != null ? `; noise-only uncertainty of the refined plan ${fmt(ref.uncertainty_mm, 2)} mm.` : ".")))
         : null,
       out.stored ? h("p", {}, h("a", { href: `#/plans/${out.plan_id}` }, "Open the plan \u2192")) : null,
       h("h3", { class: "section-gap" }, "bone_T_image"),
