@@ -1130,7 +1130,7 @@ def refine_with_surface(
     max_shift_mm: float = 3.0,
     min_fitness: float = 0.7,
     max_iterations: int = 60,
-    max_slack: float = 6.0,
+    max_slack: float = 5.0,
 ) -> SurfaceRefinement:
     """Refine ``bone_T_image`` by point-to-plane ICP of surface points against the scan.
 
@@ -1166,8 +1166,8 @@ def refine_with_surface(
     max_slack : float
         Refuse when the surface leaves the plan freer than this (see
         ``SurfaceRefinement.slack``): on the phantom three faces give 3.5-4 and its top face
-        alone 8; two faces of the clinical CT's tibia shaft 8-10, where ICP drifted along the
-        shaft and made the target worse in 3 of 5 runs.
+        alone 8; two faces of the clinical CT's tibia shaft 6-10, where ICP mostly failed to
+        converge and one accepted run (slack 6.2) made the target worse.
 
     Returns
     -------

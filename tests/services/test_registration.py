@@ -488,7 +488,7 @@ def test_icp_refinement_from_2mm_2deg_brings_the_target_within_half_a_mm(
         assert before > 1.5
         assert after <= 0.5
         assert ref.fitness > 0.9
-        assert ref.slack < 5.0  # three faces pin all six degrees of freedom
+        assert ref.slack < 4.5  # three faces pin all six degrees of freedom
         # what the pointer noise allows: 0.1 mm per axis across the surface
         assert ref.surface_rms_mm == pytest.approx(0.1, abs=0.05)
         np.testing.assert_allclose(
@@ -530,7 +530,7 @@ def test_icp_refusals_say_why(phantom, cloud_points, plan_points):
     ref = refine_with_surface(BONE_T_IMAGE, top_bone, cloud_points, **kw)
     assert not ref.accepted
     assert "nearly flat" in (ref.reason or "")
-    assert ref.slack > 6.0
+    assert ref.slack > 5.0
     with pytest.raises(InvalidFiducials, match="at least 6"):
         refine_with_surface(start, surface_bone[:5], cloud_points, **kw)
     with pytest.raises(InvalidTransform):
@@ -539,11 +539,12 @@ def test_icp_refusals_say_why(phantom, cloud_points, plan_points):
 
 def test_icp_on_the_clinical_ct_tibia_shaft_is_refused_as_unpinned():
     """Real scan (0.84 x 0.84 x 3 mm CT of the lower legs): 300 points on two faces of the
-    tibia shaft, from the 620 HU iso-surface (linear interpolation across each voxel pair, not
-    the voxel cloud the ICP matches against), 0.2 mm RMS noise, a 2 mm / 2 degree start.
-    A shaft is nearly a cylinder: the surface cannot pin sliding along it or turning about it,
-    and a run that drifted along it made the target worse. It must be refused, with the
-    reason, and leave the paired-point transform as it was."""
+    tibia shaft at any height (the 620 HU iso-surface, interpolated between slices and across
+    each voxel pair: not the voxel cloud the ICP matches against), 0.2 mm RMS noise, a 2 mm /
+    2 degree start. A shaft is nearly a cylinder: the surface cannot pin sliding along it or
+    turning about it. Without the slack limit, ICP here mostly did not converge, and of the
+    runs it accepted one made the target worse (2.2 mm from 1.9 mm). It must be refused, with
+    the reason, and leave the paired-point transform as it was."""
     from scipy import ndimage
 
     from services.scan import load_scan
@@ -556,17 +557,24 @@ def test_icp_on_the_clinical_ct_tibia_shaft_is_refused_as_unpinned():
     (sx, sy, sz), (ox, oy, oz) = vol.spacing_mm, vol.origin_mm
     lab, n = ndimage.label(data >= thr)
     tibia = 1 + int(np.argmax(ndimage.sum(data >= thr, lab, range(1, n + 1))))
+    near_tibia = ndimage.binary_dilation(lab == tibia, iterations=2)
+    rng = np.random.default_rng(14)
     truth = []
-    for k in range(8, 38):
-        ys, xs = np.nonzero(lab[k] == tibia)
-        for j in np.unique(ys):  # the first crossing from the -x side of each row
+    while len(truth) < 2000:
+        z = rng.uniform(8.0, 37.0)  # slice coordinate
+        k, a = int(z), z - int(z)
+        hu = (1 - a) * data[k] + a * data[k + 1]
+        ys, xs = np.nonzero((near_tibia[k] | near_tibia[k + 1]) & (hu >= thr))
+        if rng.random() < 0.5:  # the first crossing from the -x side of a row
+            j = rng.choice(np.unique(ys))
             i = xs[ys == j].min()
-            f = (thr - data[k, j, i - 1]) / (data[k, j, i] - data[k, j, i - 1])
-            truth.append((ox + (i - 1 + f) * sx, oy + j * sy, oz + k * sz))
-        for i in np.unique(xs):  # and from the -y side of each column
+            f = (thr - hu[j, i - 1]) / (hu[j, i] - hu[j, i - 1])
+            truth.append((ox + (i - 1 + f) * sx, oy + j * sy, oz + z * sz))
+        else:  # or from the -y side of a column
+            i = rng.choice(np.unique(xs))
             j = ys[xs == i].min()
-            f = (thr - data[k, j - 1, i]) / (data[k, j, i] - data[k, j - 1, i])
-            truth.append((ox + i * sx, oy + (j - 1 + f) * sy, oz + k * sz))
+            f = (thr - hu[j - 1, i]) / (hu[j, i] - hu[j - 1, i])
+            truth.append((ox + i * sx, oy + (j - 1 + f) * sy, oz + z * sz))
     truth = np.array(truth)
     ys, xs = np.nonzero(lab[23] == tibia)
     col = round(xs.mean())
@@ -577,7 +585,6 @@ def test_icp_on_the_clinical_ct_tibia_shaft_is_refused_as_unpinned():
             [ox + col * sx, oy + (rows.max() + 1) * sy, oz + 23 * sz],
         ]
     )
-    rng = np.random.default_rng(14)
     centre_bone = _apply(BONE_T_IMAGE, plan.mean(axis=0))
     for _ in range(3):
         pick = rng.choice(len(truth), 300, replace=False)
@@ -599,6 +606,6 @@ def test_icp_on_the_clinical_ct_tibia_shaft_is_refused_as_unpinned():
         )
         assert not ref.accepted
         assert ref.fitness > 0.95  # the points do lie on this bone: the surface is matched
-        assert ref.surface_rms_mm < 0.4
+        assert ref.surface_rms_mm < 0.6  # 0.2 mm noise and the 3 mm slices' staircase
         assert "cylindrical" in (ref.reason or "")
         np.testing.assert_array_equal(ref.bone_T_image, start)
