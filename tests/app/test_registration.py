@@ -301,3 +301,20 @@ def test_imported_transforms_are_validated(client, plan):
     r = attempt(nudge)
     assert r.status_code == 422
     assert "disagrees with its own fiducials by 1" in r.json()["detail"]
+
+
+def test_a_new_registration_drops_the_openigtlink_frame_of_the_plan(client, plan, monkeypatch):
+    """The publisher caches each plan's frame; storing a registration must invalidate it."""
+    forgotten: list[str] = []
+
+    class Publisher:
+        def forget_plan(self, plan_id: str) -> None:
+            forgotten.append(plan_id)
+
+    monkeypatch.setattr(client.app.state, "igtl", Publisher(), raising=False)
+    rng = np.random.default_rng(9)
+    fid = _fiducials(plan, rng)
+    assert _post(client, fid, _apply(BONE_T_IMAGE, fid)).status_code == 200
+    assert forgotten == []  # nothing stored, nothing to drop
+    assert _post(client, fid, _apply(BONE_T_IMAGE, fid), plan_id=plan["id"]).status_code == 200
+    assert forgotten == [plan["id"]]
