@@ -128,7 +128,11 @@ def register(
 
     observed, target_errors = None, None
     if body.target_image_points is not None and body.target_bone_points is not None:
-        errs = reg.tre_mm(np.asarray(body.target_image_points), np.asarray(body.target_bone_points))
+        # measured with the transform this answer carries (refined, when it was)
+        final = registration.Registration(bone_t_image, reg.fre_mm, reg.residuals_mm)
+        errs = final.tre_mm(
+            np.asarray(body.target_image_points), np.asarray(body.target_bone_points)
+        )
         target_errors = np.asarray(errs).tolist()
         observed = float(np.sqrt(np.mean(np.square(errs))))
     tre = check.tre
