@@ -306,8 +306,16 @@ def test_registration_shows_fre_and_residuals_and_stores_on_the_plan(
     page.wait_for_selector("#reg-form")
     assert page.input_value("#reg-plan") == other["id"]
     page.click("#reg-example")
+    # example points are not stored on a plan without the explicit tick (issue 17)
     page.click("#reg-submit")
     page.wait_for_selector("#reg-fre")
+    assert "not stored" in page.inner_text("#reg-msg")
+    assert api.get(f"/api/plans/{other['id']}").json()["registration"] is None
+    page.check("#reg-example-ok")
+    page.click("#reg-submit")
+    page.wait_for_function(
+        "document.getElementById('reg-msg').textContent.includes('stored on the plan')"
+    )
     image = [[float(v) for v in ln.split()] for ln in page.input_value("#fid-image").splitlines()]
     bone = [[float(v) for v in ln.split()] for ln in page.input_value("#fid-bone").splitlines()]
     expected = api.post(
@@ -342,3 +350,29 @@ def test_without_the_plot_library_the_server_svg_is_shown(page: Any, plan: dict[
     page.goto(f"/#/plans/{plan['id']}/live")
     page.wait_for_selector("#conn.on")
     assert "not available" in page.inner_text("#live-plot")
+
+
+def test_registration_refusal_names_and_highlights_the_swapped_pair(
+    page: Any, api: httpx.Client, phantom: dict[str, Any], artifacts: Path
+) -> None:
+    path = phantom["ground_truth"]["default_path"]
+    other = api.post(
+        "/api/plans", json={"scan_id": phantom["id"], "name": "swapped", **path}
+    ).json()
+    image = [[0, 0, 0], [20, 0, 2], [0, 20, 4], [20, 20, 12], [8, 8, 18], [15, 3, 9]]
+    bone = [[p[0] + 10.0, p[1] - 5.0, p[2] + 2.0] for p in image]
+    bone[1], bone[4] = bone[4], bone[1]
+    page.goto(f"/#/registration?plan={other['id']}")
+    page.wait_for_selector("#reg-form")
+    page.fill("#fid-image", "\n".join(" ".join(map(str, p)) for p in image))
+    page.fill("#fid-bone", "x,y,z\n" + "\n".join(",".join(map(str, p)) for p in bone))
+    page.click("#reg-submit")
+    page.wait_for_selector("#reg-msg.error")
+    assert "Not stored on the plan" in page.inner_text("#reg-msg")
+    page.wait_for_selector("tr.outlier")
+    assert page.locator("tr.outlier").count() == 2
+    assert "Fiducials 2 and 5 look swapped" in page.inner_text("#reg-warnings")
+    # judged against the plan without storing: the expected error at its target is shown
+    assert "target" in page.inner_text("#reg-tre")
+    page.screenshot(path=artifacts / "registration-refused.png", full_page=True)
+    assert api.get(f"/api/plans/{other['id']}").json()["registration"] is None
