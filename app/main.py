@@ -17,7 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__, errors, schemas
-from app.api import interop, live, plans, registration, runs, scans
+from app.api import interop, live, plans, registration, runs, scans, slices
 from app.config import Settings
 from app.deps import require_token
 from app.live import RunManager, RunWriter
@@ -204,6 +204,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     secured = [Depends(require_token)]
     for r in (scans.router, plans.router, registration.router, runs.router, interop.router):
         app.include_router(r, dependencies=secured)
+    app.include_router(slices.router, dependencies=secured)  # issue 16: slice views
     app.include_router(live.router)  # websockets check ?token= themselves
     from app.api import frontend_assets  # the page's plot library, from the plotly wheel
 

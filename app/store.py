@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import PlanRow, RunRow, SampleRow, ScanRow, TransitionRow, make_engine, utcnow
-from services import phantom, scan
+from services import phantom, scan, slices
 from services.errors import DomainError
 from services.path import CloudIndex
 
@@ -215,6 +215,8 @@ class Store:
         np.savez(staging / "index.npz", **index.to_arrays())  # type: ignore[arg-type]
         meta = cloud_meta(cloud, volume) | extra
         (staging / "meta.json").write_text(json.dumps(meta))
+        if volume is not None:
+            self._save_image(staging, volume, cloud.threshold)
         final = self.scans_dir / scan_id
         staging.rename(final)
         row = ScanRow(
@@ -235,6 +237,31 @@ class Store:
             raise
         self._remember(scan_id, index)
         return row
+
+    def _save_image(self, staging: Path, volume: scan.Volume, threshold: float | None) -> None:
+        """Keep the image beside the cloud, so slices can be drawn (issue 16)."""
+        frame = getattr(volume, "patient_T_image", None)
+        grid = slices.ImageGrid(volume.shape, volume.spacing_mm, volume.origin_mm, frame)
+        source = str(getattr(volume, "frame_source", "none"))
+        slices.save_image(
+            staging / "image",
+            volume.data,
+            grid,
+            units=volume.units,
+            threshold=threshold,
+            frame_source=source,
+        )
+
+    def image(self, scan_id: str) -> slices.StoredImage:
+        """The scan's stored image (memory-mapped); Conflict when it has none."""
+        self.scan(scan_id)
+        folder = self.scans_dir / scan_id / "image"
+        if not (folder / "image.json").exists():
+            raise Conflict(
+                f"scan {scan_id!r} has no image (a point-cloud upload, or stored before "
+                "images were kept): slices cannot be drawn"
+            )
+        return slices.load_image(folder)
 
     def _get(self, model: type[_Row], key: str, what: str) -> _Row:
         """The row of ``model`` with primary key ``key``; NotFound naming ``what`` otherwise."""

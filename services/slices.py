@@ -31,8 +31,10 @@ the bone threshold (:func:`window_preset`).
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -172,7 +174,7 @@ class ImageStats:
 
 
 def image_stats(
-    data: np.ndarray, *, threshold: float | None = None, max_samples: int = 2_000_000
+    data: np.ndarray, *, threshold: float | None = None, max_samples: int = 200_000
 ) -> ImageStats:
     """Min, max and the 1st / 99.9th percentiles from an evenly strided subsample.
 
@@ -181,9 +183,8 @@ def image_stats(
     data : ndarray, shape (nz, ny, nx)
     threshold : the bone threshold of the scan's cloud, kept for :func:`window_preset`
     """
-    flat = data.reshape(-1)
-    step = max(1, flat.size // max_samples)
-    sample = np.asarray(flat[::step], dtype=np.float64)
+    step = max(1, math.ceil((data.size / max_samples) ** (1 / 3)))
+    sample = np.asarray(data[::step, ::step, ::step], dtype=np.float64)  # a view, then small
     p01, p999 = np.percentile(sample, [1.0, 99.9])
     return ImageStats(
         min=float(data.min()),
@@ -506,15 +507,17 @@ def apply_window(values: np.ndarray, window: Window) -> np.ndarray:
     return (out + 0.5).astype(np.uint8)
 
 
-def downsample2(data: np.ndarray) -> np.ndarray:
+def downsample2(data: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
     """Half-resolution copy by 2x2x2 block means (odd trailing voxels dropped), same dtype.
 
-    Works two slices at a time, so the temporary memory is a few slices, not the volume.
+    Works two slices at a time, so the temporary memory is a few slices, not the volume;
+    ``out`` (for instance a memory-mapped ``.npy``) receives the result.
     """
     nz, ny, nx = (n // 2 for n in data.shape)
     if min(nz, ny, nx) < 1:
         raise InvalidSlice(f"a volume of shape {data.shape} is too small to halve")
-    out = np.empty((nz, ny, nx), dtype=data.dtype)
+    if out is None:
+        out = np.empty((nz, ny, nx), dtype=data.dtype)
     for k in range(nz):
         pair = np.asarray(data[2 * k : 2 * k + 2, : 2 * ny, : 2 * nx], dtype=np.float32)
         block = pair.reshape(2, ny, 2, nx, 2).mean(axis=(0, 2, 4))
@@ -537,7 +540,119 @@ def halved_grid(grid: ImageGrid) -> ImageGrid:
     )
 
 
+# --- the stored image: a folder of .npy levels beside the scan's cloud ---------------------
+
+#: Levels are added (each half the previous) while a level holds more voxels than this.
+PYRAMID_ABOVE_VOXELS = 256**3
+
+
+@dataclass(frozen=True)
+class StoredImage:
+    """A scan's image as stored: full resolution first, then coarser levels (memory maps).
+
+    Attributes
+    ----------
+    levels : tuple of (data, grid)
+        ``levels[0]`` is the volume as uploaded; each next one halves it (:func:`downsample2`).
+    units : "raw" | "HU"
+    stats : intensity summary of the full-resolution volume
+    frame_source : where ``patient_T_image`` came from ("dicom", "nifti", "assumed", or
+        "none" when the scan had no patient frame)
+    """
+
+    levels: tuple[tuple[np.ndarray, ImageGrid], ...]
+    units: str
+    stats: ImageStats
+    frame_source: str
+
+    @property
+    def grid(self) -> ImageGrid:
+        return self.levels[0][1]
+
+    def level_for(self, pixel_mm: float) -> tuple[np.ndarray, ImageGrid]:
+        """The coarsest level whose voxels are no larger than ``pixel_mm`` (else the finest)."""
+        best = self.levels[0]
+        for data, grid in self.levels[1:]:
+            if max(grid.spacing_mm) <= pixel_mm:
+                best = (data, grid)
+        return best
+
+
+def save_image(
+    folder: Path,
+    data: np.ndarray,
+    grid: ImageGrid,
+    *,
+    units: str,
+    threshold: float | None = None,
+    frame_source: str = "none",
+    pyramid_above_voxels: int = PYRAMID_ABOVE_VOXELS,
+) -> None:
+    """Write ``level0.npy`` (the volume as given), coarser levels and ``image.json``.
+
+    ``np.save`` streams the array to disk and the coarser levels are written slab by slab
+    into memory-mapped files, so saving adds only a few slices of memory to the volume's.
+    """
+    folder.mkdir(parents=True, exist_ok=False)
+    np.save(folder / "level0.npy", data, allow_pickle=False)
+    grids = [grid]
+    current: np.ndarray = data
+    while int(np.prod(current.shape)) > pyramid_above_voxels and min(current.shape) >= 4:
+        g = halved_grid(grids[-1])
+        out = np.lib.format.open_memmap(
+            folder / f"level{len(grids)}.npy", mode="w+", dtype=data.dtype, shape=g.shape
+        )
+        downsample2(current, out=out)
+        out.flush()
+        current = out
+        grids.append(g)
+    stats = image_stats(data, threshold=threshold)
+    meta = {
+        "units": units,
+        "frame_source": frame_source,
+        "stats": {k: getattr(stats, k) for k in ("min", "max", "p01", "p999", "threshold")},
+        "patient_T_image": None
+        if grid.patient_T_image is None
+        else np.asarray(grid.patient_T_image, float).tolist(),
+        "levels": [
+            {
+                "shape": list(g.shape),
+                "spacing_mm": list(g.spacing_mm),
+                "origin_mm": list(g.origin_mm),
+            }
+            for g in grids
+        ],
+    }
+    (folder / "image.json").write_text(json.dumps(meta))
+
+
+def load_image(folder: Path) -> StoredImage:
+    """The image :func:`save_image` wrote, its levels memory-mapped (read on demand)."""
+    meta = json.loads((folder / "image.json").read_text())
+    frame = meta.get("patient_T_image")
+    patient_T_image = None if frame is None else np.asarray(frame, float)
+    levels = []
+    for n, lv in enumerate(meta["levels"]):
+        grid = ImageGrid(
+            shape=tuple(lv["shape"]),
+            spacing_mm=tuple(lv["spacing_mm"]),
+            origin_mm=tuple(lv["origin_mm"]),
+            patient_T_image=patient_T_image,
+        )
+        levels.append((np.load(folder / f"level{n}.npy", mmap_mode="r", allow_pickle=False), grid))
+    return StoredImage(
+        levels=tuple(levels),
+        units=meta["units"],
+        stats=ImageStats(**meta["stats"]),
+        frame_source=meta.get("frame_source", "none"),
+    )
+
+
 __all__ = [
+    "PYRAMID_ABOVE_VOXELS",
+    "StoredImage",
+    "load_image",
+    "save_image",
     "HU_PRESETS",
     "PLANES",
     "PRESETS",
