@@ -450,7 +450,7 @@ def sample_plane(
     grid : the volume's grid (``grid.shape == data.shape``; a coarser pyramid level has
         its own grid)
     plane : from :func:`orthogonal_plane`, :func:`inline_plane` or :func:`probe_plane`
-    order : spline order for :func:`scipy.ndimage.map_coordinates` (0 nearest, 1 linear)
+    order : spline order for :func:`scipy.ndimage.affine_transform` (0 nearest, 1 linear)
 
     Returns
     -------
@@ -460,37 +460,94 @@ def sample_plane(
         raise InvalidSlice(f"volume shape {data.shape} does not match its grid {grid.shape}")
     h, w = plane.height_px, plane.width_px
     spacing = np.asarray(grid.spacing_mm, float)
-    # Voxel index (i, j, k) = (p - origin) / spacing, linear in (row, col).
+    # Voxel index (i, j, k) = o + col * du + row * dv: one affine map from pixels to voxels,
+    # so scipy needs no coordinate arrays (ndimage.affine_transform, not map_coordinates).
     o = (plane.origin_mm - np.asarray(grid.origin_mm, float)) / spacing
     du, dv = plane.u_mm / spacing, plane.v_mm / spacing
-    cols = np.arange(w, dtype=np.float64)
-    rows = np.arange(h, dtype=np.float64)
-    coords = np.empty((3, h, w), dtype=np.float64)
-    # map_coordinates wants (z, y, x) = (k, j, i)
-    for out_axis, axis in enumerate((2, 1, 0)):
-        coords[out_axis] = o[axis] + rows[:, None] * dv[axis] + cols[None, :] * du[axis]
+    rows = np.arange(h, dtype=np.float32)[:, None]
+    cols = np.arange(w, dtype=np.float32)[None, :]
     inside = np.ones((h, w), dtype=bool)
-    for out_axis, n in enumerate(grid.shape):
-        c = coords[out_axis]
+    coords = []
+    for axis, n in zip((2, 1, 0), grid.shape, strict=True):  # (z, y, x) = (k, j, i)
+        c = np.float32(o[axis]) + rows * np.float32(dv[axis]) + cols * np.float32(du[axis])
         inside &= (c >= -0.5) & (c <= n - 0.5)
+        coords.append(c)
     values = np.full((h, w), np.nan, dtype=np.float32)
     if not inside.any():
         return values
     # Only the box the plane crosses is read (a thin slab for the orthogonal planes).
     box = []
-    for out_axis, n in enumerate(grid.shape):
-        c = coords[out_axis][inside]
-        a = max(0, int(math.floor(c.min())) - 1)
-        b = min(n, int(math.ceil(c.max())) + 2)
+    for c, n in zip(coords, grid.shape, strict=True):
+        a = max(0, int(math.floor(np.where(inside, c, np.inf).min())) - 1)
+        b = min(n, int(math.ceil(np.where(inside, c, -np.inf).max())) + 2)
         box.append(slice(a, b))
-        coords[out_axis] -= a
+    start = np.array([s.start for s in box], float)
+    kji_o, kji_du, kji_dv = o[::-1] - start, du[::-1], dv[::-1]
+    flat = np.nonzero((np.abs(kji_du) < 1e-12) & (np.abs(kji_dv) < 1e-12))[0]
+    if flat.size:  # a plane of constant k, j or i: blend two voxel planes, then 2-D
+        out = _sample_axis_plane(data, box, int(flat[0]), kji_o, kji_du, kji_dv, (h, w), order)
+        values[inside] = out[inside]
+        return values
     sub = np.asarray(data[tuple(box)])
     if sub.dtype.byteorder not in ("=", "|"):
         sub = sub.astype(sub.dtype.newbyteorder("="))
-    values[inside] = ndimage.map_coordinates(
-        sub, coords[:, inside], order=order, mode="nearest", output=np.float32
-    )
+    matrix = np.zeros((3, 3))
+    matrix[:, 1] = dv[::-1]  # output axes (0, row, col) -> input axes (k, j, i)
+    matrix[:, 2] = du[::-1]
+    out = ndimage.affine_transform(
+        sub,
+        matrix,
+        offset=o[::-1] - start,
+        output_shape=(1, h, w),
+        order=order,
+        mode="nearest",
+        output=np.float32,
+    )[0]
+    values[inside] = out[inside]
     return values
+
+
+def _sample_axis_plane(
+    data: np.ndarray,
+    box: list[slice],
+    axis: int,
+    o: np.ndarray,
+    du: np.ndarray,
+    dv: np.ndarray,
+    shape: tuple[int, int],
+    order: int,
+) -> np.ndarray:
+    """A plane normal to voxel axis ``axis`` (0 k, 1 j, 2 i) of the box: 4 neighbours, not 8.
+
+    ``o``, ``du``, ``dv`` are the pixel -> box-index map in (k, j, i) order.
+    """
+    t = float(o[axis])
+    n = box[axis].stop - box[axis].start
+    t = min(max(t, 0.0), n - 1.0)
+    i0 = min(int(math.floor(t)), n - 1)
+    frac = t - i0
+    if order == 0:
+        i0, frac = int(round(t)), 0.0
+
+    def plane_at(i: int) -> np.ndarray:
+        index: list[slice | int] = list(box)
+        index[axis] = box[axis].start + i
+        return np.asarray(data[tuple(index)], dtype=np.float32)
+
+    slab = plane_at(i0)
+    if frac > 1e-9 and i0 + 1 < n:  # a new array: never scale the caller's volume in place
+        slab = slab * np.float32(1.0 - frac) + np.float32(frac) * plane_at(i0 + 1)
+    keep = [a for a in range(3) if a != axis]
+    matrix = np.stack([dv[keep], du[keep]], axis=1)  # (row, col) -> the two in-plane axes
+    return ndimage.affine_transform(
+        slab,
+        matrix,
+        offset=o[keep],
+        output_shape=shape,
+        order=order,
+        mode="nearest",
+        output=np.float32,
+    )
 
 
 def apply_window(values: np.ndarray, window: Window) -> np.ndarray:

@@ -70,7 +70,9 @@ TARGET = np.array([20.0, 16.0, 34.0])
 )
 def test_sampled_values_are_the_volume_at_each_pixel_position(linear_volume, make):
     plane = make()
+    before = linear_volume.copy()
     values = sample_plane(linear_volume, GRID, plane)
+    np.testing.assert_array_equal(linear_volume, before)  # the volume is read, never written
     p = _pixels_mm(plane)
     truth = p @ COEF + 7.0
     inside = _inside(GRID, p)
