@@ -5,6 +5,7 @@ import { api, askToken, download, ensureToken, forgetToken, upload } from "./js/
 import { forceFigure, plotlyReady } from "./js/plots.js";
 import { liveView } from "./js/live.js";
 import { registrationView } from "./js/registration.js";
+import { slicesView } from "./js/slices.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
@@ -18,6 +19,8 @@ const routes = [
   [/^\/plans\/([\w-]+)$/, "plans", (root, ctx, id) => planView(root, ctx, id)],
   [/^\/plans\/([\w-]+)\/live$/, "plans", (root, ctx, id) => liveView(root, ctx, id)],
   [/^\/registration$/, "registration", (root, ctx) => registrationView(root, ctx)],
+  [/^\/scans\/([\w-]+)\/slices$/, "scans", (root, ctx, id) => slicesView(root, ctx, { scanId: id })],
+  [/^\/plans\/([\w-]+)\/slices$/, "plans", (root, ctx, id) => slicesView(root, ctx, { planId: id })],
 ];
 
 let current = null;
@@ -116,7 +119,8 @@ function scanRows(scans) {
         s.spacing_mm ? h("span", { class: "mono" }, s.spacing_mm.map((v) => fmt(v, 3)).join(" \u00d7 ")) : "\u2014",
         s.threshold === null ? "\u2014" : fmt(s.threshold, 1),
         fmtDate(s.created_at),
-        h("a", { href: `#/plans?scan=${encodeURIComponent(s.id)}` }, "Plan a path \u2192"),
+        h("span", {}, h("a", { href: `#/plans?scan=${encodeURIComponent(s.id)}` }, "Plan a path \u2192"),
+          s.kind === "cloud" ? null : [" \u00b7 ", h("a", { href: `#/scans/${s.id}/slices`, class: "slices-link" }, "on slices")]),
       ]),
       { rowAttrs: (i) => ({ "data-scan-id": scans[i].id }) },
     ),
@@ -626,6 +630,7 @@ async function planView(root, ctx, planId) {
         h("div", { class: "sub" }, "on scan ", scan ? scan.name : plan.scan_id, " \u00b7 created ", fmtDate(plan.created_at), " \u00b7 ", h("span", { class: "mono" }, plan.id))),
       h("div", { class: "toolbar" },
         h("a", { class: "button primary", href: `#/plans/${planId}/live`, id: "open-live" }, "Live monitor"),
+        h("a", { class: "button", href: `#/plans/${planId}/slices`, id: "open-slices" }, "Slices"),
         h("a", { class: "button", href: viewerUrl, target: "_blank", rel: "noopener", id: "open-viewer" }, "Open in 3D viewer \u2197"),
         again, dl, importControl(msg))),
     msg,
