@@ -43,6 +43,7 @@ from app.viewer.scene import (
     side_direction,
     side_view,
 )
+from app.viewer.slices import SlicePlanes
 from services import force
 from services.errors import DomainError
 from services.geometry import ScrewPath, as_xyz
@@ -148,6 +149,7 @@ class Planner:
         self._view_dir: np.ndarray | None = None
 
         self._build_gui(max_points)
+        self.slice_planes = SlicePlanes(server, store)  # issue 16: the image in the scene
         server.scene.on_click()(self._on_click)
         server.on_client_connect(self._on_connect)
         self.refresh_lists()
@@ -333,6 +335,7 @@ class Planner:
             self.scene.show_frame(lo, hi)
             self._set_cut_range()
             self._show_cloud()
+            self.slice_planes.set_scan(scan_id)
             self._clear_path()
             self.refresh_lists()
             _assign(self.g_scan, self._label_of(self._scan_labels, scan_id))

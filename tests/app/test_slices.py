@@ -196,3 +196,84 @@ def test_clinical_ct_axial_slice_is_the_dicom_slice_in_the_bone_window(tmp_path)
     assert geom["pixel_mm"] == pytest.approx(vol.spacing_mm[0])
     assert np.abs(img.astype(int) - truth.astype(int)).max() <= 1
     assert (img == 255).sum() > 200, "both tibiae's cortices are white in the bone window"
+
+
+# --- the 3D viewer's image planes (app/viewer/slices.py) -----------------------------------
+
+
+def _rotate(wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
+    import viser.transforms as vtf
+
+    return vtf.SO3(np.asarray(wxyz)).apply(v)
+
+
+@pytest.mark.parametrize("kind", ["axial", "coronal", "sagittal", "inline"])
+def test_plane_pose_puts_each_viser_pixel_where_the_slice_sampled_it(kind):
+    from app.viewer.slices import plane_pose
+
+    grid = slices.ImageGrid((30, 40, 50), (0.5, 0.5, 1.0), (1.0, -2.0, 3.0))
+    if kind == "inline":
+        geom = slices.inline_plane(
+            grid,
+            np.array([2.0, 0, 5]),
+            np.array([20.0, 9, 25]),
+            angle_deg=30,
+            width_px=64,
+            height_px=32,
+        )
+    else:
+        geom = slices.orthogonal_plane(grid, kind, width_px=48, height_px=36)
+    wxyz, position, width_mm, height_mm = plane_pose(geom)
+    w, h = geom.width_px, geom.height_px
+    for col, row in [(0, 0), (w - 1, 0), (0, h - 1), (w // 3, h // 2), (w - 1, h - 1)]:
+        # viser: the image centred in the local x-y plane, columns along +x, row 0 at +y
+        local = np.array(
+            [((col + 0.5) / w - 0.5) * width_mm, (0.5 - (row + 0.5) / h) * height_mm, 0.0]
+        )
+        np.testing.assert_allclose(position + _rotate(wxyz, local), geom.to_mm(col, row), atol=1e-9)
+
+
+def test_viewer_shows_three_movable_slices_and_none_for_a_cloud(tmp_path):
+    import viser
+
+    from app.store import Store
+    from app.viewer.slices import SlicePlanes
+    from services.phantom import PhantomSpec as Spec
+
+    store = Store(make_settings(tmp_path))
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        row = store.add_phantom(Spec(seed=2, lateral_mm=3.0))
+        planes = SlicePlanes(server, store, side_px=64)
+        planes.set_scan(row.id)
+        assert set(planes.nodes) == {"axial", "coronal", "sagittal"}
+        z0 = planes.nodes["axial"].position[2]
+        np.testing.assert_allclose(z0, planes.g_pos["axial"].value)
+        planes.g_pos["axial"].value = planes.g_pos["axial"].min  # as a user's slider drag does
+        planes.render("axial")
+        assert planes.nodes["axial"].position[2] == pytest.approx(planes.g_pos["axial"].min)
+        planes.g_show.value = False
+        planes.render()
+        assert planes.nodes == {}
+        cloud = PointCloud(
+            points_mm=np.random.default_rng(0).uniform(0, 5, (300, 3)).astype(np.float32)
+        )
+        staging = store.staging_dir()
+        path = staging / "c.ply"
+        write_point_cloud(cloud, path)
+        crow = store.add_scan_file(staging, path, filename="c.ply")
+        planes.g_show.value = True
+        planes.set_scan(crow.id)
+        assert planes.nodes == {}
+        assert "has no image" in planes.g_info.content
+    finally:
+        server.stop()
+        store.close()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
