@@ -184,8 +184,9 @@ def image_stats(
     threshold : the bone threshold of the scan's cloud, kept for :func:`window_preset`
     """
     step = max(1, math.ceil((data.size / max_samples) ** (1 / 3)))
-    sample = np.asarray(data[::step, ::step, ::step], dtype=np.float64)  # a view, then small
-    p01, p999 = np.percentile(sample, [1.0, 99.9])
+    # a strided view, copied as float32: a fixed-size subsample (<= 4 bytes x max_samples)
+    sample = np.array(data[::step, ::step, ::step], dtype=np.float32).reshape(-1)
+    p01, p999 = np.percentile(sample, [1.0, 99.9], overwrite_input=True)
     return ImageStats(
         min=float(data.min()),
         max=float(data.max()),

@@ -309,3 +309,28 @@ def test_clinical_ct_coronal_slice_matches_interpolation_along_z():
     assert (gray[img > 1300] == 255).all()
     assert (gray[img < -500] == 0).all()
     assert (img > 1000).sum() > 200, "the tibiae's cortices cross the coronal plane at y = 74 mm"
+
+
+def test_saving_an_image_adds_little_memory_and_reads_back_identical(tmp_path):
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    data = rng.integers(-1000, 3000, size=(96, 128, 128)).astype(np.int16)
+    grid = ImageGrid(data.shape, (0.2, 0.2, 0.4), (1.0, 2.0, 3.0), patient_T_image=np.eye(4))
+    tracemalloc.start()
+    try:
+        slices.save_image(
+            tmp_path / "im", data, grid, units="HU", threshold=300, pyramid_above_voxels=64**3
+        )
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # a few slices of temporaries plus the statistics' fixed-size subsample (<= 0.8 MB)
+    assert peak < 0.05 * data.nbytes + 0.8e6, f"saving took {peak / data.nbytes:.2f} x the volume"
+    image = slices.load_image(tmp_path / "im")
+    np.testing.assert_array_equal(image.levels[0][0], data)
+    assert [g.shape for _, g in image.levels] == [(96, 128, 128), (48, 64, 64)]
+    assert image.units == "HU"
+    assert image.stats.threshold == 300
+    np.testing.assert_array_equal(image.grid.patient_T_image, np.eye(4))
+    assert image.grid.spacing_mm == (0.2, 0.2, 0.4)
