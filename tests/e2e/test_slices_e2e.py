@@ -116,6 +116,25 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     print(f"phantom: click to drawn simulation {ms:.0f} ms")
     page.screenshot(path=artifacts / "slices-phantom.png", full_page=True)
 
+    # drag the target marker 1 mm along +x and 1 mm up (-z) on the coronal slice
+    moved = [target[0] + 1.0, target[1], target[2] - 1.0]
+    x0, y0 = _screen_xy(page, "coronal", plan["target_mm"])
+    x1, y1 = _screen_xy(page, "coronal", moved)
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    page.mouse.move(x1, y1, steps=5)
+    page.mouse.up()
+    shown = json.loads(page.get_attribute("#slices-picks", "data-target"))
+    assert np.all(np.abs(np.asarray(shown) - moved) <= half_voxel), shown
+    page.click("#slices-simulate")
+    page.wait_for_function(
+        f"document.getElementById('slices-msg').dataset.planId !== '{plan['id']}'"
+    )
+    page.wait_for_selector("#slices-msg.ok")
+    second = api.get(f"/api/plans/{page.get_attribute('#slices-msg', 'data-plan-id')}").json()
+    assert np.all(np.abs(np.asarray(second["target_mm"]) - moved) <= half_voxel)
+    np.testing.assert_allclose(second["entry_mm"], plan["entry_mm"])
+
     # window/level: a preset and a right-drag both change the image
     before = _pixels(page, "axial")
     seq = _seq(page, "axial")
