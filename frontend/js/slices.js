@@ -114,7 +114,9 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
   };
   if (state.entry) {
     state.pos = { axial: state.entry[2], coronal: state.entry[1], sagittal: state.entry[0] };
+    for (const k of ORTHO) state.pos[k] = clamp(state.pos[k], lo[NORMAL_AXIS[k]], hi[NORMAL_AXIS[k]]);
   }
+  if (state.entry && state.target) state.probeDepth = norm(sub(state.target, state.entry)) / 2;
 
   const msg = h("div", { class: "msg", id: "slices-msg" });
   const readout = h("span", { class: "slices-readout mono", id: "slices-cursor" }, "cursor: \u2014");
@@ -344,7 +346,8 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
           const side = i % 2 === 0 ? 1 : -1;
           const lx = p.col + side * nx * 2.2 + (panel.kind === "inline" ? -8 : 2);
           const ly = p.row + side * ny * 2.2 + (panel.kind === "inline" ? (side > 0 ? 10 : -2) : 4);
-          c.fillText(m.label.replace("P_s", "P"), lx, ly);
+          // kept inside the canvas (a tilted path pushes the labels of one end out)
+          c.fillText(m.label.replace("P_s", "P"), clamp(lx, 2, panel.w - 24), clamp(ly, 12, panel.h - 4));
         });
         if (panel.kind === "inline" && state.hoverDepth !== null) {
           const p = px(add(state.entry, path.dir, state.hoverDepth));
@@ -442,6 +445,9 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
 
   function setPoint(which, p, { follow = true } = {}) {
     state[which] = p;
+    const path = pathPoints();
+    // the probe's eye starts half-way along the path (the entry is usually outside the bone)
+    if (path && (state.probeDepth <= 0 || state.probeDepth > path.len)) state.probeDepth = path.len / 2;
     if (follow) {
       state.pos = { axial: p[2], coronal: p[1], sagittal: p[0] };
       for (const k of ORTHO) state.pos[k] = clamp(state.pos[k], lo[NORMAL_AXIS[k]], hi[NORMAL_AXIS[k]]);

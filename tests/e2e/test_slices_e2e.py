@@ -116,6 +116,21 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     print(f"phantom: click to drawn simulation {ms:.0f} ms")
     page.screenshot(path=artifacts / "slices-phantom.png", full_page=True)
 
+    # the reslice and the force plot share the depth axis: hovering at a depth on the
+    # reslice draws that depth on the plot
+    d = np.asarray(plan["target_mm"]) - plan["entry_mm"]
+    depth = 4.0
+    page.mouse.move(
+        *_screen_xy(page, "inline", list(plan["entry_mm"] + depth * d / np.linalg.norm(d)))
+    )
+    page.wait_for_function("document.getElementById('slices-force').layout.shapes.length > 0")
+    hover_x = page.evaluate(
+        "(() => { const s = document.getElementById('slices-force').layout.shapes;"
+        " return s[s.length - 1].x0; })()"
+    )
+    assert hover_x == pytest.approx(depth, abs=_geometry(page, "inline")["pixel_mm"])
+    assert "depth 4.0" in page.inner_text("#slices-cursor")
+
     # drag the target marker 1 mm along +x and 1 mm up (-z) on the coronal slice
     moved = [target[0] + 1.0, target[1], target[2] - 1.0]
     x0, y0 = _screen_xy(page, "coronal", plan["target_mm"])
