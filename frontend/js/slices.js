@@ -634,7 +634,7 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
       simTime.dataset.ms = String(ms);
       const found = Object.entries(sim.boundaries_mm || {}).filter(([, v]) => Number.isFinite(v)).map(([k]) => k);
       clear(msg);
-      msg.className = "msg ok";
+      msg.className = found.length === 4 ? "msg ok" : "msg warn"; // no green for a partial answer
       msg.append(`Plan stored (${stored.id}); boundaries found: ${found.length ? found.join(", ") : "none"}. `,
         h("a", { href: `#/plans/${stored.id}`, id: "slices-plan-link" }, "Open the plan page"));
       msg.dataset.planId = stored.id;

@@ -84,7 +84,7 @@ def _pick_and_simulate(
     page.mouse.click(x, y)
     _wait_drawn(page, "inline")
     page.click("#slices-simulate")
-    page.wait_for_selector("#slices-msg.ok", timeout=60_000)
+    page.wait_for_selector("#slices-msg[data-plan-id]", timeout=60_000)
     page.wait_for_function(PLOT_READY, timeout=30_000)
     plan_id = page.get_attribute("#slices-msg", "data-plan-id")
     ms = float(page.get_attribute("#slices-sim-time", "data-ms"))
@@ -112,7 +112,7 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     # phantom's default target lies half a voxel past its last slice)
     z = min(max(plan["target_mm"][2], info["bounds_mm"][0][2]), info["bounds_mm"][1][2])
     assert _geometry(page, "axial")["position_mm"] == pytest.approx(z)
-    assert "B1" in page.inner_text("#slices-msg")
+    assert "B1, B2, B3, B4" in page.inner_text("#slices-msg.ok")
     print(f"phantom: click to drawn simulation {ms:.0f} ms")
     page.screenshot(path=artifacts / "slices-phantom.png", full_page=True)
 
@@ -211,5 +211,9 @@ def test_pick_a_tibia_path_on_the_clinical_ct_axial_slice(
     assert np.all(np.abs(np.asarray(plan["target_mm"]) - target) <= half_voxel), plan["target_mm"]
     letters = _geometry(page, "axial")["letters"]
     assert set(letters.values()) <= {"R", "L", "A", "P", "S", "I", "+x", "-x", "+y", "-y"}
-    print(f"clinical CT: click to drawn simulation {ms:.0f} ms; {page.inner_text('#slices-msg')}")
+    message = page.inner_text("#slices-msg")
+    print(f"clinical CT: click to drawn simulation {ms:.0f} ms; {message}")
+    if "B1, B2, B3, B4" not in message:  # a partial answer is said in plain words, not green
+        assert page.locator("#slices-msg.warn").count() == 1
+        assert "cannot be trusted" in page.inner_text("#slices-warnings")
     page.screenshot(path=artifacts / "slices-clinical-ct.png", full_page=True)
