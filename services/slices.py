@@ -52,6 +52,10 @@ PRESETS: tuple[str, ...] = ("bone", "soft_tissue", "full")
 HU_PRESETS: dict[str, tuple[float, float]] = {"bone": (400.0, 1800.0), "soft_tissue": (40.0, 400.0)}
 
 MAX_SIDE_PX = 2048
+#: Bounds that keep every coordinate of a plane finite (a 2048-pixel side at 1 m per pixel).
+MAX_PIXEL_MM = 1000.0
+MAX_COORD_MM = 1e6
+MAX_ANGLE_DEG = 1e4
 
 
 class InvalidSlice(DomainError):
@@ -257,6 +261,18 @@ def _check_size(width_px: int, height_px: int) -> None:
             raise InvalidSlice(f"{name} must be between 8 and {MAX_SIDE_PX} pixels, got {n}")
 
 
+def _check_pixel(pixel_mm: float) -> None:
+    if not (math.isfinite(pixel_mm) and 0 < pixel_mm <= MAX_PIXEL_MM):
+        raise InvalidSlice(
+            f"pixel_mm must be a positive number up to {MAX_PIXEL_MM:g} mm, got {pixel_mm!r}"
+        )
+
+
+def _check_number(name: str, value: float, limit: float) -> None:
+    if not (math.isfinite(value) and abs(value) <= limit):
+        raise InvalidSlice(f"{name} must be a finite number within +-{limit:g}, got {value!r}")
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
@@ -290,6 +306,8 @@ def orthogonal_plane(
     lo, hi = grid.bounds_mm()
     spacing = np.asarray(grid.spacing_mm, float)
     centre = grid.centre_mm() if centre_mm is None else np.asarray(centre_mm, float).copy()
+    if centre.shape != (3,) or not np.all(np.abs(centre) <= MAX_COORD_MM):  # NaN fails too
+        raise InvalidSlice(f"centre_mm must be 3 finite numbers within +-{MAX_COORD_MM:g} mm")
     if position_mm is None:
         position_mm = float(grid.centre_mm()[axis])
     half = spacing[axis] / 2
@@ -302,8 +320,7 @@ def orthogonal_plane(
     if pixel_mm is None:
         extent = (hi - lo) + spacing
         pixel_mm = float(max(abs(u) @ extent / width_px, abs(v) @ extent / height_px))
-    if not (math.isfinite(pixel_mm) and pixel_mm > 0):
-        raise InvalidSlice(f"pixel_mm must be a positive number, got {pixel_mm!r}")
+    _check_pixel(pixel_mm)
     origin = centre - (width_px - 1) / 2 * pixel_mm * u - (height_px - 1) / 2 * pixel_mm * v
     return PlaneGeometry(
         kind=kind,
@@ -327,8 +344,16 @@ def path_frame(
     so the first inline view is the "coronal-like" one), made orthogonal to ``d``.
     """
     entry, target = np.asarray(entry_mm, float), np.asarray(target_mm, float)
-    if entry.shape != (3,) or target.shape != (3,) or not np.all(np.isfinite([entry, target])):
-        raise InvalidSlice("entry_mm and target_mm must be 3 finite numbers (x, y, z in mm)")
+    ok = entry.shape == (3,) and target.shape == (3,)
+    if not (
+        ok
+        and np.all(np.isfinite([entry, target]))
+        and np.all(np.abs([entry, target]) <= MAX_COORD_MM)
+    ):
+        raise InvalidSlice(
+            f"entry_mm and target_mm must be 3 finite numbers (x, y, z in mm, within "
+            f"+-{MAX_COORD_MM:g})"
+        )
     length = float(np.linalg.norm(target - entry))
     if length < 1e-6:
         raise InvalidSlice("entry_mm and target_mm coincide: a trajectory needs two points")
@@ -367,14 +392,15 @@ def inline_plane(
     axis points down along ``-(cos a e1 + sin a e2)`` (see :func:`path_frame`).
     """
     _check_size(width_px, height_px)
-    if not (math.isfinite(angle_deg) and math.isfinite(margin_mm) and margin_mm >= 0):
-        raise InvalidSlice("angle_deg and margin_mm must be finite numbers, margin_mm >= 0")
+    _check_number("angle_deg", angle_deg, MAX_ANGLE_DEG)
+    _check_number("margin_mm", margin_mm, MAX_COORD_MM)
+    if margin_mm < 0:
+        raise InvalidSlice(f"margin_mm must be >= 0, got {margin_mm!r}")
     d, e1, e2 = path_frame(entry_mm, target_mm)
     length = float(np.linalg.norm(np.asarray(target_mm, float) - np.asarray(entry_mm, float)))
     if pixel_mm is None:
         pixel_mm = (length + 2 * margin_mm) / (width_px - 1)
-    if not (math.isfinite(pixel_mm) and pixel_mm > 0):
-        raise InvalidSlice(f"pixel_mm must be a positive number, got {pixel_mm!r}")
+    _check_pixel(pixel_mm)
     up, _ = _rotate_about(d, e1, e2, angle_deg)
     v = -up
     origin = np.asarray(entry_mm, float) - margin_mm * d - (height_px - 1) / 2 * pixel_mm * v
@@ -410,15 +436,14 @@ def probe_plane(
     ``field_mm`` across the smaller side.
     """
     _check_size(width_px, height_px)
-    if not (math.isfinite(depth_mm) and math.isfinite(angle_deg)):
-        raise InvalidSlice("depth_mm and angle_deg must be finite numbers")
+    _check_number("depth_mm", depth_mm, MAX_COORD_MM)
+    _check_number("angle_deg", angle_deg, MAX_ANGLE_DEG)
     d, e1, e2 = path_frame(entry_mm, target_mm)
     if pixel_mm is None:
-        if not (math.isfinite(field_mm) and field_mm > 0):
+        if not (math.isfinite(field_mm) and 0 < field_mm <= MAX_COORD_MM):
             raise InvalidSlice(f"field_mm must be a positive number, got {field_mm!r}")
         pixel_mm = field_mm / (min(width_px, height_px) - 1)
-    if not (math.isfinite(pixel_mm) and pixel_mm > 0):
-        raise InvalidSlice(f"pixel_mm must be a positive number, got {pixel_mm!r}")
+    _check_pixel(pixel_mm)
     up, side = _rotate_about(d, e1, e2, angle_deg)
     u, v = side, -up
     centre = np.asarray(entry_mm, float) + depth_mm * d
@@ -553,7 +578,12 @@ def _sample_axis_plane(
 
 def apply_window(values: np.ndarray, window: Window) -> np.ndarray:
     """Grey levels uint8 of the same shape; NaN (outside the volume) -> 0."""
-    if not (math.isfinite(window.level) and math.isfinite(window.width) and window.width > 0):
+    if not (
+        math.isfinite(window.level)
+        and math.isfinite(window.width)
+        and window.width > 0
+        and abs(window.level) + window.width < 1e12
+    ):
         raise InvalidSlice(
             f"window needs a finite level and a width > 0, got level {window.level!r}, "
             f"width {window.width!r}"

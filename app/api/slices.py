@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from PIL import Image
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from app import schemas
 from app.deps import StoreDep
@@ -89,25 +89,53 @@ def _presets(image: StoredImage) -> dict[str, WindowOut]:
     return out
 
 
-class _SliceQuery(BaseModel):
-    plane: slices.PlaneKind
-    position_mm: float | None
-    entry_mm: str | None
-    target_mm: str | None
-    plan_id: str | None
-    angle_deg: float
-    depth_mm: float
-    width_px: int
-    height_px: int | None
-    pixel_mm: float | None
-    centre_mm: str | None
-    preset: slices.PresetName
-    level: float | None
-    width: float | None
+class SliceQuery(BaseModel):
+    """Which slice to draw and how (query parameters of the slice routes)."""
+
+    model_config = {"extra": "forbid"}
+
+    plane: slices.PlaneKind = Field(
+        "axial", description="axial | coronal | sagittal | inline | probe"
+    )
+    position_mm: float | None = Field(
+        None,
+        ge=-slices.MAX_COORD_MM,
+        le=slices.MAX_COORD_MM,
+        description="orthogonal planes: the image z / y / x in mm (default the centre)",
+    )
+    entry_mm: str | None = Field(None, description="inline/probe: 'x,y,z' in mm (image frame)")
+    target_mm: str | None = Field(None, description="inline/probe: 'x,y,z' in mm (image frame)")
+    plan_id: str | None = Field(None, description="inline/probe: entry and target of this plan")
+    angle_deg: float = Field(
+        0.0,
+        ge=-slices.MAX_ANGLE_DEG,
+        le=slices.MAX_ANGLE_DEG,
+        description="inline/probe: rotation about the path, degrees",
+    )
+    depth_mm: float = Field(
+        0.0,
+        ge=-slices.MAX_COORD_MM,
+        le=slices.MAX_COORD_MM,
+        description="probe: depth past the entry along the path, mm",
+    )
+    width_px: int = Field(512, ge=8, le=slices.MAX_SIDE_PX)
+    height_px: int | None = Field(None, ge=8, le=slices.MAX_SIDE_PX)
+    pixel_mm: float | None = Field(
+        None, gt=0, le=slices.MAX_PIXEL_MM, description="pixel size in mm (default: fit)"
+    )
+    centre_mm: str | None = Field(
+        None, description="orthogonal planes: 'x,y,z' in mm drawn at the slice's centre"
+    )
+    preset: slices.PresetName = Field("bone", description="bone | soft_tissue | full")
+    level: float | None = Field(
+        None, ge=-1e9, le=1e9, description="custom window centre (with width)"
+    )
+    width: float | None = Field(None, gt=0, le=1e9, description="custom window width (with level)")
+    format: Literal["png", "webp"] = Field("png", description="picture format (slice only)")
 
 
 def _plane(
-    store: Any, image: StoredImage, q: _SliceQuery
+    store: Any, image: StoredImage, q: SliceQuery
 ) -> tuple[PlaneGeometry, np.ndarray | None, np.ndarray | None]:
     grid = image.grid
     if q.pixel_mm is not None and not (math.isfinite(q.pixel_mm) and q.pixel_mm > 0):
@@ -157,7 +185,7 @@ def _plane(
     return plane, entry, target
 
 
-def _window(image: StoredImage, q: _SliceQuery) -> Window:
+def _window(image: StoredImage, q: SliceQuery) -> Window:
     if (q.level is None) != (q.width is None):
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
@@ -189,7 +217,7 @@ def _geometry_out(
     )
 
 
-def _render(store: Any, scan_id: str, q: _SliceQuery) -> tuple[np.ndarray, GeometryOut]:
+def _render(store: Any, scan_id: str, q: SliceQuery) -> tuple[np.ndarray, GeometryOut]:
     image = store.image(scan_id)
     plane, entry, target = _plane(store, image, q)
     window = _window(image, q)
@@ -199,26 +227,7 @@ def _render(store: Any, scan_id: str, q: _SliceQuery) -> tuple[np.ndarray, Geome
     return gray, _geometry_out(plane, window, level_used, entry, target)
 
 
-PlaneQ = Annotated[
-    slices.PlaneKind, Query(description="axial | coronal | sagittal | inline | probe")
-]
-PositionQ = Annotated[
-    float | None, Query(description="orthogonal planes: the image z / y / x in mm (default centre)")
-]
-EntryQ = Annotated[str | None, Query(description="inline/probe: 'x,y,z' in mm (image frame)")]
-TargetQ = Annotated[str | None, Query(description="inline/probe: 'x,y,z' in mm (image frame)")]
-PlanQ = Annotated[
-    str | None, Query(description="inline/probe: take entry and target from this plan")
-]
-AngleQ = Annotated[float, Query(description="inline/probe: rotation about the path, degrees")]
-DepthQ = Annotated[float, Query(description="probe: depth past the entry along the path, mm")]
-WidthPxQ = Annotated[int, Query(ge=8, le=slices.MAX_SIDE_PX)]
-HeightPxQ = Annotated[int | None, Query(ge=8, le=slices.MAX_SIDE_PX)]
-PixelQ = Annotated[float | None, Query(gt=0, description="pixel size in mm (default: fit)")]
-CentreQ = Annotated[str | None, Query(description="orthogonal planes: 'x,y,z' drawn at the centre")]
-PresetQ = Annotated[slices.PresetName, Query(description="bone | soft_tissue | full")]
-LevelQ = Annotated[float | None, Query(description="custom window centre (with width)")]
-WindowWidthQ = Annotated[float | None, Query(description="custom window width (with level)")]
+SliceQ = Annotated[SliceQuery, Query()]
 
 
 @router.get("/{scan_id}/image")
@@ -246,36 +255,17 @@ def get_image(scan_id: str, store: StoreDep) -> ImageOut:
     response_class=Response,
     responses={200: {"content": {"image/png": {}, "image/webp": {}}}},
 )
-def get_slice(
-    scan_id: str,
-    store: StoreDep,
-    plane: PlaneQ = "axial",
-    position_mm: PositionQ = None,
-    entry_mm: EntryQ = None,
-    target_mm: TargetQ = None,
-    plan_id: PlanQ = None,
-    angle_deg: AngleQ = 0.0,
-    depth_mm: DepthQ = 0.0,
-    width_px: WidthPxQ = 512,
-    height_px: HeightPxQ = None,
-    pixel_mm: PixelQ = None,
-    centre_mm: CentreQ = None,
-    preset: PresetQ = "bone",
-    level: LevelQ = None,
-    width: WindowWidthQ = None,
-    format: Annotated[Literal["png", "webp"], Query()] = "png",
-) -> Response:
+def get_slice(scan_id: str, store: StoreDep, q: SliceQ) -> Response:
     """Draw a slice of the scan's image (PNG or WebP; geometry in X-Slice-Geometry)."""
-    q = _SliceQuery(**{k: v for k, v in locals().items() if k in _SliceQuery.model_fields})
     gray, geometry = _render(store, scan_id, q)
     buf = io.BytesIO()
-    if format == "webp":
+    if q.format == "webp":
         Image.fromarray(gray).save(buf, format="WEBP", lossless=True, method=0)
     else:
         Image.fromarray(gray).save(buf, format="PNG", compress_level=1)
     return Response(
         buf.getvalue(),
-        media_type=f"image/{format}",
+        media_type=f"image/{q.format}",
         headers={
             "X-Slice-Geometry": json.dumps(geometry.model_dump(mode="json")),
             "Cache-Control": "no-store",
@@ -284,26 +274,8 @@ def get_slice(
 
 
 @router.get("/{scan_id}/slice/geometry")
-def get_slice_geometry(
-    scan_id: str,
-    store: StoreDep,
-    plane: PlaneQ = "axial",
-    position_mm: PositionQ = None,
-    entry_mm: EntryQ = None,
-    target_mm: TargetQ = None,
-    plan_id: PlanQ = None,
-    angle_deg: AngleQ = 0.0,
-    depth_mm: DepthQ = 0.0,
-    width_px: WidthPxQ = 512,
-    height_px: HeightPxQ = None,
-    pixel_mm: PixelQ = None,
-    centre_mm: CentreQ = None,
-    preset: PresetQ = "bone",
-    level: LevelQ = None,
-    width: WindowWidthQ = None,
-) -> GeometryOut:
+def get_slice_geometry(scan_id: str, store: StoreDep, q: SliceQ) -> GeometryOut:
     """The geometry of the slice the same query draws (no picture)."""
-    q = _SliceQuery(**{k: v for k, v in locals().items() if k in _SliceQuery.model_fields})
     image = store.image(scan_id)
     plane_geom, entry, target = _plane(store, image, q)
     window = _window(image, q)

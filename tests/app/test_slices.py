@@ -128,6 +128,9 @@ def test_inline_slice_of_a_plan_puts_its_entry_on_the_middle_row(client, phantom
         ({"plane": "axial", "level": 100}, 422, "both level and width"),
         ({"plane": "axial", "width_px": 100000}, 422, "width_px"),
         ({"plane": "inline", "plan_id": "nope"}, 404, "no plan"),
+        ({"plane": "axial", "positon_mm": 3}, 422, "positon_mm"),
+        ({"plane": "axial", "pixel_mm": -1}, 422, "pixel_mm"),
+        ({"plane": "axial", "level": 100, "width": 0}, 422, "width"),
     ],
 )
 def test_bad_slice_requests_are_4xx_naming_the_problem(client, phantom_scan, params, code, words):
