@@ -208,7 +208,8 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
       q.set("angle_deg", String(state.angle));
       if (panel.kind === "probe") {
         q.set("depth_mm", String(state.probeDepth));
-        q.set("width_px", String(panel.w));
+        // a field of 8 drill diameters: the hole and the bone around it
+        q.set("pixel_mm", String((8 * state.diameter) / (panel.w - 1)));
       }
     }
     windowQuery(q);
