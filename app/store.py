@@ -36,7 +36,7 @@ from app.db import (
     make_engine,
     utcnow,
 )
-from services import phantom, scan
+from services import phantom, scan, slices
 from services.errors import DomainError
 from services.path import CloudIndex
 
@@ -225,6 +225,8 @@ class Store:
         np.savez(staging / "index.npz", **index.to_arrays())  # type: ignore[arg-type]
         meta = cloud_meta(cloud, volume) | extra
         (staging / "meta.json").write_text(json.dumps(meta))
+        if volume is not None:
+            self._save_image(staging, volume, cloud.threshold)
         final = self.scans_dir / scan_id
         staging.rename(final)
         # A phantom and a ready cloud have no patient: identity, marked assumed.
@@ -251,6 +253,31 @@ class Store:
             raise
         self._remember(scan_id, index)
         return row
+
+    def _save_image(self, staging: Path, volume: scan.Volume, threshold: float | None) -> None:
+        """Keep the image beside the cloud, so slices can be drawn (issue 16)."""
+        # an assumed frame gets no R/L/A/P letters: they would claim what the file never said
+        known = volume.patient_T_image if volume.frame_source != "assumed" else None
+        grid = slices.ImageGrid(volume.shape, volume.spacing_mm, volume.origin_mm, known)
+        slices.save_image(
+            staging / "image",
+            volume.data,
+            grid,
+            units=volume.units,
+            threshold=threshold,
+            frame_source=volume.frame_source,
+        )
+
+    def image(self, scan_id: str) -> slices.StoredImage:
+        """The scan's stored image (memory-mapped); Conflict when it has none."""
+        self.scan(scan_id)
+        folder = self.scans_dir / scan_id / "image"
+        if not (folder / "image.json").exists():
+            raise Conflict(
+                f"scan {scan_id!r} has no image (a point-cloud upload, or stored before "
+                "images were kept): slices cannot be drawn"
+            )
+        return slices.load_image(folder)
 
     def _get(self, model: type[_Row], key: str, what: str) -> _Row:
         """The row of ``model`` with primary key ``key``; NotFound naming ``what`` otherwise."""

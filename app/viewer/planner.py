@@ -44,6 +44,7 @@ from app.viewer.scene import (
     side_direction,
     side_view,
 )
+from app.viewer.slices import SlicePlanes
 from services import force
 from services.errors import DomainError
 from services.geometry import ScrewPath, as_xyz
@@ -151,6 +152,7 @@ class Planner:
         self._frame_known = False  # the scan's file gave its patient orientation
 
         self._build_gui(max_points)
+        self.slice_planes = SlicePlanes(server, store)  # issue 16: the image in the scene
         server.scene.on_click()(self._on_click)
         server.on_client_connect(self._on_connect)
         self.refresh_lists()
@@ -341,6 +343,7 @@ class Planner:
             )
             self._set_cut_range()
             self._show_cloud()
+            self.slice_planes.set_scan(scan_id)
             self._clear_path()
             self.refresh_lists()
             _assign(self.g_scan, self._label_of(self._scan_labels, scan_id))
