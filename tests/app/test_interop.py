@@ -183,7 +183,7 @@ def test_bag_topic_errors_name_the_topics(tmp_path: Path, stream: dict[str, np.n
     evil = tmp_path / "evil.zip"
     with zipfile.ZipFile(evil, "w") as zf:
         zf.writestr("../metadata.yaml", "x")
-    with pytest.raises(ros.InvalidRecording, match="'..' path"):
+    with pytest.raises(ros.InvalidRecording, match=r"unsafe path '\.\./metadata\.yaml'"):
         ros.read_wrench_bag(evil, workdir=tmp_path / "x")
 
 
