@@ -9,7 +9,7 @@ from fastapi import Depends, HTTPException, Request, WebSocket, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from app.live import RunManager
-from app.planning import SimulationCache
+from app.plans import Plans, SimulationCache
 from app.store import Store
 
 _bearer = HTTPBearer(auto_error=False, description="The token printed at start or BONEDRILL_TOKEN.")
@@ -48,6 +48,10 @@ def get_sims(request: Request) -> SimulationCache:
     return request.app.state.sims
 
 
+def get_plans(request: Request) -> Plans:
+    return request.app.state.plans
+
+
 async def websocket_authorised(ws: WebSocket) -> bool:
     """Check ``?token=``; refuse the handshake (HTTP 403) when it is missing or wrong."""
     if token_matches(ws.app.state.token, ws.query_params.get("token")):
@@ -59,3 +63,4 @@ async def websocket_authorised(ws: WebSocket) -> bool:
 StoreDep = Annotated[Store, Depends(get_store)]
 ManagerDep = Annotated[RunManager, Depends(get_manager)]
 SimsDep = Annotated[SimulationCache, Depends(get_sims)]
+PlansDep = Annotated[Plans, Depends(get_plans)]

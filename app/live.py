@@ -29,7 +29,7 @@ from typing import Any
 from sqlalchemy import Boolean, Float, insert, update
 from sqlalchemy.engine import Engine
 
-from app import planning, schemas
+from app import plans, schemas
 from app.db import PlanRow, RunRow, SampleRow, TransitionRow, utcnow
 from app.store import Conflict, Store, new_id
 from services import recognizer, wrench_sim
@@ -484,7 +484,7 @@ class RunManager:
         self,
         store: Store,
         writer: RunWriter,
-        sims: planning.SimulationCache,
+        sims: plans.SimulationCache,
         *,
         watch_hz: float,
         stall_check_s: float,
@@ -531,23 +531,8 @@ class RunManager:
     # --- opening runs --------------------------------------------------------------------
 
     def _plan_recognizer(self, plan: PlanRow) -> Recognizer:
-        params = schemas.PlanParams.model_validate(plan.params)
-        result = self.sims.get(self.store.index(plan.scan_id), plan.scan_id, params)
-        th, key = result.thresholds, result.key
-        if th is None or key.f_peak2 is None:
-            missing = ", ".join(
-                n for n in ("B1", "B2", "B3", "B4") if n not in result.boundaries.found
-            )
-            raise Conflict(
-                "the plan's simulation has no thresholds to recognise against "
-                f"(boundaries not found: {missing or 'none'}); re-plan the path"
-            )
-        return Recognizer(
-            th,
-            f_peak2_n=key.f_peak2,
-            plan_end_mm=result.path.length_mm,
-            settings=planning.recognizer_settings_of(params),
-        )
+        service = plans.Plans(self.store, self.sims)
+        return service.recognizer_for(service.of_row(plan))
 
     def open_run(self, plan_id: str, *, run_id: str | None = None, source: str = "live") -> LiveRun:
         """A new run of the plan, or the run ``run_id`` resumed where it was left."""
@@ -798,7 +783,7 @@ class RunManager:
     def prepare_demo(self, plan_id: str, opts: schemas.DemoRunIn) -> tuple[LiveRun, Any]:
         """Open a demo run and its wrench stream (blocking work: call from a thread)."""
         plan = self.store.plan(plan_id)
-        params = schemas.PlanParams.model_validate(plan.params)
+        params = plans.Plans(self.store, self.sims).of_row(plan).params
         true_material = schemas.MaterialIn(
             **{k: v * opts.material_scale for k, v in params.material.model_dump().items()}
         )

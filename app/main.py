@@ -21,8 +21,9 @@ from app.api import interop, live, plans, registration, runs, scans
 from app.config import Settings
 from app.deps import require_token
 from app.live import RunManager, RunWriter
-from app.planning import SimulationCache
+from app.plans import Plans, SimulationCache
 from app.store import Store
+from services import labels
 from services.phantom import PhantomSpec
 
 log = logging.getLogger("bonedrill")
@@ -122,8 +123,9 @@ class UploadLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-def seed_demo(store: Store, sims: SimulationCache) -> None:
+def seed_demo(service: Plans) -> None:
     """The demo phantom and a plan straight through it, when the database has no scan yet."""
+    store = service.store
     if store.scans():
         return
     row = store.add_phantom(PhantomSpec())
@@ -134,7 +136,29 @@ def seed_demo(store: Store, sims: SimulationCache) -> None:
         entry_mm=path["entry_mm"],
         target_mm=path["target_mm"],
     )
-    plans.create_plan(body, store, sims)
+    service.create(body)
+
+
+meta_router = APIRouter(tags=["meta"], responses=schemas.ERROR_RESPONSES)
+
+
+def _labels_out(table: dict[Any, labels.Label]) -> list[schemas.LabelOut]:
+    return [
+        schemas.LabelOut(code=la.code, key=la.key, name=la.name, colour=la.colour)
+        for la in table.values()
+    ]
+
+
+@meta_router.get("/api/meta")
+def get_meta() -> schemas.MetaOut:
+    """Names, units and colours of the drilling states and layers (for the page's tables)."""
+    return schemas.MetaOut(
+        states=_labels_out(labels.STATES),
+        layers=_labels_out(labels.LAYERS),
+        layer_kinds=_labels_out(labels.LAYER_KINDS),
+        stop_colour=labels.STOP_COLOUR,
+        units=dict(labels.UNITS),
+    )
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -152,8 +176,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store, writer, sims, watch_hz=settings.watch_hz, stall_check_s=settings.stall_check_s
         )
         app.state.store, app.state.sims, app.state.manager = store, sims, manager
+        app.state.plans = Plans(store, sims)
         if settings.demo:
-            await run_in_threadpool(seed_demo, store, sims)
+            await run_in_threadpool(seed_demo, app.state.plans)
         manager.start()
         viewer: Any = None
         if settings.viser_port:
@@ -202,6 +227,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.include_router(health)
     secured = [Depends(require_token)]
+    app.include_router(meta_router, dependencies=secured)
     for r in (scans.router, plans.router, registration.router, runs.router, interop.router):
         app.include_router(r, dependencies=secured)
     app.include_router(live.router)  # websockets check ?token= themselves

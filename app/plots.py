@@ -3,33 +3,46 @@
 from __future__ import annotations
 
 import io
-from typing import Literal
+from typing import Any, Literal
 
 import matplotlib
 
 matplotlib.use("Agg")
 from matplotlib.figure import Figure  # noqa: E402  (after choosing the backend)
 
+from services import labels  # noqa: E402
 from services.force import SimulationResult  # noqa: E402
 
-_LAYER_COLOURS = {
-    "cortical 1": "#e7c9a9",
-    "cancellous": "#f6ecd9",
-    "cortical 2": "#e7c9a9",
-}
 
+def force_plot(
+    result: SimulationResult,
+    *,
+    fmt: Literal["png", "svg"],
+    title: str = "",
+    layers: list[dict[str, Any]] | None = None,
+    safety: dict[str, Any] | None = None,
+) -> bytes:
+    """Render the simulated thrust along the path as PNG or SVG bytes.
 
-def force_plot(result: SimulationResult, *, fmt: Literal["png", "svg"], title: str = "") -> bytes:
-    """Render the simulated thrust along the path as PNG or SVG bytes."""
+    ``layers`` (kind, start_mm, end_mm) are shaded in the colours of ``services.labels``;
+    ``safety`` (the verdict) puts a red banner over the plot when the stop is not feasible.
+    """
     fig = Figure(figsize=(9, 5), dpi=110)
     ax = fig.add_subplot(1, 1, 1)
     x, f = result.depth_mm, result.force_n
     b = result.boundaries.as_dict()
-    spans = (("cortical 1", "B1", "B2"), ("cancellous", "B2", "B3"), ("cortical 2", "B3", "B4"))
-    for label, lo, hi in spans:
-        x0, x1 = b[lo], b[hi]
-        if x0 is not None and x1 is not None:
-            ax.axvspan(x0, x1, color=_LAYER_COLOURS[label], alpha=0.8, lw=0, label=label)
+    shown: set[str] = set()
+    for la in layers or []:
+        kind = labels.LAYER_KINDS[la["kind"]]
+        ax.axvspan(
+            la["start_mm"],
+            la["end_mm"],
+            color=kind.colour,
+            alpha=0.15,
+            lw=0,
+            label=None if kind.key in shown else kind.name,
+        )
+        shown.add(kind.key)
     for name, v in b.items():
         if v is not None:
             ax.axvline(v, color="#8a6d4b", lw=0.8, ls="--")
@@ -92,6 +105,19 @@ def force_plot(result: SimulationResult, *, fmt: Literal["png", "svg"], title: s
     ax.set_xlim(float(x[0]), float(x[-1]))
     ax.set_ylim(bottom=0)
     ax.set_title(title or "Simulated thrust force")
+    if safety is not None and not safety["stop_feasible"]:
+        ax.text(
+            0.5,
+            0.5,
+            "AUTOMATIC STOP NOT FEASIBLE\n" + "\n".join(safety["reasons"][:3]),
+            transform=ax.transAxes,
+            ha="center",
+            va="center",
+            fontsize=8,
+            color="white",
+            wrap=True,
+            bbox={"boxstyle": "round", "fc": "#b91c1c", "ec": "#7f1d1d", "alpha": 0.9},
+        )
     ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
     ax.grid(True, alpha=0.3)
     fig.tight_layout()

@@ -137,7 +137,10 @@ class PointsOut(BaseModel):
 # --- plans -----------------------------------------------------------------------------------
 
 _DR = Drill()
-_MAT = force.Material()
+# Contract C1: ``force.Material`` holds K_area (N/mm^2). Until the core has it (its results
+# then carry ``bvtv``), the preset of drilling-model.md section 11 stands in.
+CORE_IN_K_AREA = "bvtv" in getattr(force.SimulationResult, "__dataclass_fields__", {})
+_MAT = force.Material() if CORE_IN_K_AREA else force.Material(K_p1=1.96, K_s=1.40, K_p2=1.72)
 _REC = recognizer.RecognizerSettings()
 
 
@@ -153,17 +156,23 @@ class DrillIn(Strict):
 
 
 class SimulationIn(Strict):
+    """Simulation options; ``step_mm`` and ``w_seg_mm`` null: chosen from the scan's voxels."""
+
     # 1 um is far below any scan's point spacing; smaller steps only make huge arrays.
-    step_mm: Finite = Field(default=0.05, ge=0.001, le=1)
+    step_mm: Finite | None = Field(
+        default=None, ge=0.001, le=1, description="simulation step dx; null: from the scan"
+    )
     a: Finite = Field(default=0.5, gt=0, lt=1)
     layer_rule: Literal["point", "tip"] = "point"
     x_start_mm: Finite = Field(default=-1.0, ge=-50, le=0)
     overrun_mm: Finite = Field(default=2.0, ge=0, le=50)
-    w_seg_mm: Finite = Field(default=0.3, gt=0, le=10)
+    w_seg_mm: Finite | None = Field(
+        default=None, gt=0, le=10, description="smoothing window; null: from the scan"
+    )
 
 
 class MaterialIn(Strict):
-    """K: N per point per simulation step (tied to the cloud's density and the step); E: N/mm^2."""
+    """K_area: N per mm^2 of bone cross-section removed; E: N/mm^2 (drilling-model.md 11)."""
 
     K_p1: Finite = Field(default=_MAT.K_p1, ge=0)
     K_s: Finite = Field(default=_MAT.K_s, ge=0)
@@ -252,6 +261,26 @@ class SwitchPositions(BaseModel):
     P_s5: float | None = None
 
 
+class LayerOut(BaseModel):
+    """One layer the path crosses, judged on the swept bone volume fraction."""
+
+    kind: Literal["cortical", "cancellous", "marrow"]
+    start_mm: float
+    end_mm: float
+    bvtv: float | None = Field(description="mean bone volume fraction in the layer, 0..1")
+
+
+class SafetyOut(BaseModel):
+    """Whether the plan's automatic stop can work, and why not (plain sentences)."""
+
+    stop_feasible: bool
+    reasons: list[str]
+    stop_depth_mm: float | None = Field(description="predicted depth of the automatic STOP")
+    margin_to_far_surface_mm: float | None = Field(
+        description="far bone surface (B4) minus the predicted stop depth"
+    )
+
+
 class SimulationOut(BaseModel):
     depth_mm: list[float]
     force_N: list[float]
@@ -263,10 +292,16 @@ class SimulationOut(BaseModel):
     key_parameters: KeyParametersOut
     thresholds: ThresholdsOut
     predicted_switch_mm: SwitchPositions
-    step_mm: float
+    step_mm: float = Field(description="the step used (the plan's, or chosen from the scan)")
+    w_seg_mm: float | None = Field(description="the smoothing window used")
     a: float
     layer_rule: str
     point_volume_mm3: float | None
+    bvtv: list[float] | None = Field(
+        description="swept bone volume fraction per depth, 0..1 (null before the core has it)"
+    )
+    layers: list[LayerOut]
+    safety: SafetyOut
     K_area_N_mm2: dict[str, float] | None = Field(
         description="resolution-independent K (N per mm^2 of bone cross-section removed)"
     )
@@ -410,9 +445,31 @@ class ExportDoc(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     format: Literal["bonedrill-plan"] = "bonedrill-plan"
-    version: Literal[1] = 1
+    version: Literal[1, 2] = Field(
+        default=2, description="2: material in K_area; 1: per-point K (migrated on import)"
+    )
     plan: PlanOut
     scan: dict[str, Any] = Field(description="scan reference: id, name, kind, sha256, n_points...")
     path_bone: dict[str, Any] | None = Field(
         default=None, description="entry/target in the bone frame when registered"
     )
+
+
+# --- meta ----------------------------------------------------------------------------------
+
+
+class LabelOut(BaseModel):
+    code: int
+    key: str
+    name: str
+    colour: str = Field(description="#rrggbb")
+
+
+class MetaOut(BaseModel):
+    """Names, units and colours of drilling states and layers (one source: services.labels)."""
+
+    states: list[LabelOut]
+    layers: list[LabelOut]
+    layer_kinds: list[LabelOut]
+    stop_colour: str
+    units: dict[str, str]

@@ -11,13 +11,12 @@ from fastapi import APIRouter, File, Form, HTTPException, Query, Response, Uploa
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
-from app import planning, schemas
-from app.api import plans as plans_api
+from app import schemas
 from app.api import runs as runs_api
 from app.bridges import ros
-from app.deps import ManagerDep, SimsDep, StoreDep
+from app.deps import ManagerDep, PlansDep, StoreDep
 from app.store import Store, safe_filename
-from services import identify, slicer
+from services import slicer
 
 router = APIRouter(tags=["interop"], responses=schemas.ERROR_RESPONSES)
 
@@ -75,16 +74,15 @@ _MRK = {"content": {"application/json": {}}, "description": "a Slicer markups do
 @router.get("/api/plans/{plan_id}/slicer.mrk.json", response_class=Response, responses={200: _MRK})
 def export_slicer(
     plan_id: str,
-    store: StoreDep,
+    plans: PlansDep,
     coordinate_system: Annotated[Literal["LPS", "RAS"], Query()] = "LPS",
 ) -> Response:
     """The plan's path as a Slicer Line markup, with the found boundaries as a point list."""
-    row = store.plan(plan_id)
-    params = schemas.PlanParams.model_validate(row.params)
-    boundaries = (row.simulation or {}).get("boundaries_mm") or {}
+    plan = plans.get(plan_id)
+    boundaries = (plan.simulation_summary or {}).get("boundaries_mm") or {}
     doc = slicer.path_to_markups(
-        planning.path_of(params),
-        name=row.name or f"plan {plan_id[:8]}",
+        plan.path,
+        name=plan.name or f"plan {plan_id[:8]}",
         boundaries_mm=boundaries,
         coordinate_system=coordinate_system,
     )
@@ -96,7 +94,7 @@ def export_slicer(
 
 
 @router.post("/api/plans/import-slicer", status_code=status.HTTP_201_CREATED)
-def import_slicer(body: SlicerImportIn, store: StoreDep, sims: SimsDep) -> schemas.PlanOut:
+def import_slicer(body: SlicerImportIn, plans: PlansDep) -> schemas.PlanOut:
     """A new plan on a scan from a Slicer Line markup (entry = first point, target = second)."""
     line = slicer.path_from_markups(body.document)
     plan_in = schemas.PlanIn(
@@ -109,7 +107,7 @@ def import_slicer(body: SlicerImportIn, store: StoreDep, sims: SimsDep) -> schem
         material=body.material,
         recognition=body.recognition,
     )
-    return plans_api.create_plan(plan_in, store, sims)
+    return plans.create(plan_in).out()
 
 
 # --- ROS recordings ------------------------------------------------------------------------
@@ -171,17 +169,11 @@ async def _read(
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def _identify_out(fit: identify.MaterialFit, rec: ros.WrenchRecording) -> IdentifyRecordingOut:
-    return IdentifyRecordingOut(
-        **IdentifyRecordingOut.fields_of(fit), recording=_recording_out(rec)
-    )
-
-
 @router.post("/api/plans/{plan_id}/identify-recording")
 async def identify_recording(
     plan_id: str,
     store: StoreDep,
-    sims: SimsDep,
+    plans: PlansDep,
     file: FileField,
     topic: TopicField = None,
     depth_topic: DepthTopicField = None,
@@ -199,11 +191,11 @@ async def identify_recording(
     layer_rule: Annotated[Literal["point", "tip"] | None, Form()] = None,
 ) -> IdentifyRecordingOut:
     """Fit the material (eq. 4) to a recorded wrench topic (ROS bag or CSV) on this plan."""
-    row = store.plan(plan_id)
+    plan = plans.get(plan_id)
     rec = await _read(store, file, topic=topic, depth_topic=depth_topic, depth_scale=depth_scale)
-    params = schemas.PlanParams.model_validate(row.params)
+    params = plan.params
 
-    def work() -> identify.MaterialFit:
+    def work() -> dict[str, Any]:
         curve = ros.thrust_curve(
             rec,
             axis_sensor=params.recognition.axis_sensor,
@@ -212,17 +204,17 @@ async def identify_recording(
             start_time_s=start_time_s,
             tare_s=tare_s,
         )
-        return identify.fit_material(
-            plans_api.plan_result(store, sims, row), curve, layer_rule=layer_rule
-        )
+        return plans.identify(plan, curve, layer_rule=layer_rule)
 
-    return _identify_out(await run_in_threadpool(work), rec)
+    fields = await run_in_threadpool(work)
+    return IdentifyRecordingOut(**fields, recording=_recording_out(rec))
 
 
 @router.post("/api/plans/{plan_id}/replay", status_code=status.HTTP_201_CREATED)
 async def replay_recording(
     plan_id: str,
     store: StoreDep,
+    plans: PlansDep,
     manager: ManagerDep,
     file: FileField,
     topic: TopicField = None,
@@ -240,9 +232,8 @@ async def replay_recording(
     ] = None,
 ) -> ReplayOut:
     """Replay a recorded wrench topic into the recognizer as a new, stored run of the plan."""
-    row = store.plan(plan_id)
+    params = plans.get(plan_id).params
     rec = await _read(store, file, topic=topic, depth_topic=depth_topic, depth_scale=depth_scale)
-    params = schemas.PlanParams.model_validate(row.params)
     samples = ros.samples_of(
         rec,
         use_depth=use_depth,

@@ -14,6 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from app.deps import websocket_authorised
 from app.live import LiveRun, RunManager, parse_samples
+from app.plans import Plans
 from app.store import Conflict, NotFound
 from services.errors import DomainError, InvalidSample
 
@@ -39,6 +40,8 @@ async def live(ws: WebSocket, plan_id: str, run_id: str | None = None) -> None:
         return
     manager: RunManager = ws.app.state.manager
     try:
+        service: Plans = ws.app.state.plans  # an armed stop that cannot work: refused (409)
+        await run_in_threadpool(lambda: service.require_stop_feasible(service.get(plan_id)))
         lr = await run_in_threadpool(manager.open_run, plan_id, run_id=run_id)
     except (NotFound, Conflict, DomainError) as exc:
         # Accepted, then closed: a close before the handshake reaches the client as a bare

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
 from typing import Any, Literal
 
 import numpy as np
@@ -10,95 +9,50 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
-from app import planning, plots, schemas
-from app.db import PlanRow, utcnow
-from app.deps import SimsDep, StoreDep
+from app import plots, schemas
+from app.deps import PlansDep
 from app.errors import validation_detail
-from app.store import Conflict, Store, new_id
-from services import force, identify
+from app.plans import Plans, layers_of, safety_of
+from services import identify
 
 router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
 
 
-def _aware(dt: datetime) -> datetime:
-    return dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC)
-
-
-def _bone(row: PlanRow, p: list[float]) -> list[float] | None:
-    if row.bone_T_image is None:
-        return None
-    m = np.asarray(row.bone_T_image, dtype=float)
-    return (m[:3, :3] @ np.asarray(p) + m[:3, 3]).tolist()
-
-
-def plan_out(row: PlanRow) -> schemas.PlanOut:
-    params = schemas.PlanParams.model_validate(row.params)
-    return schemas.PlanOut(
-        id=row.id,
-        scan_id=row.scan_id,
-        name=row.name,
-        created_at=_aware(row.created_at),
-        **params.model_dump(),
-        bone_T_image=row.bone_T_image,
-        entry_bone_mm=_bone(row, params.entry_mm),
-        target_bone_mm=_bone(row, params.target_mm),
-        registration=row.registration,
-        simulation_summary=row.simulation,
-    )
-
-
-def plan_result(
-    store: Store, sims: planning.SimulationCache, row: PlanRow
-) -> force.SimulationResult:
-    params = schemas.PlanParams.model_validate(row.params)
-    return sims.get(store.index(row.scan_id), row.scan_id, params)
-
-
 @router.post("", status_code=status.HTTP_201_CREATED)
-def create_plan(body: schemas.PlanIn, store: StoreDep, sims: SimsDep) -> schemas.PlanOut:
+def create_plan(body: schemas.PlanIn, plans: PlansDep) -> schemas.PlanOut:
     """Store a screw path with its drill, material and recognition settings, and simulate it."""
-    params = schemas.PlanParams.model_validate(body.model_dump(exclude={"scan_id", "name"}))
-    planning.path_of(params)  # refuses a zero-length or non-finite path before storing
-    result = sims.get(store.index(body.scan_id), body.scan_id, params)
-    row = PlanRow(
-        id=new_id(),
-        scan_id=body.scan_id,
-        name=body.name,
-        created_at=utcnow(),
-        params=params.model_dump(),
-        simulation=planning.summary_of(result),
-    )
-    return plan_out(store.add_plan(row))
+    return plans.create(body).out()
 
 
 @router.get("")
-def list_plans(store: StoreDep, scan_id: str | None = None) -> list[schemas.PlanOut]:
+def list_plans(plans: PlansDep, scan_id: str | None = None) -> list[schemas.PlanOut]:
     """All plans (of one scan when ``scan_id`` is given), oldest first."""
-    return [plan_out(r) for r in store.plans(scan_id)]
+    return [p.out() for p in plans.find(scan_id)]
 
 
 @router.get("/{plan_id}")
-def get_plan(plan_id: str, store: StoreDep) -> schemas.PlanOut:
+def get_plan(plan_id: str, plans: PlansDep) -> schemas.PlanOut:
     """One plan."""
-    return plan_out(store.plan(plan_id))
+    return plans.get(plan_id).out()
 
 
 @router.post("/{plan_id}/simulate")
 def simulate(
-    plan_id: str, store: StoreDep, sims: SimsDep, body: schemas.SimulateIn | None = None
+    plan_id: str, plans: PlansDep, body: schemas.SimulateIn | None = None
 ) -> schemas.SimulationOut:
-    """Simulate the thrust force along the plan's path (overrides apply to this call only)."""
-    row = store.plan(plan_id)
-    params = planning.with_overrides(schemas.PlanParams.model_validate(row.params), body)
-    return planning.simulation_out(sims.get(store.index(row.scan_id), row.scan_id, params))
+    """Simulate the thrust force along the plan's path (overrides merged field by field)."""
+    return plans.simulation_out(plans.get(plan_id), body)
 
 
-def _plot(
-    plan_id: str, store: Store, sims: planning.SimulationCache, fmt: Literal["png", "svg"]
-) -> Response:
-    row = store.plan(plan_id)
+def _plot(plan_id: str, plans: Plans, fmt: Literal["png", "svg"]) -> Response:
+    plan = plans.get(plan_id)
+    result = plans.simulate(plan)
     data = plots.force_plot(
-        plan_result(store, sims, row), fmt=fmt, title=row.name or f"plan {plan_id[:8]}"
+        result,
+        fmt=fmt,
+        title=plan.name or f"plan {plan_id[:8]}",
+        layers=layers_of(result),
+        safety=safety_of(result, plan.stop_at),
     )
     return Response(data, media_type="image/png" if fmt == "png" else "image/svg+xml")
 
@@ -107,9 +61,9 @@ _IMAGE = {"content": {"image/png": {}}, "description": "the force-depth plot"}
 
 
 @router.get("/{plan_id}/force.png", response_class=Response, responses={200: _IMAGE})
-def force_png(plan_id: str, store: StoreDep, sims: SimsDep) -> Response:
+def force_png(plan_id: str, plans: PlansDep) -> Response:
     """The force-depth plot with layers, boundaries, thresholds and key parameters (PNG)."""
-    return _plot(plan_id, store, sims, "png")
+    return _plot(plan_id, plans, "png")
 
 
 @router.get(
@@ -117,9 +71,9 @@ def force_png(plan_id: str, store: StoreDep, sims: SimsDep) -> Response:
     response_class=Response,
     responses={200: {"content": {"image/svg+xml": {}}, "description": "the force-depth plot"}},
 )
-def force_svg(plan_id: str, store: StoreDep, sims: SimsDep) -> Response:
+def force_svg(plan_id: str, plans: PlansDep) -> Response:
     """The force-depth plot (SVG)."""
-    return _plot(plan_id, store, sims, "svg")
+    return _plot(plan_id, plans, "svg")
 
 
 _IDENTIFY_BODY = {
@@ -177,50 +131,26 @@ async def _identify_input(request: Request) -> tuple[Any, Literal["point", "tip"
 
 
 @router.post("/{plan_id}/identify", openapi_extra=_IDENTIFY_BODY)
-async def identify_material(
-    plan_id: str, request: Request, store: StoreDep, sims: SimsDep
-) -> schemas.IdentifyOut:
+async def identify_material(plan_id: str, request: Request, plans: PlansDep) -> schemas.IdentifyOut:
     """Fit the material parameters (eq. 4) to a measured force curve on this plan's path."""
     curve, rule, from_csv = await _identify_input(request)
-    row = store.plan(plan_id)
+    plan = plans.get(plan_id)
 
-    def work() -> identify.MaterialFit:
-        params = schemas.PlanParams.model_validate(row.params)
+    def work() -> schemas.IdentifyOut:
         c = (
-            identify.read_force_csv(bytes(curve), axis_sensor=params.recognition.axis_sensor)
+            identify.read_force_csv(bytes(curve), axis_sensor=plan.params.recognition.axis_sensor)
             if from_csv
             else curve
         )
-        return identify.fit_material(plan_result(store, sims, row), c, layer_rule=rule)
+        return schemas.IdentifyOut(**plans.identify(plan, c, layer_rule=rule))
 
-    fit = await run_in_threadpool(work)
-    return schemas.IdentifyOut(**schemas.IdentifyOut.fields_of(fit))
-
-
-def export_doc(store: Store, row: PlanRow) -> schemas.ExportDoc:
-    scan = store.scan(row.scan_id)
-    out = plan_out(row)
-    return schemas.ExportDoc(
-        plan=out,
-        scan={
-            "id": scan.id,
-            "name": scan.name,
-            "kind": scan.kind,
-            "sha256": scan.sha256,
-            "n_points": scan.n_points,
-            "spacing_mm": scan.meta.get("spacing_mm"),
-            "phantom_spec": scan.meta.get("phantom_spec"),
-        },
-        path_bone=None
-        if row.bone_T_image is None
-        else {"entry_mm": out.entry_bone_mm, "target_mm": out.target_bone_mm, "frame": "bone"},
-    )
+    return await run_in_threadpool(work)
 
 
 @router.get("/{plan_id}/export")
-def export_plan(plan_id: str, store: StoreDep) -> Response:
+def export_plan(plan_id: str, plans: PlansDep) -> Response:
     """The whole plan as a versioned JSON document, as a download."""
-    doc = export_doc(store, store.plan(plan_id))
+    doc = plans.export(plans.get(plan_id))
     return Response(
         doc.model_dump_json(indent=2),
         media_type="application/json",
@@ -229,27 +159,6 @@ def export_plan(plan_id: str, store: StoreDep) -> Response:
 
 
 @router.post("/import", status_code=status.HTTP_201_CREATED)
-def import_plan(doc: schemas.ExportDoc, store: StoreDep, sims: SimsDep) -> schemas.PlanOut:
+def import_plan(doc: schemas.ExportDoc, plans: PlansDep) -> schemas.PlanOut:
     """Store a plan from its exported document (same id; it exports again identically)."""
-    p = doc.plan
-    scan = store.scan(p.scan_id)
-    if scan.sha256 != doc.scan.get("sha256"):
-        raise Conflict(
-            f"scan {p.scan_id!r} here has checksum {scan.sha256[:12]}..., the document's scan "
-            f"{str(doc.scan.get('sha256'))[:12]}...: not the same scan"
-        )
-    params = schemas.PlanParams.model_validate(
-        p.model_dump(include=set(schemas.PlanParams.model_fields))
-    )
-    result = sims.get(store.index(p.scan_id), p.scan_id, params)
-    row = PlanRow(
-        id=p.id,
-        scan_id=p.scan_id,
-        name=p.name,
-        created_at=p.created_at,
-        params=params.model_dump(),
-        bone_T_image=p.bone_T_image,
-        registration=p.registration,
-        simulation=planning.summary_of(result),
-    )
-    return plan_out(store.add_plan(row))
+    return plans.import_(doc).out()

@@ -9,7 +9,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from app import schemas
 from app.db import RunRow
-from app.deps import ManagerDep, StoreDep
+from app.deps import ManagerDep, PlansDep, StoreDep
 from app.store import Store
 from services import recognizer
 from services.force import KeyParameters
@@ -81,10 +81,11 @@ def run_out(
 
 @router.post("/api/plans/{plan_id}/demo-run", status_code=status.HTTP_202_ACCEPTED)
 async def demo_run(
-    plan_id: str, manager: ManagerDep, body: schemas.DemoRunIn | None = None
+    plan_id: str, manager: ManagerDep, plans: PlansDep, body: schemas.DemoRunIn | None = None
 ) -> schemas.DemoRunOut:
     """Start the wrench simulator streaming into a new run of the plan, in the background."""
     opts = body or schemas.DemoRunIn()
+    await run_in_threadpool(lambda: plans.require_stop_feasible(plans.get(plan_id)))
     prepared = await run_in_threadpool(manager.prepare_demo, plan_id, opts)
     lr = manager.launch_demo(*prepared, opts)
     return schemas.DemoRunOut(run_id=lr.id)

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app import planning, schemas
+from app import plans
 from services.wrench_sim import orthonormal_frame
 
 if TYPE_CHECKING:
@@ -156,7 +156,7 @@ class IgtlPublisher:
         geom = self._geometry.get(plan_id)
         if geom is None:
             row = self.manager.store.plan(plan_id)
-            path = planning.path_of(schemas.PlanParams.model_validate(row.params))
+            path = plans.Plans(self.manager.store, self.manager.sims).of_row(row).path
             bone = None if row.bone_T_image is None else np.asarray(row.bone_T_image, float)
             geom = PlanGeometry(path.entry, path.axis, bone)
             self._geometry[plan_id] = geom

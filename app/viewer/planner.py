@@ -24,13 +24,12 @@ import viser
 from matplotlib import image as mpimg
 from pydantic import ValidationError
 
-from app import planning, plots, schemas
-from app.api import plans as plans_api
+from app import plots, schemas
 from app.config import Settings
-from app.db import PlanRow, ScanRow
+from app.db import ScanRow
 from app.errors import validation_detail
 from app.live import RunManager
-from app.planning import SimulationCache
+from app.plans import Plans, SimulationCache, path_of, summary_of
 from app.store import Conflict, NotFound, Store
 from app.viewer.scene import (
     DisplayCloud,
@@ -51,7 +50,7 @@ from services.recognizer import DrillState
 
 log = logging.getLogger("bonedrill.viewer")
 
-PRESET_PAPER = "paper: pig lamellar bone"
+PRESET_PAPER = "preset: K_area of drilling-model.md 11"
 PRESET_CUSTOM = "custom"
 NO_SCAN = "(no scans yet)"
 CUT_AXES = ("nothing", "x >", "y >", "z >")
@@ -65,6 +64,21 @@ def _fmt(v: float | None, unit: str = "") -> str:
     if v is None or not math.isfinite(v):
         return "-"
     return f"{v:.3g}{unit}" if abs(v) < 1e-3 and v != 0 else f"{v:.2f}{unit}"
+
+
+def verdict_lines(safety: dict[str, Any]) -> list[str]:
+    """The safety verdict as markdown lines: a red warning when the stop cannot work."""
+    stop = f"predicted stop {_fmt(safety['stop_depth_mm'])} mm"
+    margin = f"margin to the far surface {_fmt(safety['margin_to_far_surface_mm'])} mm"
+    if safety["stop_feasible"]:
+        return [f"**Automatic stop feasible**: {stop}, {margin}.", ""]
+    reasons = " ".join(safety["reasons"])
+    return [
+        f'<span style="color:#b91c1c">**AUTOMATIC STOP NOT FEASIBLE.** {reasons}</span>',
+        "",
+        f"{stop}, {margin}.",
+        "",
+    ]
 
 
 def png_to_array(png: bytes) -> np.ndarray:
@@ -118,6 +132,7 @@ class Planner:
         self.server = server
         self.store = store
         self.sims = sims
+        self.plans = Plans(store, sims)
         self.manager = manager
         self.settings = settings
         self.loop = loop
@@ -208,10 +223,10 @@ class Planner:
             self.g_preset = gui.add_dropdown("Preset", (PRESET_PAPER, PRESET_CUSTOM))
             self.g_material = {
                 n: gui.add_number(
-                    n + (" (N/pt/step)" if n.startswith("K") else " (N/mm^2)"),
+                    n + " (N/mm^2)",
                     float(getattr(mat, n)),
                     min=0.0,
-                    step=1e-4,
+                    step=1e-3,
                     disabled=True,
                 )
                 for n in _MATERIAL_FIELDS
@@ -426,20 +441,20 @@ class Planner:
     def load_plan(self, plan_id: str) -> None:
         """Put a stored plan's path and parameters into the planner (and its scan on screen)."""
         with self._lock:
-            row: PlanRow = self.store.plan(plan_id)
-            if row.scan_id != self.scan_id:
-                self.select_scan(row.scan_id)
-            params = schemas.PlanParams.model_validate(row.params)
+            plan = self.plans.get(plan_id)
+            if plan.scan_id != self.scan_id:
+                self.select_scan(plan.scan_id)
+            params = plan.params
             self.base = params
             self._set_gui_params(params)
-            _assign(self.g_name, row.name)
+            _assign(self.g_name, plan.name)
             self.entry = np.asarray(params.entry_mm, dtype=np.float64)
             self.target = np.asarray(params.target_mm, dtype=np.float64)
             self.plan_id, self.plan_params = plan_id, params
             self._refresh_plans()
             _assign(self.g_plan, self._label_of(self._plan_labels, plan_id))
             self._path_changed()
-            self._show_result(self.sims.get(self.index, row.scan_id, params), params)
+            self._show_result(self.plans.simulate(plan), params)
             self.show_side_view()
 
     # --- picking ---------------------------------------------------------------------------
@@ -636,13 +651,13 @@ class Planner:
             "stop_at": STOP_OPTIONS[self.g_stop.value],
         }
         params = schemas.PlanParams.model_validate(b)
-        planning.path_of(params)  # refuses a zero-length path
+        path_of(params)  # refuses a zero-length path
         return params
 
     # --- simulate and save -----------------------------------------------------------------
 
     def _ensure_plan(self, params: schemas.PlanParams) -> str:
-        """The stored plan with these parameters: the current one, or a new one (via the API)."""
+        """The stored plan with these parameters: the current one, or a new one."""
         name = self.g_name.value.strip()[:255]
         if self.plan_id is not None and self.plan_params == params:
             row = self.store.plan(self.plan_id)
@@ -651,7 +666,7 @@ class Planner:
             return self.plan_id
         assert self.scan_id is not None  # params() needs a picked path, so a scan
         body = schemas.PlanIn(scan_id=self.scan_id, name=name, **params.model_dump())
-        out = plans_api.create_plan(body, self.store, self.sims)
+        out = self.plans.create(body)
         self.plan_id, self.plan_params = out.id, params
         self._refresh_plans()
         return out.id
@@ -697,7 +712,7 @@ class Planner:
             switches=path_markers(path, result.predicted_switch_mm or {}),
             side=self._label_side(path),
         )
-        summ = planning.summary_of(result)
+        summ = summary_of(result, stop_at=params.recognition.stop_at)
         k, b, th, ps = (
             summ["key_parameters"],
             summ["boundaries_mm"],
@@ -717,10 +732,26 @@ class Planner:
             "| P_s2 .. P_s5 | "
             + " / ".join(_fmt(ps[n]) for n in ("P_s2", "P_s3", "P_s4", "P_s5"))
             + " mm |",
+            "| Layers | "
+            + (
+                " · ".join(
+                    f"{la['kind']} {_fmt(la['start_mm'])}-{_fmt(la['end_mm'])}"
+                    for la in summ["layers"]
+                )
+                or "none found"
+            )
+            + " |",
         ]
-        warnings = "".join(f"\n\n*{w}*" for w in summ["warnings"])
-        self.g_result.content = "\n".join(lines) + warnings
-        png = plots.force_plot(result, fmt="png", title=self.g_name.value or "viewer plan")
+        self.g_result.content = "\n".join([*verdict_lines(summ["safety"]), *lines]) + "".join(
+            f"\n\n*{w}*" for w in summ["warnings"]
+        )
+        png = plots.force_plot(
+            result,
+            fmt="png",
+            title=self.g_name.value or "viewer plan",
+            layers=summ["layers"],
+            safety=summ["safety"],
+        )
         self.g_plot.image = png_to_array(png)
         self.g_plot.visible = True
         if self.plan_id is not None and self.plan_params == params:
@@ -810,6 +841,7 @@ class Planner:
                 if self.plan_params != self.params():
                     plan_id = self.simulate()
         opts = schemas.DemoRunIn(speed=float(self.g_demo_speed.value))
+        self.plans.require_stop_feasible(self.plans.get(plan_id))
         lr, stream = self.manager.prepare_demo(plan_id, opts)
 
         async def launch() -> None:
@@ -853,8 +885,7 @@ class Planner:
             self._live_key = key
             path = self._plan_paths.get(plan_id)
             if path is None:
-                params = schemas.PlanParams.model_validate(self.store.plan(plan_id).params)
-                path = planning.path_of(params)
+                path = self.plans.get(plan_id).path
                 self._plan_paths[plan_id] = path
             state = DrillState(int(lr.rec.state))
             depth = None if ev is None else ev.depth_mm

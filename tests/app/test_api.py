@@ -138,7 +138,7 @@ def test_export_import_round_trip(client, plan, data_dir):
     assert "attachment" in doc.headers["content-disposition"]
     d = doc.json()
     assert d["format"] == "bonedrill-plan"
-    assert d["version"] == 1
+    assert d["version"] == 2  # material in K_area
     assert d["scan"]["sha256"] == client.get(f"/api/scans/{plan['scan_id']}").json()["sha256"]
     # importing where the plan exists is a conflict
     assert client.post("/api/plans/import", json=d).status_code == 409

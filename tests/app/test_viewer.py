@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from app import schemas
 from app.config import Settings
 from app.main import create_app
-from app.planning import simulate_plan
+from app.plans import run_simulation as simulate_plan
 from app.viewer import ViewerHandle
 from app.viewer.planner import PRESET_CUSTOM, Planner, png_to_array
 from app.viewer.scene import (

@@ -234,7 +234,7 @@ def plan_simulation(phantom: dict[str, Any], plan: dict[str, Any]) -> Simulation
     ``phantom`` is the body that made the scan (``POST /api/scans/phantom``), ``plan`` the plan
     as ``GET /api/plans/{id}`` returns it.
     """
-    from app import planning, schemas
+    from app import plans, schemas
     from services.path import CloudIndex
     from services.phantom import PhantomSpec, make_phantom
     from services.scan import volume_to_cloud
@@ -243,7 +243,7 @@ def plan_simulation(phantom: dict[str, Any], plan: dict[str, Any]) -> Simulation
     params = schemas.PlanParams.model_validate(
         {k: plan[k] for k in schemas.PlanParams.model_fields}
     )
-    return planning.simulate_plan(CloudIndex(volume_to_cloud(ph.volume)), params)
+    return plans.run_simulation(CloudIndex(volume_to_cloud(ph.volume)), params)
 
 
 def plan_stream(result: SimulationResult, plan: dict[str, Any], *, seed: int = 0) -> list[Sample]:

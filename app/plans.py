@@ -1,0 +1,621 @@
+"""The application layer of plans: a typed ``Plan`` read once from its row, and what is done
+with it (create, simulate with overrides, export, import, the recognizer of a live run).
+
+Routes, the 3D viewer, the bridges and the demo seeding call :class:`Plans`; no caller
+re-validates a stored row itself, and no route calls another route. Stored plan parameters
+carry ``params_version``: 2 holds the material in K_area (N/mm^2); rows without it are of the
+first format (per-point K) and are migrated on read with their own cloud's voxel volume and
+step (drilling-model.md section 11), so an old plan simulates the same forces as before.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+import numpy as np
+
+from app import schemas
+from app.db import PlanRow, ScanRow, utcnow
+from app.store import Conflict, Store, new_id
+from services import force, identify, labels, recognizer
+from services.geometry import Drill, ScrewPath
+from services.path import CloudIndex
+
+try:  # contract C2: the predictions move to services.prediction
+    from services.prediction import with_predictions  # type: ignore[import-not-found,unused-ignore]
+except ImportError:  # pragma: no cover - before that split lands
+    from services.recognizer import with_predictions
+
+PARAMS_VERSION = 2
+"""Format of ``PlanRow.params``: 2 = material in K_area; absent = 1, per-point K."""
+
+EXPORT_VERSION: Literal[2] = 2
+
+_K_NAMES = ("K_p1", "K_s", "K_p2")
+
+
+# --- the typed plan ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A stored plan, parsed once: its parameters and the core's value types built from them."""
+
+    id: str
+    scan_id: str
+    name: str
+    created_at: datetime
+    params: schemas.PlanParams
+    bone_T_image: list[list[float]] | None
+    registration: dict[str, Any] | None
+    simulation_summary: dict[str, Any] | None
+    migrated: bool = False
+    """True when the row was of the first format (per-point K) and converted on read."""
+
+    @property
+    def path(self) -> ScrewPath:
+        return path_of(self.params)
+
+    @property
+    def drill(self) -> Drill:
+        return drill_of(self.params)
+
+    @property
+    def recognizer_settings(self) -> recognizer.RecognizerSettings:
+        return recognizer_settings_of(self.params)
+
+    @property
+    def stop_at(self) -> int | None:
+        return self.params.recognition.stop_at
+
+    def bone_point(self, p_image: list[float]) -> list[float] | None:
+        """A point of the image frame in the bone frame (None when not registered)."""
+        if self.bone_T_image is None:
+            return None
+        m = np.asarray(self.bone_T_image, dtype=float)
+        return (m[:3, :3] @ np.asarray(p_image, dtype=float) + m[:3, 3]).tolist()
+
+    def out(self) -> schemas.PlanOut:
+        return schemas.PlanOut(
+            id=self.id,
+            scan_id=self.scan_id,
+            name=self.name,
+            created_at=self.created_at,
+            **self.params.model_dump(),
+            bone_T_image=self.bone_T_image,
+            entry_bone_mm=self.bone_point(self.params.entry_mm),
+            target_bone_mm=self.bone_point(self.params.target_mm),
+            registration=self.registration,
+            simulation_summary=self.simulation_summary,
+        )
+
+
+def drill_of(p: schemas.PlanParams) -> Drill:
+    d = p.drill
+    return Drill(
+        diameter_mm=d.diameter_mm,
+        vertex_angle_deg=d.vertex_angle_deg,
+        feed_mm_s=d.feed_mm_s,
+        spindle_rpm=d.spindle_rpm,
+    )
+
+
+def path_of(p: schemas.PlanParams) -> ScrewPath:
+    """The plan's path; refuses (InvalidParameters) a zero-length or non-finite one."""
+    e, t = p.entry_mm, p.target_mm
+    return ScrewPath((e[0], e[1], e[2]), (t[0], t[1], t[2]))
+
+
+def recognizer_settings_of(p: schemas.PlanParams) -> recognizer.RecognizerSettings:
+    r = p.recognition
+    ax = r.axis_sensor
+    return recognizer.RecognizerSettings(
+        debounce_s=r.debounce_s,
+        tare_s=r.tare_s,
+        filter_window_s=r.filter_window_s,
+        axis_sensor=(ax[0], ax[1], ax[2]),
+        stop_at=r.stop_at,
+        depth_margin_mm=r.depth_margin_mm,
+        ceiling_factor=r.ceiling_factor,
+        stall_timeout_s=r.stall_timeout_s,
+        feed_mm_s=p.drill.feed_mm_s,
+        start_depth_mm=p.simulation.x_start_mm,
+    )
+
+
+def _aware(dt: datetime) -> datetime:
+    return dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC)
+
+
+def stored_params(p: schemas.PlanParams) -> dict[str, Any]:
+    """The JSON stored in ``PlanRow.params`` (current format)."""
+    return p.model_dump() | {"params_version": PARAMS_VERSION}
+
+
+def migrate_material(
+    material: Mapping[str, Any], *, step_mm: float, point_volume_mm3: float | None
+) -> dict[str, Any]:
+    """First-format material (K in N per point per step) to K_area (N/mm^2).
+
+    ``K_area = K dx / v_point`` (drilling-model.md section 11). A cloud without a voxel volume
+    (a ready point cloud) gives no conversion: the K_area preset stands in for its K.
+    """
+    out = dict(material)
+    if point_volume_mm3 is None or not point_volume_mm3 > 0:
+        preset = schemas.MaterialIn()
+        for n in _K_NAMES:
+            out[n] = getattr(preset, n)
+        return out
+    f = step_mm / point_volume_mm3
+    for n in _K_NAMES:
+        if n in out:
+            out[n] = float(out[n]) * f
+    return out
+
+
+def params_from_stored(raw: Mapping[str, Any], scan: ScanRow) -> tuple[schemas.PlanParams, bool]:
+    """Parse ``PlanRow.params`` (either format); (params, migrated)."""
+    data = dict(raw)
+    version = data.pop("params_version", 1)
+    if version == PARAMS_VERSION:
+        return schemas.PlanParams.model_validate(data), False
+    sim = dict(data.get("simulation") or {})
+    step = float(sim.get("step_mm") or 0.05)  # the first format's default step
+    sim.setdefault("step_mm", step)
+    sim.setdefault("w_seg_mm", 0.3)  # and window: an old plan keeps simulating as it did
+    data["simulation"] = sim
+    data["material"] = migrate_material(
+        data.get("material") or {},
+        step_mm=step,
+        point_volume_mm3=scan.meta.get("point_volume_mm3"),
+    )
+    return schemas.PlanParams.model_validate(data), True
+
+
+def merge(p: schemas.PlanParams, overrides: schemas.SimulateIn | None) -> schemas.PlanParams:
+    """``p`` with the fields the caller named in ``overrides``, field by field.
+
+    ``{"simulation": {"a": 0.4}}`` changes ``a`` only; the plan's step, window and layer rule
+    stay. A field sent as null (``"step_mm": null``) is set to null ("from the scan").
+    """
+    if overrides is None:
+        return p
+    merged = p.model_dump()
+    for section, values in overrides.model_dump(exclude_unset=True).items():
+        if values is None:
+            continue
+        merged[section] = merged[section] | values
+    return schemas.PlanParams.model_validate(merged)
+
+
+# --- the core, through contract C1 ---------------------------------------------------------
+
+
+def _step_from_cloud(index: CloudIndex, path: ScrewPath) -> tuple[float, float]:
+    """Step and window from the voxel size (drilling-model.md 11), for a core without C1."""
+    pv = index.cloud.point_volume_mm3
+    extent = 0.0 if pv is None else float(pv) ** (1 / 3)
+    step = min(1.0, max(0.05, extent))
+    return step, max(0.3, 2 * step)
+
+
+def run_simulation(index: CloudIndex, p: schemas.PlanParams) -> force.SimulationResult:
+    """The plan's thrust simulation with its predicted switch positions (spec 5, 6 and 11)."""
+    s, m = p.simulation, p.material
+    path = path_of(p)
+    common: dict[str, Any] = {
+        "drill": drill_of(p),
+        "a": s.a,
+        "layer_rule": s.layer_rule,
+        "k1": p.recognition.k1,
+        "k2": p.recognition.k2,
+        "x_start_mm": s.x_start_mm,
+        "overrun_mm": s.overrun_mm,
+    }
+    if schemas.CORE_IN_K_AREA:
+        material = force.Material(K_p1=m.K_p1, K_s=m.K_s, K_p2=m.K_p2, E_p1=m.E_p1, E_p2=m.E_p2)
+        # None = from the scan (C1); typed Any until the core's signature says so
+        common |= {"step_mm": s.step_mm, "w_seg_mm": s.w_seg_mm}
+        result = force.simulate(index, path, material=material, **common)
+    else:  # before contract C1 lands: per-point K for this cloud and step
+        auto_step, auto_w = _step_from_cloud(index, path)
+        step = s.step_mm if s.step_mm is not None else auto_step
+        pv = index.cloud.point_volume_mm3
+        per_point = force.material_from_k_area(
+            {n: getattr(m, n) for n in _K_NAMES},
+            point_volume_mm3=pv if pv is not None else 0.05**3,
+            step_mm=step,
+            E_p1=m.E_p1,
+            E_p2=m.E_p2,
+        )
+        result = force.simulate(
+            index,
+            path,
+            material=per_point,
+            step_mm=step,
+            w_seg_mm=s.w_seg_mm if s.w_seg_mm is not None else auto_w,
+            **common,
+        )
+    return with_predictions(result, settings=recognizer_settings_of(p))
+
+
+def k_area_of(material: force.Material, result: force.SimulationResult) -> dict[str, float]:
+    """A core material (as a fit or a result gives it) as K_area/E values (N/mm^2)."""
+    values = dict(zip(("K_p1", "K_s", "K_p2", "E_p1", "E_p2"), material.as_tuple(), strict=True))
+    if schemas.CORE_IN_K_AREA:
+        return values
+    pv = result.point_volume_mm3 if result.point_volume_mm3 is not None else 0.05**3
+    return values | material.k_area(point_volume_mm3=pv, step_mm=result.step_mm)
+
+
+class SimulationCache:
+    """Recent simulations by (scan, parameters): a plan's page, plot and export share one."""
+
+    def __init__(self, size: int = 32) -> None:
+        self._items: OrderedDict[str, force.SimulationResult] = OrderedDict()
+        self._size = size
+        self._lock = threading.Lock()
+
+    def get(self, index: CloudIndex, scan_id: str, p: schemas.PlanParams) -> force.SimulationResult:
+        key = scan_id + p.model_dump_json()
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is not None:
+                self._items.move_to_end(key)
+                return hit
+        result = run_simulation(index, p)
+        with self._lock:
+            self._items[key] = result
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+        return result
+
+
+# --- answers -------------------------------------------------------------------------------
+
+
+def _num(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def layers_of(r: force.SimulationResult) -> list[dict[str, Any]]:
+    """The layers the path crosses: the core's (C1), else the cortex-cancellous-cortex split."""
+    core = getattr(r, "layers", None)
+    if core is not None:
+        return [
+            {
+                "kind": la.kind,
+                "start_mm": float(la.start_mm),
+                "end_mm": float(la.end_mm),
+                "bvtv": _num(la.bvtv),
+            }
+            for la in core
+        ]
+    b = r.boundaries
+    out = []
+    for kind, lo, hi in (
+        ("cortical", b.B1, b.B2),
+        ("cancellous", b.B2, b.B3),
+        ("cortical", b.B3, b.B4),
+    ):
+        if lo is not None and hi is not None:
+            out.append({"kind": kind, "start_mm": lo, "end_mm": hi, "bvtv": None})
+    return out
+
+
+def _fallback_verdict(r: force.SimulationResult, stop_at: int | None) -> dict[str, Any]:
+    """A conservative verdict for a core without ``services.safety`` (before contract C1)."""
+    reasons: list[str] = []
+    b, th = r.boundaries, r.thresholds
+    if b.B1 is None:
+        reasons.append("The path does not reach bone: no near surface was found.")
+    if th is None:
+        missing = ", ".join(n for n in ("B1", "B2", "B3", "B4") if n not in b.found)
+        reasons.append(
+            "The layers needed for the thresholds were not all found "
+            f"(missing: {missing or 'none'}), so the states cannot be told apart."
+        )
+    elif th.f_th2 - th.f_th1 < 0.5 or th.f_th3 - th.f_th1 < 0.5:
+        reasons.append(
+            "The thresholds lie within 0.5 N of each other: cortical and cancellous bone "
+            "cannot be told apart on this path."
+        )
+    ps = r.predicted_switch_mm or {}
+    stop_depth = None if stop_at is None else _num(ps.get(f"P_s{stop_at}"))
+    if stop_at is not None and stop_depth is None:
+        reasons.append(
+            f"The recognizer, replayed on the simulated curve, never reaches state {stop_at} "
+            f"({labels.STATES[stop_at].name}): the automatic stop would not fire."
+        )
+    known = [v for n in recognizer.SWITCH_NAMES if (v := ps.get(n)) is not None]
+    if any(x >= y for x, y in zip(known, known[1:], strict=False)):
+        reasons.append("The predicted switch positions are out of order.")
+    margin = None if stop_depth is None or b.B4 is None else b.B4 - stop_depth
+    return {
+        "stop_feasible": stop_at is None or not reasons,
+        "reasons": reasons,
+        "stop_depth_mm": stop_depth,
+        "margin_to_far_surface_mm": _num(margin),
+    }
+
+
+def safety_of(r: force.SimulationResult, stop_at: int | None) -> dict[str, Any]:
+    """The safety verdict of a simulation (``services.safety`` of contract C1 when present)."""
+    try:
+        from services import safety  # type: ignore[attr-defined]
+    except ImportError:
+        return _fallback_verdict(r, stop_at)
+    v = safety.safety_verdict(r, r.predicted_switch_mm or {}, stop_at=stop_at)
+    return {
+        "stop_feasible": bool(v.stop_feasible),
+        "reasons": list(v.reasons),
+        "stop_depth_mm": _num(v.stop_depth_mm),
+        "margin_to_far_surface_mm": _num(v.margin_to_far_surface_mm),
+    }
+
+
+def _w_seg(r: force.SimulationResult) -> float | None:
+    return _num(getattr(r, "w_seg_mm", None))
+
+
+def summary_of(r: force.SimulationResult, *, stop_at: int | None) -> dict[str, Any]:
+    """The simulation's key numbers (stored on the plan and exported with it)."""
+    k, th = r.key, r.thresholds
+    return {
+        "boundaries_mm": {n: _num(v) for n, v in r.boundaries.as_dict().items()},
+        "key_parameters": {
+            n: _num(getattr(k, n)) for n in ("f_peak1", "f_peak2", "f_s", "h_p1", "h_s", "h_p2")
+        },
+        "thresholds": {
+            n: None if th is None else _num(getattr(th, n))
+            for n in ("f_th1", "f_th2", "f_th3", "f_th4")
+        },
+        "predicted_switch_mm": {
+            n: _num((r.predicted_switch_mm or {}).get(n)) for n in recognizer.SWITCH_NAMES
+        },
+        "path_length_mm": r.path.length_mm,
+        "step_mm": r.step_mm,
+        "w_seg_mm": _w_seg(r),
+        "layers": layers_of(r),
+        "safety": safety_of(r, stop_at),
+        "warnings": list(r.warnings),
+    }
+
+
+def simulation_out(r: force.SimulationResult, *, stop_at: int | None) -> schemas.SimulationOut:
+    summ = summary_of(r, stop_at=stop_at)
+    bvtv = getattr(r, "bvtv", None)
+    return schemas.SimulationOut(
+        depth_mm=r.depth_mm.tolist(),
+        force_N=r.force_n.tolist(),
+        cutting_N=r.cutting_n.tolist(),
+        elastic_N=r.elastic_n.tolist(),
+        density=r.density_per_mm3.tolist(),
+        tip_layer=r.tip_layer.astype(int).tolist(),
+        boundaries_mm=schemas.Boundaries(**summ["boundaries_mm"]),
+        key_parameters=schemas.KeyParametersOut(**summ["key_parameters"]),
+        thresholds=schemas.ThresholdsOut(**summ["thresholds"]),
+        predicted_switch_mm=schemas.SwitchPositions(**summ["predicted_switch_mm"]),
+        step_mm=r.step_mm,
+        w_seg_mm=summ["w_seg_mm"],
+        a=r.a,
+        layer_rule=r.layer_rule,
+        point_volume_mm3=r.point_volume_mm3,
+        bvtv=None if bvtv is None else np.asarray(bvtv, dtype=float).tolist(),
+        layers=[schemas.LayerOut(**la) for la in summ["layers"]],
+        safety=schemas.SafetyOut(**summ["safety"]),
+        K_area_N_mm2={n: v for n, v in k_area_of(r.material, r).items() if n in _K_NAMES},
+        units=dict(labels.UNITS),
+        warnings=summ["warnings"],
+    )
+
+
+# --- the service ---------------------------------------------------------------------------
+
+
+class StopNotFeasible(Conflict):
+    """A plan whose automatic stop cannot work was asked to arm it (409 with the reasons)."""
+
+    def __init__(self, plan_id: str, reasons: list[str]) -> None:
+        self.reasons = reasons
+        super().__init__(
+            f"plan {plan_id!r} cannot arm its automatic stop: "
+            + " ".join(reasons)
+            + " Re-plan the path, or set recognition.stop_at to null to drill without it."
+        )
+
+
+class Plans:
+    """Plans of one store: read, create, simulate, export, import, arm a recognizer."""
+
+    def __init__(self, store: Store, sims: SimulationCache) -> None:
+        self.store = store
+        self.sims = sims
+
+    # reading
+
+    def of_row(self, row: PlanRow) -> Plan:
+        params, migrated = params_from_stored(row.params, self.store.scan(row.scan_id))
+        return Plan(
+            id=row.id,
+            scan_id=row.scan_id,
+            name=row.name,
+            created_at=_aware(row.created_at),
+            params=params,
+            bone_T_image=row.bone_T_image,
+            registration=row.registration,
+            simulation_summary=row.simulation,
+            migrated=migrated,
+        )
+
+    def get(self, plan_id: str) -> Plan:
+        return self.of_row(self.store.plan(plan_id))
+
+    def find(self, scan_id: str | None = None) -> list[Plan]:
+        """All plans (of one scan when given), oldest first."""
+        return [self.of_row(r) for r in self.store.plans(scan_id)]
+
+    def index(self, plan: Plan) -> CloudIndex:
+        return self.store.index(plan.scan_id)
+
+    # simulating
+
+    def simulate(
+        self, plan: Plan, overrides: schemas.SimulateIn | None = None
+    ) -> force.SimulationResult:
+        """The plan's simulation, with ``overrides`` merged field by field (not stored)."""
+        return self.sims.get(self.index(plan), plan.scan_id, merge(plan.params, overrides))
+
+    def simulation_out(
+        self, plan: Plan, overrides: schemas.SimulateIn | None = None
+    ) -> schemas.SimulationOut:
+        params = merge(plan.params, overrides)
+        result = self.sims.get(self.index(plan), plan.scan_id, params)
+        return simulation_out(result, stop_at=params.recognition.stop_at)
+
+    def safety(self, plan: Plan) -> dict[str, Any]:
+        return safety_of(self.simulate(plan), plan.stop_at)
+
+    def require_stop_feasible(self, plan: Plan) -> None:
+        """Raise :class:`StopNotFeasible` when the plan arms a stop that cannot work."""
+        if plan.stop_at is None:
+            return
+        verdict = self.safety(plan)
+        if not verdict["stop_feasible"]:
+            raise StopNotFeasible(plan.id, verdict["reasons"])
+
+    def recognizer_for(self, plan: Plan) -> recognizer.Recognizer:
+        """A fresh recognizer armed with the plan's thresholds (Conflict when it has none)."""
+        result = self.simulate(plan)
+        th, key = result.thresholds, result.key
+        if th is None or key.f_peak2 is None:
+            missing = ", ".join(
+                n for n in ("B1", "B2", "B3", "B4") if n not in result.boundaries.found
+            )
+            raise Conflict(
+                "the plan's simulation has no thresholds to recognise against "
+                f"(boundaries not found: {missing or 'none'}); re-plan the path"
+            )
+        return recognizer.Recognizer(
+            th,
+            f_peak2_n=key.f_peak2,
+            plan_end_mm=result.path.length_mm,
+            settings=plan.recognizer_settings,
+        )
+
+    def identify(self, plan: Plan, curve: Any, *, layer_rule: Any = None) -> dict[str, Any]:
+        """Fit the material (eq. 4) to a measured curve; the answer's fields, K in K_area."""
+        result = self.simulate(plan)
+        fit = identify.fit_material(result, curve, layer_rule=layer_rule)
+        fields = schemas.IdentifyOut.fields_of(fit)
+        fields["material"] = schemas.MaterialIn(**k_area_of(fit.material, result))
+        return fields
+
+    # writing
+
+    def _store(
+        self,
+        *,
+        plan_id: str,
+        scan_id: str,
+        name: str,
+        created_at: datetime,
+        params: schemas.PlanParams,
+        bone_T_image: list[list[float]] | None = None,
+        registration: dict[str, Any] | None = None,
+    ) -> Plan:
+        path_of(params)  # refuses a zero-length or non-finite path before storing
+        result = self.sims.get(self.store.index(scan_id), scan_id, params)
+        row = PlanRow(
+            id=plan_id,
+            scan_id=scan_id,
+            name=name,
+            created_at=created_at,
+            params=stored_params(params),
+            bone_T_image=bone_T_image,
+            registration=registration,
+            simulation=summary_of(result, stop_at=params.recognition.stop_at),
+        )
+        return self.of_row(self.store.add_plan(row))
+
+    def create(self, body: schemas.PlanIn) -> Plan:
+        """Store a new plan on its scan, simulated."""
+        params = schemas.PlanParams.model_validate(body.model_dump(exclude={"scan_id", "name"}))
+        return self._store(
+            plan_id=new_id(),
+            scan_id=body.scan_id,
+            name=body.name,
+            created_at=utcnow(),
+            params=params,
+        )
+
+    def export(self, plan: Plan) -> schemas.ExportDoc:
+        """The versioned plan document (material in K_area)."""
+        scan = self.store.scan(plan.scan_id)
+        out = plan.out()
+        return schemas.ExportDoc(
+            version=EXPORT_VERSION,
+            plan=out,
+            scan={
+                "id": scan.id,
+                "name": scan.name,
+                "kind": scan.kind,
+                "sha256": scan.sha256,
+                "n_points": scan.n_points,
+                "spacing_mm": scan.meta.get("spacing_mm"),
+                "phantom_spec": scan.meta.get("phantom_spec"),
+            },
+            path_bone=None
+            if plan.bone_T_image is None
+            else {"entry_mm": out.entry_bone_mm, "target_mm": out.target_bone_mm, "frame": "bone"},
+        )
+
+    def import_(self, doc: schemas.ExportDoc) -> Plan:
+        """Store a plan from its exported document (same id; it exports again identically).
+
+        A version-1 document (per-point K) is migrated with the scan's voxel volume and step.
+        """
+        p = doc.plan
+        scan = self.store.scan(p.scan_id)
+        if scan.sha256 != doc.scan.get("sha256"):
+            raise Conflict(
+                f"scan {p.scan_id!r} here has checksum {scan.sha256[:12]}..., the document's scan "
+                f"{str(doc.scan.get('sha256'))[:12]}...: not the same scan"
+            )
+        raw = p.model_dump(include=set(schemas.PlanParams.model_fields))
+        if doc.version != 1:
+            raw["params_version"] = PARAMS_VERSION
+        params, _ = params_from_stored(raw, scan)
+        return self._store(
+            plan_id=p.id,
+            scan_id=p.scan_id,
+            name=p.name,
+            created_at=p.created_at,
+            params=params,
+            bone_T_image=p.bone_T_image,
+            registration=p.registration,
+        )
+
+    def rename(self, plan: Plan, name: str) -> Plan:
+        return self.of_row(self.store.update_plan(plan.id, name=name))
+
+
+__all__ = [
+    "Plan",
+    "Plans",
+    "SimulationCache",
+    "StopNotFeasible",
+    "merge",
+    "migrate_material",
+    "params_from_stored",
+    "path_of",
+    "recognizer_settings_of",
+    "simulation_out",
+    "summary_of",
+]
