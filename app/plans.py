@@ -425,9 +425,10 @@ class StopNotFeasible(Conflict):
     def __init__(self, plan_id: str, reasons: list[str]) -> None:
         self.reasons = reasons
         super().__init__(
-            f"plan {plan_id!r} cannot arm its automatic stop: "
+            "automatic stop not feasible: "
             + " ".join(reasons)
-            + " Re-plan the path, or set recognition.stop_at to null to drill without it."
+            + f" (plan {plan_id!r}: re-plan the path, or set recognition.stop_at to null to"
+            " drill without an automatic stop)"
         )
 
 

@@ -1,8 +1,8 @@
 // bonedrill browser page: a hash router and the scan / plan views. It talks only to the
 // routes of spec/api.md; every number shown comes from the server.
 
-import { api, askToken, download, ensureToken, forgetToken, upload } from "./js/api.js";
-import { forceFigure, plotlyReady } from "./js/plots.js";
+import { api, askToken, download, ensureToken, forgetToken, loadMeta, meta, upload } from "./js/api.js";
+import { forceFigure, layerKind, plotlyReady, rgba } from "./js/plots.js";
 import { liveView } from "./js/live.js";
 import { registrationView } from "./js/registration.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
@@ -493,7 +493,6 @@ function settingsCard(plan, summary) {
   const d = plan.drill;
   const m = plan.material;
   const r = plan.recognition;
-  const ka = summary && summary.K_area_N_mm2;
   return h(
     "section",
     { class: "card", "aria-labelledby": "drill-h" },
@@ -506,13 +505,13 @@ function settingsCard(plan, summary) {
     ], { label: "drill" }),
     h("h3", { class: "section-gap" }, "Material (eq. 1\u20133)"),
     kvTable([
-      ["K_p1 (cortical 1)", `${fmt(m.K_p1, 4)}${ka ? ` (${fmt(ka.K_p1, 2)} N/mm\u00b2)` : ""}`],
-      ["K_s (cancellous)", `${fmt(m.K_s, 4)}${ka ? ` (${fmt(ka.K_s, 2)} N/mm\u00b2)` : ""}`],
-      ["K_p2 (cortical 2)", `${fmt(m.K_p2, 4)}${ka ? ` (${fmt(ka.K_p2, 2)} N/mm\u00b2)` : ""}`],
+      ["K_p1 (cortical 1)", `${fmt(m.K_p1, 3)} N/mm\u00b2`],
+      ["K_s (cancellous)", `${fmt(m.K_s, 3)} N/mm\u00b2`],
+      ["K_p2 (cortical 2)", `${fmt(m.K_p2, 3)} N/mm\u00b2`],
       ["E_p1", `${fmt(m.E_p1, 4)} N/mm\u00b2`],
       ["E_p2", `${fmt(m.E_p2, 4)} N/mm\u00b2`],
     ], { label: "material" }),
-    h("p", { class: "muted small" }, "K in N per point per simulation step; in brackets per mm\u00b2 of bone removed."),
+    h("p", { class: "muted small" }, "K_area: N per mm\u00b2 of bone cross-section removed, the same on any voxel size."),
     h("h3", { class: "section-gap" }, "Recognition"),
     kvTable([
       ["k1, k2", `${fmt(r.k1, 2)}, ${fmt(r.k2, 2)}`],
@@ -553,10 +552,10 @@ function overridesForm(plan, onRun) {
     "form",
     { id: "override-form" },
     h("div", { class: "form-row" },
-      num("ov-K_p1", "K_p1", m.K_p1), num("ov-K_s", "K_s", m.K_s), num("ov-K_p2", "K_p2", m.K_p2),
-      num("ov-E_p1", "E_p1", m.E_p1), num("ov-E_p2", "E_p2", m.E_p2)),
+      num("ov-K_p1", "K_p1 (N/mm\u00b2)", m.K_p1), num("ov-K_s", "K_s (N/mm\u00b2)", m.K_s), num("ov-K_p2", "K_p2 (N/mm\u00b2)", m.K_p2),
+      num("ov-E_p1", "E_p1 (N/mm\u00b2)", m.E_p1), num("ov-E_p2", "E_p2 (N/mm\u00b2)", m.E_p2)),
     h("div", { class: "form-row" },
-      num("ov-a", "a (eq. 5)", s.a), num("ov-step", "Step (mm)", s.step_mm),
+      num("ov-a", "a (eq. 5)", s.a), num("ov-step", "Step (mm, empty: from the scan)", s.step_mm ?? ""),
       h("div", { class: "field" }, h("label", { for: "ov-rule" }, "Layer rule"), rule),
       h("button", { type: "submit" }, "Simulate with these values")),
     h("p", { class: "muted small" }, "Overrides apply to this simulation only; the stored plan is not changed."),
@@ -564,12 +563,60 @@ function overridesForm(plan, onRun) {
   form.addEventListener("submit", (ev) => {
     ev.preventDefault();
     const v = (id) => Number(document.getElementById(id).value);
+    const step = document.getElementById("ov-step").value.trim();
+    // Only the fields of this form: the server merges them into the plan's values.
     onRun({
       material: { K_p1: v("ov-K_p1"), K_s: v("ov-K_s"), K_p2: v("ov-K_p2"), E_p1: v("ov-E_p1"), E_p2: v("ov-E_p2") },
-      simulation: { ...s, a: v("ov-a"), step_mm: v("ov-step"), layer_rule: rule.value },
+      simulation: { a: v("ov-a"), step_mm: step === "" ? null : Number(step), layer_rule: rule.value },
     });
   });
   return h("details", { class: "section-gap" }, h("summary", {}, "What if: simulate with other material or model values"), form);
+}
+
+/** The safety verdict: a red banner with the reasons when the automatic stop cannot work. */
+function verdictBanner(sim, plan) {
+  const v = sim.safety;
+  if (!v) return null;
+  if (v.stop_feasible) {
+    const armed = plan.recognition.stop_at != null;
+    return h("p", { class: "msg ok", id: "safety-verdict" },
+      armed ? "The automatic stop can work on this path." : "No automatic stop is armed on this plan.");
+  }
+  return h("div", { class: "banner-danger", id: "safety-verdict", role: "alert" },
+    h("strong", {}, "Automatic stop NOT feasible \u2014 do not rely on it."),
+    h("ul", {}, v.reasons.map((r) => h("li", {}, r))),
+    h("p", { class: "small" }, "Live drilling and demo runs with this stop are refused. Re-plan the path, or set \u201cStop when\u201d to never."));
+}
+
+/** Predicted stop depth, margin to the far surface, and the layers, shown beside the plot. */
+function stopPanel(sim) {
+  const v = sim.safety || {};
+  const layers = sim.layers || [];
+  return h("div", { class: "stop-panel", id: "stop-panel" },
+    h("h3", {}, "Automatic stop"),
+    kvTable([
+      ["Predicted stop depth", h("span", { id: "stop-depth" }, `${fmt(v.stop_depth_mm, 2)} mm`)],
+      ["Margin to the far surface", h("span", { id: "stop-margin" }, `${fmt(v.margin_to_far_surface_mm, 2)} mm`)],
+      ["Step / window used", `${fmt(sim.step_mm, 3)} / ${fmt(sim.w_seg_mm, 3)} mm`],
+    ], { label: "automatic stop" }),
+    h("h3", { class: "section-gap" }, "Layers crossed"),
+    layers.length
+      ? table(
+          [{ label: "Layer" }, { label: "From (mm)", num: true }, { label: "To (mm)", num: true }, { label: "BV/TV", num: true }],
+          layers.map((la) => [
+            h("span", {}, h("span", { class: "swatch", style: `background: ${rgba(layerKind(la.kind).colour, 0.35)}` }), layerKind(la.kind).name),
+            fmt(la.start_mm, 2), fmt(la.end_mm, 2), fmt(la.bvtv, 2),
+          ]),
+          { rowAttrs: () => ({ class: "layer-row" }) },
+        )
+      : h("p", { class: "msg warn", id: "no-layers" }, "No bone layer was found along this path."),
+  );
+}
+
+function layerLegend() {
+  const m = meta();
+  const kinds = m ? m.layer_kinds : [];
+  return kinds.flatMap((k) => [h("span", { class: "swatch", style: `background: ${rgba(k.colour, 0.25)}` }), `${k.name} `]);
 }
 
 async function planView(root, ctx, planId) {
@@ -580,6 +627,8 @@ async function planView(root, ctx, planId) {
   const plotBox = h("div", { id: "force-plot-box" }, h("p", { class: "muted" }, "Simulating\u2026"));
   const keyBox = h("div", { id: "key-parameters" }, summary ? keyParameterTable(summary) : null);
   const warnBox = h("div", { id: "sim-warnings" });
+  const verdictBox = h("div", { id: "safety-box" });
+  const stopBox = h("div", { id: "stop-box" });
   const viewerUrl = `http://${location.hostname}:${VIEWER_PORT}/?plan=${encodeURIComponent(planId)}`;
 
   const simulate = async (overrides) => {
@@ -592,6 +641,8 @@ async function planView(root, ctx, planId) {
     }
     await drawForce(plotBox, sim, planId, ctx);
     clear(keyBox, keyParameterTable(sim));
+    clear(verdictBox, verdictBanner(sim, plan));
+    clear(stopBox, stopPanel(sim));
     clear(warnBox, (sim.warnings || []).map((w) => h("p", { class: "msg warn" }, w)));
     return performance.now() - t0;
   };
@@ -631,11 +682,10 @@ async function planView(root, ctx, planId) {
     msg,
     h("section", { class: "card", "aria-labelledby": "force-h" },
       h("h2", { id: "force-h" }, "Thrust force along the path"),
-      plotBox,
+      verdictBox,
+      h("div", { class: "plot-with-side" }, plotBox, stopBox),
       h("p", { class: "legend-note" },
-        h("span", { class: "swatch", style: "background: rgba(29,78,216,0.25)" }), "cortical 1 ",
-        h("span", { class: "swatch", style: "background: rgba(4,120,87,0.25)" }), "cancellous ",
-        h("span", { class: "swatch", style: "background: rgba(126,34,206,0.25)" }), "cortical 2 \u00b7 ",
+        ...layerLegend(), "\u00b7 ",
         "drag to zoom, double-click to reset; each threshold is drawn over the state it is tested in."),
       warnBox,
       overridesForm(plan, async (ov) => {
@@ -669,6 +719,7 @@ async function start() {
     .then((b) => (document.getElementById("server-version").textContent = `server ${b.version}`))
     .catch(() => {});
   await ensureToken();
+  await loadMeta().catch(() => {}); // names fall back to codes if the table cannot load
   window.addEventListener("hashchange", route);
   await route();
 }

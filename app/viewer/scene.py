@@ -15,35 +15,20 @@ from typing import Any
 import numpy as np
 import viser
 
+from services import labels
 from services.force import LAYER_AIR, LAYER_CANCELLOUS, LAYER_CORTICAL1, LAYER_CORTICAL2
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 
 RGB = tuple[int, int, int]
 
-LAYER_NAMES = {
-    LAYER_AIR: "air",
-    LAYER_CORTICAL1: "cortical 1",
-    LAYER_CANCELLOUS: "cancellous",
-    LAYER_CORTICAL2: "cortical 2",
-}
-LAYER_COLOURS: dict[int, RGB] = {
-    LAYER_AIR: (170, 176, 186),
-    LAYER_CORTICAL1: (40, 110, 220),
-    LAYER_CANCELLOUS: (40, 170, 90),
-    LAYER_CORTICAL2: (120, 60, 200),
-}
+LAYER_NAMES: dict[int, str] = {code: la.name for code, la in labels.LAYERS.items()}
+LAYER_COLOURS: dict[int, RGB] = {code: labels.rgb(la.colour) for code, la in labels.LAYERS.items()}
 UNSIMULATED_COLOUR: RGB = (235, 235, 240)
 """The path before it is simulated (or after it moved)."""
 
-STATE_COLOURS: dict[int, RGB] = {
-    1: (150, 150, 150),  # non-contact
-    2: LAYER_COLOURS[LAYER_CORTICAL1],
-    3: LAYER_COLOURS[LAYER_CANCELLOUS],
-    4: LAYER_COLOURS[LAYER_CORTICAL2],
-    5: (220, 40, 40),  # penetrated
-}
-STOP_COLOUR: RGB = (255, 0, 0)
+STATE_COLOURS: dict[int, RGB] = {code: labels.rgb(la.colour) for code, la in labels.STATES.items()}
+STOP_COLOUR: RGB = labels.rgb(labels.STOP_COLOUR)
 
 # Cloud colours by local density: porous (cancellous) dark red -> dense (cortical) ivory.
 _DENSITY_STOPS = np.array([0.0, 0.4, 0.8])

@@ -196,4 +196,26 @@ export function wsUrl(path) {
   return `${proto}//${location.host}${path}${sep}token=${encodeURIComponent(getToken() || "")}`;
 }
 
+let metaCache = null;
+
+/**
+ * Names and colours of the drilling states and layers, from GET /api/meta (one source on the
+ * server, services/labels.py). Loaded once; `meta()` returns it afterwards.
+ */
+export async function loadMeta() {
+  if (!metaCache) metaCache = await api("/api/meta");
+  return metaCache;
+}
+
+/** The loaded meta table (null before `loadMeta` has answered). */
+export function meta() {
+  return metaCache;
+}
+
+/** A state's name ("cortical 2") from the meta table. */
+export function stateName(code) {
+  const s = metaCache && metaCache.states.find((x) => x.code === Number(code));
+  return s ? s.name : String(code);
+}
+
 export { ensureToken };

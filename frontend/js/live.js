@@ -2,11 +2,10 @@
 // over the simulated curve, the recognized switch positions and, after the run, the accuracy
 // report. Fed by the watch websocket /api/plans/{id}/watch (hello, then ~30 state messages/s).
 
-import { api, wsUrl } from "./api.js";
+import { api, stateName, wsUrl } from "./api.js";
 import { liveDecor, liveFigure, plotlyReady } from "./plots.js";
 import { clear, fmt, fmtDate, fmtSigned, h, planName, say, table, toast } from "./ui.js";
 
-const STATES = { 1: "non-contact", 2: "cortical 1", 3: "cancellous", 4: "cortical 2", 5: "penetrated" };
 const SWITCH = [
   ["P_s2", "cortical 1 entered"],
   ["P_s3", "cancellous entered"],
@@ -92,7 +91,7 @@ export async function liveView(root, ctx, planId) {
     h("div", { class: "indicator-label" }, "Drilling state"),
     indState, indDetail, indReason,
   );
-  const steps = [1, 2, 3, 4, 5].map((s) => h("div", { class: "step", dataset: { state: String(s) } }, STATES[s]));
+  const steps = [1, 2, 3, 4, 5].map((s) => h("div", { class: "step", dataset: { state: String(s) } }, stateName(s)));
   const stepper = h("div", { class: "stepper", "aria-hidden": "true" }, steps);
   const vDepth = h("span", { id: "readout-depth" }, "\u2014");
   const vThrust = h("span", { id: "readout-thrust" }, "\u2014");
@@ -261,7 +260,7 @@ export async function liveView(root, ctx, planId) {
   const visited = new Set();
 
   const setIndicator = (msg) => {
-    const label = STATES[msg.state] || msg.state_name || "?";
+    const label = msg.state_name || stateName(msg.state);
     let cls;
     let big;
     let detail;

@@ -1,5 +1,8 @@
 // Plotly figures of the force-depth curve: layers shaded, B1..B4, thresholds, switch positions.
-// Only drawing here: every number comes from the server's simulation and run answers.
+// Only drawing here: every number comes from the server's simulation and run answers, every
+// layer name and colour from GET /api/meta.
+
+import { meta } from "./api.js";
 
 export const COLOURS = {
   force: "#0f172a",
@@ -13,11 +16,18 @@ export const COLOURS = {
   boundary: "#64748b",
 };
 
-const LAYERS = [
-  { name: "cortical 1", from: "B1", to: "B2", fill: "rgba(29, 78, 216, 0.10)" },
-  { name: "cancellous", from: "B2", to: "B3", fill: "rgba(4, 120, 87, 0.10)" },
-  { name: "cortical 2", from: "B3", to: "B4", fill: "rgba(126, 34, 206, 0.10)" },
-];
+/** `#rrggbb` at opacity `alpha` as a CSS rgba() colour. */
+export function rgba(hex, alpha) {
+  const n = parseInt(hex.slice(1), 16);
+  return `rgba(${(n >> 16) & 255}, ${(n >> 8) & 255}, ${n & 255}, ${alpha})`;
+}
+
+/** The meta entry of a layer kind ("cortical", "cancellous", "marrow"). */
+export function layerKind(kind) {
+  const m = meta();
+  const k = m && m.layer_kinds.find((x) => x.key === kind);
+  return k || { key: kind, name: kind, colour: "#94a3b8" };
+}
 const SWITCH = ["P_s2", "P_s3", "P_s4", "P_s5"];
 const THRESHOLDS = ["f_th1", "f_th2", "f_th3", "f_th4"];
 
@@ -45,17 +55,19 @@ function layerDecor(sim) {
   const b = sim.boundaries_mm || {};
   const shapes = [];
   const annotations = [];
-  for (const layer of LAYERS) {
-    const x0 = b[layer.from];
-    const x1 = b[layer.to];
+  for (const layer of sim.layers || []) {
+    const x0 = layer.start_mm;
+    const x1 = layer.end_mm;
     if (!finite(x0) || !finite(x1)) continue;
+    const kind = layerKind(layer.kind);
     shapes.push({
       type: "rect", xref: "x", yref: "paper", x0, x1, y0: 0, y1: 1,
-      fillcolor: layer.fill, line: { width: 0 }, layer: "below",
+      fillcolor: rgba(kind.colour, 0.12), line: { width: 0 }, layer: "below",
     });
+    const bv = finite(layer.bvtv) ? ` (BV/TV ${layer.bvtv.toFixed(2)})` : "";
     annotations.push({
       x: (x0 + x1) / 2, y: 0.995, xref: "x", yref: "paper", yanchor: "top", showarrow: false,
-      text: layer.name, font: { size: 12, color: "#334155" },
+      text: `${layer.kind}${bv}`, font: { size: 12, color: "#334155" },
     });
   }
   for (const name of ["B1", "B2", "B3", "B4"]) {

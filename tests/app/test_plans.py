@@ -1,0 +1,253 @@
+"""The application layer of plans (app/plans.py): field-by-field overrides, stored rows of the
+first format migrated on read, the safety verdict and the refusals it drives, GET /api/meta."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from app import plans, schemas
+from app.db import PlanRow, utcnow
+from app.store import new_id
+from app.viewer import scene
+from services import labels
+from services.recognizer import DrillState
+from tests.app.conftest import TOKEN
+
+PHANTOM_VOXEL_MM = 0.05  # PhantomSpec's default voxel: the point volume is its cube
+
+
+def _create(client: TestClient, scan: dict[str, Any], **fields: Any) -> dict[str, Any]:
+    path = scan["ground_truth"]["default_path"]
+    body = {"scan_id": scan["id"], "entry_mm": path["entry_mm"], "target_mm": path["target_mm"]}
+    r = client.post("/api/plans", json=body | fields)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _sim(client: TestClient, plan_id: str, body: dict[str, Any] | None = None) -> dict[str, Any]:
+    r = client.post(f"/api/plans/{plan_id}/simulate", json=body or {})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+# --- overrides -----------------------------------------------------------------------------
+
+
+def test_merge_changes_only_the_named_fields():
+    p = schemas.PlanParams(
+        entry_mm=[0, 0, 0],
+        target_mm=[0, 0, 5],
+        simulation=schemas.SimulationIn(step_mm=0.1, layer_rule="tip", w_seg_mm=0.4),
+        recognition=schemas.RecognitionIn(k1=0.6, stop_at=5),
+    )
+    o = schemas.SimulateIn.model_validate({"simulation": {"a": 0.4}, "recognition": {"k2": 0.2}})
+    m = plans.merge(p, o)
+    assert m.simulation.a == 0.4
+    assert (m.simulation.step_mm, m.simulation.layer_rule, m.simulation.w_seg_mm) == (
+        0.1,
+        "tip",
+        0.4,
+    )
+    assert (m.recognition.k1, m.recognition.k2, m.recognition.stop_at) == (0.6, 0.2, 5)
+    assert m.drill == p.drill
+    assert m.material == p.material
+    # null sent on purpose means "from the scan"
+    n = plans.merge(p, schemas.SimulateIn.model_validate({"simulation": {"step_mm": None}}))
+    assert n.simulation.step_mm is None
+    assert n.simulation.layer_rule == "tip"
+    assert plans.merge(p, None) is p
+
+
+def test_a_partial_simulation_override_keeps_the_plans_step_and_rule(client, phantom_scan):
+    """Issue 15: {"simulation": {"a": 0.4}} used to reset step 0.1 and the tip rule."""
+    plan = _create(client, phantom_scan, simulation={"step_mm": 0.1, "layer_rule": "tip"})
+    partial = _sim(client, plan["id"], {"simulation": {"a": 0.4}})
+    assert partial["step_mm"] == pytest.approx(0.1)
+    assert partial["layer_rule"] == "tip"
+    assert partial["a"] == pytest.approx(0.4)
+    full = _sim(client, plan["id"], {"simulation": {"a": 0.4, "step_mm": 0.1, "layer_rule": "tip"}})
+    np.testing.assert_allclose(partial["force_N"], full["force_N"], rtol=1e-12)
+    # and a different answer from the plan's own a = 0.5 (the override did something)
+    own = _sim(client, plan["id"])
+    assert own["a"] == pytest.approx(0.5)
+    assert max(own["force_N"]) != pytest.approx(max(partial["force_N"]), rel=1e-3)
+
+
+# --- the stored format and its migration ---------------------------------------------------
+
+
+def test_new_rows_are_stored_in_the_current_format(client, plan):
+    row = client.app.state.store.plan(plan["id"])  # type: ignore[attr-defined]
+    assert row.params["params_version"] == plans.PARAMS_VERSION
+    assert row.params["material"]["K_p1"] == pytest.approx(schemas.MaterialIn().K_p1)
+
+
+def test_a_first_format_row_is_migrated_to_k_area_and_simulates_the_same(
+    client, phantom_scan, plan
+):
+    """Per-point K 0.0049 N at a 0.05 mm voxel and 0.05 mm step is K_area 1.96 N/mm^2."""
+    store = client.app.state.store  # type: ignore[attr-defined]
+    path = phantom_scan["ground_truth"]["default_path"]
+    old_material = {"K_p1": 0.0049, "K_s": 0.0035, "K_p2": 0.0043, "E_p1": 0.1185, "E_p2": 0.3424}
+    old_params = {  # what the first format stored: every field explicit, K per point and step
+        "entry_mm": path["entry_mm"],
+        "target_mm": path["target_mm"],
+        "drill": schemas.DrillIn().model_dump(),
+        "simulation": {
+            "step_mm": 0.05,
+            "a": 0.5,
+            "layer_rule": "point",
+            "x_start_mm": -1.0,
+            "overrun_mm": 2.0,
+            "w_seg_mm": 0.3,
+        },
+        "material": old_material,
+        "recognition": schemas.RecognitionIn().model_dump(),
+    }
+    pid = new_id()
+    store.add_plan(
+        PlanRow(
+            id=pid,
+            scan_id=phantom_scan["id"],
+            name="first format",
+            created_at=utcnow(),
+            params=old_params,
+            simulation=None,
+        )
+    )
+    got = client.get(f"/api/plans/{pid}").json()
+    factor = 0.05 / PHANTOM_VOXEL_MM**3
+    for n in ("K_p1", "K_s", "K_p2"):
+        assert got["material"][n] == pytest.approx(old_material[n] * factor, rel=1e-12), n
+    assert got["material"]["E_p1"] == old_material["E_p1"]
+    assert got["simulation"]["step_mm"] == 0.05
+    assert got["material"]["K_p1"] == pytest.approx(1.96, rel=1e-9)
+    # the same forces as a plan made today with the K_area preset and the same step
+    now = _sim(client, plan["id"], {"simulation": {"step_mm": 0.05, "w_seg_mm": 0.3}})
+    np.testing.assert_allclose(_sim(client, pid)["force_N"], now["force_N"], rtol=1e-9)
+
+
+def test_a_version_1_export_is_migrated_on_import(client, phantom_scan, plan):
+    doc = client.get(f"/api/plans/{plan['id']}/export").json()
+    doc["version"] = 1
+    doc["plan"]["id"] = new_id()
+    doc["plan"]["simulation"] |= {"step_mm": 0.05, "w_seg_mm": 0.3}
+    doc["plan"]["material"] |= {"K_p1": 0.0049, "K_s": 0.0035, "K_p2": 0.0043}
+    r = client.post("/api/plans/import", json=doc)
+    assert r.status_code == 201, r.text
+    k = r.json()["material"]
+    np.testing.assert_allclose([k["K_p1"], k["K_s"], k["K_p2"]], [1.96, 1.40, 1.72], rtol=1e-9)
+    again = client.get(f"/api/plans/{doc['plan']['id']}/export").json()
+    assert again["version"] == 2
+
+
+def test_a_cloud_without_voxel_volume_gets_the_preset():
+    m = plans.migrate_material(
+        {"K_p1": 0.0049, "K_s": 0.0035, "K_p2": 0.0043, "E_p1": 0.2, "E_p2": 0.3},
+        step_mm=0.05,
+        point_volume_mm3=None,
+    )
+    preset = schemas.MaterialIn()
+    assert (m["K_p1"], m["K_s"], m["K_p2"]) == (preset.K_p1, preset.K_s, preset.K_p2)
+    assert (m["E_p1"], m["E_p2"]) == (0.2, 0.3)
+
+
+# --- the safety verdict --------------------------------------------------------------------
+
+
+def test_the_default_plan_has_a_feasible_stop_with_its_depth_and_margin(client, plan):
+    sim = _sim(client, plan["id"])
+    v = sim["safety"]
+    assert v["stop_feasible"] is True, v
+    assert v["reasons"] == []
+    # stop_at 4: the stop is where cortical 2 is entered, before the far surface
+    assert v["stop_depth_mm"] == pytest.approx(sim["predicted_switch_mm"]["P_s4"])
+    assert v["margin_to_far_surface_mm"] == pytest.approx(
+        sim["boundaries_mm"]["B4"] - v["stop_depth_mm"]
+    )
+    assert 0.5 < v["margin_to_far_surface_mm"] < 2.0  # the phantom's 1.5 mm second cortex
+    assert [la["kind"] for la in sim["layers"]] == ["cortical", "cancellous", "cortical"]
+    assert sim["layers"][0]["start_mm"] == pytest.approx(sim["boundaries_mm"]["B1"])
+    assert sim["layers"][-1]["end_mm"] == pytest.approx(sim["boundaries_mm"]["B4"])
+    assert sim["step_mm"] == pytest.approx(0.05)  # from the 0.05 mm voxels
+    if schemas.CORE_IN_K_AREA:  # the core reports the window it used (contract C1)
+        assert sim["w_seg_mm"] >= 0.3
+
+
+def test_a_path_that_misses_the_bone_is_not_feasible_and_cannot_be_armed(client, phantom_scan):
+    hi = phantom_scan["bounds_mm"][1]
+    beside = [hi[0] + 10.0, hi[1] + 10.0]
+    plan = _create(
+        client,
+        phantom_scan,
+        entry_mm=[*beside, 0.0],
+        target_mm=[*beside, 9.0],
+    )
+    sim = _sim(client, plan["id"])
+    v = sim["safety"]
+    assert v["stop_feasible"] is False
+    assert v["reasons"], v
+    assert v["stop_depth_mm"] is None
+    assert sim["layers"] == []
+    r = client.post(f"/api/plans/{plan['id']}/demo-run", json={"speed": 50})
+    assert r.status_code == 409
+    assert "automatic stop not feasible" in r.json()["detail"]
+    assert v["reasons"][0] in r.json()["detail"]
+    with (
+        pytest.raises(WebSocketDisconnect) as info,
+        client.websocket_connect(f"/api/plans/{plan['id']}/live?token={TOKEN}") as ws,
+    ):
+        ws.receive_json()
+    assert info.value.code == 4409
+    assert "automatic stop not feasible" in info.value.reason
+    assert client.get(f"/api/plans/{plan['id']}/runs").json() == []  # nothing was opened
+
+
+def test_thresholds_that_do_not_separate_refuse_the_stop_but_not_an_unarmed_run(
+    client, phantom_scan
+):
+    faint = {"K_p1": 0.02, "K_s": 0.02, "K_p2": 0.02, "E_p1": 0.001, "E_p2": 0.001}
+    armed = _create(client, phantom_scan, material=faint)
+    sim = _sim(client, armed["id"])
+    assert sim["thresholds"]["f_th2"] is not None
+    assert sim["thresholds"]["f_th2"] - sim["thresholds"]["f_th1"] < 0.5
+    assert sim["safety"]["stop_feasible"] is False
+    r = client.post(f"/api/plans/{armed['id']}/demo-run", json={"speed": 50})
+    assert r.status_code == 409, r.text
+    unarmed = _create(client, phantom_scan, material=faint, recognition={"stop_at": None})
+    assert _sim(client, unarmed["id"])["safety"]["stop_feasible"] is True
+    r = client.post(f"/api/plans/{unarmed['id']}/demo-run", json={"speed": 50})
+    assert r.status_code == 202, r.text
+
+
+# --- one table of names and colours --------------------------------------------------------
+
+
+def test_meta_serves_the_names_and_colours_the_recognizer_and_viewer_use(client):
+    r = client.get("/api/meta")
+    assert r.status_code == 200
+    m = r.json()
+    states = {s["code"]: s for s in m["states"]}
+    assert sorted(states) == [1, 2, 3, 4, 5]
+    for code, s in states.items():
+        assert s["name"] == DrillState(code).label  # the live messages' state_name
+        assert labels.rgb(s["colour"]) == scene.STATE_COLOURS[code]
+    layers = {la["code"]: la for la in m["layers"]}
+    for code, la in layers.items():
+        assert la["name"] == scene.LAYER_NAMES[code]
+        assert labels.rgb(la["colour"]) == scene.LAYER_COLOURS[code]
+    assert {k["key"] for k in m["layer_kinds"]} == {"cortical", "cancellous", "marrow"}
+    assert labels.rgb(m["stop_colour"]) == scene.STOP_COLOUR
+    assert "K_area" in m["units"]
+    assert client.get("/api/meta", headers={"Authorization": ""}).status_code == 401
+
+
+def test_rgb_refuses_a_malformed_colour():
+    assert labels.rgb("#0a0B10") == (10, 11, 16)
+    with pytest.raises(ValueError, match="rrggbb"):
+        labels.rgb("#fff")
