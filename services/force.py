@@ -1,6 +1,9 @@
 """Thrust force along a screw path (paper eqs. 1, 2, 3, 5), key parameters and thresholds (eq. 6).
 
-Spec sections 5 and 6 of ``drilling-model.md``.
+Spec sections 5, 6 and 11 of ``drilling-model.md``, in physical units: the points' weights are
+bone volume fractions, the profile is the swept BV/TV and the bone cross-section removed per
+mm of feed (mm^2), the material is ``K_area`` and ``E`` in N/mm^2. Nothing depends on how many
+points a voxel produced, so the same bone at another voxel size gives the same force.
 """
 
 from __future__ import annotations
@@ -14,20 +17,27 @@ import numpy as np
 from services.errors import InvalidParameters
 from services.geometry import Drill, ScrewPath
 from services.path import (
+    CORTICAL_BVTV,
     Boundaries,
     CloudIndex,
+    Layer,
+    NearPoints,
     SegmentationLevels,
+    bvtv_profile,
     density_profile,
+    layers_along,
     segment_layers,
 )
+from services.scan import PointCloud
 
 __all__ = [
     "KeyParameters",
+    "Layer",
     "Material",
     "SimulationResult",
     "Thresholds",
+    "default_step_mm",
     "key_parameters",
-    "material_from_k_area",
     "simulate",
     "thresholds_from_key",
 ]
@@ -35,16 +45,25 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Material:
-    """Per-layer material parameters (paper II.D; pig lamellar bone defaults).
+    """Per-layer material parameters in physical units (spec section 11).
 
-    ``K_*`` is the cutting energy *per point and per simulation step* (N per point, see spec
-    section 5), so its value is tied to the cloud's point density and to the step ``dx``;
-    ``E_*`` the elastic modulus of eq. 3 in N/mm^2.
+    ``K_*`` is the specific cutting energy ``K_area``: N of cutting force per mm^2 of bone
+    cross-section removed per mm of feed (N/mm^2), so ``F_c = 0.5 D sin(beta/2) K_area
+    A_removed`` does not depend on the voxel size or the step. ``E_*`` is the elastic modulus
+    of eq. 3 (N/mm^2).
+
+    Defaults (cortical 1 / cancellous / cortical 2): ``K_area = 1.96 / 1.40 / 1.72 N/mm^2``,
+    the paper's pig lamellar bone constants (Jin et al. 2016, K = 0.0049 / 0.0035 / 0.0043 N
+    per point per step, identified at 0.05 mm voxels and a 0.05 mm step) converted with
+    ``K_area = K dx / v_point``; ``E_p1 = 0.1185, E_p2 = 0.3424 N/mm^2`` from the same paper.
+    With a 3 mm, 118 deg twist drill (0.5 mm/s, 8000 rpm) they give about 9 N on solid
+    cortex, inside the 8-11 N measured on porcine femur cortex at comparable feed and speed
+    (J Healthc Eng 2020, 8817422, Table 6), and about 2 N in cancellous bone of BV/TV 0.3.
     """
 
-    K_p1: float = 0.0049
-    K_s: float = 0.0035
-    K_p2: float = 0.0043
+    K_p1: float = 1.96
+    K_s: float = 1.40
+    K_p2: float = 1.72
     E_p1: float = 0.1185
     E_p2: float = 0.3424
 
@@ -60,35 +79,39 @@ class Material:
     def as_tuple(self) -> tuple[float, float, float, float, float]:
         return (self.K_p1, self.K_s, self.K_p2, self.E_p1, self.E_p2)
 
-    def k_area(self, *, point_volume_mm3: float, step_mm: float) -> dict[str, float]:
-        """Resolution-independent cutting energies ``K_area = K dx / v_point`` (N/mm^2).
+    @classmethod
+    def from_per_point(
+        cls,
+        K_p1: float,
+        K_s: float,
+        K_p2: float,
+        E_p1: float = 0.1185,
+        E_p2: float = 0.3424,
+        *,
+        point_volume_mm3: float,
+        step_mm: float,
+    ) -> Material:
+        """Convert the old per-point, per-step K (N) to ``K_area = K dx / v_point`` (N/mm^2).
 
-        ``F_c = 0.5 A_removed K_area D sin(beta/2)`` with ``A_removed = v_point N / dx`` the
-        bone cross-section removed per unit feed (spec section 5).
+        For plans stored before spec section 11: their K was tied to their own cloud's
+        ``v_point`` (mm^3) and step ``dx`` (mm). E is unchanged.
         """
+        if not (
+            math.isfinite(point_volume_mm3)
+            and point_volume_mm3 > 0
+            and math.isfinite(step_mm)
+            and step_mm > 0
+        ):
+            raise InvalidParameters("point_volume_mm3 and step_mm must be finite and > 0")
         f = step_mm / point_volume_mm3
-        return {"K_p1": self.K_p1 * f, "K_s": self.K_s * f, "K_p2": self.K_p2 * f}
+        return cls(K_p1 * f, K_s * f, K_p2 * f, E_p1, E_p2)
 
-
-def material_from_k_area(
-    k_area: dict[str, float],
-    *,
-    point_volume_mm3: float,
-    step_mm: float,
-    E_p1: float = Material.E_p1,
-    E_p2: float = Material.E_p2,
-) -> Material:
-    """The per-point, per-step ``Material`` for a cloud and step, from ``K_area`` (N/mm^2)."""
-    if not (point_volume_mm3 > 0 and step_mm > 0):
-        raise InvalidParameters("point_volume_mm3 and step_mm must be > 0")
-    f = point_volume_mm3 / step_mm
-    return Material(
-        K_p1=k_area["K_p1"] * f,
-        K_s=k_area["K_s"] * f,
-        K_p2=k_area["K_p2"] * f,
-        E_p1=E_p1,
-        E_p2=E_p2,
-    )
+    def per_point(self, *, point_volume_mm3: float, step_mm: float) -> tuple[float, float, float]:
+        """The per-point, per-step K (N) of ``(K_p1, K_s, K_p2)`` for a cloud and step."""
+        if not (point_volume_mm3 > 0 and step_mm > 0):
+            raise InvalidParameters("point_volume_mm3 and step_mm must be > 0")
+        f = point_volume_mm3 / step_mm
+        return (self.K_p1 * f, self.K_s * f, self.K_p2 * f)
 
 
 @dataclass(frozen=True)
@@ -140,7 +163,7 @@ LAYER_AIR, LAYER_CORTICAL1, LAYER_CANCELLOUS, LAYER_CORTICAL2 = 0, 1, 2, 3
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """The simulated thrust along one path (spec section 5), sampled at tip depths ``depth_mm``.
+    """The simulated thrust along one path (spec sections 5 and 11), at tip depths ``depth_mm``.
 
     Attributes
     ----------
@@ -149,52 +172,81 @@ class SimulationResult:
     force_n : ndarray, shape (M,)
         Thrust ``F_t = a F_c + (1 - a) F_e`` (N), eq. 1.
     cutting_n, elastic_n : ndarray, shape (M,)
-        ``F_c`` (eq. 2) and ``F_e`` (eq. 3), before weighting by ``a``.
-    density_per_mm3 : ndarray, shape (M,)
-        Point density ``rho`` in the drill's cylinder, bins ``(x_i - dx/2, x_i + dx/2]`` by the
-        points' axial coordinate ``s`` (spec section 3).
+        ``F_c`` (eq. 2) and ``F_e`` (eq. 3) in N, before weighting by ``a``.
+    bvtv : ndarray, shape (M,)
+        Swept bone volume fraction in the drill's cylinder (0..1), bins ``(x_i - dx/2,
+        x_i + dx/2]`` by the points' axial coordinate ``s`` (spec section 11).
+    bvtv_smoothed : ndarray, shape (M,)
+        ``bvtv`` after the moving median of width ``w_seg_mm`` the layers are judged on.
     n_removed : ndarray, shape (M, 3)
-        Summed weight of points removed in step i (their ``x*`` in ``(x_{i-1}, x_i]``), split by
-        the layer each point lies in: cortical 1, cancellous, cortical 2.
+        Summed bone volume fraction of the points removed in step i (their ``x*`` in
+        ``(x_{i-1}, x_i]``), split by the layer each point lies in: cortical 1, cancellous
+        (or marrow, or trabecular bone without cortex), cortical 2. Depends on the voxel size;
+        ``area_removed_mm2`` does not.
+    area_removed_mm2 : ndarray, shape (M, 3)
+        ``A_removed = v_point n_removed / dx``: bone cross-section removed per mm of feed
+        (mm^2), per layer as ``n_removed``.
     indentation_mm : ndarray, shape (M,)
         ``d_i`` of eq. 5: depth of the tip into its cortical layer capped at ``h`` (0 elsewhere).
     tip_layer : ndarray, shape (M,), int8
-        Layer of the tip (LAYER_* codes).
+        Layer of the tip (LAYER_* codes); bone without a cortex counts as cancellous.
     boundaries : Boundaries
         ``B1..B4`` (spec section 4) and which were found.
+    layers : tuple of Layer
+        What the path crosses, in depth order (kind, start_mm, end_mm, mean BV/TV).
     key : KeyParameters
+        None for the values of a missing layer.
     thresholds : Thresholds or None
         Eq. 6 with ``k1, k2``; None when a key force is missing.
+    step_mm, w_seg_mm : float
+        Step and smoothing window used (mm), from the scan unless given.
+    voxel_extent_mm : float or None
+        The voxel's extent along the path direction ``sum_k |u_k| spacing_k`` (mm).
+    point_volume_mm3 : float
+        Volume one point stands for (mm^3), the cloud's or an estimate (see ``warnings``).
+    warnings : tuple of str
+        Plain sentences on missing or doubtful layers and on the scan.
     """
 
     depth_mm: np.ndarray
     force_n: np.ndarray
     cutting_n: np.ndarray
     elastic_n: np.ndarray
-    density_per_mm3: np.ndarray
+    bvtv: np.ndarray
+    bvtv_smoothed: np.ndarray
     n_removed: np.ndarray
+    area_removed_mm2: np.ndarray
     indentation_mm: np.ndarray
     tip_layer: np.ndarray
     boundaries: Boundaries
+    layers: tuple[Layer, ...]
     key: KeyParameters
     thresholds: Thresholds | None
     path: ScrewPath
     drill: Drill
     material: Material
     step_mm: float
+    w_seg_mm: float
     a: float
     k1: float
     k2: float
     layer_rule: Literal["point", "tip"]
-    point_volume_mm3: float | None
+    point_volume_mm3: float
+    voxel_extent_mm: float | None = None
+    levels: SegmentationLevels | None = None
     predicted_switch_mm: dict[str, float | None] | None = None
     warnings: tuple[str, ...] = field(default=())
 
 
-def _tip_layers(depth_mm: np.ndarray, b: Boundaries) -> np.ndarray:
-    """LAYER_* code of the tip at each depth; a missing far boundary means bone to the end."""
+def _tip_layers(depth_mm: np.ndarray, b: Boundaries, layers: tuple[Layer, ...]) -> np.ndarray:
+    """LAYER_* code of the tip at each depth; a missing far boundary means bone to the end.
+
+    Without a cortex (no B1), the tip counts as cancellous inside the layers found.
+    """
     layer = np.full(depth_mm.shape, LAYER_AIR, dtype=np.int8)
     if b.B1 is None:
+        for ly in layers:
+            layer[(depth_mm >= ly.start_mm) & (depth_mm < ly.end_mm)] = LAYER_CANCELLOUS
         return layer
     inf = np.inf
     b2 = b.B2 if b.B2 is not None else (b.B4 if b.B4 is not None else inf)
@@ -234,38 +286,159 @@ def key_parameters(
     )
 
 
+MIN_STEP_MM = 0.05
+"""Finest default step (mm); the scan's voxel extent along the path raises it (spec 11)."""
+MIN_W_SEG_MM = 0.3
+"""Narrowest default smoothing window (mm)."""
+
+
+def voxel_extent_mm(axis: np.ndarray, spacing_mm: tuple[float, float, float]) -> float:
+    """The voxel's extent along a unit direction: ``sum_k |u_k| spacing_k`` (mm)."""
+    return float(np.abs(np.asarray(axis, dtype=np.float64)) @ np.asarray(spacing_mm))
+
+
+def default_step_mm(path: ScrewPath, spacing_mm: tuple[float, float, float] | None) -> float:
+    """Spec section 11: ``max(0.05 mm, sum_k |u_k| spacing_k)``; 0.05 mm without a spacing."""
+    if spacing_mm is None:
+        return MIN_STEP_MM
+    return max(MIN_STEP_MM, voxel_extent_mm(path.axis, spacing_mm))
+
+
+def _cloud_spacing(cloud: PointCloud) -> tuple[float, float, float] | None:
+    """The cloud's voxel spacing (mm), or an isotropic one from its point volume, or None."""
+    spacing = getattr(cloud, "spacing_mm", None)
+    if spacing is not None:
+        return (float(spacing[0]), float(spacing[1]), float(spacing[2]))
+    pv = cloud.point_volume_mm3
+    if pv is not None and pv > 0:
+        side = float(pv) ** (1.0 / 3.0)
+        return (side, side, side)
+    return None
+
+
+def _estimated_point_volume(
+    near: NearPoints, depth_mm: np.ndarray, *, radius_mm: float, step_mm: float
+) -> float:
+    """For a cloud that does not state its point volume: take its densest stretch (99th
+    percentile of the point density along the path, per mm^3) as solid bone (mm^3)."""
+    rho = density_profile(near, depth_mm, radius_mm=radius_mm, step_mm=step_mm)
+    top = float(np.percentile(rho, 99)) if rho.size else 0.0
+    return 1.0 / top if top > 0 else 1.0
+
+
+def _layer_words(layers: tuple[Layer, ...]) -> str:
+    if not layers:
+        return "no bone"
+    return ", ".join(f"{ly.kind} {ly.start_mm:.2f}-{ly.end_mm:.2f} mm" for ly in layers)
+
+
+def _warnings(
+    *,
+    boundaries: Boundaries,
+    layers: tuple[Layer, ...],
+    smoothed: np.ndarray,
+    cortical_level: float,
+    step_mm: float,
+    step_given: bool,
+    extent: float | None,
+    pv_estimated: bool,
+) -> list[str]:
+    out: list[str] = []
+    b = boundaries
+    if pv_estimated:
+        out.append(
+            "The point cloud does not say what volume one point stands for: its densest "
+            "stretch along this path was taken as solid bone, so forces and layers are only "
+            "as good as that guess."
+        )
+    if step_given and extent is not None and step_mm < 0.999 * extent:
+        out.append(
+            f"The step {step_mm:g} mm is finer than the voxel along the path ({extent:.3g} mm): "
+            "the profile aliases voxel layers into spikes; leave the step unset to use the "
+            "scan's."
+        )
+    peak = float(smoothed.max()) if smoothed.size else 0.0
+    if not layers:
+        out.append(
+            "The path does not meet bone: the bone volume fraction in the drill's path stays "
+            f"below 0.05 (at most {peak:.2f})."
+        )
+        return out
+    if b.B1 is None:
+        out.append(
+            "No cortical bone along this path: the bone volume fraction never reaches the "
+            f"cortical level {cortical_level:g} (at most {peak:.2f}); the path crosses "
+            f"{_layer_words(layers)}. There are no cortices, no layer boundaries B1-B4 and no "
+            "peak forces, so there is no layer to stop at."
+        )
+        return out
+    if b.B2 is None and b.B4 is not None:
+        out.append(
+            "Only one solid plate of bone along this path (no cancellous bone or canal "
+            "behind it): B2 and B3 are not defined."
+        )
+    elif b.B2 is not None and b.B3 is None:
+        out.append(
+            "Only one cortex along this path: after it the path stays in cancellous bone or a "
+            "marrow canal to its end (or the far cortex is too thin or porous to reach the "
+            f"cortical level {cortical_level:g}). There is no second cortex (B3, B4) to stop at."
+        )
+    elif b.B2 is None and b.B4 is None:
+        out.append("The path ends inside the first cortex: lengthen it to reach what lies behind.")
+    if b.B3 is not None and b.B4 is None:
+        out.append(
+            "The path ends inside the second cortex: its far surface (B4) is not reached, "
+            "so the margin to it is unknown; lengthen the path."
+        )
+    for ly in layers:
+        if ly.kind == "cortical" and extent is not None and ly.thickness_mm < 2 * extent:
+            out.append(
+                f"The cortex at {ly.start_mm:.2f}-{ly.end_mm:.2f} mm is {ly.thickness_mm:.2f} mm "
+                f"thick, less than two voxels along the path ({extent:.2f} mm each): the scan is "
+                "too coarse to place its boundaries reliably."
+            )
+        if ly.kind == "cortical" and ly.bvtv < cortical_level:
+            out.append(
+                f"The cortex at {ly.start_mm:.2f}-{ly.end_mm:.2f} mm is porous (mean bone "
+                f"volume fraction {ly.bvtv:.2f}, below {cortical_level:g}): doubtful as cortex."
+            )
+    return out
+
+
 def simulate(
     index: CloudIndex,
     path: ScrewPath,
     *,
     drill: Drill | None = None,
     material: Material | None = None,
-    step_mm: float = 0.05,
+    step_mm: float | None = None,
     a: float = 0.5,
     layer_rule: Literal["point", "tip"] = "point",
     k1: float = 0.5,
     k2: float = 0.3,
     x_start_mm: float = -1.0,
     overrun_mm: float = 2.0,
-    w_seg_mm: float = 0.3,
+    w_seg_mm: float | None = None,
     levels: SegmentationLevels | None = None,
     point_volume_mm3: float | None = None,
+    spacing_mm: tuple[float, float, float] | None = None,
 ) -> SimulationResult:
-    """Simulate the thrust force along ``path`` (paper eqs. 1, 2, 3, 5; spec section 5).
+    """Simulate the thrust force along ``path`` (paper eqs. 1, 2, 3, 5; spec sections 5, 11).
 
     Parameters
     ----------
     index : CloudIndex
-        The scan's point cloud, indexed once.
+        The scan's point cloud (weights = bone volume fractions), indexed once.
     path : ScrewPath
         Entry and target in the image frame (mm).
     drill : Drill, optional
         Diameter ``D``, vertex angle ``beta``, feed.
     material : Material, optional
-        ``K`` (N per point per step) and ``E`` per layer; the paper's values by default.
-    step_mm : float
-        Simulation step ``dx`` (mm). A step finer than the point spacing aliases the voxel
-        layers into spikes of the density profile; the result then carries a warning.
+        ``K_area`` (N/mm^2) and ``E`` (N/mm^2) per layer; :class:`Material` defaults.
+    step_mm : float, optional
+        Simulation step ``dx`` (mm). None: from the scan, ``max(0.05, sum_k |u_k|
+        spacing_k)``. A step finer than the voxel along the path aliases voxel layers into
+        spikes; the result then carries a warning.
     a : float
         Ratio of eq. 1, in (0, 1).
     layer_rule : {"point", "tip"}
@@ -274,29 +447,46 @@ def simulate(
     k1, k2 : float
         Ratios of eq. 6.
     x_start_mm, overrun_mm : float
-        Depth range: from ``x_start_mm`` to the path's end plus ``overrun_mm``.
-    w_seg_mm, levels
-        Segmentation options (spec section 4).
+        Depth range: from ``x_start_mm`` to the path's end plus ``overrun_mm`` (mm).
+    w_seg_mm : float, optional
+        Segmentation window (mm). None: ``max(0.3, 2 x`` the voxel extent along the path``)``.
+    levels : SegmentationLevels, optional
+        BV/TV levels of the segmentation (cortical level default 0.6).
     point_volume_mm3 : float, optional
-        Volume one point stands for; defaults to the cloud's.
+        Volume one point stands for (mm^3); defaults to the cloud's, else estimated from the
+        point spacing (with a warning).
+    spacing_mm : (float, float, float), optional
+        Voxel spacing for the defaults; defaults to the cloud's.
 
     Returns
     -------
     SimulationResult
         ``F_t,i = a F_c,i + (1 - a) F_e,i`` with
-        ``F_c,i = 0.5 D sin(beta/2) sum_layers K_layer N_layer,i`` (eq. 2) and
-        ``F_e,i = (pi/2) E d_i^2 tan(beta/2)`` (eqs. 3 and 5) in the cortical layers.
+        ``F_c,i = 0.5 D sin(beta/2) sum_layers K_area,layer A_removed,layer,i`` (eq. 2 in
+        physical units) and ``F_e,i = (pi/2) E d_i^2 tan(beta/2)`` (eqs. 3 and 5) in the
+        cortical layers.
     """
     drill = drill or Drill()
     material = material or Material()
-    if not (math.isfinite(step_mm) and 0 < step_mm <= 1.0):
-        raise InvalidParameters(f"step_mm must lie in (0, 1] mm, got {step_mm!r}")
     if not (math.isfinite(a) and 0 < a < 1):
         raise InvalidParameters(f"a must lie in (0, 1), got {a!r}")
     if layer_rule not in ("point", "tip"):
         raise InvalidParameters(f"layer_rule must be 'point' or 'tip', got {layer_rule!r}")
     if not (math.isfinite(x_start_mm) and math.isfinite(overrun_mm) and overrun_mm >= 0):
         raise InvalidParameters("x_start_mm must be finite and overrun_mm >= 0")
+    if point_volume_mm3 is not None and not (
+        math.isfinite(point_volume_mm3) and point_volume_mm3 > 0
+    ):
+        raise InvalidParameters(f"point_volume_mm3 must be > 0, got {point_volume_mm3!r}")
+    spacing = spacing_mm if spacing_mm is not None else _cloud_spacing(index.cloud)
+    extent = voxel_extent_mm(path.axis, spacing) if spacing is not None else None
+    step_given = step_mm is not None
+    if step_mm is None:
+        step_mm = default_step_mm(path, spacing)
+    if not (math.isfinite(step_mm) and 0 < step_mm <= 5.0):
+        raise InvalidParameters(f"step_mm must lie in (0, 5] mm, got {step_mm!r}")
+    if w_seg_mm is None:
+        w_seg_mm = max(MIN_W_SEG_MM, 2 * extent) if extent is not None else MIN_W_SEG_MM
     x_end = path.length_mm + overrun_mm
     if x_end <= x_start_mm:
         raise InvalidParameters("x_start_mm must lie before the path's end plus overrun")
@@ -311,9 +501,15 @@ def simulate(
     near = index.points_in_cylinder(
         path, radius_mm=radius, s_range_mm=(x_start_mm - h - step_mm, float(depth[-1]))
     )
-    rho = density_profile(near, depth, radius_mm=radius, step_mm=step_mm)
-    boundaries, _, _ = segment_layers(depth, rho, w_seg_mm=w_seg_mm, levels=levels)
-    tip_layer = _tip_layers(depth, boundaries)
+    pv = point_volume_mm3 if point_volume_mm3 is not None else index.cloud.point_volume_mm3
+    pv_estimated = pv is None
+    if pv is None:
+        pv = _estimated_point_volume(near, depth, radius_mm=radius, step_mm=step_mm)
+    pv = float(pv)
+    bvtv = bvtv_profile(near, depth, radius_mm=radius, step_mm=step_mm, point_volume_mm3=pv)
+    boundaries, smooth, used = segment_layers(depth, bvtv, w_seg_mm=w_seg_mm, levels=levels)
+    layers = layers_along(depth, smooth, boundaries, w_seg_mm=w_seg_mm)
+    tip_layer = _tip_layers(depth, boundaries, layers)
 
     # Removed in step i: the cone's surface at radius r trails the tip by r / tan(beta/2).
     # step index + 1 in [0, m + 1]: slot 0 holds points removed before the first step and
@@ -325,22 +521,27 @@ def simulate(
     x_star *= inv
     x_star -= np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
     slot = np.clip(np.ceil(x_star), -1, m).astype(np.int64) + 1
-    b2 = boundaries.B2 if boundaries.B2 is not None else np.inf
-    b3 = boundaries.B3 if boundaries.B3 is not None else np.inf
-    # 0 cortical 1, 1 cancellous, 2 cortical 2: how many of B2, B3 lie at or before s
-    point_layer = (near.s_mm >= b2).view(np.int8) + (near.s_mm >= b3).view(np.int8)
+    if boundaries.B1 is None:
+        # no cortex: every removed point is cancellous bone (or marrow)
+        point_layer = np.ones(near.s_mm.shape, dtype=np.int8)
+    else:
+        b2 = boundaries.B2 if boundaries.B2 is not None else np.inf
+        b3 = boundaries.B3 if boundaries.B3 is not None else np.inf
+        # 0 cortical 1, 1 cancellous, 2 cortical 2: how many of B2, B3 lie at or before s
+        point_layer = (near.s_mm >= b2).view(np.int8) + (near.s_mm >= b3).view(np.int8)
     slot *= 3
     slot += point_layer
     flat = np.bincount(slot, weights=near.weights, minlength=3 * (m + 2))[3 : 3 * (m + 1)]
     n_removed = flat.reshape(m, 3).astype(np.float64)
+    area = n_removed * (pv / step_mm)
 
     cut_coef = 0.5 * drill.diameter_mm * math.sin(half)
     if layer_rule == "point":
         k_vec = np.array([material.K_p1, material.K_s, material.K_p2])
-        cutting = cut_coef * (n_removed @ k_vec)
+        cutting = cut_coef * (area @ k_vec)
     else:
         k_tip = np.array([0.0, material.K_p1, material.K_s, material.K_p2])[tip_layer]
-        cutting = cut_coef * n_removed.sum(axis=1) * k_tip
+        cutting = cut_coef * area.sum(axis=1) * k_tip
 
     indentation = np.zeros(m)
     e_mod = np.zeros(m)
@@ -356,36 +557,43 @@ def simulate(
     force = a * cutting + (1 - a) * elastic
 
     key = key_parameters(depth, force, tip_layer, boundaries)
-    pv = point_volume_mm3 if point_volume_mm3 is not None else index.cloud.point_volume_mm3
-    warnings: list[str] = []
-    if pv is not None and step_mm < 0.999 * pv ** (1 / 3):
-        warnings.append(
-            f"step {step_mm:g} mm is finer than the point spacing {pv ** (1 / 3):.3g} mm: "
-            "the density profile aliases voxel layers into spikes"
-        )
-    if len(boundaries.found) < 4:
-        missing = [n for n in ("B1", "B2", "B3", "B4") if n not in boundaries.found]
-        warnings.append("boundaries not found along the path: " + ", ".join(missing))
+    cortical_level = used.cortical if used.cortical is not None else CORTICAL_BVTV
+    warnings = _warnings(
+        boundaries=boundaries,
+        layers=layers,
+        smoothed=smooth,
+        cortical_level=cortical_level,
+        step_mm=step_mm,
+        step_given=step_given,
+        extent=extent,
+        pv_estimated=pv_estimated,
+    )
     return SimulationResult(
         depth_mm=depth,
         force_n=force,
         cutting_n=cutting,
         elastic_n=elastic,
-        density_per_mm3=rho,
+        bvtv=bvtv,
+        bvtv_smoothed=smooth,
         n_removed=n_removed,
+        area_removed_mm2=area,
         indentation_mm=indentation,
         tip_layer=tip_layer,
         boundaries=boundaries,
+        layers=layers,
         key=key,
         thresholds=thresholds_from_key(key, k1=k1, k2=k2),
         path=path,
         drill=drill,
         material=material,
-        step_mm=step_mm,
+        step_mm=float(step_mm),
+        w_seg_mm=float(w_seg_mm),
         a=a,
         k1=k1,
         k2=k2,
         layer_rule=layer_rule,
         point_volume_mm3=pv,
+        voxel_extent_mm=extent,
+        levels=used,
         warnings=tuple(warnings),
     )

@@ -3,10 +3,11 @@
 Spec section 7 of ``drilling-model.md``. With the ratio ``a`` of eq. 1 fixed, the simulated
 thrust is linear in the five parameters ``(K_p1, K_s, K_p2, E_p1, E_p2)``::
 
-    F = a 0.5 D sin(beta/2) (K_p1 N1 + K_s Ns + K_p2 N2)                 (point rule)
+    F = a 0.5 D sin(beta/2) (K_p1 A1 + K_s As + K_p2 A2)                 (point rule)
       + (1 - a) (pi/2) tan(beta/2) d^2 (E_p1 [tip in c1] + E_p2 [tip in c2])
 
-with ``N*`` the points removed per step in each layer (``SimulationResult.n_removed``) and ``d``
+with ``K`` the ``K_area`` (N/mm^2), ``A*`` the bone cross-section removed per mm of feed in each
+layer (mm^2, ``SimulationResult.area_removed_mm2``: spec section 11) and ``d``
 the indentation (``SimulationResult.indentation_mm``). Under the tip rule the K of the tip's
 layer multiplies the total N, so the K columns are ``N_total [tip in layer]``. These five
 *design columns* depend only on the cloud, the path and the drill, not on the material, so a
@@ -170,7 +171,7 @@ def _grid_design(result: SimulationResult, layer_rule: Literal["point", "tip"]) 
     half = drill.half_angle_rad
     cut = result.a * 0.5 * drill.diameter_mm * math.sin(half)
     elastic = (1.0 - result.a) * (math.pi / 2) * math.tan(half)
-    n = np.asarray(result.n_removed, dtype=np.float64)
+    n = np.asarray(result.area_removed_mm2, dtype=np.float64)
     tip = np.asarray(result.tip_layer)
     d2 = np.asarray(result.indentation_mm, dtype=np.float64) ** 2
     g = np.zeros((n.shape[0], 5))
@@ -288,22 +289,12 @@ def _normalise_inputs(
 
 
 def _check_compatible(results: list[SimulationResult]) -> None:
-    """One material for several paths needs one ``a`` and one step (K is per point per step)."""
+    """One material for several paths needs one ``a`` (K_area and E carry across voxel sizes
+    and steps, spec section 11)."""
     first = results[0]
     for k, r in enumerate(results[1:], start=1):
         if not math.isclose(r.a, first.a, rel_tol=1e-12):
             raise InvalidParameters(f"result {k} has a={r.a:g} but result 0 has a={first.a:g}")
-        if not math.isclose(r.step_mm, first.step_mm, rel_tol=1e-9):
-            raise InvalidParameters(
-                f"result {k} has step_mm={r.step_mm:g} but result 0 has {first.step_mm:g}: "
-                "K is per point and per step, so the curves must share the step"
-            )
-        pv, pv0 = r.point_volume_mm3, first.point_volume_mm3
-        if pv is not None and pv0 is not None and not math.isclose(pv, pv0, rel_tol=1e-6):
-            raise InvalidParameters(
-                f"result {k} has point_volume_mm3={pv:g} but result 0 has {pv0:g}: "
-                "K is per point, so the clouds must share the point volume"
-            )
 
 
 def _layer_stats(residual: np.ndarray, measured: np.ndarray) -> tuple[float | None, float | None]:

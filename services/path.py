@@ -1,6 +1,10 @@
-"""Points near a screw path, the density profile along it and the layer boundaries.
+"""Points near a screw path, the bone volume fraction profile along it and its layers.
 
-Spec sections 3 and 4 of ``drilling-model.md``.
+Spec sections 3, 4 and 11 of ``drilling-model.md``: the profile is the swept bone volume
+fraction ``bvtv`` (0..1, independent of the voxel size), the boundaries follow section 4's
+half-maximum rules applied to it, and a layer is cortical only where the smoothed ``bvtv``
+reaches the cortical level (default 0.6: compact bone has a porosity of a few to ~15 %,
+trabecular bone a BV/TV of about 0.05-0.4).
 
 The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
 a cell are one contiguous slice. A cylinder query visits only the cells the cylinder can
@@ -14,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy import ndimage
@@ -23,13 +28,49 @@ from services.geometry import ScrewPath, orthonormal_frame
 from services.scan import PointCloud, otsu_threshold
 
 __all__ = [
+    "CORTICAL_BVTV",
     "Boundaries",
     "CloudIndex",
+    "Layer",
+    "LayerKind",
     "NearPoints",
     "SegmentationLevels",
+    "bvtv_profile",
     "density_profile",
+    "layers_along",
     "segment_layers",
 ]
+
+CORTICAL_BVTV = 0.6
+"""Default cortical level of the smoothed BV/TV (spec section 11)."""
+BONE_BVTV = 0.05
+"""Smoothed BV/TV at or above which a non-cortical stretch counts as bone (not air)."""
+MARROW_BVTV = 0.05
+"""Mean BV/TV below which a non-cortical stretch inside the bone is a marrow canal."""
+
+LayerKind = Literal["cortical", "cancellous", "marrow"]
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One layer the path crosses: its kind, depth range (mm) and mean swept BV/TV (0..1)."""
+
+    kind: LayerKind
+    start_mm: float
+    end_mm: float
+    bvtv: float
+
+    @property
+    def thickness_mm(self) -> float:
+        return self.end_mm - self.start_mm
+
+    def as_dict(self) -> dict[str, float | str]:
+        return {
+            "kind": self.kind,
+            "start_mm": self.start_mm,
+            "end_mm": self.end_mm,
+            "bvtv": self.bvtv,
+        }
 
 
 @dataclass(frozen=True)
@@ -235,7 +276,10 @@ _FINE_BINS = 8
 def density_profile(
     near: NearPoints, depth_mm: np.ndarray, *, radius_mm: float, step_mm: float
 ) -> np.ndarray:
-    """Points per mm^3 inside the drill's cylinder, binned along the path (spec section 3).
+    """Weight per mm^3 inside the drill's cylinder, binned along the path (spec section 3).
+
+    With bone volume fractions as weights, ``density_profile * v_point`` is the swept BV/TV
+    (see :func:`bvtv_profile`).
 
     Parameters
     ----------
@@ -277,13 +321,50 @@ def density_profile(
     return counts[:m] / (math.pi * radius_mm**2 * step_mm)
 
 
+def bvtv_profile(
+    near: NearPoints,
+    depth_mm: np.ndarray,
+    *,
+    radius_mm: float,
+    step_mm: float,
+    point_volume_mm3: float,
+) -> np.ndarray:
+    """Swept bone volume fraction along the path (spec section 11), 0..1 for a calibrated scan.
+
+    ``bvtv_i = v_point * sum(phi in the bin of x_i) / (pi r^2 dx)``: the bone volume in the
+    drill's cylinder over the slice ``dx`` divided by the slice's volume. It does not depend on
+    the voxel size (a voxel twice as large holds twice the bone and counts once).
+
+    Parameters
+    ----------
+    near : NearPoints
+        Points of the cylinder, weights = bone volume fractions (None = 1).
+    depth_mm : ndarray, shape (M,)
+        Bin centres, evenly spaced by ``step_mm`` (mm).
+    radius_mm, step_mm : float
+        Drill radius and step (mm).
+    point_volume_mm3 : float
+        Volume one point stands for (mm^3).
+    """
+    if not (math.isfinite(point_volume_mm3) and point_volume_mm3 > 0):
+        raise InvalidParameters(f"point_volume_mm3 must be > 0, got {point_volume_mm3!r}")
+    rho = density_profile(near, depth_mm, radius_mm=radius_mm, step_mm=step_mm)
+    return rho * point_volume_mm3
+
+
 @dataclass(frozen=True)
 class SegmentationLevels:
-    """Density levels of spec section 4 (points per mm^3); None means the default rule."""
+    """BV/TV levels of spec sections 4 and 11 (0..1); None means the default rule.
+
+    ``rho_max``: the cortical plateau (99th percentile of the smoothed profile); ``surface``:
+    the half-maximum surface level; ``rho_cort``: the dense/porous split (Otsu); ``cortical``:
+    the level a layer must reach to be cortical (default :data:`CORTICAL_BVTV`).
+    """
 
     rho_max: float | None = None
     surface: float | None = None
     rho_cort: float | None = None
+    cortical: float | None = None
 
 
 def _crossing(x: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
@@ -306,6 +387,16 @@ def _first_run(mask: np.ndarray, start: int, min_len: int) -> int | None:
     return None if hits.size == 0 else start + int(hits[0])
 
 
+def _smoothed(depth_mm: np.ndarray, profile: np.ndarray, w_seg_mm: float) -> tuple[np.ndarray, int]:
+    step = float(depth_mm[1] - depth_mm[0]) if depth_mm.size > 1 else 1.0
+    if not (math.isfinite(w_seg_mm) and w_seg_mm > 0):
+        raise InvalidParameters(f"w_seg_mm must be > 0, got {w_seg_mm!r}")
+    n_win = max(1, round(w_seg_mm / step))
+    size = n_win if n_win % 2 == 1 else n_win + 1
+    smooth = ndimage.median_filter(np.asarray(profile, dtype=np.float64), size=size, mode="nearest")
+    return smooth, n_win
+
+
 def segment_layers(
     depth_mm: np.ndarray,
     density: np.ndarray,
@@ -313,38 +404,40 @@ def segment_layers(
     w_seg_mm: float = 0.3,
     levels: SegmentationLevels | None = None,
 ) -> tuple[Boundaries, np.ndarray, SegmentationLevels]:
-    """Layer boundaries ``B1..B4`` from a density profile (spec section 4).
+    """Cortical boundaries ``B1..B4`` from a BV/TV profile (spec sections 4 and 11).
 
     Parameters
     ----------
     depth_mm : ndarray, shape (M,)
-        Evenly spaced depths.
+        Evenly spaced depths (mm).
     density : ndarray, shape (M,)
-        ``rho`` (points per mm^3).
+        Swept BV/TV (0..1), see :func:`bvtv_profile`.
     w_seg_mm : float
         Width of the centred moving median and the minimum run for B2/B3 (mm).
     levels : SegmentationLevels, optional
-        Overrides of ``rho_max``, the surface level and ``rho_cort``.
+        Overrides of the plateau, surface, dense/porous and cortical levels.
 
     Returns
     -------
     boundaries : Boundaries
-        Depths are interpolated linearly between samples; missing ones are None.
+        Depths are interpolated linearly between samples; missing ones are None. No
+        boundary at all when the smoothed profile never reaches the cortical level (bone
+        without a cortex: trabecular bone, a marrow canal); B3/B4 are None when the second
+        dense run does not reach it either.
     smoothed : ndarray, shape (M,)
         The median-smoothed profile.
     used : SegmentationLevels
         The levels actually used.
     """
-    step = float(depth_mm[1] - depth_mm[0]) if depth_mm.size > 1 else 1.0
-    if not (math.isfinite(w_seg_mm) and w_seg_mm > 0):
-        raise InvalidParameters(f"w_seg_mm must be > 0, got {w_seg_mm!r}")
-    n_win = max(1, round(w_seg_mm / step))
-    size = n_win if n_win % 2 == 1 else n_win + 1
-    smooth = ndimage.median_filter(np.asarray(density, dtype=np.float64), size=size, mode="nearest")
+    smooth, n_win = _smoothed(depth_mm, density, w_seg_mm)
     lv = levels or SegmentationLevels()
+    cortical = lv.cortical if lv.cortical is not None else CORTICAL_BVTV
+    if not (math.isfinite(cortical) and cortical > 0):
+        raise InvalidParameters(f"the cortical level must be > 0, got {cortical!r}")
+    none = Boundaries(None, None, None, None)
     rho_max = lv.rho_max if lv.rho_max is not None else float(np.percentile(smooth, 99))
-    if rho_max <= 0:
-        return Boundaries(None, None, None, None), smooth, SegmentationLevels(rho_max, None, None)
+    if rho_max <= 0 or smooth.max() < cortical:
+        return none, smooth, SegmentationLevels(rho_max, None, None, cortical)
     surface = lv.surface if lv.surface is not None else rho_max / 2
     if lv.rho_cort is not None:
         rho_cort = lv.rho_cort
@@ -352,34 +445,108 @@ def segment_layers(
         above = smooth[smooth > 0.05 * rho_max]
         distinct = above.size > 1 and above.min() < above.max()
         rho_cort = otsu_threshold(above) if distinct else surface
-    used = SegmentationLevels(rho_max=rho_max, surface=surface, rho_cort=rho_cort)
-
-    at_surface = np.flatnonzero(smooth >= surface)
-    if at_surface.size == 0:
-        return Boundaries(None, None, None, None), smooth, used
-    i1, i4 = int(at_surface[0]), int(at_surface[-1])
-    b1 = _crossing(depth_mm, smooth, i1, surface)
-    b4 = (
-        None
-        if i4 == smooth.size - 1
-        else _crossing(depth_mm, smooth, i4 + 1, surface)  # last sample at or above, then below
+        rho_cort = min(rho_cort, cortical)
+    used = SegmentationLevels(
+        rho_max=rho_max, surface=surface, rho_cort=rho_cort, cortical=cortical
     )
 
-    b2 = b3 = None
+    # the first cortex: the first dense run that reaches the cortical level
     dense = smooth >= rho_cort
-    reached = np.flatnonzero(dense[i1:])
-    i2 = _first_run(~dense, i1 + int(reached[0]), n_win) if reached.size else None
+    solid = np.flatnonzero(smooth >= cortical)
+    i_solid = int(solid[0])
+    before = np.flatnonzero(smooth[: i_solid + 1] < surface)
+    i1 = int(before[-1]) + 1 if before.size else 0
+    b1 = _crossing(depth_mm, smooth, i1, surface)
+    at_surface = np.flatnonzero(smooth >= surface)
+    i4 = int(at_surface[-1])
+    b4 = None if i4 == smooth.size - 1 else _crossing(depth_mm, smooth, i4 + 1, surface)
+
+    b2 = b3 = None
+    i2 = _first_run(~dense, i_solid, n_win)
     if i2 is not None:
         i3 = _first_run(dense, i2, n_win)
+        end3 = None
         if i3 is not None:
-            # a dense run follows: what lies between is cancellous bone (or a marrow canal)
+            gap = _first_run(~dense, i3, n_win)
+            end3 = gap if gap is not None else smooth.size
+        if i3 is not None and end3 is not None and smooth[i3:end3].max() >= cortical:
+            # a second cortex follows: what lies between is cancellous bone or a marrow canal
             b2 = _crossing(depth_mm, smooth, i2, rho_cort)
             b3 = _crossing(depth_mm, smooth, i3, rho_cort)
             if i4 < i3:
                 b4 = None
-        elif smooth[i2:].mean() >= 0.05 * rho_max:
+        elif smooth[i2:].max() >= BONE_BVTV and smooth[i2:].mean() >= 0.05 * rho_max:
             # bone, but no second cortex: cancellous to the end (or out through it)
             b2 = _crossing(depth_mm, smooth, i2, rho_cort)
             b4 = None
-        # else: nothing but air after the cortex: a single-layer bone with far surface B4
+        # else: nothing but air after the cortex: a single plate with far surface B4
     return Boundaries(B1=b1, B2=b2, B3=b3, B4=b4), smooth, used
+
+
+def _mean_between(x: np.ndarray, y: np.ndarray, lo: float, hi: float) -> float:
+    sel = (x >= lo) & (x < hi)
+    if not sel.any():
+        return float(np.interp(0.5 * (lo + hi), x, y))
+    return float(y[sel].mean())
+
+
+def layers_along(
+    depth_mm: np.ndarray,
+    smoothed: np.ndarray,
+    boundaries: Boundaries,
+    *,
+    w_seg_mm: float,
+) -> tuple[Layer, ...]:
+    """The layers a path crosses, in depth order (spec section 11).
+
+    Cortical layers are ``[B1, B2 or B4]`` and ``[B3, B4]``; every other stretch of bone
+    (smoothed BV/TV at or above :data:`BONE_BVTV`, bounded by the bone level's crossings or
+    by a cortex) is ``cancellous``, or ``marrow`` when its mean BV/TV is below
+    :data:`MARROW_BVTV` and it lies between two cortices. Non-cortical stretches shorter
+    than ``w_seg_mm`` (the surface ramp of a cortex) are not reported. A layer still open at
+    the end of the profile ends there. ``bvtv`` is the mean smoothed BV/TV of the layer.
+    """
+    x, y = depth_mm, smoothed
+    end_all = float(x[-1])
+    b = boundaries
+    cortices: list[tuple[float, float]] = []
+    if b.B1 is not None:
+        e1 = b.B2 if b.B2 is not None else (b.B4 if b.B4 is not None else end_all)
+        cortices.append((b.B1, e1))
+        if b.B3 is not None:
+            cortices.append((b.B3, b.B4 if b.B4 is not None else end_all))
+    layers = [Layer("cortical", lo, hi, _mean_between(x, y, lo, hi)) for lo, hi in cortices]
+    # The stretch between two cortices is inside the bone even where BV/TV is ~0 (a canal).
+    blocked = list(cortices)
+    inner: list[tuple[float, float]] = []
+    if len(cortices) == 2 and cortices[1][0] > cortices[0][1]:
+        inner.append((cortices[0][1], cortices[1][0]))
+        blocked.append(inner[0])
+    # Elsewhere, non-cortical bone is a run of smoothed BV/TV >= BONE_BVTV outside the above.
+    bone = y >= BONE_BVTV
+    edges = np.flatnonzero(np.diff(np.r_[0, bone.astype(np.int8), 0]))
+    for i0, i1 in zip(edges[::2], edges[1::2], strict=True):
+        lo = _crossing(x, y, int(i0), BONE_BVTV) if i0 > 0 else float(x[0])
+        hi = end_all if i1 >= x.size else _crossing(x, y, int(i1), BONE_BVTV)
+        pieces = [(lo, hi)]
+        for c_lo, c_hi in blocked:
+            cut: list[tuple[float, float]] = []
+            for p_lo, p_hi in pieces:
+                if c_hi <= p_lo or c_lo >= p_hi:
+                    cut.append((p_lo, p_hi))
+                    continue
+                if p_lo < c_lo:
+                    cut.append((p_lo, c_lo))
+                if c_hi < p_hi:
+                    cut.append((c_hi, p_hi))
+            pieces = cut
+        inner.extend(pieces)
+    for lo, hi in inner:
+        if hi - lo < w_seg_mm:
+            continue
+        mean = _mean_between(x, y, lo, hi)
+        between = len(cortices) == 2 and cortices[0][1] - 1e-9 <= lo and hi <= cortices[1][0] + 1e-9
+        kind: LayerKind = "marrow" if between and mean < MARROW_BVTV else "cancellous"
+        layers.append(Layer(kind, lo, hi, mean))
+    layers.sort(key=lambda layer: layer.start_mm)
+    return tuple(layers)
