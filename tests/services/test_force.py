@@ -9,15 +9,12 @@ from services.force import (
     LAYER_CORTICAL1,
     LAYER_CORTICAL2,
     Material,
-    material_from_k_area,
     simulate,
     thresholds_from_key,
 )
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
-from services.phantom import PhantomSpec, make_phantom
 from services.scan import PointCloud
-from tests.conftest import phantom_index
 
 
 def test_force_has_the_shape_of_fig5(default_phantom, default_index):
@@ -61,14 +58,17 @@ def test_eq1_to_eq3_by_hand():
     index = CloudIndex(PointCloud(pts, point_volume_mm3=1e-3))
     path = ScrewPath((0.0, 0.0, 0.0), (0.0, 0.0, 4.0))
     drill = Drill(diameter_mm=2.95)  # no lattice point exactly on the cylinder's wall
-    mat = Material(K_p1=0.01, K_s=0.01, K_p2=0.01, E_p1=0.2, E_p2=0.2)
+    mat = Material(K_p1=2.0, K_s=2.0, K_p2=2.0, E_p1=0.2, E_p2=0.2)
     r = simulate(index, path, drill=drill, material=mat, step_mm=0.1, a=0.4)
     half = math.radians(59)
     # total removed weight equals the points inside the cylinder
     d = pts.astype(float)
     inside = np.hypot(d[:, 0], d[:, 1]) <= 2.95 / 2
     assert r.n_removed.sum() == pytest.approx(inside.sum())
-    cut = 0.5 * r.n_removed.sum(axis=1) * 0.01 * 2.95 * math.sin(half)
+    # A_removed = v_point N / dx (mm^2), F_c = 0.5 A K_area D sin(beta/2)
+    area = r.n_removed.sum(axis=1) * 1e-3 / 0.1
+    np.testing.assert_allclose(r.area_removed_mm2.sum(axis=1), area, rtol=1e-9)
+    cut = 0.5 * area * 2.0 * 2.95 * math.sin(half)
     np.testing.assert_allclose(r.cutting_n, cut, rtol=1e-9)
     e_sel = r.tip_layer == LAYER_CORTICAL1
     d_ind = np.minimum(r.depth_mm[e_sel] - r.boundaries.B1, drill.tip_height_mm)
@@ -81,13 +81,13 @@ def test_eq1_to_eq3_by_hand():
 
 def test_tip_rule_uses_the_tips_layer(default_phantom, default_index):
     path = default_phantom.default_path()
-    mat = Material(K_p1=0.004, K_s=0.008, K_p2=0.002)
+    mat = Material(K_p1=1.6, K_s=3.2, K_p2=0.8)
     point = simulate(default_index, path, material=mat)
     tip = simulate(default_index, path, material=mat, layer_rule="tip")
     canc = tip.tip_layer == LAYER_CANCELLOUS
     np.testing.assert_allclose(
         tip.cutting_n[canc],
-        0.5 * 3.0 * math.sin(math.radians(59)) * 0.008 * tip.n_removed[canc].sum(1),
+        0.5 * 3.0 * math.sin(math.radians(59)) * 3.2 * tip.area_removed_mm2[canc].sum(1),
     )
     # after the tip leaves the far surface the paper's rule drops the cutting force to 0,
     # while the point rule keeps cutting until the shoulder is through
@@ -96,32 +96,18 @@ def test_tip_rule_uses_the_tips_layer(default_phantom, default_index):
     assert point.cutting_n[after].max() > 0
 
 
-def test_material_from_k_area_round_trips():
-    m = Material()
-    ka = m.k_area(point_volume_mm3=0.05**3, step_mm=0.05)
-    assert ka["K_p1"] == pytest.approx(0.0049 * 0.05 / 0.05**3)
-    back = material_from_k_area(ka, point_volume_mm3=0.05**3, step_mm=0.05)
-    np.testing.assert_allclose(back.as_tuple(), m.as_tuple())
-
-
-@pytest.mark.slow
-def test_resolution_independent_parameters_carry_across_voxel_and_step():
-    """Same bone at 0.05 and 0.08 mm voxels, steps 0.08 and 0.16 mm, K from one K_area."""
-    k_area = Material().k_area(point_volume_mm3=0.05**3, step_mm=0.05)
-    peaks, works = [], []
-    for voxel in (0.05, 0.08):
-        ph = make_phantom(PhantomSpec(seed=7, voxel_mm=voxel, lateral_mm=6.0))
-        index = phantom_index(ph)
-        path = ph.default_path()
-        for step in (0.08, 0.16):
-            mat = material_from_k_area(k_area, point_volume_mm3=voxel**3, step_mm=step)
-            r = simulate(index, path, material=mat, step_mm=step)
-            peaks.append((r.key.f_peak1, r.key.f_peak2))
-            works.append(float(r.force_n.sum() * step))
-            print(f"voxel {voxel} step {step}: peaks {peaks[-1]}, work {works[-1]:.3f} N mm")
-    peaks_a = np.array(peaks)
-    np.testing.assert_allclose(peaks_a, np.broadcast_to(peaks_a.mean(0), peaks_a.shape), rtol=0.05)
-    np.testing.assert_allclose(works, np.mean(works), rtol=0.05)
+def test_old_per_point_k_converts_to_k_area_and_back():
+    """Spec 11: K_area = K dx / v_point; the paper's K at 0.05 mm voxels and step is 1.96."""
+    old = Material.from_per_point(
+        0.0049, 0.0035, 0.0043, 0.1185, 0.3424, point_volume_mm3=0.05**3, step_mm=0.05
+    )
+    np.testing.assert_allclose(old.as_tuple(), Material().as_tuple(), rtol=1e-12)
+    back = old.per_point(point_volume_mm3=0.05**3, step_mm=0.05)
+    np.testing.assert_allclose(back, (0.0049, 0.0035, 0.0043), rtol=1e-12)
+    coarse = Material.from_per_point(0.0049, 0.0035, 0.0043, point_volume_mm3=0.1**3, step_mm=0.1)
+    assert coarse.K_p1 == pytest.approx(0.49)
+    with pytest.raises(InvalidParameters, match="point_volume_mm3"):
+        Material.from_per_point(0.0049, 0.0035, 0.0043, point_volume_mm3=0.0, step_mm=0.05)
 
 
 def test_fine_step_warns_about_aliasing(default_phantom, default_index):
@@ -137,7 +123,8 @@ def test_path_that_misses_the_bone_is_a_result(default_index):
     assert r.key.f_peak1 is None
     assert r.thresholds is None
     assert np.all(r.force_n == 0)
-    assert any("B1, B2, B3, B4" in w for w in r.warnings)
+    assert r.layers == ()
+    assert any("does not meet bone" in w for w in r.warnings)
 
 
 def test_path_ending_in_cancellous_bone(default_phantom, default_index):

@@ -276,7 +276,7 @@ def test_too_few_samples_in_a_layer(planned, truth):
 def test_degenerate_columns_are_reported_not_raised(planned, truth):
     plan, r_true = planned[0], truth[0]
     curve = (r_true.depth_mm, r_true.force_n)
-    no_canc = dataclasses.replace(plan, n_removed=plan.n_removed * [1.0, 0.0, 1.0])
+    no_canc = dataclasses.replace(plan, area_removed_mm2=plan.area_removed_mm2 * [1.0, 0.0, 1.0])
     fit = fit_material(no_canc, curve)
     canc = fit.layers["cancellous"]
     assert not canc.fitted
@@ -285,8 +285,8 @@ def test_degenerate_columns_are_reported_not_raised(planned, truth):
     assert "all zero" in canc.reason
     assert fit.material.K_s == PRIOR.K_s
     # two layers with identical columns cannot be told apart
-    n = plan.n_removed
-    twin = dataclasses.replace(plan, n_removed=np.stack([n[:, 0], n[:, 1], n[:, 0]], axis=1))
+    n = plan.area_removed_mm2
+    twin = dataclasses.replace(plan, area_removed_mm2=np.stack([n[:, 0], n[:, 1], n[:, 0]], axis=1))
     fit = fit_material(twin, curve)
     assert not fit.converged
     assert "linearly dependent" in fit.message
@@ -331,9 +331,9 @@ def test_invalid_inputs(default_index, planned, truth):
         assert isinstance(kwargs, dict)
         with pytest.raises(InvalidParameters, match=match):
             fit_material(*args, **kwargs)
+    # K_area carries across steps (spec section 11): curves simulated at two steps fit together
     coarse = simulate(default_index, plan.path, step_mm=0.1)
-    with pytest.raises(InvalidParameters, match="step"):
-        fit_material([plan, coarse], [(x, f), (x, f)])
+    assert fit_material([plan, coarse], [(x, f), (x, f)]).converged
     tip = simulate(default_index, plan.path, layer_rule="tip")
     with pytest.raises(InvalidParameters, match="mix layer rules"):
         fit_material([plan, tip], [(x, f), (x, f)])

@@ -132,7 +132,7 @@ def test_profile_without_bone_finds_nothing():
 
 def test_one_cortex_then_cancellous_reports_no_second_cortex():
     depth = np.arange(0, 8, 0.05)
-    rho = np.where(depth < 1.0, 0.0, np.where(depth < 2.5, 8000.0, 2000.0))
+    rho = np.where(depth < 1.0, 0.0, np.where(depth < 2.5, 0.95, 0.25))
     b, _, _ = segment_layers(depth, rho)
     assert b.found == ("B1", "B2")
     assert b.B1 == pytest.approx(1.0, abs=0.05)
@@ -141,6 +141,6 @@ def test_one_cortex_then_cancellous_reports_no_second_cortex():
 
 def test_path_ending_inside_cortex_has_no_far_surface():
     depth = np.arange(0, 5, 0.05)
-    rho = np.where(depth < 1.0, 0.0, 8000.0)
+    rho = np.where(depth < 1.0, 0.0, 0.95)
     b, _, _ = segment_layers(depth, rho)
     assert b.found == ("B1",)

@@ -61,7 +61,7 @@ def test_any_path_and_cloud_give_finite_non_negative_forces(
     )
     assert np.all(np.isfinite(r.force_n))
     assert np.all(r.force_n >= 0)
-    assert np.all(np.isfinite(r.density_per_mm3))
+    assert np.all(np.isfinite(r.bvtv))
     found = [getattr(r.boundaries, b) for b in r.boundaries.found]
     assert found == sorted(found), "boundaries in depth order"
     total = r.n_removed.sum()

@@ -580,8 +580,11 @@ def fake_result(
         force_n=force,
         cutting_n=z,
         elastic_n=z,
-        density_per_mm3=z,
+        bvtv=z,
+        bvtv_smoothed=z,
         n_removed=np.zeros((depth.size, 3)),
+        area_removed_mm2=np.zeros((depth.size, 3)),
+        layers=(),
         indentation_mm=z,
         tip_layer=np.zeros(depth.size, dtype=np.int8),
         boundaries=Boundaries(0.0, 1.5, 5.0, 6.5),
@@ -595,7 +598,8 @@ def fake_result(
         k1=0.5,
         k2=0.3,
         layer_rule="point",
-        point_volume_mm3=None,
+        w_seg_mm=0.3,
+        point_volume_mm3=1.0,
     )
 
 
