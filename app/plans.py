@@ -23,7 +23,7 @@ import numpy as np
 from app import schemas
 from app.db import PlanRow, ScanRow, utcnow
 from app.store import Conflict, Store, new_id
-from services import force, identify, labels, recognizer
+from services import force, identify, labels, recognizer, safety
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
 
@@ -143,20 +143,23 @@ def migrate_material(
 ) -> dict[str, Any]:
     """First-format material (K in N per point per step) to K_area (N/mm^2).
 
-    ``K_area = K dx / v_point`` (drilling-model.md section 11). A cloud without a voxel volume
-    (a ready point cloud) gives no conversion: the K_area preset stands in for its K.
+    ``K_area = K dx / v_point`` (``force.Material.from_per_point``). A cloud without a voxel
+    volume (a ready point cloud) gives no conversion: the K_area preset stands in for its K.
     """
-    out = dict(material)
+    preset = schemas.MaterialIn()
+    old = {n: float(material.get(n, getattr(preset, n))) for n in schemas.MaterialIn.model_fields}
     if point_volume_mm3 is None or not point_volume_mm3 > 0:
-        preset = schemas.MaterialIn()
-        for n in _K_NAMES:
-            out[n] = getattr(preset, n)
-        return out
-    f = step_mm / point_volume_mm3
-    for n in _K_NAMES:
-        if n in out:
-            out[n] = float(out[n]) * f
-    return out
+        return old | {n: getattr(preset, n) for n in _K_NAMES}
+    m = force.Material.from_per_point(
+        old["K_p1"],
+        old["K_s"],
+        old["K_p2"],
+        old["E_p1"],
+        old["E_p2"],
+        point_volume_mm3=float(point_volume_mm3),
+        step_mm=step_mm,
+    )
+    return material_in(m).model_dump()
 
 
 def params_from_stored(raw: Mapping[str, Any], scan: ScanRow) -> tuple[schemas.PlanParams, bool]:
@@ -194,64 +197,37 @@ def merge(p: schemas.PlanParams, overrides: schemas.SimulateIn | None) -> schema
     return schemas.PlanParams.model_validate(merged)
 
 
-# --- the core, through contract C1 ---------------------------------------------------------
-
-
-def _step_from_cloud(index: CloudIndex, path: ScrewPath) -> tuple[float, float]:
-    """Step and window from the voxel size (drilling-model.md 11), for a core without C1."""
-    pv = index.cloud.point_volume_mm3
-    extent = 0.0 if pv is None else float(pv) ** (1 / 3)
-    step = min(1.0, max(0.05, extent))
-    return step, max(0.3, 2 * step)
+# --- the core ------------------------------------------------------------------------------
 
 
 def run_simulation(index: CloudIndex, p: schemas.PlanParams) -> force.SimulationResult:
-    """The plan's thrust simulation with its predicted switch positions (spec 5, 6 and 11)."""
+    """The plan's thrust simulation with its predicted switch positions (spec 5, 6 and 11).
+
+    Step and window left null are chosen by the core from the scan's voxels.
+    """
     s, m = p.simulation, p.material
-    path = path_of(p)
-    common: dict[str, Any] = {
-        "drill": drill_of(p),
-        "a": s.a,
-        "layer_rule": s.layer_rule,
-        "k1": p.recognition.k1,
-        "k2": p.recognition.k2,
-        "x_start_mm": s.x_start_mm,
-        "overrun_mm": s.overrun_mm,
-    }
-    if schemas.CORE_IN_K_AREA:
-        material = force.Material(K_p1=m.K_p1, K_s=m.K_s, K_p2=m.K_p2, E_p1=m.E_p1, E_p2=m.E_p2)
-        # None = from the scan (C1); typed Any until the core's signature says so
-        common |= {"step_mm": s.step_mm, "w_seg_mm": s.w_seg_mm}
-        result = force.simulate(index, path, material=material, **common)
-    else:  # before contract C1 lands: per-point K for this cloud and step
-        auto_step, auto_w = _step_from_cloud(index, path)
-        step = s.step_mm if s.step_mm is not None else auto_step
-        pv = index.cloud.point_volume_mm3
-        per_point = force.material_from_k_area(
-            {n: getattr(m, n) for n in _K_NAMES},
-            point_volume_mm3=pv if pv is not None else 0.05**3,
-            step_mm=step,
-            E_p1=m.E_p1,
-            E_p2=m.E_p2,
-        )
-        result = force.simulate(
-            index,
-            path,
-            material=per_point,
-            step_mm=step,
-            w_seg_mm=s.w_seg_mm if s.w_seg_mm is not None else auto_w,
-            **common,
-        )
+    result = force.simulate(
+        index,
+        path_of(p),
+        drill=drill_of(p),
+        material=force.Material(K_p1=m.K_p1, K_s=m.K_s, K_p2=m.K_p2, E_p1=m.E_p1, E_p2=m.E_p2),
+        step_mm=s.step_mm,
+        w_seg_mm=s.w_seg_mm,
+        a=s.a,
+        layer_rule=s.layer_rule,
+        k1=p.recognition.k1,
+        k2=p.recognition.k2,
+        x_start_mm=s.x_start_mm,
+        overrun_mm=s.overrun_mm,
+    )
     return with_predictions(result, settings=recognizer_settings_of(p))
 
 
-def k_area_of(material: force.Material, result: force.SimulationResult) -> dict[str, float]:
-    """A core material (as a fit or a result gives it) as K_area/E values (N/mm^2)."""
-    values = dict(zip(("K_p1", "K_s", "K_p2", "E_p1", "E_p2"), material.as_tuple(), strict=True))
-    if schemas.CORE_IN_K_AREA:
-        return values
-    pv = result.point_volume_mm3 if result.point_volume_mm3 is not None else 0.05**3
-    return values | material.k_area(point_volume_mm3=pv, step_mm=result.step_mm)
+def material_in(material: force.Material) -> schemas.MaterialIn:
+    """A core material (K_area and E, N/mm^2) as the HTTP model."""
+    return schemas.MaterialIn(
+        **dict(zip(("K_p1", "K_s", "K_p2", "E_p1", "E_p2"), material.as_tuple(), strict=True))
+    )
 
 
 class SimulationCache:
@@ -285,72 +261,20 @@ def _num(v: float | None) -> float | None:
 
 
 def layers_of(r: force.SimulationResult) -> list[dict[str, Any]]:
-    """The layers the path crosses: the core's (C1), else the cortex-cancellous-cortex split."""
-    core = getattr(r, "layers", None)
-    if core is not None:
-        return [
-            {
-                "kind": la.kind,
-                "start_mm": float(la.start_mm),
-                "end_mm": float(la.end_mm),
-                "bvtv": _num(la.bvtv),
-            }
-            for la in core
-        ]
-    b = r.boundaries
-    out = []
-    for kind, lo, hi in (
-        ("cortical", b.B1, b.B2),
-        ("cancellous", b.B2, b.B3),
-        ("cortical", b.B3, b.B4),
-    ):
-        if lo is not None and hi is not None:
-            out.append({"kind": kind, "start_mm": lo, "end_mm": hi, "bvtv": None})
-    return out
-
-
-def _fallback_verdict(r: force.SimulationResult, stop_at: int | None) -> dict[str, Any]:
-    """A conservative verdict for a core without ``services.safety`` (before contract C1)."""
-    reasons: list[str] = []
-    b, th = r.boundaries, r.thresholds
-    if b.B1 is None:
-        reasons.append("The path does not reach bone: no near surface was found.")
-    if th is None:
-        missing = ", ".join(n for n in ("B1", "B2", "B3", "B4") if n not in b.found)
-        reasons.append(
-            "The layers needed for the thresholds were not all found "
-            f"(missing: {missing or 'none'}), so the states cannot be told apart."
-        )
-    elif th.f_th2 - th.f_th1 < 0.5 or th.f_th3 - th.f_th1 < 0.5:
-        reasons.append(
-            "The thresholds lie within 0.5 N of each other: cortical and cancellous bone "
-            "cannot be told apart on this path."
-        )
-    ps = r.predicted_switch_mm or {}
-    stop_depth = None if stop_at is None else _num(ps.get(f"P_s{stop_at}"))
-    if stop_at is not None and stop_depth is None:
-        reasons.append(
-            f"The recognizer, replayed on the simulated curve, never reaches state {stop_at} "
-            f"({labels.STATES[stop_at].name}): the automatic stop would not fire."
-        )
-    known = [v for n in recognizer.SWITCH_NAMES if (v := ps.get(n)) is not None]
-    if any(x >= y for x, y in zip(known, known[1:], strict=False)):
-        reasons.append("The predicted switch positions are out of order.")
-    margin = None if stop_depth is None or b.B4 is None else b.B4 - stop_depth
-    return {
-        "stop_feasible": stop_at is None or not reasons,
-        "reasons": reasons,
-        "stop_depth_mm": stop_depth,
-        "margin_to_far_surface_mm": _num(margin),
-    }
+    """The layers the path crosses (kind, start_mm, end_mm, mean BV/TV)."""
+    return [
+        {
+            "kind": la.kind,
+            "start_mm": float(la.start_mm),
+            "end_mm": float(la.end_mm),
+            "bvtv": float(la.bvtv),
+        }
+        for la in r.layers
+    ]
 
 
 def safety_of(r: force.SimulationResult, stop_at: int | None) -> dict[str, Any]:
-    """The safety verdict of a simulation (``services.safety`` of contract C1 when present)."""
-    try:
-        from services import safety  # type: ignore[attr-defined]
-    except ImportError:
-        return _fallback_verdict(r, stop_at)
+    """The safety verdict of a simulation for the plan's ``stop_at`` (services.safety)."""
     v = safety.safety_verdict(r, r.predicted_switch_mm or {}, stop_at=stop_at)
     return {
         "stop_feasible": bool(v.stop_feasible),
@@ -358,10 +282,6 @@ def safety_of(r: force.SimulationResult, stop_at: int | None) -> dict[str, Any]:
         "stop_depth_mm": _num(v.stop_depth_mm),
         "margin_to_far_surface_mm": _num(v.margin_to_far_surface_mm),
     }
-
-
-def _w_seg(r: force.SimulationResult) -> float | None:
-    return _num(getattr(r, "w_seg_mm", None))
 
 
 def summary_of(r: force.SimulationResult, *, stop_at: int | None) -> dict[str, Any]:
@@ -381,7 +301,7 @@ def summary_of(r: force.SimulationResult, *, stop_at: int | None) -> dict[str, A
         },
         "path_length_mm": r.path.length_mm,
         "step_mm": r.step_mm,
-        "w_seg_mm": _w_seg(r),
+        "w_seg_mm": r.w_seg_mm,
         "layers": layers_of(r),
         "safety": safety_of(r, stop_at),
         "warnings": list(r.warnings),
@@ -390,27 +310,26 @@ def summary_of(r: force.SimulationResult, *, stop_at: int | None) -> dict[str, A
 
 def simulation_out(r: force.SimulationResult, *, stop_at: int | None) -> schemas.SimulationOut:
     summ = summary_of(r, stop_at=stop_at)
-    bvtv = getattr(r, "bvtv", None)
     return schemas.SimulationOut(
         depth_mm=r.depth_mm.tolist(),
         force_N=r.force_n.tolist(),
         cutting_N=r.cutting_n.tolist(),
         elastic_N=r.elastic_n.tolist(),
-        density=r.density_per_mm3.tolist(),
+        density=r.area_removed_mm2.sum(axis=1).tolist(),
         tip_layer=r.tip_layer.astype(int).tolist(),
         boundaries_mm=schemas.Boundaries(**summ["boundaries_mm"]),
         key_parameters=schemas.KeyParametersOut(**summ["key_parameters"]),
         thresholds=schemas.ThresholdsOut(**summ["thresholds"]),
         predicted_switch_mm=schemas.SwitchPositions(**summ["predicted_switch_mm"]),
         step_mm=r.step_mm,
-        w_seg_mm=summ["w_seg_mm"],
+        w_seg_mm=r.w_seg_mm,
         a=r.a,
         layer_rule=r.layer_rule,
         point_volume_mm3=r.point_volume_mm3,
-        bvtv=None if bvtv is None else np.asarray(bvtv, dtype=float).tolist(),
+        bvtv=r.bvtv.tolist(),
         layers=[schemas.LayerOut(**la) for la in summ["layers"]],
         safety=schemas.SafetyOut(**summ["safety"]),
-        K_area_N_mm2={n: v for n, v in k_area_of(r.material, r).items() if n in _K_NAMES},
+        K_area_N_mm2={n: getattr(r.material, n) for n in _K_NAMES},
         units=dict(labels.UNITS),
         warnings=summ["warnings"],
     )
@@ -514,9 +433,7 @@ class Plans:
         """Fit the material (eq. 4) to a measured curve; the answer's fields, K in K_area."""
         result = self.simulate(plan)
         fit = identify.fit_material(result, curve, layer_rule=layer_rule)
-        fields = schemas.IdentifyOut.fields_of(fit)
-        fields["material"] = schemas.MaterialIn(**k_area_of(fit.material, result))
-        return fields
+        return schemas.IdentifyOut.fields_of(fit)
 
     # writing
 

@@ -137,10 +137,7 @@ class PointsOut(BaseModel):
 # --- plans -----------------------------------------------------------------------------------
 
 _DR = Drill()
-# Contract C1: ``force.Material`` holds K_area (N/mm^2). Until the core has it (its results
-# then carry ``bvtv``), the preset of drilling-model.md section 11 stands in.
-CORE_IN_K_AREA = "bvtv" in getattr(force.SimulationResult, "__dataclass_fields__", {})
-_MAT = force.Material() if CORE_IN_K_AREA else force.Material(K_p1=1.96, K_s=1.40, K_p2=1.72)
+_MAT = force.Material()  # K_area and E, N/mm^2 (drilling-model.md section 11)
 _REC = recognizer.RecognizerSettings()
 
 
@@ -267,7 +264,7 @@ class LayerOut(BaseModel):
     kind: Literal["cortical", "cancellous", "marrow"]
     start_mm: float
     end_mm: float
-    bvtv: float | None = Field(description="mean bone volume fraction in the layer, 0..1")
+    bvtv: float = Field(description="mean bone volume fraction in the layer, 0..1")
 
 
 class SafetyOut(BaseModel):
@@ -286,20 +283,20 @@ class SimulationOut(BaseModel):
     force_N: list[float]
     cutting_N: list[float]
     elastic_N: list[float]
-    density: list[float] = Field(description="points per mm^3 in the drill's cylinder")
+    density: list[float] = Field(
+        description="bone volume removed per mm of feed (mm^3/mm), all layers together"
+    )
     tip_layer: list[int] = Field(description="0 air, 1 cortical 1, 2 cancellous, 3 cortical 2")
     boundaries_mm: Boundaries
     key_parameters: KeyParametersOut
     thresholds: ThresholdsOut
     predicted_switch_mm: SwitchPositions
     step_mm: float = Field(description="the step used (the plan's, or chosen from the scan)")
-    w_seg_mm: float | None = Field(description="the smoothing window used")
+    w_seg_mm: float = Field(description="the smoothing window used")
     a: float
     layer_rule: str
     point_volume_mm3: float | None
-    bvtv: list[float] | None = Field(
-        description="swept bone volume fraction per depth, 0..1 (null before the core has it)"
-    )
+    bvtv: list[float] = Field(description="swept bone volume fraction per depth, 0..1")
     layers: list[LayerOut]
     safety: SafetyOut
     K_area_N_mm2: dict[str, float] | None = Field(

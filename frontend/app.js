@@ -578,14 +578,15 @@ function verdictBanner(sim, plan) {
   const v = sim.safety;
   if (!v) return null;
   if (v.stop_feasible) {
-    const armed = plan.recognition.stop_at != null;
-    return h("p", { class: "msg ok", id: "safety-verdict" },
-      armed ? "The automatic stop can work on this path." : "No automatic stop is armed on this plan.");
+    return h("p", { class: "msg ok", id: "safety-verdict" }, "The automatic stop can work on this path.");
   }
+  const armed = plan.recognition.stop_at != null;
   return h("div", { class: "banner-danger", id: "safety-verdict", role: "alert" },
     h("strong", {}, "Automatic stop NOT feasible \u2014 do not rely on it."),
     h("ul", {}, v.reasons.map((r) => h("li", {}, r))),
-    h("p", { class: "small" }, "Live drilling and demo runs with this stop are refused. Re-plan the path, or set \u201cStop when\u201d to never."));
+    h("p", { class: "small" }, armed
+      ? "Live drilling and demo runs of this plan are refused. Re-plan the path, or set \u201cStop when\u201d to never and stop the drill by hand."
+      : "No automatic stop is armed: the drill must be stopped by hand."));
 }
 
 /** Predicted stop depth, margin to the far surface, and the layers, shown beside the plot. */

@@ -165,8 +165,11 @@ def test_the_default_plan_has_a_feasible_stop_with_its_depth_and_margin(client, 
     v = sim["safety"]
     assert v["stop_feasible"] is True, v
     assert v["reasons"] == []
-    # stop_at 4: the stop is where cortical 2 is entered, before the far surface
-    assert v["stop_depth_mm"] == pytest.approx(sim["predicted_switch_mm"]["P_s4"])
+    # stop_at 4: STOP one debounce of feed after cortical 2 is entered, before the far surface
+    rec, drill = plan["recognition"], plan["drill"]
+    assert v["stop_depth_mm"] == pytest.approx(
+        sim["predicted_switch_mm"]["P_s4"] + rec["debounce_s"] * drill["feed_mm_s"]
+    )
     assert v["margin_to_far_surface_mm"] == pytest.approx(
         sim["boundaries_mm"]["B4"] - v["stop_depth_mm"]
     )
@@ -175,8 +178,9 @@ def test_the_default_plan_has_a_feasible_stop_with_its_depth_and_margin(client, 
     assert sim["layers"][0]["start_mm"] == pytest.approx(sim["boundaries_mm"]["B1"])
     assert sim["layers"][-1]["end_mm"] == pytest.approx(sim["boundaries_mm"]["B4"])
     assert sim["step_mm"] == pytest.approx(0.05)  # from the 0.05 mm voxels
-    if schemas.CORE_IN_K_AREA:  # the core reports the window it used (contract C1)
-        assert sim["w_seg_mm"] >= 0.3
+    assert sim["w_seg_mm"] >= 0.3  # spec 11: max(0.3 mm, 2 voxel extents)
+    assert len(sim["bvtv"]) == len(sim["depth_mm"])
+    assert all(0 <= x <= 1 for x in sim["bvtv"])
 
 
 def test_a_path_that_misses_the_bone_is_not_feasible_and_cannot_be_armed(client, phantom_scan):
@@ -220,7 +224,9 @@ def test_thresholds_that_do_not_separate_refuse_the_stop_but_not_an_unarmed_run(
     r = client.post(f"/api/plans/{armed['id']}/demo-run", json={"speed": 50})
     assert r.status_code == 409, r.text
     unarmed = _create(client, phantom_scan, material=faint, recognition={"stop_at": None})
-    assert _sim(client, unarmed["id"])["safety"]["stop_feasible"] is True
+    verdict = _sim(client, unarmed["id"])["safety"]
+    assert verdict["stop_feasible"] is False  # no stop at all: said so, yet not refused
+    assert any("stop_at is none" in r for r in verdict["reasons"]), verdict
     r = client.post(f"/api/plans/{unarmed['id']}/demo-run", json={"speed": 50})
     assert r.status_code == 202, r.text
 
