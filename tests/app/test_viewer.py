@@ -409,7 +409,7 @@ def test_load_plan_and_material_preset(planner, scan, app_client):
             "entry_mm": path["entry_mm"],
             "target_mm": path["target_mm"],
             "drill": {"diameter_mm": 2.0},
-            "material": {"K_s": 0.004},
+            "material": {"K_s": 1.2},
             "recognition": {"k1": 0.6, "stop_at": 5},
         },
     )
@@ -422,7 +422,7 @@ def test_load_plan_and_material_preset(planner, scan, app_client):
     assert planner.g_k1.value == 0.6
     assert planner.g_stop.value.startswith("5")
     assert planner.g_preset.value == PRESET_CUSTOM
-    assert planner.g_material["K_s"].value == 0.004
+    assert planner.g_material["K_s"].value == 1.2
     fields = set(schemas.PlanParams.model_fields)
     assert planner.params() == schemas.PlanParams.model_validate(
         {k: v for k, v in r.json().items() if k in fields}
@@ -456,6 +456,30 @@ def test_demo_run_moves_the_tip_along_the_path(planner, scan):
     assert "STOP" in planner.scene.nodes["/planner/tip/label"].text
     assert run_id[:8] in planner.g_live.content
     assert len(set(np.round(depths, 3))) >= 3  # it moved while we watched
+
+
+def test_viewer_shows_the_verdict_and_refuses_a_demo_it_cannot_stop(planner, scan):
+    path = scan["ground_truth"]["default_path"]
+    lo, hi = np.asarray(scan["bounds_mm"][0]), np.asarray(scan["bounds_mm"][1])
+    beside = hi + 5.0  # a path in the air beside the phantom
+    planner.set_entry([beside[0], beside[1], lo[2]])
+    planner.set_target([beside[0], beside[1], hi[2]])
+    _assign_value(planner.g_stop, "4 (cortical 2)")
+    plan_id = planner.simulate()
+    verdict = planner.plans.safety(planner.plans.get(plan_id))
+    assert verdict["stop_feasible"] is False
+    assert "AUTOMATIC STOP NOT FEASIBLE" in planner.g_result.content
+    assert verdict["reasons"][0] in planner.g_result.content
+    before = set(planner.manager.runs)
+    planner._guarded(lambda _: planner.start_demo())(None)
+    assert "automatic stop not feasible" in planner.g_status.content
+    assert set(planner.manager.runs) == before  # no run was opened
+    # back on the bone: feasible, with the predicted stop depth shown
+    planner.set_entry(path["entry_mm"])
+    planner.set_target(path["target_mm"])
+    planner.simulate()
+    assert "Automatic stop feasible" in planner.g_result.content
+    assert "predicted stop" in planner.g_result.content
 
 
 def _assign_value(handle: Any, value: Any) -> None:
