@@ -32,7 +32,7 @@ try:  # contract C2: the predictions move to services.prediction
 except ImportError:  # pragma: no cover - before that split lands
     from services.recognizer import with_predictions
 
-PARAMS_VERSION = 2
+PARAMS_VERSION = schemas.STORED_PARAMS_VERSION
 """Format of ``PlanRow.params``: 2 = material in K_area; absent = 1, per-point K."""
 
 EXPORT_VERSION: Literal[2] = 2

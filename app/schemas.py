@@ -201,6 +201,19 @@ class PlanParams(Strict):
     material: MaterialIn = Field(default_factory=MaterialIn)
     recognition: RecognitionIn = Field(default_factory=RecognitionIn)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _stored_format_marker(cls, data: Any) -> Any:
+        # Stored rows carry "params_version" (app/plans.py reads it to migrate old ones);
+        # a reader that validates a current row directly must not fail on it.
+        if isinstance(data, dict) and data.get("params_version") == STORED_PARAMS_VERSION:
+            data = {k: v for k, v in data.items() if k != "params_version"}
+        return data
+
+
+STORED_PARAMS_VERSION = 2
+"""``params_version`` of ``PlanRow.params`` holding the material in K_area."""
+
 
 class PlanIn(PlanParams):
     scan_id: str

@@ -602,14 +602,14 @@ function stopPanel(sim) {
     ], { label: "automatic stop" }),
     h("h3", { class: "section-gap" }, "Layers crossed"),
     layers.length
-      ? table(
-          [{ label: "Layer" }, { label: "From (mm)", num: true }, { label: "To (mm)", num: true }, { label: "BV/TV", num: true }],
+      ? h("div", { class: "table-scroll" }, table(
+          [{ label: "Layer" }, { label: "From", num: true }, { label: "To (mm)", num: true }, { label: "BV/TV", num: true }],
           layers.map((la) => [
             h("span", {}, h("span", { class: "swatch", style: `background: ${rgba(layerKind(la.kind).colour, 0.35)}` }), layerKind(la.kind).name),
             fmt(la.start_mm, 2), fmt(la.end_mm, 2), fmt(la.bvtv, 2),
           ]),
           { rowAttrs: () => ({ class: "layer-row" }) },
-        )
+        ))
       : h("p", { class: "msg warn", id: "no-layers" }, "No bone layer was found along this path."),
   );
 }

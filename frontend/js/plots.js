@@ -55,6 +55,7 @@ function layerDecor(sim) {
   const b = sim.boundaries_mm || {};
   const shapes = [];
   const annotations = [];
+  let cortices = 0;
   for (const layer of sim.layers || []) {
     const x0 = layer.start_mm;
     const x1 = layer.end_mm;
@@ -64,10 +65,12 @@ function layerDecor(sim) {
       type: "rect", xref: "x", yref: "paper", x0, x1, y0: 0, y1: 1,
       fillcolor: rgba(kind.colour, 0.12), line: { width: 0 }, layer: "below",
     });
-    const bv = finite(layer.bvtv) ? ` (BV/TV ${layer.bvtv.toFixed(2)})` : "";
+    // cortices numbered in depth order, as the states name them ("cortical 1", "cortical 2")
+    const name = layer.kind === "cortical" ? `cortical ${++cortices}` : layer.kind;
     annotations.push({
       x: (x0 + x1) / 2, y: 0.995, xref: "x", yref: "paper", yanchor: "top", showarrow: false,
-      text: `${layer.kind}${bv}`, font: { size: 12, color: "#334155" },
+      text: name, font: { size: 12, color: "#334155" },
+      hovertext: finite(layer.bvtv) ? `BV/TV ${layer.bvtv.toFixed(2)}` : undefined,
     });
   }
   for (const name of ["B1", "B2", "B3", "B4"]) {

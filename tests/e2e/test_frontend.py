@@ -342,3 +342,56 @@ def test_without_the_plot_library_the_server_svg_is_shown(page: Any, plan: dict[
     page.goto(f"/#/plans/{plan['id']}/live")
     page.wait_for_selector("#conn.on")
     assert "not available" in page.inner_text("#live-plot")
+
+
+def test_plan_page_shows_the_safety_verdict_layers_and_stop_depth(
+    page: Any, api: httpx.Client, phantom: dict[str, Any], plan: dict[str, Any], artifacts: Path
+) -> None:
+    # a feasible plan: no red banner; stop depth, margin and layers beside the plot
+    sim = api.post(f"/api/plans/{plan['id']}/simulate").json()
+    v = sim["safety"]
+    assert v["stop_feasible"] is True
+    page.goto(f"/#/plans/{plan['id']}")
+    page.wait_for_selector("#safety-verdict.msg.ok")
+    assert page.locator(".banner-danger").count() == 0
+    assert page.inner_text("#stop-depth") == f"{v['stop_depth_mm']:.2f} mm"
+    assert page.inner_text("#stop-margin") == f"{v['margin_to_far_surface_mm']:.2f} mm"
+    rows = page.locator("#stop-panel .layer-row")
+    assert rows.count() == len(sim["layers"]) == 3
+    assert "cancellous" in rows.nth(1).inner_text()
+    assert f"{sim['layers'][1]['bvtv']:.2f}" in rows.nth(1).inner_text()
+
+    # a path beside the bone: the red banner with the server's reasons, and no demo run
+    hi = phantom["bounds_mm"][1]
+    r = api.post(
+        "/api/plans",
+        json={
+            "scan_id": phantom["id"],
+            "name": "e2e path in the air",
+            "entry_mm": [hi[0] + 10, hi[1] + 10, 0.0],
+            "target_mm": [hi[0] + 10, hi[1] + 10, 9.0],
+        },
+    )
+    assert r.status_code == 201, r.text
+    air = r.json()
+    reasons = api.post(f"/api/plans/{air['id']}/simulate").json()["safety"]["reasons"]
+    assert reasons
+    page.goto(f"/#/plans/{air['id']}")
+    banner = page.locator("#safety-verdict.banner-danger")
+    banner.wait_for()
+    text = banner.inner_text()
+    assert "NOT feasible" in text
+    for reason in reasons:
+        assert reason in text
+    colour = page.evaluate(
+        "getComputedStyle(document.getElementById('safety-verdict')).backgroundColor"
+    )
+    assert colour == "rgb(185, 28, 28)"  # red, not a muted note
+    assert page.inner_text("#stop-depth") == "\u2014 mm"
+    assert page.locator("#no-layers").is_visible()
+    page.screenshot(path=artifacts / "plan-safety-banner.png", full_page=True)
+    page.goto(f"/#/plans/{air['id']}/live")
+    page.click("#demo-run")
+    page.wait_for_selector("#demo-msg.error")
+    assert "automatic stop not feasible" in page.inner_text("#demo-msg")
+    assert api.get(f"/api/plans/{air['id']}/runs").json() == []
