@@ -381,22 +381,23 @@ class Plans:
         """All plans (of one scan when given), oldest first."""
         return [self.of_row(r) for r in self.store.plans(scan_id)]
 
-    def index(self, plan: Plan) -> CloudIndex:
-        return self.store.index(plan.scan_id)
-
     # simulating
 
     def simulate(
         self, plan: Plan, overrides: schemas.SimulateIn | None = None
     ) -> force.SimulationResult:
         """The plan's simulation, with ``overrides`` merged field by field (not stored)."""
-        return self.sims.get(self.index(plan), plan.scan_id, merge(plan.params, overrides))
+        return self.simulate_params(plan.scan_id, merge(plan.params, overrides))
+
+    def simulate_params(self, scan_id: str, params: schemas.PlanParams) -> force.SimulationResult:
+        """The simulation of parameters not (yet) stored as a plan, on a scan (cached)."""
+        return self.sims.get(self.store.index(scan_id), scan_id, params)
 
     def simulation_out(
         self, plan: Plan, overrides: schemas.SimulateIn | None = None
     ) -> schemas.SimulationOut:
         params = merge(plan.params, overrides)
-        result = self.sims.get(self.index(plan), plan.scan_id, params)
+        result = self.simulate_params(plan.scan_id, params)
         return simulation_out(result, stop_at=params.recognition.stop_at)
 
     def safety(self, plan: Plan) -> dict[str, Any]:
@@ -449,7 +450,7 @@ class Plans:
         registration: dict[str, Any] | None = None,
     ) -> Plan:
         path_of(params)  # refuses a zero-length or non-finite path before storing
-        result = self.sims.get(self.store.index(scan_id), scan_id, params)
+        result = self.simulate_params(scan_id, params)
         row = PlanRow(
             id=plan_id,
             scan_id=scan_id,

@@ -678,7 +678,7 @@ class Planner:
             params = self.params()
             plan_id = self._ensure_plan(params)
             assert self.scan_id is not None
-            result = self.sims.get(self.index, self.scan_id, params)
+            result = self.plans.simulate_params(self.scan_id, params)
             self._show_result(result, params)
             self.show_side_view()
             self.message = f"Simulated and stored as plan {plan_id[:8]}."
