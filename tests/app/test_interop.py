@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 
 from app import schemas
 from app.bridges import ros
+from app.plans import Plans
 from services import wrench_sim
 from services.force import SimulationResult
 
@@ -29,18 +30,10 @@ SIM_OPTS: dict[str, Any] = {
 
 
 def _truth(client: TestClient, plan: dict[str, Any], scale: float = SCALE) -> SimulationResult:
-    app: Any = client.app
-    params = schemas.PlanParams.model_validate(
-        {k: plan[k] for k in schemas.PlanParams.model_fields}
-    )
-    true_material = schemas.MaterialIn(
-        **{k: v * scale for k, v in params.material.model_dump().items()}
-    )
-    return app.state.sims.get(
-        app.state.store.index(plan["scan_id"]),
-        plan["scan_id"],
-        params.model_copy(update={"material": true_material}),
-    )
+    service: Plans = client.app.state.plans  # type: ignore[attr-defined]
+    stored = service.get(plan["id"])
+    true_material = {k: v * scale for k, v in stored.params.material.model_dump().items()}
+    return service.simulate(stored, schemas.SimulateIn.model_validate({"material": true_material}))
 
 
 @pytest.fixture(scope="module")

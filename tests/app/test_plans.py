@@ -174,6 +174,10 @@ def test_the_default_plan_has_a_feasible_stop_with_its_depth_and_margin(client, 
         sim["boundaries_mm"]["B4"] - v["stop_depth_mm"]
     )
     assert 0.5 < v["margin_to_far_surface_mm"] < 2.0  # the phantom's 1.5 mm second cortex
+    assert (
+        b"AUTOMATIC STOP NOT FEASIBLE"
+        not in client.get(f"/api/plans/{plan['id']}/force.svg").content
+    )
     assert [la["kind"] for la in sim["layers"]] == ["cortical", "cancellous", "cortical"]
     assert sim["layers"][0]["start_mm"] == pytest.approx(sim["boundaries_mm"]["B1"])
     assert sim["layers"][-1]["end_mm"] == pytest.approx(sim["boundaries_mm"]["B4"])
@@ -210,6 +214,8 @@ def test_a_path_that_misses_the_bone_is_not_feasible_and_cannot_be_armed(client,
     assert info.value.code == 4409
     assert "automatic stop not feasible" in info.value.reason
     assert client.get(f"/api/plans/{plan['id']}/runs").json() == []  # nothing was opened
+    svg = client.get(f"/api/plans/{plan['id']}/force.svg").content
+    assert b"AUTOMATIC STOP NOT FEASIBLE" in svg  # the static plot says it too
 
 
 def test_thresholds_that_do_not_separate_refuse_the_stop_but_not_an_unarmed_run(
