@@ -100,7 +100,8 @@ export function xyzInputs(name, label, values) {
       inputs.flatMap((inp, i) => [h("span", { class: "axis", "aria-hidden": "true" }, "xyz"[i]), inp]),
     ),
   );
-  el.read = () => inputs.map((inp) => Number(inp.value));
+  // An empty field is no number (NaN), never 0 (issue 15): the caller refuses it with a message.
+  el.read = () => inputs.map((inp) => (inp.value.trim() === "" ? NaN : Number(inp.value)));
   el.write = (v) => inputs.forEach((inp, i) => (inp.value = Number(v[i]).toFixed(3)));
   return el;
 }

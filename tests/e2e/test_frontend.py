@@ -395,3 +395,16 @@ def test_plan_page_shows_the_safety_verdict_layers_and_stop_depth(
     page.wait_for_selector("#demo-msg.error")
     assert "automatic stop not feasible" in page.inner_text("#demo-msg")
     assert api.get(f"/api/plans/{air['id']}/runs").json() == []
+
+
+def test_an_empty_coordinate_is_refused_not_read_as_zero(
+    page: Any, api: httpx.Client, phantom: dict[str, Any]
+) -> None:
+    before = len(api.get("/api/plans").json())
+    page.goto(f"/#/plans?scan={phantom['id']}")
+    page.wait_for_selector("#plan-form")
+    page.fill("#target-y", "")
+    page.click("#create-plan")
+    page.wait_for_selector("#create-msg.error")
+    assert "three numbers" in page.inner_text("#create-msg")
+    assert len(api.get("/api/plans").json()) == before  # nothing stored
