@@ -27,10 +27,12 @@ from services import force, identify, labels, recognizer, safety
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
 
-try:  # contract C2: the predictions move to services.prediction
+try:  # contract C2: the predictions move to services.prediction (keep only this once merged)
     from services.prediction import with_predictions  # type: ignore[import-not-found,unused-ignore]
 except ImportError:  # pragma: no cover - before that split lands
-    from services.recognizer import with_predictions
+    from services.recognizer import (  # type: ignore[attr-defined,no-redef,unused-ignore]
+        with_predictions,
+    )
 
 PARAMS_VERSION = schemas.STORED_PARAMS_VERSION
 """Format of ``PlanRow.params``: 2 = material in K_area; absent = 1, per-point K."""
