@@ -3,6 +3,8 @@ first format migrated on read, the safety verdict and the refusals it drives, GE
 
 from __future__ import annotations
 
+import io
+import zipfile
 from typing import Any
 
 import numpy as np
@@ -17,6 +19,7 @@ from app.viewer import scene
 from services import labels
 from services.recognizer import DrillState
 from tests.app.conftest import TOKEN
+from tests.conftest import TEST_DATA
 
 PHANTOM_VOXEL_MM = 0.05  # PhantomSpec's default voxel: the point volume is its cube
 
@@ -235,6 +238,69 @@ def test_thresholds_that_do_not_separate_refuse_the_stop_but_not_an_unarmed_run(
     assert any("stop_at is none" in r for r in verdict["reasons"]), verdict
     r = client.post(f"/api/plans/{unarmed['id']}/demo-run", json={"speed": 50})
     assert r.status_code == 202, r.text
+
+
+# --- real scans (tests/data): the verdict as a surgeon needs it -----------------------------
+
+
+def _ct_zip() -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for f in sorted((TEST_DATA / "clinicalct_3slices").glob("*.DCM")):
+            zf.write(f, f.name)
+    return buf.getvalue()
+
+
+def test_clinical_ct_tibia_with_defaults_is_feasible_and_stops_in_the_far_cortex(client):
+    """Three slices of the shared lower-leg CT; the path crosses the tibia's canal along x."""
+    r = client.post("/api/scans", files={"file": ("ct.zip", _ct_zip())})
+    assert r.status_code == 201, r.text
+    scan = r.json()
+    body = {"scan_id": scan["id"], "entry_mm": [-150.0, 75.0, -1381.9]}
+    plan = client.post("/api/plans", json=body | {"target_mm": [-100.0, 75.0, -1381.9]})
+    assert plan.status_code == 201, plan.text
+    sim = _sim(client, plan.json()["id"])
+    assert sim["warnings"] == []  # no aliasing with the step chosen from 0.84 mm pixels
+    assert sim["step_mm"] >= 0.84
+    assert [la["kind"] for la in sim["layers"]][::2] == ["cortical", "cortical"]
+    kp = sim["key_parameters"]
+    assert 2.0 <= kp["h_p1"] <= 6.0  # tibial cortex (issue 11: cortices 2-6 mm)
+    assert 2.0 <= kp["h_p2"] <= 6.0
+    assert 5.0 <= kp["f_peak1"] <= 40.0
+    assert 5.0 <= kp["f_peak2"] <= 40.0
+    assert 0.5 <= kp["f_s"] <= 5.0
+    v = sim["safety"]
+    assert v["stop_feasible"] is True, v
+    b = sim["boundaries_mm"]
+    assert b["B3"] <= v["stop_depth_mm"] < b["B4"]  # STOP inside the second cortex
+    assert v["margin_to_far_surface_mm"] > 0.5
+
+
+def test_qim3d_crop_with_one_cortex_cannot_arm_a_stop_at_the_second(client):
+    data = (TEST_DATA / "bone_128x128x128.tif").read_bytes()
+    r = client.post("/api/scans", files={"file": ("bone.tif", data)}, data={"spacing_mm": "0.05"})
+    assert r.status_code == 201, r.text
+    scan = r.json()
+    lo, hi = scan["bounds_mm"]
+    mid = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
+    body = {
+        "scan_id": scan["id"],
+        "entry_mm": [mid[0], mid[1], lo[2] - 0.5],
+        "target_mm": [mid[0], mid[1], hi[2] + 0.5],
+    }
+    plan = client.post("/api/plans", json=body)
+    assert plan.status_code == 201, plan.text
+    sim = _sim(client, plan.json()["id"])
+    assert [la["kind"] for la in sim["layers"]].count("cortical") == 1
+    assert sim["boundaries_mm"]["B3"] is None
+    assert sim["boundaries_mm"]["B4"] is None
+    assert sim["warnings"], "a missing second cortex must be said"
+    v = sim["safety"]
+    assert v["stop_feasible"] is False
+    assert any("second cortex" in r for r in v["reasons"]), v
+    r = client.post(f"/api/plans/{plan.json()['id']}/demo-run", json={"speed": 50})
+    assert r.status_code == 409
+    assert "second cortex" in r.json()["detail"]
 
 
 # --- one table of names and colours --------------------------------------------------------
