@@ -19,24 +19,23 @@ def force_plot(
     *,
     fmt: Literal["png", "svg"],
     title: str = "",
-    layers: list[dict[str, Any]] | None = None,
     safety: dict[str, Any] | None = None,
 ) -> bytes:
     """Render the simulated thrust along the path as PNG or SVG bytes.
 
-    ``layers`` (kind, start_mm, end_mm) are shaded in the colours of ``services.labels``;
-    ``safety`` (the verdict) puts a red banner over the plot when the stop is not feasible.
+    The layers the path crosses are shaded in the colours of ``services.labels``; ``safety``
+    (the verdict) puts a red banner over the plot when the stop is not feasible.
     """
     fig = Figure(figsize=(9, 5), dpi=110)
     ax = fig.add_subplot(1, 1, 1)
     x, f = result.depth_mm, result.force_n
     b = result.boundaries.as_dict()
     shown: set[str] = set()
-    for la in layers or []:
-        kind = labels.LAYER_KINDS[la["kind"]]
+    for la in result.layers:
+        kind = labels.LAYER_KINDS[la.kind]
         ax.axvspan(
-            la["start_mm"],
-            la["end_mm"],
+            la.start_mm,
+            la.end_mm,
             color=kind.colour,
             alpha=0.15,
             lw=0,

@@ -84,7 +84,7 @@ UNITS: dict[str, str] = {
     "depth_mm": "mm of tip depth along the path, 0 at the entry",
     "force_N": "N",
     "bvtv": "bone volume / total volume swept by the drill, 0..1",
-    "density": "bone volume removed per mm of feed, mm^3/mm (points per mm^3 before)",
+    "density": "mm^3 of bone removed per mm of feed (all layers together)",
     "K_area": "N per mm^2 of bone cross-section removed (resolution independent)",
     "E": "N per mm^2",
 }

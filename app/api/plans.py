@@ -12,7 +12,7 @@ from pydantic import ValidationError
 from app import plots, schemas
 from app.deps import PlansDep
 from app.errors import validation_detail
-from app.plans import Plans, layers_of, safety_of
+from app.plans import Plans, safety_of
 from services import identify
 
 router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
@@ -51,7 +51,6 @@ def _plot(plan_id: str, plans: Plans, fmt: Literal["png", "svg"]) -> Response:
         result,
         fmt=fmt,
         title=plan.name or f"plan {plan_id[:8]}",
-        layers=layers_of(result),
         safety=safety_of(result, plan.stop_at),
     )
     return Response(data, media_type="image/png" if fmt == "png" else "image/svg+xml")

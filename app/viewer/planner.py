@@ -749,7 +749,6 @@ class Planner:
             result,
             fmt="png",
             title=self.g_name.value or "viewer plan",
-            layers=summ["layers"],
             safety=summ["safety"],
         )
         self.g_plot.image = png_to_array(png)
