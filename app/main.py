@@ -170,7 +170,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = await run_in_threadpool(Store, settings)
-        sims = SimulationCache()
+        sims = SimulationCache(spacing_of=lambda sid: store.scan(sid).meta.get("spacing_mm"))
         writer = RunWriter(store)
         manager = RunManager(
             store, writer, sims, watch_hz=settings.watch_hz, stall_check_s=settings.stall_check_s

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Literal
@@ -202,10 +202,16 @@ def merge(p: schemas.PlanParams, overrides: schemas.SimulateIn | None) -> schema
 # --- the core ------------------------------------------------------------------------------
 
 
-def run_simulation(index: CloudIndex, p: schemas.PlanParams) -> force.SimulationResult:
+def run_simulation(
+    index: CloudIndex,
+    p: schemas.PlanParams,
+    *,
+    spacing_mm: tuple[float, float, float] | None = None,
+) -> force.SimulationResult:
     """The plan's thrust simulation with its predicted switch positions (spec 5, 6 and 11).
 
-    Step and window left null are chosen by the core from the scan's voxels.
+    Step and window left null are chosen by the core from the voxel ``spacing_mm`` (x, y, z)
+    along the path; without it, from the cloud's point volume (an isotropic voxel).
     """
     s, m = p.simulation, p.material
     result = force.simulate(
@@ -221,6 +227,7 @@ def run_simulation(index: CloudIndex, p: schemas.PlanParams) -> force.Simulation
         k2=p.recognition.k2,
         x_start_mm=s.x_start_mm,
         overrun_mm=s.overrun_mm,
+        spacing_mm=spacing_mm,
     )
     return with_predictions(result, settings=recognizer_settings_of(p))
 
@@ -232,13 +239,22 @@ def material_in(material: force.Material) -> schemas.MaterialIn:
     )
 
 
-class SimulationCache:
-    """Recent simulations by (scan, parameters): a plan's page, plot and export share one."""
+SpacingLookup = Callable[[str], "Sequence[float] | None"]
+"""A scan id to its voxel spacing (x, y, z) in mm, None for a cloud without voxels."""
 
-    def __init__(self, size: int = 32) -> None:
+
+class SimulationCache:
+    """Recent simulations by (scan, parameters): a plan's page, plot and export share one.
+
+    ``spacing_of`` gives a scan's voxel spacing, from which the core picks the default step
+    and window (drilling-model.md 11); every caller of ``get`` thus simulates the same way.
+    """
+
+    def __init__(self, size: int = 32, *, spacing_of: SpacingLookup | None = None) -> None:
         self._items: OrderedDict[str, force.SimulationResult] = OrderedDict()
         self._size = size
         self._lock = threading.Lock()
+        self._spacing_of = spacing_of
 
     def get(self, index: CloudIndex, scan_id: str, p: schemas.PlanParams) -> force.SimulationResult:
         key = scan_id + p.model_dump_json()
@@ -247,7 +263,14 @@ class SimulationCache:
             if hit is not None:
                 self._items.move_to_end(key)
                 return hit
-        result = run_simulation(index, p)
+        spacing = None if self._spacing_of is None else self._spacing_of(scan_id)
+        result = run_simulation(
+            index,
+            p,
+            spacing_mm=None
+            if spacing is None
+            else (float(spacing[0]), float(spacing[1]), float(spacing[2])),
+        )
         with self._lock:
             self._items[key] = result
             while len(self._items) > self._size:

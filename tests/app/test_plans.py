@@ -262,10 +262,13 @@ def test_clinical_ct_tibia_with_defaults_is_feasible_and_stops_in_the_far_cortex
     sim = _sim(client, plan.json()["id"])
     assert sim["warnings"] == []  # no aliasing with the step chosen from 0.84 mm pixels
     assert sim["step_mm"] >= 0.84
-    assert [la["kind"] for la in sim["layers"]][::2] == ["cortical", "cortical"]
+    # along x the voxel is 0.84 mm (not the 1.28 mm cube root of its volume): spec 11
+    assert sim["step_mm"] == pytest.approx(scan["spacing_mm"][0], rel=1e-6)
+    assert [la["kind"] for la in sim["layers"]] == ["cortical", "marrow", "cortical"]
     kp = sim["key_parameters"]
-    assert 2.0 <= kp["h_p1"] <= 6.0  # tibial cortex (issue 11: cortices 2-6 mm)
-    assert 2.0 <= kp["h_p2"] <= 6.0
+    tol = sim["step_mm"]  # a boundary is placed to one step
+    assert 2.0 <= kp["h_p1"] <= 6.0 + tol  # tibial cortex (issue 11: cortices 2-6 mm)
+    assert 2.0 <= kp["h_p2"] <= 6.0 + tol
     assert 5.0 <= kp["f_peak1"] <= 40.0
     assert 5.0 <= kp["f_peak2"] <= 40.0
     assert 0.5 <= kp["f_s"] <= 5.0
