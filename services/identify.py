@@ -317,7 +317,8 @@ def _solve(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray | None, np.ndarray 
     scaled = a / norms
     sv = np.linalg.svd(scaled, compute_uv=False)
     if sv[-1] < 1e-9 * sv[0]:
-        msg = f"the columns are linearly dependent (condition number {sv[0] / sv[-1]:.3g})"
+        cond = sv[0] / sv[-1] if sv[-1] > 0 else math.inf
+        msg = f"the columns are linearly dependent (condition number {cond:.3g})"
         return None, None, msg, False
     sol = lsq_linear(scaled, y, bounds=(0.0, np.inf), method="bvls")
     n, p = scaled.shape

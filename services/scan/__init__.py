@@ -17,7 +17,7 @@ module                    owns
 ``numpy_io``              ``.npy`` / ``.npz`` without unpickling
 ``nifti``                 NIfTI via nibabel
 ``cloud_io``              ``.ply`` / ``.pcd`` read and write
-``threshold``             Otsu's threshold
+``threshold``             Otsu's threshold, the bone fraction calibration
 ``reconstruct``           ``volume_to_cloud``
 ========================  ==================================================================
 """
@@ -27,7 +27,14 @@ from services.scan.cloud_io import load_point_cloud, write_point_cloud
 from services.scan.dicom import SLICE_SPACING_RTOL
 from services.scan.readers import READERS, Reader, load_scan, load_volume, reader_for
 from services.scan.reconstruct import HU_SOFT_TISSUE_FLOOR, Weighting, volume_to_cloud
-from services.scan.threshold import otsu_threshold
+from services.scan.threshold import (
+    HU_BONE_FRACTION_0,
+    HU_BONE_FRACTION_1,
+    MIN_BONE_FRACTION,
+    Calibration,
+    otsu_threshold,
+    two_phase_calibration,
+)
 from services.scan.volume import (
     MAX_EXPANSION,
     MAX_VOXELS,
@@ -39,7 +46,11 @@ from services.scan.volume import (
 )
 
 __all__ = [
+    "HU_BONE_FRACTION_0",
+    "HU_BONE_FRACTION_1",
     "HU_SOFT_TISSUE_FLOOR",
+    "MIN_BONE_FRACTION",
+    "Calibration",
     "MAX_EXPANSION",
     "MAX_VOXELS",
     "READERS",
@@ -56,6 +67,7 @@ __all__ = [
     "load_volume",
     "otsu_threshold",
     "reader_for",
+    "two_phase_calibration",
     "volume_from_array",
     "volume_to_cloud",
     "write_point_cloud",

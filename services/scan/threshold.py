@@ -1,8 +1,10 @@
-"""Otsu's threshold on integer or float intensities, slab by slab."""
+"""Otsu's threshold on integer or float intensities, slab by slab, and the two-phase calibration
+of grey values to bone volume fractions (spec section 11)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -138,3 +140,148 @@ def otsu_threshold(values: np.ndarray, *, bins: int = 256, above: float | None =
     centres = 0.5 * (edges[:-1] + edges[1:])
     k = _otsu_split(counts_i, counts_i * centres)
     return float(edges[k])
+
+
+# --------------------------------------------------------------------------------------------
+# Bone volume fraction (spec section 11)
+# --------------------------------------------------------------------------------------------
+
+#: HU calibration of a clinical CT (spec section 11): marrow, fat and soft tissue (about
+#: -100..100 HU) map to 0, dense cortical bone to 1. 1700 HU is the middle of the 1500-2000 HU
+#: range of compact bone; below 100 HU nothing is mineralised bone.
+HU_BONE_FRACTION_0 = 100.0
+HU_BONE_FRACTION_1 = 1700.0
+
+#: Voxels whose bone volume fraction is below this are left out of the cloud (memory).
+MIN_BONE_FRACTION = 0.05
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Grey value -> bone volume fraction: ``phi = clip((v - low) / (high - low), 0, 1)``.
+
+    Attributes
+    ----------
+    low, high : float
+        The levels of ``phi = 0`` (background, marrow) and ``phi = 1`` (mineralised bone), in
+        the volume's units (``units``).
+    units : {"raw", "HU"}
+    source : str
+        Where the levels come from, in words (for the scan's answer).
+    min_fraction : float
+        Voxels with ``phi`` below this were dropped.
+    """
+
+    low: float
+    high: float
+    units: str
+    source: str
+    min_fraction: float = MIN_BONE_FRACTION
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and self.high > self.low):
+            raise InvalidScan(
+                f"bone fraction levels must be finite with high > low, got low={self.low!r}, "
+                f"high={self.high!r}"
+            )
+        if not (math.isfinite(self.min_fraction) and 0 < self.min_fraction < 1):
+            raise InvalidScan(f"min_fraction must lie in (0, 1), got {self.min_fraction!r}")
+
+    @property
+    def cutoff(self) -> float:
+        """Grey value at ``phi = min_fraction``: the lowest value kept."""
+        return self.low + self.min_fraction * (self.high - self.low)
+
+    def fraction(self, values: np.ndarray) -> np.ndarray:
+        """``phi`` of ``values`` (float32, clipped to [0, 1])."""
+        out = np.asarray(values, dtype=np.float32) - np.float32(self.low)
+        out *= np.float32(1.0 / (self.high - self.low))
+        np.clip(out, 0.0, 1.0, out=out)
+        return out
+
+    def as_dict(self) -> dict[str, float | str]:
+        return {
+            "low": self.low,
+            "high": self.high,
+            "units": self.units,
+            "source": self.source,
+            "min_fraction": self.min_fraction,
+        }
+
+
+def class_means(
+    values: np.ndarray, split: float, *, above: float | None = None
+) -> tuple[float, float]:
+    """Mean of the values below ``split`` and of those at or above it (Otsu's two classes).
+
+    ``above``: use only the values strictly greater than this. Raises InvalidScan when a
+    class is empty.
+    """
+    n0 = n1 = 0
+    s0 = s1 = 0.0
+    for chunk in _flat_chunks(np.asarray(values)):
+        sel = chunk if above is None else chunk[chunk > above]
+        hi = sel >= split
+        c1 = int(np.count_nonzero(hi))
+        n1 += c1
+        n0 += sel.size - c1
+        t1 = float(sel[hi].sum(dtype=np.float64))
+        s1 += t1
+        s0 += float(sel.sum(dtype=np.float64)) - t1
+    if n0 == 0 or n1 == 0:
+        raise InvalidScan(
+            f"the split {split:g} leaves one class empty: give the bone fraction levels"
+        )
+    return s0 / n0, s1 / n1
+
+
+def two_phase_calibration(
+    data: np.ndarray,
+    *,
+    units: str,
+    threshold: float | None = None,
+    levels: tuple[float, float] | None = None,
+    min_fraction: float = MIN_BONE_FRACTION,
+    hu_floor: float = -200.0,
+) -> Calibration:
+    """The calibration of a volume (spec section 11), in the order of precedence:
+
+    1. ``levels = (low, high)`` given: used as they are ("given").
+    2. ``threshold`` given: the two class means on either side of it (for HU, among the voxels
+       above ``hu_floor`` only, leaving the air out).
+    3. A CT in HU: the linear map ``HU_BONE_FRACTION_0`` (100 HU) -> 0,
+       ``HU_BONE_FRACTION_1`` (1700 HU) -> 1.
+    4. Otherwise (Micro-CT grey values): the means of Otsu's two classes. The mean bone
+       fraction of the volume then equals the fraction of voxels in Otsu's bone class (the
+       mixture's mean is ``w0 m0 + w1 m1``), so BV/TV agrees with the usual binarised value.
+    """
+    if levels is not None:
+        low, high = (float(v) for v in levels)
+        return Calibration(low, high, units, "given levels", min_fraction)
+    above = hu_floor if units == "HU" else None
+    if threshold is not None:
+        t = float(threshold)
+        if not math.isfinite(t):
+            raise InvalidScan(f"threshold must be finite, got {threshold!r}")
+        low, high = class_means(data, t, above=above)
+        return Calibration(
+            low,
+            high,
+            units,
+            f"means of the two classes split at the given threshold {t:g}",
+            min_fraction,
+        )
+    if units == "HU":
+        return Calibration(
+            HU_BONE_FRACTION_0,
+            HU_BONE_FRACTION_1,
+            "HU",
+            f"CT linear map: {HU_BONE_FRACTION_0:g} HU (marrow, soft tissue) -> 0, "
+            f"{HU_BONE_FRACTION_1:g} HU (dense cortical bone) -> 1",
+            min_fraction,
+        )
+    t = otsu_threshold(data)
+    low, high = class_means(data, t)
+    return Calibration(
+        low, high, units, f"means of Otsu's two classes (split at {t:g})", min_fraction
+    )

@@ -13,11 +13,14 @@ import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from services.errors import InvalidScan
+
+if TYPE_CHECKING:
+    from services.scan.threshold import Calibration
 
 #: Largest volume accepted, in voxels (a 2e9-voxel uint8 volume is already 2 GB).
 MAX_VOXELS = 2_000_000_000
@@ -111,12 +114,19 @@ class PointCloud:
         for the resolution-independent ``K_area`` of spec section 5. None when unknown.
     threshold : float or None
         The intensity threshold the cloud was reconstructed with (None for a ready cloud).
+    calibration : Calibration or None
+        How grey values became bone volume fractions (the weights); None when the weights
+        are not fractions (see ``services.scan.threshold.Calibration``).
+    spacing_mm : (float, float, float) or None
+        Voxel spacing of the scan the cloud was made from (mm), for the step defaults.
     """
 
     points_mm: np.ndarray
     weights: np.ndarray | None = None
     point_volume_mm3: float | None = None
     threshold: float | None = None
+    calibration: Calibration | None = None
+    spacing_mm: tuple[float, float, float] | None = None
 
     @property
     def n_points(self) -> int:
