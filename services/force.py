@@ -290,6 +290,8 @@ MIN_STEP_MM = 0.05
 """Finest default step (mm); the scan's voxel extent along the path raises it (spec 11)."""
 MIN_W_SEG_MM = 0.3
 """Narrowest default smoothing window (mm)."""
+COARSE_VOXEL_MM = 0.5
+"""A scan with a voxel edge at least this long (mm) cannot resolve a thin (~1 mm) cortex."""
 
 
 def voxel_extent_mm(axis: np.ndarray, spacing_mm: tuple[float, float, float]) -> float:
@@ -341,6 +343,7 @@ def _warnings(
     step_mm: float,
     step_given: bool,
     extent: float | None,
+    coarsest_mm: float | None,
     pv_estimated: bool,
 ) -> list[str]:
     out: list[str] = []
@@ -371,6 +374,12 @@ def _warnings(
             f"{_layer_words(layers)}. There are no cortices, no layer boundaries B1-B4 and no "
             "peak forces, so there is no layer to stop at."
         )
+        if coarsest_mm is not None and coarsest_mm >= COARSE_VOXEL_MM:
+            out.append(
+                f"This scan is coarse (voxels up to {coarsest_mm:.2g} mm): a cortex thinner than "
+                "about two voxels is blurred below the cortical level, so a thin cortex may be "
+                "there and not be seen. Do not rely on this path's layers."
+            )
         return out
     if b.B2 is None and b.B4 is not None:
         out.append(
@@ -566,6 +575,7 @@ def simulate(
         step_mm=step_mm,
         step_given=step_given,
         extent=extent,
+        coarsest_mm=max(spacing) if spacing is not None else None,
         pv_estimated=pv_estimated,
     )
     return SimulationResult(

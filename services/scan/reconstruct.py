@@ -143,7 +143,8 @@ def volume_to_cloud(
     max_point_spacing_mm : float or None
         A voxel longer than this along an axis (a 3 mm CT slice against a 3 mm drill) is
         represented by several points along that axis, each standing for an equal part of
-        the voxel, so a drill-sized cylinder samples it evenly. None: one point per voxel.
+        the voxel, so a drill-sized cylinder samples it evenly (``"fraction"`` weighting
+        only). None: one point per voxel.
 
     Returns
     -------
@@ -231,7 +232,9 @@ def volume_to_cloud(
         float(volume.spacing_mm[1]),
         float(volume.spacing_mm[2]),
     )
-    points, weights, per_voxel = _subdivide(points, weights, spacing, max_point_spacing_mm)
+    per_voxel = 1
+    if calibration is not None:
+        points, weights, per_voxel = _subdivide(points, weights, spacing, max_point_spacing_mm)
     point_volume = volume.voxel_volume_mm3 / per_voxel
     return PointCloud(
         points_mm=points,

@@ -209,7 +209,7 @@ def test_clinical_ct_series_spacing_threshold_and_cloud_bounds() -> None:
     fov_x, fov_y, fov_z = vol.extent_mm()
     assert fov_x == pytest.approx(429.24)
     assert fov_z == pytest.approx(135.0)
-    cloud = volume_to_cloud(vol)
+    cloud = volume_to_cloud(vol, weighting="unit")
     assert cloud.threshold is not None
     assert 150 <= cloud.threshold <= 700
     lo, hi = cloud.bounds_mm()
@@ -289,7 +289,7 @@ def test_qim3d_tiff_needs_spacing_and_keeps_page_order() -> None:
     with tifffile.TiffFile(path) as tif:
         for k in (0, 57, 127):
             np.testing.assert_array_equal(vol.data[k], tif.pages[k].asarray())
-    cloud = volume_to_cloud(vol)
+    cloud = volume_to_cloud(vol, weighting="unit")
     fraction = cloud.n_points / vol.data.size
     assert 0.2 < fraction < 0.7  # a crop with cortical shell and trabeculae
     assert 60 <= (cloud.threshold or 0) <= 200
@@ -300,7 +300,7 @@ def test_ciclope_slice_folder_natural_order_and_bone_fraction() -> None:
     vol = load_volume(folder, spacing_mm=0.0195)
     assert vol.shape == (200, 200, 200)
     np.testing.assert_array_equal(vol.data[123], tifffile.imread(folder / "3155_D_4_bc_0123.tif"))
-    cloud = volume_to_cloud(vol)
+    cloud = volume_to_cloud(vol, weighting="unit")
     fraction = cloud.n_points / vol.data.size
     assert 0.05 < fraction < 0.4  # human trabecular bone, no cortex
     lo, hi = cloud.bounds_mm()
@@ -432,7 +432,7 @@ def test_bonelab_nifti_fixture() -> None:
     assert vol.spacing_mm == (0.034, 0.034, 0.034)
     raw = np.asarray(nib.load(DATA / "test25a.nii").dataobj)  # type: ignore[attr-defined]
     np.testing.assert_array_equal(vol.data, raw.transpose(2, 1, 0))
-    cloud = volume_to_cloud(vol)
+    cloud = volume_to_cloud(vol, weighting="unit")
     assert cloud.threshold == 64.0  # values {0, 127}: midway, every non-zero voxel is bone
     assert cloud.n_points == int(np.count_nonzero(raw))
 
@@ -628,7 +628,7 @@ def test_voxel_centres_are_exact() -> None:
     for n, (k, j, i) in enumerate(voxels):
         data[k, j, i] = 100 + n
     vol = volume_from_array(data, spacing_mm=(0.5, 0.25, 2.0), origin_mm=(-10.0, 3.0, 100.0))
-    cloud = volume_to_cloud(vol, threshold=100)
+    cloud = volume_to_cloud(vol, threshold=100, weighting="unit")
     assert cloud.points_mm.dtype == np.float32
     assert cloud.points_mm.shape == (4, 3)
     expected = np.array(
@@ -639,8 +639,8 @@ def test_voxel_centres_are_exact() -> None:
     assert cloud.threshold == 100.0
     assert cloud.point_volume_mm3 == pytest.approx(0.25)
     # "at or above": 101 keeps three voxels, 100.5 on an integer volume is the same as 101.
-    assert volume_to_cloud(vol, threshold=101).n_points == 3
-    assert volume_to_cloud(vol, threshold=100.5).n_points == 3
+    assert volume_to_cloud(vol, threshold=101, weighting="unit").n_points == 3
+    assert volume_to_cloud(vol, threshold=100.5, weighting="unit").n_points == 3
 
 
 def test_intensity_weights_are_value_over_threshold() -> None:
@@ -674,10 +674,10 @@ def test_hu_volume_default_threshold_separates_bone_from_soft_tissue() -> None:
     shape = (20, 40, 40)
     tissue = rng.choice([-1000, 40, 1100], size=shape, p=[0.6, 0.3, 0.1])
     data = (tissue + rng.normal(0, 30, shape)).astype(np.int16)
-    raw = volume_to_cloud(volume_from_array(data, spacing_mm=1))
+    raw = volume_to_cloud(volume_from_array(data, spacing_mm=1), weighting="unit")
     assert raw.threshold is not None
     assert raw.threshold < -200
-    hu = volume_to_cloud(volume_from_array(data, spacing_mm=1, units="HU"))
+    hu = volume_to_cloud(volume_from_array(data, spacing_mm=1, units="HU"), weighting="unit")
     assert hu.threshold is not None
     assert 200 < hu.threshold < 900
     assert hu.n_points == pytest.approx(0.1 * data.size, rel=0.05)
@@ -686,7 +686,11 @@ def test_hu_volume_default_threshold_separates_bone_from_soft_tissue() -> None:
 @pytest.mark.parametrize(
     ("volume", "kwargs", "word"),
     [
-        (Volume(np.zeros((2, 2, 2), np.uint8), (1.0, 1.0, 1.0)), {"threshold": 1}, "no voxel"),
+        (
+            Volume(np.zeros((2, 2, 2), np.uint8), (1.0, 1.0, 1.0)),
+            {"threshold": 1, "weighting": "unit"},
+            "no voxel",
+        ),
         (Volume(np.full((2, 2, 2), np.nan), (1.0, 1.0, 1.0)), {"threshold": 1}, "NaN"),
         (Volume(np.ones((2, 2, 2)), (1.0, 0.0, 1.0)), {"threshold": 1}, "> 0"),
         (Volume(np.ones((2, 2)), (1.0, 1.0, 1.0)), {"threshold": 1}, "3-D"),
@@ -710,7 +714,7 @@ def test_reconstruction_memory_stays_lean() -> None:
     vol = volume_from_array(data, spacing_mm=0.1)
     tracemalloc.start()
     try:
-        cloud = volume_to_cloud(vol, threshold=850)
+        cloud = volume_to_cloud(vol, threshold=850, weighting="unit")
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
