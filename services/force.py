@@ -17,6 +17,7 @@ import numpy as np
 from services.errors import InvalidParameters
 from services.geometry import Drill, ScrewPath
 from services.path import (
+    BONE_BVTV,
     CORTICAL_BVTV,
     Boundaries,
     CloudIndex,
@@ -290,6 +291,8 @@ MIN_STEP_MM = 0.05
 """Finest default step (mm); the scan's voxel extent along the path raises it (spec 11)."""
 MIN_W_SEG_MM = 0.3
 """Narrowest default smoothing window (mm)."""
+SMALL_DRILL_MM = 1.0
+"""Below this drill diameter (mm) BV/TV over the drill's cross-section is not a bone property."""
 COARSE_VOXEL_MM = 0.5
 """A scan with a voxel edge at least this long (mm) cannot resolve a thin (~1 mm) cortex."""
 
@@ -344,6 +347,7 @@ def _warnings(
     step_given: bool,
     extent: float | None,
     coarsest_mm: float | None,
+    drill_mm: float,
     pv_estimated: bool,
 ) -> list[str]:
     out: list[str] = []
@@ -361,11 +365,22 @@ def _warnings(
             "scan's."
         )
     peak = float(smoothed.max()) if smoothed.size else 0.0
-    if not layers:
+    if drill_mm < SMALL_DRILL_MM:
         out.append(
-            "The path does not meet bone: the bone volume fraction in the drill's path stays "
-            f"below 0.05 (at most {peak:.2f})."
+            f"The drill ({drill_mm:g} mm) is not much wider than the spacing of trabeculae "
+            "(about 0.5-1 mm): a single trabecula can fill its cross-section and look like "
+            "cortex."
         )
+    if not layers:
+        if peak > 0:
+            out.append(
+                "The path meets no more than traces of bone: the bone volume fraction in the "
+                f"drill's cross-section stays below {BONE_BVTV:g} over any stretch longer than "
+                f"the smoothing window (at most {peak:.2f}); a sample smaller than the drill "
+                "looks like this."
+            )
+        else:
+            out.append("The path does not meet bone: there is no bone in the drill's path.")
         return out
     if b.B1 is None:
         out.append(
@@ -576,6 +591,7 @@ def simulate(
         step_given=step_given,
         extent=extent,
         coarsest_mm=max(spacing) if spacing is not None else None,
+        drill_mm=drill.diameter_mm,
         pv_estimated=pv_estimated,
     )
     return SimulationResult(

@@ -117,7 +117,9 @@ def safety_verdict(
     if stop_at is None:
         reasons.append("No automatic stop is planned (stop_at is none): stop the drill by hand.")
     if not result.layers:
-        reasons.append("The path does not meet bone, so there is no layer to stop at.")
+        reasons.append(
+            "The path does not meet bone (or only traces of it), so there is no layer to stop at."
+        )
     elif b.B1 is None:
         reasons.append(
             "No cortex along this path (its bone volume fraction never reaches the cortical "
