@@ -90,7 +90,8 @@ def test_qim3d_one_cortex_then_trabecular_bone(qim3d_index):
     assert r.boundaries.found == ("B1", "B2")
     assert 5.0 <= r.key.f_peak1 <= 40.0
     assert 0.5 <= r.key.f_s <= 5.0
-    assert r.key.f_peak2 is None and r.thresholds is None
+    assert r.key.f_peak2 is None
+    assert r.thresholds is None
     assert not verdict.stop_feasible
     assert any("second cortex" in s for s in verdict.reasons)
     assert any("Only one cortex" in w for w in r.warnings)
@@ -121,7 +122,9 @@ def test_ciclope_trabecular_cube_has_no_cortex_and_no_stop(ciclope_volume, axis)
     assert 0.1 <= r.layers[0].bvtv <= 0.3
     assert r.layers[0].thickness_mm == pytest.approx(3.9, abs=0.15)  # the 3.9 mm cube
     assert r.boundaries.found == ()
-    assert r.key.f_peak1 is None and r.key.f_peak2 is None and r.thresholds is None
+    assert r.key.f_peak1 is None
+    assert r.key.f_peak2 is None
+    assert r.thresholds is None
     assert 0.5 <= r.key.f_s <= 5.0
     assert r.force_n.max() < 5.0, "no cortical peak in trabecular bone"
     assert not verdict.stop_feasible
@@ -182,7 +185,8 @@ def test_bonelab_cube_smaller_than_the_drill_is_not_a_layer():
 def ct_index() -> CloudIndex:
     volume = load_scan(shared_data("bonelab_clinicalCT_lowerleg"))
     cloud = volume_to_cloud(volume)
-    assert cloud.calibration is not None and cloud.calibration.units == "HU"
+    assert cloud.calibration is not None
+    assert cloud.calibration.units == "HU"
     return CloudIndex(cloud)
 
 
@@ -208,7 +212,8 @@ def test_clinical_ct_tibia_cortex_canal_cortex_with_defaults(ct_index, name):
     assert r.w_seg_mm == pytest.approx(1.68)
     assert not any("aliases" in w for w in r.warnings)
     kinds = _kinds(r)
-    assert kinds[0] == "cortical" and kinds[2] == "cortical", kinds
+    assert kinds[0] == "cortical", kinds
+    assert kinds[2] == "cortical", kinds
     assert kinds[1] in ("marrow", "cancellous")
     assert r.layers[1].bvtv < 0.15, "the canal holds almost no bone"
     assert r.boundaries.found == ("B1", "B2", "B3", "B4")
