@@ -12,9 +12,10 @@ from hypothesis import strategies as st
 from services.errors import DomainError
 from services.force import Material, Thresholds, simulate
 from services.geometry import Drill, ScrewPath
-from services.path import CloudIndex
-from services.recognizer import Recognizer, RecognizerSettings, Sample
-from services.scan import PointCloud
+from services.path import CORTICAL_BVTV, CloudIndex
+from services.recognizer import Recognizer, RecognizerSettings, Sample, predict_switch_positions
+from services.safety import safety_verdict
+from services.scan import PointCloud, volume_from_array, volume_to_cloud
 
 coord = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
 
@@ -28,7 +29,7 @@ def clouds(draw):
     spread = draw(st.floats(0.01, 10))
     pts = (centre + rng.normal(0, spread, (n, 3))).astype(np.float32)
     weighted = draw(st.booleans())
-    w = rng.uniform(0.1, 3, n).astype(np.float32) if weighted else None
+    w = rng.uniform(0.05, 1, n).astype(np.float32) if weighted else None  # bone fractions
     return PointCloud(pts, weights=w, point_volume_mm3=draw(st.floats(1e-5, 1.0)))
 
 
@@ -128,3 +129,68 @@ def test_a_refused_sample_leaves_the_state_untouched(bad):
     with pytest.raises(DomainError):
         rec.update(Sample(0.2, 0.0, (0, 0, bad, 0, 0, 0)))
     assert rec.to_state() == before
+
+
+# --- issue 11: physical units and the safety verdict -------------------------------------------
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    cloud=clouds(),
+    direction=st.tuples(coord, coord, coord),
+    offset=st.floats(0.01, 20),
+    stop_at=st.sampled_from([3, 4, 5, None]),
+)
+def test_a_path_that_misses_the_bone_is_never_feasible(cloud, direction, offset, stop_at):
+    """A path whose drill cylinder stays clear of every point can never arm its stop."""
+    lo, hi = cloud.bounds_mm()
+    u = np.array([direction[0], 0.0, direction[2]])
+    if np.linalg.norm(u) < 1e-3:
+        return
+    drill = Drill()
+    # beside the cloud's bounding box by more than the drill's radius, in a plane y = const
+    y = float(hi[1]) + drill.radius_mm + offset
+    entry = np.array([float(lo[0]), y, float(lo[2])])
+    length = 5.0 + float(np.linalg.norm(hi - lo))
+    path = ScrewPath(tuple(entry), tuple(entry + length * u / np.linalg.norm(u)))
+    r = simulate(CloudIndex(cloud), path, drill=drill)
+    assert np.all(r.force_n == 0)
+    v = safety_verdict(r, predict_switch_positions(r), stop_at=stop_at)
+    assert not v.stop_feasible
+    assert v.reasons
+    assert v.stop_depth_mm is None
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    voxel=st.floats(0.08, 0.25),
+    size=st.tuples(st.floats(2.0, 4.0), st.floats(3.5, 5.0), st.floats(3.5, 5.0)),
+    phi=st.floats(0.2, 1.0),
+    tilt=st.floats(-0.3, 0.3),
+)
+def test_halving_the_voxel_size_leaves_the_forces_unchanged(voxel, size, phi, tilt):
+    """The same block of bone (fraction phi) scanned at a voxel size and at half of it: the
+    cutting force (peak and work) and, away from the cortical level, the thrust agree."""
+    n = int(np.ceil(7.0 / voxel))
+    c = (n - 1) * voxel / 2
+    centres = np.arange(n) * voxel
+    z, y, x = np.meshgrid(centres, centres, centres, indexing="ij")
+    inside = (np.abs(x - c) < size[1] / 2) & (np.abs(y - c) < size[2] / 2)
+    inside &= np.abs(z - c) < size[0] / 2
+    coarse = np.where(inside, 1000.0 * phi, 0.0).astype(np.float32)
+    fine = coarse.repeat(2, 0).repeat(2, 1).repeat(2, 2)  # the same block, voxels of voxel/2
+    half = voxel / 4  # fine voxel centres sit a quarter coarse voxel either side
+    path = ScrewPath((c + tilt, c, c - 5.0), (c - tilt, c, c + 5.0))
+    out = []
+    for data, spacing, origin in ((coarse, voxel, 0.0), (fine, voxel / 2, -half)):
+        vol = volume_from_array(data, spacing_mm=spacing, origin_mm=(origin,) * 3)
+        cloud = volume_to_cloud(vol, levels=(0.0, 1000.0))
+        r = simulate(CloudIndex(cloud), path, step_mm=voxel)
+        out.append((float(r.cutting_n.max()), float(r.cutting_n.sum() * r.step_mm)))
+        out.append((float(r.force_n.max()), float(r.force_n.sum() * r.step_mm)))
+    (peak_c, work_c), (thrust_c, _), (peak_f, work_f), (thrust_f, _) = out
+    if abs(phi - CORTICAL_BVTV) > 0.1:  # both sides of the cortical level: the same layers
+        assert thrust_f == pytest.approx(thrust_c, rel=0.10)
+    assert peak_c > 0.5, "the drill cuts the block"
+    assert peak_f == pytest.approx(peak_c, rel=0.10)
+    assert work_f == pytest.approx(work_c, rel=0.05)
