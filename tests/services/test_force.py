@@ -14,7 +14,9 @@ from services.force import (
 )
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
+from services.phantom import PhantomSpec, make_phantom
 from services.scan import PointCloud
+from tests.conftest import phantom_index
 
 
 def test_force_has_the_shape_of_fig5(default_phantom, default_index):
@@ -22,11 +24,21 @@ def test_force_has_the_shape_of_fig5(default_phantom, default_index):
     r = simulate(default_index, path)
     b, k, x, f = r.boundaries, r.key, r.depth_mm, r.force_n
     assert r.boundaries.found == ("B1", "B2", "B3", "B4")
+    assert [ly.kind for ly in r.layers] == ["cortical", "cancellous", "cortical"]
+    cortex1, canc, cortex2 = r.layers
+    assert cortex1.bvtv > 0.9  # 4 % porosity
+    assert cortex2.bvtv > 0.9
+    assert 0.2 <= canc.bvtv <= 0.32  # the phantom's BV/TV 0.25 plus partial volume
+    assert (cortex1.end_mm, canc.end_mm) == (b.B2, b.B3)
+    assert r.warnings == ()
+    assert r.step_mm == pytest.approx(0.05)  # from the 0.05 mm voxels
+    assert r.w_seg_mm == pytest.approx(0.3)
     h = Drill().tip_height_mm
     assert np.all(f[x < b.B1 - 0.05] == 0), "no force before contact"
     assert np.all(f[x > b.B4 + h + 0.1] == 0), "no force once the shoulder has left the bone"
-    assert 2.0 <= k.f_s < k.f_peak1 <= 40.0
-    assert 2.0 <= k.f_s < k.f_peak2 <= 40.0
+    assert 5.0 <= k.f_peak1 <= 40.0  # issue 11: cortical peaks 5-40 N
+    assert 5.0 <= k.f_peak2 <= 40.0
+    assert 0.5 <= k.f_s <= 5.0  # cancellous mean 0.5-5 N
     assert k.f_peak1 > 2 * k.f_s, "cancellous plateau well below the first peak"
     assert k.f_peak2 > 2 * k.f_s, "cancellous plateau well below the second peak"
     # the cancellous plateau lies between the two peaks
@@ -108,6 +120,33 @@ def test_old_per_point_k_converts_to_k_area_and_back():
     assert coarse.K_p1 == pytest.approx(0.49)
     with pytest.raises(InvalidParameters, match="point_volume_mm3"):
         Material.from_per_point(0.0049, 0.0035, 0.0043, point_volume_mm3=0.0, step_mm=0.05)
+
+
+def _phantom_forces(voxel_mm: float) -> tuple[float, float, float, dict[str, float | None]]:
+    ph = make_phantom(PhantomSpec(seed=7, voxel_mm=voxel_mm, lateral_mm=5.0))
+    r = simulate(phantom_index(ph), ph.default_path())
+    bone = (r.depth_mm >= r.boundaries.B1) & (r.depth_mm <= r.boundaries.B4)
+    assert r.boundaries.found == ("B1", "B2", "B3", "B4")
+    assert not r.warnings
+    return r.key.f_peak1, r.key.f_peak2, float(r.force_n[bone].mean()), r.boundaries.as_dict()
+
+
+def test_phantom_at_two_voxel_sizes_gives_the_same_forces():
+    """Item 4: the same bone at 0.05 and 0.1 mm voxels, default material, step and window
+    from the scan: peaks and mean thrust within 10 %, boundaries within 0.1 mm."""
+    fine, coarse = _phantom_forces(0.05), _phantom_forces(0.1)
+    print(fine, coarse)
+    np.testing.assert_allclose(coarse[:3], fine[:3], rtol=0.10)
+    for name in ("B1", "B2", "B3", "B4"):
+        assert abs(coarse[3][name] - fine[3][name]) <= 0.1
+
+
+@pytest.mark.slow
+def test_phantom_at_quarter_voxel_gives_the_same_forces():
+    """Item 4 at 0.025 mm (8x the points of 0.05 mm)."""
+    finest, fine = _phantom_forces(0.025), _phantom_forces(0.05)
+    print(finest, fine)
+    np.testing.assert_allclose(finest[:3], fine[:3], rtol=0.10)
 
 
 def test_fine_step_warns_about_aliasing(default_phantom, default_index):
