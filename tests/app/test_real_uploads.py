@@ -72,7 +72,8 @@ def test_ciclope_tiff_slices_zip_upload_plan_simulate(big_client):
     assert scan["spacing_mm"] == pytest.approx([0.0195] * 3)
     lo, hi = scan["bounds_mm"]
     mid = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
-    # trabecular bone only (no cortex): a path through the cube finds no cortical layer pair
+    # trabecular bone only (no cortex): a path through the cube finds no cortical layer, no
+    # boundary, no cortical peak, and its automatic stop cannot be armed (issue 11)
     sim = _plan_and_simulate(
         big_client,
         scan["id"],
@@ -81,4 +82,13 @@ def test_ciclope_tiff_slices_zip_upload_plan_simulate(big_client):
         step_mm=0.05,
     )
     assert len(sim["force_N"]) == len(sim["depth_mm"])
-    assert max(sim["force_N"]) > 0
+    assert [layer["kind"] for layer in sim["layers"]] == ["cancellous"]
+    assert 0.1 <= sim["layers"][0]["bvtv"] <= 0.3
+    assert all(v is None for v in sim["boundaries_mm"].values()), sim["boundaries_mm"]
+    assert sim["key_parameters"]["f_peak1"] is None
+    assert sim["key_parameters"]["f_peak2"] is None
+    assert 0.5 <= sim["key_parameters"]["f_s"] <= 5.0
+    assert max(sim["force_N"]) < 5.0
+    assert sim["safety"]["stop_feasible"] is False
+    assert sim["safety"]["reasons"]
+    assert any("No cortical bone" in w for w in sim["warnings"])
