@@ -28,7 +28,13 @@ def tiled(cloud: PointCloud, k: int, tile_mm: float) -> PointCloud:
         np.array([i * tile_mm, j * tile_mm, 0], np.float32) for i in range(k) for j in range(k)
     ]
     tiles = [pts + off for off in offsets]
-    return PointCloud(np.concatenate(tiles), point_volume_mm3=cloud.point_volume_mm3)
+    w = None if cloud.weights is None else np.tile(cloud.weights, len(offsets))
+    return PointCloud(
+        np.concatenate(tiles),
+        weights=w,
+        point_volume_mm3=cloud.point_volume_mm3,
+        spacing_mm=cloud.spacing_mm,
+    )
 
 
 def main() -> None:

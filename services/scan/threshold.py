@@ -153,7 +153,7 @@ HU_BONE_FRACTION_0 = 100.0
 HU_BONE_FRACTION_1 = 1700.0
 
 #: Voxels whose bone volume fraction is below this are left out of the cloud (memory).
-MIN_BONE_FRACTION = 0.05
+MIN_BONE_FRACTION = 0.1
 
 
 @dataclass(frozen=True)

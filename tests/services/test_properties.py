@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from services.errors import DomainError
 from services.force import Material, Thresholds, simulate
 from services.geometry import Drill, ScrewPath
-from services.path import CORTICAL_BVTV, CloudIndex
+from services.path import CloudIndex
 from services.recognizer import Recognizer, RecognizerSettings, Sample, predict_switch_positions
 from services.safety import safety_verdict
 from services.scan import PointCloud, volume_from_array, volume_to_cloud
@@ -165,12 +165,13 @@ def test_a_path_that_misses_the_bone_is_never_feasible(cloud, direction, offset,
 @given(
     voxel=st.floats(0.08, 0.25),
     size=st.tuples(st.floats(2.0, 4.0), st.floats(3.5, 5.0), st.floats(3.5, 5.0)),
-    phi=st.floats(0.2, 1.0),
+    # away from the cortical level 0.6, where the layer (and so K) flips by design
+    phi=st.one_of(st.floats(0.2, 0.5), st.floats(0.7, 1.0)),
     tilt=st.floats(-0.3, 0.3),
 )
 def test_halving_the_voxel_size_leaves_the_forces_unchanged(voxel, size, phi, tilt):
     """The same block of bone (fraction phi) scanned at a voxel size and at half of it: the
-    cutting force (peak and work) and, away from the cortical level, the thrust agree."""
+    cutting force (peak and work) and the thrust agree."""
     n = int(np.ceil(7.0 / voxel))
     c = (n - 1) * voxel / 2
     centres = np.arange(n) * voxel
@@ -189,8 +190,7 @@ def test_halving_the_voxel_size_leaves_the_forces_unchanged(voxel, size, phi, ti
         out.append((float(r.cutting_n.max()), float(r.cutting_n.sum() * r.step_mm)))
         out.append((float(r.force_n.max()), float(r.force_n.sum() * r.step_mm)))
     (peak_c, work_c), (thrust_c, _), (peak_f, work_f), (thrust_f, _) = out
-    if abs(phi - CORTICAL_BVTV) > 0.1:  # both sides of the cortical level: the same layers
-        assert thrust_f == pytest.approx(thrust_c, rel=0.10)
+    assert thrust_f == pytest.approx(thrust_c, rel=0.10)
     assert peak_c > 0.5, "the drill cuts the block"
     assert peak_f == pytest.approx(peak_c, rel=0.10)
     assert work_f == pytest.approx(work_c, rel=0.05)
