@@ -17,6 +17,7 @@ import numpy as np
 from services.errors import InvalidParameters
 from services.geometry import Drill, ScrewPath
 from services.path import (
+    BONE_BVTV,
     CORTICAL_BVTV,
     Boundaries,
     CloudIndex,
@@ -290,6 +291,10 @@ MIN_STEP_MM = 0.05
 """Finest default step (mm); the scan's voxel extent along the path raises it (spec 11)."""
 MIN_W_SEG_MM = 0.3
 """Narrowest default smoothing window (mm)."""
+SMALL_DRILL_MM = 1.0
+"""Below this drill diameter (mm) BV/TV over the drill's cross-section is not a bone property."""
+COARSE_VOXEL_MM = 0.5
+"""A scan with a voxel edge at least this long (mm) cannot resolve a thin (~1 mm) cortex."""
 
 
 def voxel_extent_mm(axis: np.ndarray, spacing_mm: tuple[float, float, float]) -> float:
@@ -341,6 +346,8 @@ def _warnings(
     step_mm: float,
     step_given: bool,
     extent: float | None,
+    coarsest_mm: float | None,
+    drill_mm: float,
     pv_estimated: bool,
 ) -> list[str]:
     out: list[str] = []
@@ -358,11 +365,22 @@ def _warnings(
             "scan's."
         )
     peak = float(smoothed.max()) if smoothed.size else 0.0
-    if not layers:
+    if drill_mm < SMALL_DRILL_MM:
         out.append(
-            "The path does not meet bone: the bone volume fraction in the drill's path stays "
-            f"below 0.05 (at most {peak:.2f})."
+            f"The drill ({drill_mm:g} mm) is not much wider than the spacing of trabeculae "
+            "(about 0.5-1 mm): a single trabecula can fill its cross-section and look like "
+            "cortex."
         )
+    if not layers:
+        if peak > 0:
+            out.append(
+                "The path meets no more than traces of bone: the bone volume fraction in the "
+                f"drill's cross-section stays below {BONE_BVTV:g} over any stretch longer than "
+                f"the smoothing window (at most {peak:.2f}); a sample smaller than the drill "
+                "looks like this."
+            )
+        else:
+            out.append("The path does not meet bone: there is no bone in the drill's path.")
         return out
     if b.B1 is None:
         out.append(
@@ -371,6 +389,12 @@ def _warnings(
             f"{_layer_words(layers)}. There are no cortices, no layer boundaries B1-B4 and no "
             "peak forces, so there is no layer to stop at."
         )
+        if coarsest_mm is not None and coarsest_mm >= COARSE_VOXEL_MM:
+            out.append(
+                f"This scan is coarse (voxels up to {coarsest_mm:.2g} mm): a cortex thinner than "
+                "about two voxels is blurred below the cortical level, so a thin cortex may be "
+                "there and not be seen. Do not rely on this path's layers."
+            )
         return out
     if b.B2 is None and b.B4 is not None:
         out.append(
@@ -566,6 +590,8 @@ def simulate(
         step_mm=step_mm,
         step_given=step_given,
         extent=extent,
+        coarsest_mm=max(spacing) if spacing is not None else None,
+        drill_mm=drill.diameter_mm,
         pv_estimated=pv_estimated,
     )
     return SimulationResult(
