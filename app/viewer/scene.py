@@ -70,8 +70,14 @@ def cell_density(index: CloudIndex) -> np.ndarray:
     A cell's count is averaged over its occupied neighbours (3 x 3 x 3 cells, empty ones left
     out so the outer surface of a cortex stays dense) and divided by the 99th percentile of
     these averages: compact cortical bone comes out near 1, cancellous bone near its BV/TV.
+    A cloud with bone fractions counts bone volume (the sum of its points' fractions), not
+    points: partial-volume voxels at the trabeculae's edges would make cancellous bone look
+    dense.
     """
-    keys, counts = index.cell_keys, np.diff(index.cell_starts).astype(np.float64)
+    keys, starts = index.cell_keys, index.cell_starts
+    counts = np.diff(starts).astype(np.float64)
+    if index.weights is not None and keys.size:
+        counts = np.add.reduceat(index.weights.astype(np.float64), starts[:-1])
     dx, dy, dz = (int(v) for v in index.dims)
     x, y, z = keys % dx, (keys // dx) % dy, keys // (dx * dy)
     total = np.zeros(keys.size)

@@ -243,7 +243,9 @@ def test_upload_tiff_nifti_npy_and_ply(client, tmp_path):
     r = _upload(client, "bone.tif", tif, spacing_mm="0.05")
     assert r.status_code == 201, r.text
     assert r.json()["spacing_mm"] == [0.05, 0.05, 0.05]
-    assert r.json()["threshold"] == pytest.approx(121.0)
+    # bone fractions (spec 11): voxels are kept from phi 0.1 up, so the lowest grey value kept
+    # lies between the background and Otsu's split of this crop (121)
+    assert 10.0 < r.json()["threshold"] < 121.0
     r = _upload(client, "cube.nii", (TEST_DATA / "test25a.nii").read_bytes())
     assert r.status_code == 201, r.text
     np.testing.assert_allclose(r.json()["spacing_mm"], [0.034] * 3, rtol=1e-3)

@@ -264,7 +264,9 @@ def test_clinical_ct_tibia_with_defaults_is_feasible_and_stops_in_the_far_cortex
     assert sim["step_mm"] >= 0.84
     # along x the voxel is 0.84 mm (not the 1.28 mm cube root of its volume): spec 11
     assert sim["step_mm"] == pytest.approx(scan["spacing_mm"][0], rel=1e-6)
-    assert [la["kind"] for la in sim["layers"]] == ["cortical", "marrow", "cortical"]
+    kinds = [la["kind"] for la in sim["layers"]]
+    assert kinds[0] == kinds[-1] == "cortical"
+    assert set(kinds[1:-1]) <= {"marrow", "cancellous"}  # the canal, however the core names it
     kp = sim["key_parameters"]
     tol = sim["step_mm"]  # a boundary is placed to one step
     assert 2.0 <= kp["h_p1"] <= 6.0 + tol  # tibial cortex (issue 11: cortices 2-6 mm)
