@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app import planning, schemas
+from app import plans
 from services.wrench_sim import orthonormal_frame
 
 if TYPE_CHECKING:
@@ -174,7 +174,7 @@ class IgtlPublisher:
         geom = self._geometry.get(plan_id)
         if geom is None:
             row = self.manager.store.plan(plan_id)
-            path = planning.path_of(schemas.PlanParams.model_validate(row.params))
+            path = plans.Plans(self.manager.store, self.manager.sims).of_row(row).path
             bone = None if row.bone_T_image is None else np.asarray(row.bone_T_image, float)
             scan_row = self.manager.store.scan(row.scan_id)
             geom = PlanGeometry(

@@ -15,35 +15,20 @@ from typing import Any
 import numpy as np
 import viser
 
+from services import labels
 from services.force import LAYER_AIR, LAYER_CANCELLOUS, LAYER_CORTICAL1, LAYER_CORTICAL2
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 
 RGB = tuple[int, int, int]
 
-LAYER_NAMES = {
-    LAYER_AIR: "air",
-    LAYER_CORTICAL1: "cortical 1",
-    LAYER_CANCELLOUS: "cancellous",
-    LAYER_CORTICAL2: "cortical 2",
-}
-LAYER_COLOURS: dict[int, RGB] = {
-    LAYER_AIR: (170, 176, 186),
-    LAYER_CORTICAL1: (40, 110, 220),
-    LAYER_CANCELLOUS: (40, 170, 90),
-    LAYER_CORTICAL2: (120, 60, 200),
-}
+LAYER_NAMES: dict[int, str] = {code: la.name for code, la in labels.LAYERS.items()}
+LAYER_COLOURS: dict[int, RGB] = {code: labels.rgb(la.colour) for code, la in labels.LAYERS.items()}
 UNSIMULATED_COLOUR: RGB = (235, 235, 240)
 """The path before it is simulated (or after it moved)."""
 
-STATE_COLOURS: dict[int, RGB] = {
-    1: (150, 150, 150),  # non-contact
-    2: LAYER_COLOURS[LAYER_CORTICAL1],
-    3: LAYER_COLOURS[LAYER_CANCELLOUS],
-    4: LAYER_COLOURS[LAYER_CORTICAL2],
-    5: (220, 40, 40),  # penetrated
-}
-STOP_COLOUR: RGB = (255, 0, 0)
+STATE_COLOURS: dict[int, RGB] = {code: labels.rgb(la.colour) for code, la in labels.STATES.items()}
+STOP_COLOUR: RGB = labels.rgb(labels.STOP_COLOUR)
 
 # Cloud colours by local density: porous (cancellous) dark red -> dense (cortical) ivory.
 _DENSITY_STOPS = np.array([0.0, 0.4, 0.8])
@@ -85,8 +70,14 @@ def cell_density(index: CloudIndex) -> np.ndarray:
     A cell's count is averaged over its occupied neighbours (3 x 3 x 3 cells, empty ones left
     out so the outer surface of a cortex stays dense) and divided by the 99th percentile of
     these averages: compact cortical bone comes out near 1, cancellous bone near its BV/TV.
+    A cloud with bone fractions counts bone volume (the sum of its points' fractions), not
+    points: partial-volume voxels at the trabeculae's edges would make cancellous bone look
+    dense.
     """
-    keys, counts = index.cell_keys, np.diff(index.cell_starts).astype(np.float64)
+    keys, starts = index.cell_keys, index.cell_starts
+    counts = np.diff(starts).astype(np.float64)
+    if index.weights is not None and keys.size:
+        counts = np.add.reduceat(index.weights.astype(np.float64), starts[:-1])
     dx, dy, dz = (int(v) for v in index.dims)
     x, y, z = keys % dx, (keys // dx) % dy, keys // (dx * dy)
     total = np.zeros(keys.size)

@@ -9,7 +9,6 @@ from services.force import (
     LAYER_CORTICAL1,
     LAYER_CORTICAL2,
     Material,
-    material_from_k_area,
     simulate,
     thresholds_from_key,
 )
@@ -25,11 +24,21 @@ def test_force_has_the_shape_of_fig5(default_phantom, default_index):
     r = simulate(default_index, path)
     b, k, x, f = r.boundaries, r.key, r.depth_mm, r.force_n
     assert r.boundaries.found == ("B1", "B2", "B3", "B4")
+    assert [ly.kind for ly in r.layers] == ["cortical", "cancellous", "cortical"]
+    cortex1, canc, cortex2 = r.layers
+    assert cortex1.bvtv > 0.9  # 4 % porosity
+    assert cortex2.bvtv > 0.9
+    assert 0.2 <= canc.bvtv <= 0.32  # the phantom's BV/TV 0.25 plus partial volume
+    assert (cortex1.end_mm, canc.end_mm) == (b.B2, b.B3)
+    assert r.warnings == ()
+    assert r.step_mm == pytest.approx(0.05)  # from the 0.05 mm voxels
+    assert r.w_seg_mm == pytest.approx(0.3)
     h = Drill().tip_height_mm
     assert np.all(f[x < b.B1 - 0.05] == 0), "no force before contact"
     assert np.all(f[x > b.B4 + h + 0.1] == 0), "no force once the shoulder has left the bone"
-    assert 2.0 <= k.f_s < k.f_peak1 <= 40.0
-    assert 2.0 <= k.f_s < k.f_peak2 <= 40.0
+    assert 5.0 <= k.f_peak1 <= 40.0  # issue 11: cortical peaks 5-40 N
+    assert 5.0 <= k.f_peak2 <= 40.0
+    assert 0.5 <= k.f_s <= 5.0  # cancellous mean 0.5-5 N
     assert k.f_peak1 > 2 * k.f_s, "cancellous plateau well below the first peak"
     assert k.f_peak2 > 2 * k.f_s, "cancellous plateau well below the second peak"
     # the cancellous plateau lies between the two peaks
@@ -61,14 +70,17 @@ def test_eq1_to_eq3_by_hand():
     index = CloudIndex(PointCloud(pts, point_volume_mm3=1e-3))
     path = ScrewPath((0.0, 0.0, 0.0), (0.0, 0.0, 4.0))
     drill = Drill(diameter_mm=2.95)  # no lattice point exactly on the cylinder's wall
-    mat = Material(K_p1=0.01, K_s=0.01, K_p2=0.01, E_p1=0.2, E_p2=0.2)
+    mat = Material(K_p1=2.0, K_s=2.0, K_p2=2.0, E_p1=0.2, E_p2=0.2)
     r = simulate(index, path, drill=drill, material=mat, step_mm=0.1, a=0.4)
     half = math.radians(59)
     # total removed weight equals the points inside the cylinder
     d = pts.astype(float)
     inside = np.hypot(d[:, 0], d[:, 1]) <= 2.95 / 2
     assert r.n_removed.sum() == pytest.approx(inside.sum())
-    cut = 0.5 * r.n_removed.sum(axis=1) * 0.01 * 2.95 * math.sin(half)
+    # A_removed = v_point N / dx (mm^2), F_c = 0.5 A K_area D sin(beta/2)
+    area = r.n_removed.sum(axis=1) * 1e-3 / 0.1
+    np.testing.assert_allclose(r.area_removed_mm2.sum(axis=1), area, rtol=1e-9)
+    cut = 0.5 * area * 2.0 * 2.95 * math.sin(half)
     np.testing.assert_allclose(r.cutting_n, cut, rtol=1e-9)
     e_sel = r.tip_layer == LAYER_CORTICAL1
     d_ind = np.minimum(r.depth_mm[e_sel] - r.boundaries.B1, drill.tip_height_mm)
@@ -81,13 +93,13 @@ def test_eq1_to_eq3_by_hand():
 
 def test_tip_rule_uses_the_tips_layer(default_phantom, default_index):
     path = default_phantom.default_path()
-    mat = Material(K_p1=0.004, K_s=0.008, K_p2=0.002)
+    mat = Material(K_p1=1.6, K_s=3.2, K_p2=0.8)
     point = simulate(default_index, path, material=mat)
     tip = simulate(default_index, path, material=mat, layer_rule="tip")
     canc = tip.tip_layer == LAYER_CANCELLOUS
     np.testing.assert_allclose(
         tip.cutting_n[canc],
-        0.5 * 3.0 * math.sin(math.radians(59)) * 0.008 * tip.n_removed[canc].sum(1),
+        0.5 * 3.0 * math.sin(math.radians(59)) * 3.2 * tip.area_removed_mm2[canc].sum(1),
     )
     # after the tip leaves the far surface the paper's rule drops the cutting force to 0,
     # while the point rule keeps cutting until the shoulder is through
@@ -96,32 +108,45 @@ def test_tip_rule_uses_the_tips_layer(default_phantom, default_index):
     assert point.cutting_n[after].max() > 0
 
 
-def test_material_from_k_area_round_trips():
-    m = Material()
-    ka = m.k_area(point_volume_mm3=0.05**3, step_mm=0.05)
-    assert ka["K_p1"] == pytest.approx(0.0049 * 0.05 / 0.05**3)
-    back = material_from_k_area(ka, point_volume_mm3=0.05**3, step_mm=0.05)
-    np.testing.assert_allclose(back.as_tuple(), m.as_tuple())
+def test_old_per_point_k_converts_to_k_area_and_back():
+    """Spec 11: K_area = K dx / v_point; the paper's K at 0.05 mm voxels and step is 1.96."""
+    old = Material.from_per_point(
+        0.0049, 0.0035, 0.0043, 0.1185, 0.3424, point_volume_mm3=0.05**3, step_mm=0.05
+    )
+    np.testing.assert_allclose(old.as_tuple(), Material().as_tuple(), rtol=1e-12)
+    back = old.per_point(point_volume_mm3=0.05**3, step_mm=0.05)
+    np.testing.assert_allclose(back, (0.0049, 0.0035, 0.0043), rtol=1e-12)
+    coarse = Material.from_per_point(0.0049, 0.0035, 0.0043, point_volume_mm3=0.1**3, step_mm=0.1)
+    assert coarse.K_p1 == pytest.approx(0.49)
+    with pytest.raises(InvalidParameters, match="point_volume_mm3"):
+        Material.from_per_point(0.0049, 0.0035, 0.0043, point_volume_mm3=0.0, step_mm=0.05)
+
+
+def _phantom_forces(voxel_mm: float) -> tuple[float, float, float, dict[str, float | None]]:
+    ph = make_phantom(PhantomSpec(seed=7, voxel_mm=voxel_mm, lateral_mm=5.0))
+    r = simulate(phantom_index(ph), ph.default_path())
+    bone = (r.depth_mm >= r.boundaries.B1) & (r.depth_mm <= r.boundaries.B4)
+    assert r.boundaries.found == ("B1", "B2", "B3", "B4")
+    assert not r.warnings
+    return r.key.f_peak1, r.key.f_peak2, float(r.force_n[bone].mean()), r.boundaries.as_dict()
+
+
+def test_phantom_at_two_voxel_sizes_gives_the_same_forces():
+    """Item 4: the same bone at 0.05 and 0.1 mm voxels, default material, step and window
+    from the scan: peaks and mean thrust within 10 %, boundaries within 0.1 mm."""
+    fine, coarse = _phantom_forces(0.05), _phantom_forces(0.1)
+    print(fine, coarse)
+    np.testing.assert_allclose(coarse[:3], fine[:3], rtol=0.10)
+    for name in ("B1", "B2", "B3", "B4"):
+        assert abs(coarse[3][name] - fine[3][name]) <= 0.1
 
 
 @pytest.mark.slow
-def test_resolution_independent_parameters_carry_across_voxel_and_step():
-    """Same bone at 0.05 and 0.08 mm voxels, steps 0.08 and 0.16 mm, K from one K_area."""
-    k_area = Material().k_area(point_volume_mm3=0.05**3, step_mm=0.05)
-    peaks, works = [], []
-    for voxel in (0.05, 0.08):
-        ph = make_phantom(PhantomSpec(seed=7, voxel_mm=voxel, lateral_mm=6.0))
-        index = phantom_index(ph)
-        path = ph.default_path()
-        for step in (0.08, 0.16):
-            mat = material_from_k_area(k_area, point_volume_mm3=voxel**3, step_mm=step)
-            r = simulate(index, path, material=mat, step_mm=step)
-            peaks.append((r.key.f_peak1, r.key.f_peak2))
-            works.append(float(r.force_n.sum() * step))
-            print(f"voxel {voxel} step {step}: peaks {peaks[-1]}, work {works[-1]:.3f} N mm")
-    peaks_a = np.array(peaks)
-    np.testing.assert_allclose(peaks_a, np.broadcast_to(peaks_a.mean(0), peaks_a.shape), rtol=0.05)
-    np.testing.assert_allclose(works, np.mean(works), rtol=0.05)
+def test_phantom_at_quarter_voxel_gives_the_same_forces():
+    """Item 4 at 0.025 mm (8x the points of 0.05 mm)."""
+    finest, fine = _phantom_forces(0.025), _phantom_forces(0.05)
+    print(finest, fine)
+    np.testing.assert_allclose(finest[:3], fine[:3], rtol=0.10)
 
 
 def test_fine_step_warns_about_aliasing(default_phantom, default_index):
@@ -137,7 +162,8 @@ def test_path_that_misses_the_bone_is_a_result(default_index):
     assert r.key.f_peak1 is None
     assert r.thresholds is None
     assert np.all(r.force_n == 0)
-    assert any("B1, B2, B3, B4" in w for w in r.warnings)
+    assert r.layers == ()
+    assert any("does not meet bone" in w for w in r.warnings)
 
 
 def test_path_ending_in_cancellous_bone(default_phantom, default_index):
