@@ -197,3 +197,17 @@ def test_bad_material_and_ratios():
         Material(K_s=-1.0)
     with pytest.raises(InvalidParameters, match="k1"):
         thresholds_from_key(None, k1=1.5)  # type: ignore[arg-type]
+
+
+def test_cloud_without_point_volume_is_scaled_from_its_densest_stretch_and_says_so():
+    """A ready-made cloud that does not state v_point: its densest stretch is taken as solid."""
+    g = np.arange(-2.0, 2.0 + 1e-9, 0.1)
+    z = np.arange(1.0, 3.0 + 1e-9, 0.1)
+    pts = np.stack(np.meshgrid(g, g, z, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+    path = ScrewPath((0.0, 0.0, 0.0), (0.0, 0.0, 4.0))
+    known = simulate(CloudIndex(PointCloud(pts, point_volume_mm3=1e-3)), path, step_mm=0.1)
+    guessed = simulate(CloudIndex(PointCloud(pts)), path, step_mm=0.1)
+    assert guessed.point_volume_mm3 == pytest.approx(1e-3, rel=0.05)
+    assert guessed.key.f_peak1 == pytest.approx(known.key.f_peak1, rel=0.05)
+    assert any("does not say what volume one point stands for" in w for w in guessed.warnings)
+    assert not any("does not say" in w for w in known.warnings)
