@@ -251,9 +251,11 @@ def two_phase_calibration(
        above ``hu_floor`` only, leaving the air out).
     3. A CT in HU: the linear map ``HU_BONE_FRACTION_0`` (100 HU) -> 0,
        ``HU_BONE_FRACTION_1`` (1700 HU) -> 1.
-    4. Otherwise (Micro-CT grey values): the means of Otsu's two classes. The mean bone
-       fraction of the volume then equals the fraction of voxels in Otsu's bone class (the
-       mixture's mean is ``w0 m0 + w1 m1``), so BV/TV agrees with the usual binarised value.
+    4. Otherwise (Micro-CT grey values): the means of Otsu's two classes. Before clipping,
+       the mean bone fraction of the volume then equals the fraction of voxels in Otsu's
+       bone class (the mixture's mean is ``w0 m0 + w1 m1``), so BV/TV agrees with the usual
+       binarised value; clipping (bone brighter than its class mean, marrow darker than
+       its own) moves it by a few hundredths.
     """
     if levels is not None:
         low, high = (float(v) for v in levels)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services.errors import InvalidScan
 from services.force import SimulationResult, simulate
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
@@ -66,6 +67,65 @@ def _run(
 
 def _kinds(r: SimulationResult) -> list[str]:
     return [ly.kind for ly in r.layers]
+
+
+# --- the calibration: grey values -> bone volume fraction (spec section 11) -----------------
+
+
+def test_two_phase_micro_ct_levels_are_otsus_class_means_and_phi_is_linear():
+    """Truth: marrow at 40, bone at 200, one column of partial-volume voxels at 80/120/160."""
+    data = np.full((4, 10, 10), 40, dtype=np.uint8)
+    data[:, :, 6:] = 200
+    data[:, :, 5] = [80, 120, 160, 120, 80, 120, 160, 120, 80, 120]
+    cloud = volume_to_cloud(volume_from_array(data, spacing_mm=0.05))
+    cal = cloud.calibration
+    assert cal is not None
+    assert cal.units == "raw"
+    assert "Otsu" in cal.source
+    low = data[data < 120].mean()  # Otsu splits between 80 and 120 here (checked below)
+    high = data[data >= 120].mean()
+    assert (cal.low, cal.high) == pytest.approx((low, high))
+    phi = np.clip((data.astype(float) - low) / (high - low), 0, 1)
+    kept = phi >= cal.min_fraction
+    assert cloud.n_points == int(kept.sum())
+    np.testing.assert_allclose(np.sort(cloud.weights), np.sort(phi[kept]), rtol=1e-6)
+    # before clipping, the mean bone fraction is the share of Otsu's bone class (the
+    # mixture's mean w0 m0 + w1 m1); clipping the pure bone above the class mean lowers it
+    linear = (data.astype(float) - low) / (high - low)
+    assert linear.mean() == pytest.approx((data >= 120).mean(), rel=1e-9)
+    assert (data >= 120).mean() - 0.05 < phi.mean() < (data >= 120).mean()
+
+
+def test_ct_in_hu_uses_the_documented_linear_map_and_thick_slices_are_split():
+    data = np.array([-1000, 0, 100, 900, 1700, 2500], dtype=np.int16).reshape(1, 1, 6)
+    vol = volume_from_array(data, spacing_mm=(0.8, 0.8, 3.0), units="HU")
+    cloud = volume_to_cloud(vol)
+    cal = cloud.calibration
+    assert cal is not None
+    assert (cal.low, cal.high, cal.units) == (100.0, 1700.0, "HU")
+    # 3 mm slices: each voxel becomes 3 points 1 mm apart along z, a third of its volume each
+    assert cloud.point_volume_mm3 == pytest.approx(0.8 * 0.8 * 3.0 / 3)
+    np.testing.assert_allclose(cloud.weights, np.repeat([0.5, 1.0, 1.0], 3))
+    np.testing.assert_allclose(np.unique(cloud.points_mm[:, 2]), [-1.0, 0.0, 1.0], atol=1e-6)
+    bone_mm3 = float(cloud.weights.sum()) * cloud.point_volume_mm3
+    assert bone_mm3 == pytest.approx(2.5 * 0.8 * 0.8 * 3.0)  # 0.5 + 1 + 1 voxels of bone
+    assert cloud.spacing_mm == (0.8, 0.8, 3.0)
+
+
+def test_given_levels_and_a_split_threshold_override_the_defaults():
+    data = np.array([0, 50, 100, 150, 200], dtype=np.float32).reshape(1, 1, 5)
+    vol = volume_from_array(data, spacing_mm=0.1)
+    given = volume_to_cloud(vol, levels=(50.0, 150.0))
+    assert given.calibration is not None
+    assert given.calibration.source == "given levels"
+    np.testing.assert_allclose(given.weights, [0.5, 1.0, 1.0])
+    split = volume_to_cloud(vol, threshold=120.0)
+    assert split.calibration is not None
+    assert (split.calibration.low, split.calibration.high) == pytest.approx((50.0, 175.0))
+    with pytest.raises(InvalidScan, match="high > low"):
+        volume_to_cloud(vol, levels=(150.0, 50.0))
+    with pytest.raises(InvalidScan, match="levels apply"):
+        volume_to_cloud(vol, levels=(50.0, 150.0), weighting="unit")
 
 
 # --- qim3d: a bone crop with a cortical shell and trabeculae ----------------------------------
