@@ -12,18 +12,19 @@ Table of scans x paths (load average 5-7 on 2 cores while measured):
 scan, path                anatomist expects           model (defaults)
 ========================  ==========================  ==================================
 qim3d crop, +x at y=4     cortical shell ~2.5 mm,     cortex 2.6 mm (BV/TV 0.90), then
-                          then trabecular bone        cancellous (0.24); peak 9.0 N,
-                                                      f_s 2.1 N; no B3/B4; stop refused
+                          then trabecular bone        cancellous (0.25); peak 9.0 N,
+                                                      f_s 2.05 N; no B3/B4; stop refused
 ciclope cube, z and x     trabecular bone only        one cancellous layer (BV/TV 0.2),
-                                                      no B1..B4; mean 1.1-1.2 N; refused
+                                                      no B1..B4; mean 1.09-1.15 N, max
+                                                      2.2 N; refused
 Bonelab test25a (0.85 mm  trabecular bone, a sample   no layer (traces only); refused
 cube)                     smaller than the drill
-clinical CT, left tibia   cortex 2-6 mm, medullary    cortex 2.8-4.0 / canal 12.7-13.9 /
-mid-shaft, 2 ML + 1 AP    canal 10-16 mm, cortex      cortex 3.1-4.8 mm; peaks 7.4-8.3 N,
-                          2-6 mm                      f_s 0.56-0.76 N; stop at 4 feasible,
-                                                      2.0-4.0 mm before the far surface
+clinical CT, left tibia   cortex 2-6 mm, medullary    cortex 2.6-4.0 / canal 12.7-14.5 /
+mid-shaft, 2 ML + 1 AP    canal 10-16 mm, cortex      cortex 3.0-4.5 mm; peaks 7.4-8.3 N,
+                          2-6 mm                      f_s 0.51-0.69 N; stop at 4 feasible,
+                                                      2.0-3.9 mm before the far surface
 clinical CT, right tibia  as left                     4.3 / 13.1 / 2.9 mm, peaks 8.6 N,
-                                                      f_s 1.06 N; feasible, margin 2.3 mm
+                                                      f_s 1.05 N; feasible, margin 2.3 mm
 clinical CT, fibulae      thin cortex (~1-2 mm) round no cortex seen (BV/TV <= 0.32 at
                           a small canal               0.84 x 0.84 x 3 mm): refused, says
                                                       the scan is too coarse
