@@ -12,7 +12,7 @@ def _summary() -> int:
     from services.force import simulate
     from services.path import CloudIndex
     from services.phantom import make_phantom
-    from services.recognizer import with_predictions
+    from services.prediction import with_predictions
     from services.scan import volume_to_cloud
 
     ph = make_phantom()

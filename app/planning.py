@@ -8,7 +8,7 @@ from collections import OrderedDict
 from typing import Any
 
 from app import schemas
-from services import force, recognizer
+from services import force, prediction, recognizer
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
 
@@ -82,7 +82,7 @@ def simulate_plan(index: CloudIndex, p: schemas.PlanParams) -> force.SimulationR
         overrun_mm=s.overrun_mm,
         w_seg_mm=s.w_seg_mm,
     )
-    return recognizer.with_predictions(result, settings=recognizer_settings_of(p))
+    return prediction.with_predictions(result, settings=recognizer_settings_of(p))
 
 
 class SimulationCache:

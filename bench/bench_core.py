@@ -18,7 +18,7 @@ from services.force import simulate
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 from services.phantom import PhantomSpec, make_phantom
-from services.recognizer import with_predictions
+from services.prediction import with_predictions
 from services.scan import PointCloud, volume_to_cloud
 
 

@@ -2,24 +2,29 @@
 
 Spec sections 6 (predicted switch positions), 8 (state recognition) and 10 (message fields) of
 ``drilling-model.md``. The recognizer is a pure object: it reads no clock and does no I/O; time
-arrives in the samples (and, for the stall watchdog, in :meth:`Recognizer.check_stall`). Its
-whole state is plain JSON (:meth:`Recognizer.to_state`), so a dropped connection resumes the
-run exactly where it stopped.
+arrives in the samples (and, for the stall watchdog, in :meth:`Recognizer.check_stall`). All it
+changes while running is one :class:`RecognizerState`, plain JSON through
+:meth:`Recognizer.to_state`, so a dropped connection resumes the run exactly where it stopped.
+The noise-free prediction over a model curve (spec section 6) is :mod:`services.prediction`,
+an array form of this machine with identical results.
 
 Choices the spec leaves open, fixed here:
 
-- **Tare.** ``bias`` is the mean raw thrust of the samples with ``t - t_first < tare_s``. No
-  transition is evaluated before the tare is complete (the first sample at or after
-  ``t_first + tare_s``); meanwhile the reported thrust is tared with the partial mean. A run that
-  starts in contact with the bone would tare the contact force away: start in air.
+- **Tare.** ``bias`` is the mean raw thrust of the samples with ``t - t_first < tare_s`` (less
+  1 ns for rounding: :func:`in_tare`, the rule :mod:`services.identify` and the ROS bridge
+  share). No transition is evaluated before the tare is complete (the first sample at or
+  after ``t_first + tare_s``); meanwhile the reported thrust is tared with the partial mean.
+  A run that starts in contact with the bone would tare the contact force away: start in air.
 - **Time comparisons** (filter window, debounce, stall timeout) allow 1 ns for the rounding of
   sample times, so 100 samples at 1 kHz hold a condition for 0.1 s.
 - **Filter.** A causal moving average over the time window ``(t - filter_window_s, t]`` of the
   *raw* thrust, minus the bias (the same as averaging the tared thrust, the bias being constant
-  once the tare is done). The window lives in a fixed ring buffer of
-  ``ceil(max_rate_hz * filter_window_s) + 1`` slots; at a higher sample rate the oldest sample
-  is dropped and the window is shorter than ``filter_window_s``. The running sum is recomputed
-  exactly (``math.fsum``) every ``_RESUM_EVERY`` samples so it never drifts.
+  once the tare is done). The window holds at most ``ceil(max_rate_hz * filter_window_s) + 1``
+  samples; at a higher sample rate the oldest sample is dropped and the window is shorter
+  than ``filter_window_s``.
+- **Exact sums.** The tare and the filter add each thrust as an integer number of
+  ``THRUST_QUANTUM_N`` (2^-30 N, about 1e-9 N, far below any force sensor's resolution): the
+  sums are exact, never drift, and numpy reproduces them bit for bit.
 - **Transitions.** Each condition must hold on every sample for ``debounce_s`` (measured in
   sample time); the switch position recorded is the depth of the first sample of that streak.
   ``2 -> 3`` is armed once ``f >= f_th2`` in state 2 and fires on ``f < f_th2``; ``3 -> 4`` is
@@ -43,8 +48,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
 from enum import IntEnum
 from types import MappingProxyType
 from typing import Any
@@ -52,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from services.errors import InvalidParameters, InvalidSample
-from services.force import KeyParameters, SimulationResult, Thresholds
+from services.force import Thresholds
 
 __all__ = [
     "SWITCH_NAMES",
@@ -60,18 +66,17 @@ __all__ = [
     "Recognizer",
     "RecognizerEvent",
     "RecognizerSettings",
+    "RecognizerState",
     "Sample",
-    "accuracy_report",
-    "predict_switch_positions",
+    "in_tare",
+    "tare_bias_n",
     "tip_schedule",
-    "with_predictions",
 ]
 
 SWITCH_NAMES: tuple[str, str, str, str] = ("P_s2", "P_s3", "P_s4", "P_s5")
 """Keys of the switch positions: ``P_sN`` is the depth (mm) where state N was entered."""
 
-_STATE_VERSION = 1
-_RESUM_EVERY = 4096
+_STATE_VERSION = 2  # 2: exact integer thrust sums (version 1 is still read)
 _MAX_RING_SLOTS = 1_000_000
 _TIME_EPS_S = 1e-9  # absorbs the rounding of sample times (0.3 - 0.2 < 0.1 in floating point)
 
@@ -347,6 +352,165 @@ class RecognizerEvent:
         }
 
 
+THRUST_QUANTUM_N = 2.0**-30
+"""Resolution of the thrust sums of the tare and the filter (N), about 1e-9 N."""
+
+THRUST_LIMIT_N = 1e12
+"""Thrust magnitude beyond which a sample's thrust is clamped in the sums (N)."""
+
+
+def quantize_thrust(thrust_n: float) -> int:
+    """``thrust_n`` as an integer number of ``THRUST_QUANTUM_N`` (round half to even).
+
+    The tare and the moving average add these integers, so their sums are exact: they never
+    drift over a long run and the array form of the prediction (:mod:`services.prediction`,
+    ``numpy.rint`` and integer cumulative sums) gets the very same filtered thrust, bit for
+    bit. A thrust beyond ``THRUST_LIMIT_N`` (a broken sensor) is clamped first.
+    """
+    return round(min(max(thrust_n, -THRUST_LIMIT_N), THRUST_LIMIT_N) * 1073741824.0)
+
+
+def in_tare(t_s: Any, t_first_s: float, tare_s: float) -> Any:
+    """Whether a sample at ``t_s`` belongs to the tare that started at ``t_first_s``.
+
+    The one tare rule of the project (the recognizer, :mod:`services.identify` and the ROS
+    bridge all call it): a sample is in the tare when ``t_s - t_first_s < tare_s``, less 1 ns
+    for the rounding of sample times, so a sample at ``t_first_s + tare_s`` (the first one at
+    or after the tare's end, where the recognizer completes the tare) is never part of it.
+    ``t_s`` may be a float or an array (the answer has its shape); ``tare_s = 0`` takes no
+    sample.
+    """
+    return t_s - t_first_s < tare_s - _TIME_EPS_S
+
+
+def tare_bias_n(t_s: np.ndarray, thrust_n: np.ndarray, tare_s: float) -> float:
+    """Mean of ``thrust_n`` over the tare (:func:`in_tare` from the first sample), 0 if empty.
+
+    Parameters
+    ----------
+    t_s : ndarray, shape (n,)
+        Sample times (s), increasing.
+    thrust_n : ndarray, shape (n,)
+        Raw thrust (N).
+    tare_s : float
+        Length of the tare (s).
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    if t.size == 0:
+        return 0.0
+    mask = in_tare(t, float(t[0]), tare_s)
+    return float(np.mean(np.asarray(thrust_n, dtype=np.float64)[mask])) if mask.any() else 0.0
+
+
+def _deque() -> deque[float]:
+    return deque()
+
+
+def _no_switch() -> dict[str, float | None]:
+    return dict.fromkeys(SWITCH_NAMES)
+
+
+@dataclass(slots=True)
+class RecognizerState:
+    """Everything a :class:`Recognizer` changes while it runs (the rest is its configuration).
+
+    :meth:`Recognizer.to_state` writes these fields under their own names (the filter window
+    as two lists); :meth:`Recognizer.from_state` reads them back, so the serialized format is
+    the field list below and nothing else. Thrust sums are exact integers in units of
+    ``THRUST_QUANTUM_N`` (see :func:`quantize_thrust`).
+    """
+
+    state: int = 1
+    t_first: float | None = None
+    t_last: float | None = None
+    depth_last: float = 0.0
+    tare_q: int = 0
+    tare_n: int = 0
+    tare_done: bool = False
+    bias: float = 0.0
+    filter_t: deque[float] = field(default_factory=_deque)
+    filter_q: deque[int] = field(default_factory=_deque)
+    filter_q_sum: int = 0
+    armed: bool = False
+    cand_t: float | None = None
+    cand_depth: float = 0.0
+    switch_positions: dict[str, float | None] = field(default_factory=_no_switch)
+    stop: bool = False
+    reason: str | None = None
+    f_last: float = 0.0
+    raw_last: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types, one key per field."""
+        d = asdict(self)
+        d["filter_t"] = list(self.filter_t)
+        d["filter_q"] = list(self.filter_q)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RecognizerState:
+        """Read :meth:`to_dict` output; raises KeyError, TypeError or ValueError if malformed."""
+        kwargs = {f.name: _FIELD_READERS[str(f.type)](d[f.name]) for f in fields(cls)}
+        return cls(**kwargs)
+
+    @classmethod
+    def from_v1(cls, d: Mapping[str, Any]) -> RecognizerState:
+        """Read a version-1 state (float sums, no quantum): the sums are rebuilt exactly."""
+        v2 = {k: d[k] for k in _V1_SHARED_KEYS}
+        window = [quantize_thrust(float(v)) for v in d["filter_raw"]]
+        v2["filter_q"] = window
+        v2["filter_q_sum"] = sum(window)
+        v2["tare_q"] = quantize_thrust(float(d["tare_sum"]))
+        return cls.from_dict(v2)
+
+
+def _read_switch(v: Mapping[str, Any]) -> dict[str, float | None]:
+    return {k: _opt_float(v[k]) for k in SWITCH_NAMES}
+
+
+def _read_floats(v: Sequence[Any]) -> deque[float]:
+    if isinstance(v, str | bytes):
+        raise TypeError(f"a list of numbers was expected, got {v!r}")
+    return deque(float(x) for x in v)
+
+
+def _read_ints(v: Sequence[Any]) -> deque[int]:
+    if isinstance(v, str | bytes):
+        raise TypeError(f"a list of integers was expected, got {v!r}")
+    return deque(_read_int(x) for x in v)
+
+
+def _read_bool(v: object) -> bool:
+    if not isinstance(v, bool):
+        raise TypeError(f"true or false was expected, got {v!r}")
+    return v
+
+
+def _read_int(v: object) -> int:
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+        raise TypeError(f"an integer was expected, got {v!r}")
+    return int(v)
+
+
+# Keys of a version-1 state read unchanged by version 2 (its float sums are rebuilt exactly).
+_V1_SHARED_KEYS = (
+    "state", "t_first", "t_last", "depth_last", "tare_n", "tare_done", "bias", "filter_t",
+    "armed", "cand_t", "cand_depth", "switch_positions", "stop", "reason", "f_last", "raw_last",
+)  # fmt: skip
+
+
+_FIELD_READERS: dict[str, Any] = {
+    "int": _read_int,
+    "float": float,
+    "float | None": lambda v: _opt_float(v),
+    "bool": _read_bool,
+    "str | None": lambda v: None if v is None else str(v),
+    "deque[float]": _read_floats,
+    "deque[int]": _read_ints,
+    "dict[str, float | None]": _read_switch,
+}
+
+
 class Recognizer:
     """The five-state machine of paper Fig. 6 with the stop policy of spec section 8.
 
@@ -360,6 +524,9 @@ class Recognizer:
         Planned end depth of the path (mm); sets the depth stop.
     settings : RecognizerSettings
 
+    The configuration is fixed at construction; everything that changes lives in one
+    :class:`RecognizerState` (``_s``).
+
     Examples
     --------
     >>> from services.force import Thresholds
@@ -370,36 +537,15 @@ class Recognizer:
     """
 
     __slots__ = (
-        "_bias",
-        "_buf_t",
-        "_buf_v",
-        "_cand_depth",
-        "_cand_t",
         "_cap",
         "_ceiling_n",
-        "_count",
-        "_armed",
-        "_depth_last",
         "_depth_limit_mm",
-        "_f_last",
         "_f_peak2_n",
-        "_head",
         "_n_axis",
         "_plan_end_mm",
-        "_raw_last",
-        "_reason",
-        "_resum_countdown",
+        "_s",
         "_settings",
-        "_state",
-        "_stop",
-        "_sum",
-        "_switch",
         "_switch_view",
-        "_t_first",
-        "_t_last",
-        "_tare_done",
-        "_tare_n",
-        "_tare_sum",
         "_th",
     )
 
@@ -428,54 +574,34 @@ class Recognizer:
         self._cap = settings.ring_slots
         self._ceiling_n = settings.ceiling_factor * self._f_peak2_n
         self._depth_limit_mm = self._plan_end_mm + settings.depth_margin_mm
-        self._reset()
+        self._set_state(RecognizerState(depth_last=settings.start_depth_mm))
 
-    def _reset(self) -> None:
-        self._state = 1
-        self._t_first: float | None = None
-        self._t_last: float | None = None
-        self._depth_last = self._settings.start_depth_mm
-        self._tare_sum = 0.0
-        self._tare_n = 0
-        self._tare_done = False
-        self._bias = 0.0
-        self._buf_t = [0.0] * self._cap
-        self._buf_v = [0.0] * self._cap
-        self._head = 0
-        self._count = 0
-        self._sum = 0.0
-        self._resum_countdown = _RESUM_EVERY
-        self._armed = False
-        self._cand_t: float | None = None
-        self._cand_depth = 0.0
-        self._set_switch(dict.fromkeys(SWITCH_NAMES))
-        self._stop = False
-        self._reason: str | None = None
-        self._f_last = 0.0
-        self._raw_last = 0.0
+    def _set_state(self, s: RecognizerState) -> None:
+        self._s = s
+        self._switch_view = MappingProxyType(s.switch_positions)
 
     def _set_switch(self, switch: dict[str, float | None]) -> None:
         # Events share one read-only view; a new switch position replaces the dict.
-        self._switch = switch
+        self._s.switch_positions = switch
         self._switch_view = MappingProxyType(switch)
 
     # -- public read-only properties ---------------------------------------------------------
 
     @property
     def state(self) -> DrillState:
-        return _STATES[self._state]
+        return _STATES[self._s.state]
 
     @property
     def switch_positions(self) -> dict[str, float | None]:
-        return dict(self._switch)
+        return dict(self._s.switch_positions)
 
     @property
     def stopped(self) -> bool:
-        return self._stop
+        return self._s.stop
 
     @property
     def reason(self) -> str | None:
-        return self._reason
+        return self._s.reason
 
     @property
     def settings(self) -> RecognizerSettings:
@@ -488,7 +614,7 @@ class Recognizer:
     @property
     def bias_n(self) -> float:
         """The tare (partial until the tare is complete) (N)."""
-        return self._bias
+        return self._s.bias
 
     # -- the stream --------------------------------------------------------------------------
 
@@ -502,28 +628,29 @@ class Recognizer:
             previous sample's; the recognizer is left unchanged.
         """
         t, depth, raw = self._accept(sample)
-        if not self._tare_done:
-            self._tare(t, raw)
-        bias = self._bias
-        f = self._filter(t, raw) - bias
-        self._f_last = f
-        self._raw_last = raw - bias
-        if self._tare_done and self._state < 5:
-            self._step_state(t, depth, f)
-        if not self._stop:
-            self._check_stops(depth, f)
-        self._t_last = t
-        self._depth_last = depth
+        s = self._s
+        if not s.tare_done:
+            self._tare(s, t, raw)
+        bias = s.bias
+        f = self._filter(s, t, raw) - bias
+        s.f_last = f
+        s.raw_last = raw - bias
+        if s.tare_done and s.state < 5:
+            self._step_state(s, t, depth, f)
+        if not s.stop:
+            self._check_stops(s, depth, f)
+        s.t_last = t
+        s.depth_last = depth
         return RecognizerEvent(
             t,
             depth,
-            _STATES[self._state],
+            _STATES[s.state],
             f,
             raw - bias,
             self._switch_view,
-            self._stop,
-            self._reason,
-            self._tare_done,
+            s.stop,
+            s.reason,
+            s.tare_done,
         )
 
     def _accept(self, sample: Sample) -> tuple[float, float, float]:
@@ -531,7 +658,7 @@ class Recognizer:
         t = sample.t_s
         depth = sample.depth_mm
         w = sample.wrench
-        t_last = self._t_last
+        t_last = self._s.t_last
         try:
             if len(w) != 6:
                 raise InvalidSample(
@@ -553,91 +680,75 @@ class Recognizer:
         except TypeError:
             raise InvalidSample(f"sample fields must be numbers, got {sample!r}") from None
         if depth is None:
+            depth_last = self._s.depth_last
             depth = (
-                self._depth_last
+                depth_last
                 if t_last is None
-                else self._depth_last + self._settings.feed_mm_s * (t - t_last)
+                else depth_last + self._settings.feed_mm_s * (t - t_last)
             )
         return t, depth, raw
 
-    def _tare(self, t: float, raw: float) -> None:
-        if self._t_first is None:
-            self._t_first = t
-        if t - self._t_first < self._settings.tare_s:
-            self._tare_sum += raw
-            self._tare_n += 1
+    def _tare(self, s: RecognizerState, t: float, raw: float) -> None:
+        if s.t_first is None:
+            s.t_first = t
+        if in_tare(t, s.t_first, self._settings.tare_s):
+            s.tare_q += quantize_thrust(raw)
+            s.tare_n += 1
+            s.bias = s.tare_q * THRUST_QUANTUM_N / s.tare_n
         else:
-            self._tare_done = True
-        if self._tare_n:
-            self._bias = self._tare_sum / self._tare_n
+            s.tare_done = True
 
-    def _filter(self, t: float, raw: float) -> float:
-        """Push ``raw`` into the ring buffer; return the mean over ``(t - window, t]``."""
+    def _filter(self, s: RecognizerState, t: float, raw: float) -> float:
+        """Push ``raw`` into the window; return the mean over ``(t - window, t]``."""
+        buf_t = s.filter_t
+        buf_q = s.filter_q
         cap = self._cap
-        buf_t = self._buf_t
-        buf_v = self._buf_v
-        head = self._head
-        count = self._count
-        s = self._sum
+        total = s.filter_q_sum
         cut = t - self._settings.filter_window_s + _TIME_EPS_S
-        while count and (buf_t[head] <= cut or count == cap):
-            s -= buf_v[head]
-            head += 1
-            if head == cap:
-                head = 0
-            count -= 1
-        if not count:
-            s = 0.0
-        i = head + count
-        if i >= cap:
-            i -= cap
-        buf_t[i] = t
-        buf_v[i] = raw
-        count += 1
-        s += raw
-        self._resum_countdown -= 1
-        if not self._resum_countdown:
-            s = self._exact_sum(head, count)
-            self._resum_countdown = _RESUM_EVERY
-        self._head = head
-        self._count = count
-        self._sum = s
-        return s / count
+        while buf_t and (buf_t[0] <= cut or len(buf_t) == cap):
+            buf_t.popleft()
+            total -= buf_q.popleft()
+        q = quantize_thrust(raw)
+        buf_t.append(t)
+        buf_q.append(q)
+        total += q
+        s.filter_q_sum = total
+        return total * THRUST_QUANTUM_N / len(buf_t)
 
-    def _step_state(self, t: float, depth: float, f: float) -> None:
-        state = self._state
+    def _step_state(self, s: RecognizerState, t: float, depth: float, f: float) -> None:
+        state = s.state
         f_th1, f_th2, f_th3, f_th4 = self._th
         if state == 1:
             cond = f >= f_th1
         elif state == 2:
-            if not self._armed and f >= f_th2:
-                self._armed = True
-            cond = self._armed and f < f_th2
+            if not s.armed and f >= f_th2:
+                s.armed = True
+            cond = s.armed and f < f_th2
         elif state == 3:
-            if not self._armed and f < f_th3:
-                self._armed = True
-            cond = self._armed and f >= f_th3
+            if not s.armed and f < f_th3:
+                s.armed = True
+            cond = s.armed and f >= f_th3
         else:
             cond = f < f_th4
         if not cond:
-            self._cand_t = None
+            s.cand_t = None
             return
-        if self._cand_t is None:
-            self._cand_t = t
-            self._cand_depth = depth
-        if t - self._cand_t >= self._settings.debounce_s - _TIME_EPS_S:
+        if s.cand_t is None:
+            s.cand_t = t
+            s.cand_depth = depth
+        if t - s.cand_t >= self._settings.debounce_s - _TIME_EPS_S:
             state += 1
-            self._state = state
-            switch = dict(self._switch)
-            switch[SWITCH_NAMES[state - 2]] = self._cand_depth
+            s.state = state
+            switch = dict(s.switch_positions)
+            switch[SWITCH_NAMES[state - 2]] = s.cand_depth
             self._set_switch(switch)
-            self._cand_t = None
-            self._armed = state == 4  # entering 4 proved f >= f_th3
+            s.cand_t = None
+            s.armed = state == 4  # entering 4 proved f >= f_th3
 
-    def _check_stops(self, depth: float, f: float) -> None:
+    def _check_stops(self, s: RecognizerState, depth: float, f: float) -> None:
         stop_at = self._settings.stop_at
-        if stop_at is not None and self._state >= stop_at:
-            self._issue_stop(f"reached {_LABELS[self._state]} (stop_at={stop_at})")
+        if stop_at is not None and s.state >= stop_at:
+            self._issue_stop(f"reached {_LABELS[s.state]} (stop_at={stop_at})")
         elif depth > self._depth_limit_mm:
             self._issue_stop(
                 f"depth {depth:.2f} mm past the planned end {self._plan_end_mm:.2f} mm + "
@@ -650,24 +761,10 @@ class Recognizer:
             )
 
     def _issue_stop(self, reason: str) -> None:
-        if not self._stop:
-            self._stop = True
-            self._reason = reason
-
-    def _exact_sum(self, head: int, count: int) -> float:
-        return math.fsum(self._window_values(head, count))
-
-    def _window_values(self, head: int, count: int) -> list[float]:
-        end = head + count
-        if end <= self._cap:
-            return self._buf_v[head:end]
-        return self._buf_v[head:] + self._buf_v[: end - self._cap]
-
-    def _window_times(self, head: int, count: int) -> list[float]:
-        end = head + count
-        if end <= self._cap:
-            return self._buf_t[head:end]
-        return self._buf_t[head:] + self._buf_t[: end - self._cap]
+        s = self._s
+        if not s.stop:
+            s.stop = True
+            s.reason = reason
 
     def check_stall(self, t_now_s: float) -> RecognizerEvent | None:
         """Watchdog: issue STOP when no sample came for ``stall_timeout_s`` while drilling.
@@ -678,26 +775,27 @@ class Recognizer:
         samples' time base.
         """
         t_now = _check_finite("t_now_s", t_now_s)
-        if self._stop or self._t_last is None or not 2 <= self._state <= 4:
+        s = self._s
+        if s.stop or s.t_last is None or not 2 <= s.state <= 4:
             return None
-        gap = t_now - self._t_last
+        gap = t_now - s.t_last
         timeout = self._settings.stall_timeout_s
         if gap < timeout - _TIME_EPS_S:
             return None
         self._issue_stop(
             f"stream stalled: no sample for {gap:.3f} s (timeout {timeout:.3f} s) "
-            f"in {_LABELS[self._state]}"
+            f"in {_LABELS[s.state]}"
         )
         return RecognizerEvent(
             t_now,
-            self._depth_last,
-            _STATES[self._state],
-            self._f_last,
-            self._raw_last,
+            s.depth_last,
+            _STATES[s.state],
+            s.f_last,
+            s.raw_last,
             self._switch_view,
             True,
-            self._reason,
-            self._tare_done,
+            s.reason,
+            s.tare_done,
         )
 
     # -- serialisation -----------------------------------------------------------------------
@@ -710,35 +808,16 @@ class Recognizer:
             "thresholds": dict(zip(("f_th1", "f_th2", "f_th3", "f_th4"), self._th, strict=True)),
             "f_peak2_n": self._f_peak2_n,
             "plan_end_mm": self._plan_end_mm,
-            "state": self._state,
-            "t_first": self._t_first,
-            "t_last": self._t_last,
-            "depth_last": self._depth_last,
-            "tare_sum": self._tare_sum,
-            "tare_n": self._tare_n,
-            "tare_done": self._tare_done,
-            "bias": self._bias,
-            "filter_t": self._window_times(self._head, self._count),
-            "filter_raw": self._window_values(self._head, self._count),
-            "filter_sum": self._sum,
-            "resum_countdown": self._resum_countdown,
-            "armed": self._armed,
-            "cand_t": self._cand_t,
-            "cand_depth": self._cand_depth,
-            "switch_positions": dict(self._switch),
-            "stop": self._stop,
-            "reason": self._reason,
-            "f_last": self._f_last,
-            "raw_last": self._raw_last,
+            **self._s.to_dict(),
         }
 
     @classmethod
     def from_state(cls, d: Mapping[str, Any]) -> Recognizer:
         """Rebuild a recognizer from :meth:`to_state` output (possibly through JSON)."""
         try:
-            if d["version"] != _STATE_VERSION:
+            if d["version"] not in (1, _STATE_VERSION):
                 raise InvalidParameters(
-                    f"recognizer state version {d['version']!r} is not {_STATE_VERSION}"
+                    f"recognizer state version {d['version']!r} is not 1 or {_STATE_VERSION}"
                 )
             r = cls(
                 Thresholds(**d["thresholds"]),
@@ -746,38 +825,19 @@ class Recognizer:
                 plan_end_mm=d["plan_end_mm"],
                 settings=RecognizerSettings.from_dict(d["settings"]),
             )
-            times = [float(v) for v in d["filter_t"]]
-            values = [float(v) for v in d["filter_raw"]]
-            if len(times) != len(values) or len(times) > r._cap:
-                raise InvalidParameters("recognizer state: filter buffer does not fit")
-            r._buf_t[: len(times)] = times
-            r._buf_v[: len(values)] = values
-            r._count = len(times)
-            r._sum = float(d["filter_sum"])
-            r._resum_countdown = int(d["resum_countdown"])
-            state = int(d["state"])
-            if state not in range(1, 6):
-                raise InvalidParameters(f"recognizer state: state {state!r} is not 1..5")
-            r._state = state
-            r._t_first = _opt_float(d["t_first"])
-            r._t_last = _opt_float(d["t_last"])
-            r._depth_last = float(d["depth_last"])
-            r._tare_sum = float(d["tare_sum"])
-            r._tare_n = int(d["tare_n"])
-            r._tare_done = bool(d["tare_done"])
-            r._bias = float(d["bias"])
-            r._armed = bool(d["armed"])
-            r._cand_t = _opt_float(d["cand_t"])
-            r._cand_depth = float(d["cand_depth"])
-            r._set_switch({k: _opt_float(d["switch_positions"][k]) for k in SWITCH_NAMES})
-            r._stop = bool(d["stop"])
-            r._reason = None if d["reason"] is None else str(d["reason"])
-            r._f_last = float(d["f_last"])
-            r._raw_last = float(d["raw_last"])
+            version = d["version"]
+            s = RecognizerState.from_v1(d) if version == 1 else RecognizerState.from_dict(d)
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, InvalidParameters):
                 raise
             raise InvalidParameters(f"recognizer state is malformed: {exc!r}") from None
+        if len(s.filter_t) != len(s.filter_q) or len(s.filter_t) > r._cap:
+            raise InvalidParameters("recognizer state: filter buffer does not fit")
+        if s.filter_q_sum != sum(s.filter_q):
+            raise InvalidParameters("recognizer state: the filter sum does not match its window")
+        if s.state not in range(1, 6):
+            raise InvalidParameters(f"recognizer state: state {s.state!r} is not 1..5")
+        r._set_state(s)
         return r
 
 
@@ -787,13 +847,13 @@ def _opt_float(v: object) -> float | None:
 
 def _nonfinite_message(sample: Sample) -> str:
     names = ("fx", "fy", "fz", "tx", "ty", "tz")
-    fields: list[tuple[str, Any]] = [("t_s", sample.t_s), ("depth_mm", sample.depth_mm)]
-    fields += [(f"wrench {n}", v) for n, v in zip(names, sample.wrench, strict=True)]
-    bad = [n for n, v in fields if v is not None and not math.isfinite(v)]
+    values: list[tuple[str, Any]] = [("t_s", sample.t_s), ("depth_mm", sample.depth_mm)]
+    values += [(f"wrench {n}", v) for n, v in zip(names, sample.wrench, strict=True)]
+    bad = [n for n, v in values if v is not None and not math.isfinite(v)]
     return f"sample has non-finite values in {', '.join(bad)}: {sample!r}"
 
 
-# -- predictions and accuracy (spec sections 6 and 8) ----------------------------------------
+# -- the sample schedule shared by the wrench simulator and the prediction -------------------
 
 
 def tip_schedule(
@@ -802,8 +862,8 @@ def tip_schedule(
     """Number of samples while the tip advances from ``start_depth_mm`` to ``end_depth_mm``.
 
     Sample ``i`` is at ``t = i / rate_hz`` (s) and ``depth = start_depth_mm + feed_mm_s * t``
-    (mm); the wrench simulator and :func:`predict_switch_positions` share this schedule so a
-    live run and its prediction see the same depths.
+    (mm); the wrench simulator and :func:`services.prediction.predict_switch_positions` share
+    this schedule so a live run and its prediction see the same depths.
     """
     for name, value in (("feed_mm_s", feed_mm_s), ("rate_hz", rate_hz)):
         _check_finite(name, value, low=0.0, strict=True)
@@ -815,126 +875,3 @@ def tip_schedule(
             f"end depth {end_depth_mm!r} mm is before the start depth {start_depth_mm!r} mm"
         )
     return int(math.floor(span / feed_mm_s * rate_hz + 1e-9)) + 1
-
-
-def predict_switch_positions(
-    result: SimulationResult,
-    *,
-    settings: RecognizerSettings | None = None,
-    rate_hz: float = 1000.0,
-) -> dict[str, float | None]:
-    """Run the recognizer over the noise-free simulated curve (spec section 6).
-
-    The tip advances at ``result.drill.feed_mm_s`` from ``result.depth_mm[0]`` to
-    ``result.depth_mm[-1]``, sampled at ``rate_hz`` (see :func:`tip_schedule`); the force is
-    ``result.force_n`` interpolated linearly at each depth, applied along the sensor axis, and
-    the depth is given in every sample. The prediction uses ``stop_at=None`` and no depth stop
-    (stops do not change the recognition anyway); the other settings (debounce, filter, tare)
-    are those of the live run.
-
-    Returns
-    -------
-    dict
-        ``P_s2..P_s5`` in mm, None for a state the curve never reaches; all None when
-        ``result.thresholds`` is None or ``result.key.f_peak2`` is not positive.
-    """
-    settings = RecognizerSettings() if settings is None else settings
-    empty: dict[str, float | None] = dict.fromkeys(SWITCH_NAMES)
-    f_peak2 = result.key.f_peak2
-    if result.thresholds is None or f_peak2 is None or not f_peak2 > 0:
-        return empty
-    settings = dataclasses.replace(settings, stop_at=None, depth_margin_mm=1e9)
-    recognizer = Recognizer(
-        result.thresholds,
-        f_peak2_n=f_peak2,
-        plan_end_mm=result.path.length_mm,
-        settings=settings,
-    )
-    depth_grid = np.asarray(result.depth_mm, dtype=np.float64)
-    force_grid = np.asarray(result.force_n, dtype=np.float64)
-    d0 = float(depth_grid[0])
-    feed = result.drill.feed_mm_s
-    n = tip_schedule(d0, float(depth_grid[-1]), feed_mm_s=feed, rate_hz=rate_hz)
-    t = np.arange(n) / rate_hz
-    depth = d0 + feed * t
-    force = np.interp(depth, depth_grid, force_grid)
-    ux, uy, uz = settings.axis_unit
-    update = recognizer.update
-    for ti, di, fi in zip(t.tolist(), depth.tolist(), force.tolist(), strict=True):
-        update(Sample(ti, di, (fi * ux, fi * uy, fi * uz, 0.0, 0.0, 0.0)))
-        if recognizer.state == DrillState.PENETRATED:
-            break
-    return recognizer.switch_positions
-
-
-def with_predictions(
-    result: SimulationResult,
-    *,
-    settings: RecognizerSettings | None = None,
-    rate_hz: float = 1000.0,
-) -> SimulationResult:
-    """``result`` with ``predicted_switch_mm`` filled by :func:`predict_switch_positions`."""
-    predicted = predict_switch_positions(result, settings=settings, rate_hz=rate_hz)
-    return dataclasses.replace(result, predicted_switch_mm=predicted)
-
-
-def _diff(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None else a - b
-
-
-def accuracy_report(
-    switch_positions: Mapping[str, float | None],
-    predicted: Mapping[str, float | None] | None,
-    key: KeyParameters,
-) -> dict[str, Any]:
-    """The run's accuracy as the paper reports it (spec section 8), None-safe.
-
-    Parameters
-    ----------
-    switch_positions : mapping
-        Recognized ``P_s2..P_s5`` (mm).
-    predicted : mapping or None
-        Predicted ``P_s2..P_s5`` (mm) from :func:`predict_switch_positions`.
-    key : KeyParameters
-        The model's thicknesses ``h_p1, h_s, h_p2`` (mm).
-
-    Returns
-    -------
-    dict
-        ``{"switch": {"P_s2": {"recognized", "predicted", "error_mm"}, ...},
-        "thickness": {"h_p1": {"recognized", "predicted", "model", "error_mm",
-        "error_vs_predicted_mm"}, ...}, "max_abs_switch_error_mm", "max_abs_thickness_error_mm"}``;
-        errors are recognized minus reference (mm), None when a side is missing; a maximum
-        is None when no error could be computed.
-    """
-    pred: Mapping[str, float | None] = predicted or {}
-    switch: dict[str, dict[str, float | None]] = {}
-    for name in SWITCH_NAMES:
-        rec = switch_positions.get(name)
-        prd = pred.get(name)
-        switch[name] = {"recognized": rec, "predicted": prd, "error_mm": _diff(rec, prd)}
-    thickness: dict[str, dict[str, float | None]] = {}
-    for h_name, (lo, hi) in zip(
-        ("h_p1", "h_s", "h_p2"), (("P_s2", "P_s3"), ("P_s3", "P_s4"), ("P_s4", "P_s5")), strict=True
-    ):
-        rec = _diff(switch_positions.get(hi), switch_positions.get(lo))
-        prd = _diff(pred.get(hi), pred.get(lo))
-        model = getattr(key, h_name)
-        thickness[h_name] = {
-            "recognized": rec,
-            "predicted": prd,
-            "model": model,
-            "error_mm": _diff(rec, model),
-            "error_vs_predicted_mm": _diff(rec, prd),
-        }
-
-    def _max_abs(values: list[float | None]) -> float | None:
-        known = [abs(v) for v in values if v is not None]
-        return max(known) if known else None
-
-    return {
-        "switch": switch,
-        "thickness": thickness,
-        "max_abs_switch_error_mm": _max_abs([v["error_mm"] for v in switch.values()]),
-        "max_abs_thickness_error_mm": _max_abs([v["error_mm"] for v in thickness.values()]),
-    }

@@ -11,7 +11,7 @@ from app import schemas
 from app.db import RunRow
 from app.deps import ManagerDep, StoreDep
 from app.store import Store
-from services import recognizer
+from services import prediction, recognizer
 from services.force import KeyParameters
 from services.recognizer import DrillState
 
@@ -35,7 +35,7 @@ def run_out(
     kp = summ.get("key_parameters")
     accuracy = None
     if kp is not None:
-        accuracy = recognizer.accuracy_report(
+        accuracy = prediction.accuracy_report(
             switch, summ.get("predicted_switch_mm") or {}, KeyParameters(**kp)
         )
     n = live.n_samples if live is not None else row.n_samples

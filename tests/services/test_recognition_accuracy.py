@@ -35,13 +35,12 @@ from services import force
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 from services.phantom import Phantom
+from services.prediction import accuracy_report, predict_switch_positions
 from services.recognizer import (
     SWITCH_NAMES,
     Recognizer,
     RecognizerEvent,
     RecognizerSettings,
-    accuracy_report,
-    predict_switch_positions,
 )
 from services.wrench_sim import orthonormal_frame, simulate_wrench
 

@@ -29,17 +29,17 @@ from services.errors import InvalidParameters, InvalidSample
 from services.force import KeyParameters, Material, SimulationResult, Thresholds
 from services.geometry import Drill, ScrewPath
 from services.path import Boundaries
+from services.prediction import accuracy_report, predict_switch_positions, with_predictions
 from services.recognizer import (
     SWITCH_NAMES,
+    THRUST_QUANTUM_N,
     DrillState,
     Recognizer,
     RecognizerEvent,
     RecognizerSettings,
     Sample,
-    accuracy_report,
-    predict_switch_positions,
+    quantize_thrust,
     tip_schedule,
-    with_predictions,
 )
 
 TH = Thresholds(f_th1=2.0, f_th2=6.0, f_th3=4.0, f_th4=2.0)
@@ -340,7 +340,7 @@ def test_tare_of_zero_length_means_no_bias() -> None:
     r = make(tare_s=0.0)
     e = r.update(Sample(0.0, None, (0, 0, 1.3, 0, 0, 0)))
     assert e.tared
-    assert e.thrust_n == 1.3
+    assert e.thrust_n == pytest.approx(1.3, abs=THRUST_QUANTUM_N)  # sums in quanta of 1e-9 N
     assert r.bias_n == 0.0
 
 
@@ -482,14 +482,15 @@ def test_moving_average_spans_the_time_window_or_the_ring_buffer(
 
 
 def test_moving_average_does_not_drift_over_a_long_run() -> None:
-    # 5000 huge random values then 5000 x 0.3: a plain running sum keeps ~1e-7 N of rounding
-    # from the huge values; the periodic exact re-sum gives 0.3 to 1e-12.
+    # 5000 huge random values then 5000 x 0.3: a plain float running sum keeps ~1e-7 N of
+    # rounding from the huge values; the integer sums give the quantized 0.3 exactly.
     rng = np.random.default_rng(2)
     r = make(tare_s=0.0)
     raw = [*(rng.uniform(0, 1e9, 5000).tolist()), *([0.3] * 5000)]
     for i, f in enumerate(raw):
         e = r.update(Sample(i / RATE, 0.0, (0, 0, f, 0, 0, 0)))
-    assert abs(e.thrust_n - 0.3) < 1e-12
+    assert e.thrust_n == quantize_thrust(0.3) * THRUST_QUANTUM_N
+    assert abs(e.thrust_n - 0.3) <= THRUST_QUANTUM_N / 2
 
 
 def test_no_filter_when_the_window_is_zero() -> None:

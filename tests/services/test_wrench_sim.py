@@ -14,12 +14,12 @@ from services.errors import InvalidParameters
 from services.force import KeyParameters, Material, SimulationResult, Thresholds
 from services.geometry import Drill, ScrewPath
 from services.path import Boundaries
+from services.prediction import predict_switch_positions
 from services.recognizer import (
     SWITCH_NAMES,
     Recognizer,
     RecognizerSettings,
     Sample,
-    predict_switch_positions,
     tip_schedule,
 )
 from services.wrench_sim import orthonormal_frame, simulate_wrench
