@@ -59,6 +59,7 @@ from services.force import (
     Material,
     SimulationResult,
 )
+from services.recognizer import tare_bias_n
 
 __all__ = [
     "A_NOT_IDENTIFIABLE",
@@ -323,10 +324,14 @@ def _solve(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray | None, np.ndarray 
     solver's message and success. The solution is None when the columns are dependent.
     """
     norms = np.linalg.norm(a, axis=0)
+    if not np.all(norms > 0):
+        return None, None, "the columns are linearly dependent (a column is all zero)", False
     scaled = a / norms
     sv = np.linalg.svd(scaled, compute_uv=False)
     if sv[-1] < 1e-9 * sv[0]:
-        msg = f"the columns are linearly dependent (condition number {sv[0] / sv[-1]:.3g})"
+        # a zero singular value means an infinite condition number (no division warning)
+        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+        msg = f"the columns are linearly dependent (condition number {cond:.3g})"
         return None, None, msg, False
     sol = lsq_linear(scaled, y, bounds=(0.0, np.inf), method="bvls")
     n, p = scaled.shape
@@ -560,9 +565,10 @@ def read_force_csv(
     axis_sensor : sequence of 3 floats
         Drill axis in the sensor frame (normalised here); wrench layout only.
     tare_s : float
-        When > 0 (wrench layout only), subtract the mean thrust of the samples within
-        ``tare_s`` seconds of the first one, as the recognizer's tare does (spec section 8
-        uses 0.2 s). 0 leaves the thrust as logged.
+        When > 0 (wrench layout only), subtract the mean thrust of the samples less than
+        ``tare_s`` seconds after the first one: the recognizer's tare rule
+        (:func:`services.recognizer.in_tare`; spec section 8 uses 0.2 s). 0 leaves the
+        thrust as logged.
 
     Returns
     -------
@@ -628,8 +634,7 @@ def read_force_csv(
     if not (math.isfinite(tare_s) and tare_s >= 0):
         raise InvalidParameters(f"tare_s must be finite and >= 0, got {tare_s!r}")
     if tare_s > 0:
-        t = data[:, 0]
-        thrust = thrust - thrust[t <= t[0] + tare_s].mean()
+        thrust = thrust - tare_bias_n(data[:, 0], thrust, tare_s)
     return data[:, 1], thrust
 
 

@@ -402,7 +402,11 @@ def tare_bias_n(t_s: np.ndarray, thrust_n: np.ndarray, tare_s: float) -> float:
     return float(np.mean(np.asarray(thrust_n, dtype=np.float64)[mask])) if mask.any() else 0.0
 
 
-def _deque() -> deque[float]:
+def _deque_f() -> deque[float]:
+    return deque()
+
+
+def _deque_i() -> deque[int]:
     return deque()
 
 
@@ -428,8 +432,8 @@ class RecognizerState:
     tare_n: int = 0
     tare_done: bool = False
     bias: float = 0.0
-    filter_t: deque[float] = field(default_factory=_deque)
-    filter_q: deque[int] = field(default_factory=_deque)
+    filter_t: deque[float] = field(default_factory=_deque_f)
+    filter_q: deque[int] = field(default_factory=_deque_i)
     filter_q_sum: int = 0
     armed: bool = False
     cand_t: float | None = None

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from services.errors import DomainError
-from services.recognizer import Sample
+from services.recognizer import Sample, tare_bias_n
 
 __all__ = [
     "BAG_SUFFIXES",
@@ -473,7 +473,7 @@ def thrust_curve(
         raise InvalidRecording(f"tare_s must be finite and >= 0, got {tare_s!r}")
     thrust = rec.wrench[:, :3] @ _axis(axis_sensor)
     if tare_s > 0:
-        thrust = thrust - float(np.mean(thrust[rec.t_s <= rec.t_s[0] + tare_s]))
+        thrust = thrust - tare_bias_n(rec.t_s, thrust, tare_s)
     depth = start_depth_mm + feed_mm_s * (rec.t_s - start_time_s)
     if rec.depth_mm is not None:
         depth = np.where(np.isfinite(rec.depth_mm), rec.depth_mm, depth)

@@ -365,7 +365,9 @@ def test_csv_wrench_layout_from_the_simulated_sensor(planned, truth, tmp_path):
     d_csv, f_csv = read_force_csv(path, axis_sensor=(0.0, 3.0, 4.0), tare_s=0.2)
     np.testing.assert_allclose(d_csv, depth, rtol=1e-15)
     thrust = wrench[:, :3] @ axis
-    np.testing.assert_allclose(f_csv, thrust - thrust[t <= 0.2].mean(), rtol=1e-12, atol=1e-12)
+    in_tare = t - t[0] < 0.2 - 1e-9  # the recognizer's rule: the sample at 0.2 s is not in it
+    assert np.count_nonzero(in_tare) == 200
+    np.testing.assert_allclose(f_csv, thrust - thrust[in_tare].mean(), rtol=1e-12, atol=1e-12)
     assert abs(f_csv[depth < 0].mean()) < 0.02, "tared: no bias left in air"
     fit = fit_material(planned[0], (d_csv, f_csv))
     rel = _rel_err(fit.material)

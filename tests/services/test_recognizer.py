@@ -38,7 +38,9 @@ from services.recognizer import (
     RecognizerEvent,
     RecognizerSettings,
     Sample,
+    in_tare,
     quantize_thrust,
+    tare_bias_n,
     tip_schedule,
 )
 
@@ -336,6 +338,54 @@ def test_the_tare_averages_the_first_tare_s_and_no_transition_before_it_complete
     assert events[-1].thrust_n == pytest.approx(2.5, abs=1e-12)
 
 
+# One tare rule for the recognizer, the CSV reader and the ROS bridge: a 10 N step in air at
+# t_step, sampled at 1 kHz from t0, tare 0.2 s. Columns: t0 (s), step offset (s), tare
+# samples, bias (N). The sample at t0 + 0.2 s ends the tare, also when t0 + 0.2 - t0 rounds
+# below 0.2 (t0 = 0.1: 0.3 - 0.1 = 0.19999999999999998).
+TARE_TABLE = [
+    (0.0, 0.200, 200, 0.0),
+    (0.1, 0.200, 200, 0.0),
+    (0.7, 0.200, 200, 0.0),
+    (0.0, 0.199, 200, 10.0 / 200),
+    (0.1, 0.150, 200, 10.0 * 50 / 200),
+    (0.0, 0.000, 200, 10.0),
+]
+
+
+@pytest.mark.parametrize(("t0", "step_s", "n_tare", "bias_n"), TARE_TABLE)
+def test_one_tare_rule_for_recognizer_csv_reader_and_ros_bridge(
+    t0: float, step_s: float, n_tare: int, bias_n: float
+) -> None:
+    from app.bridges.ros import WrenchRecording, thrust_curve
+    from services.identify import read_force_csv
+
+    i = np.arange(400)
+    t = t0 + i / RATE
+    f = np.where(i >= round(step_s * RATE), 10.0, 0.0)
+    assert np.count_nonzero(in_tare(t, t[0], 0.2)) == n_tare
+    assert tare_bias_n(t, f, 0.2) == pytest.approx(bias_n, abs=1e-12)
+    # the recognizer: its bias once the tare is complete
+    r = make(tare_s=0.2)
+    events = run(
+        r, [Sample(float(ti), 0.0, (0, 0, float(fi), 0, 0, 0)) for ti, fi in zip(t, f, strict=True)]
+    )
+    assert [e.tared for e in events].index(True) == n_tare
+    assert r.bias_n == pytest.approx(bias_n, abs=THRUST_QUANTUM_N)
+    # the CSV reader and the ROS bridge remove the same bias
+    wrench = np.zeros((t.size, 6))
+    wrench[:, 2] = f
+    text = "t_s,depth_mm,fx,fy,fz,tx,ty,tz\n" + "\n".join(
+        ",".join(repr(float(v)) for v in (ti, 0.0, *w)) for ti, w in zip(t, wrench, strict=True)
+    )
+    _, thrust_csv = read_force_csv(text, tare_s=0.2)
+    np.testing.assert_allclose(thrust_csv, f - bias_n, atol=1e-12)
+    rec = WrenchRecording(t - t0, wrench, None, t0, None, "")
+    _, thrust_ros = thrust_curve(
+        rec, axis_sensor=(0, 0, 1), feed_mm_s=FEED, start_depth_mm=0.0, tare_s=0.2
+    )
+    np.testing.assert_allclose(thrust_ros, f - bias_n, atol=1e-12)
+
+
 def test_tare_of_zero_length_means_no_bias() -> None:
     r = make(tare_s=0.0)
     e = r.update(Sample(0.0, None, (0, 0, 1.3, 0, 0, 0)))
@@ -455,6 +505,42 @@ def test_from_state_restores_settings_and_thresholds_and_refuses_garbage() -> No
         Recognizer.from_state({**r.to_state(), "version": 99})
     with pytest.raises(InvalidParameters, match="state 7"):
         Recognizer.from_state({**r.to_state(), "state": 7})
+
+
+# A state written by the version-1 recognizer (float sums), 2600 samples into
+# curve_samples(noise_n=0.05, bias_n=1.3, seed=3), in state 2; that recognizer went on to
+# P_s2..P_s5 = 0.105, 1.0795, 5.061, 6.338 mm.
+STATE_V1 = json.loads(
+    '{"version":1,"settings":{"debounce_s":0.1,"tare_s":0.2,"filter_window_s":0.02,"axis_sensor":'
+    '[0.0,0.0,1.0],"stop_at":4,"depth_margin_mm":0.5,"ceiling_factor":3.0,"stall_timeout_s":0.1,"'
+    'feed_mm_s":0.5,"start_depth_mm":-1.0,"max_rate_hz":20000.0},"thresholds":{"f_th1":2.0,"f_th2'
+    '":6.0,"f_th3":4.0,"f_th4":2.0},"f_peak2_n":10.0,"plan_end_mm":12.0,"state":2,"t_first":0.0,"'
+    't_last":2.599,"depth_last":0.2995000000000001,"tare_sum":258.5771606856944,"tare_n":200,"tar'
+    'e_done":true,"bias":1.292885803428472,"filter_t":[2.58,2.581,2.582,2.583,2.584,2.585,2.586,2'
+    '.587,2.588,2.589,2.59,2.591,2.592,2.593,2.594,2.595,2.596,2.597,2.598,2.599],"filter_raw":[7'
+    ".19329043974787,7.056147076901669,7.114849148477188,7.188795221024906,7.1615342694942905,7.1"
+    "47126494581399,7.188582010655803,7.183609347864031,7.174849370141194,7.145962378777768,7.175"
+    "33254965401,7.119600308715865,7.225115834323309,7.216682761504839,7.2062657626606175,7.16714"
+    '5297321538,7.230758854316523,7.174494792997683,7.308451485453382,7.227176337679415],"filter_'
+    'sum":143.6057697422932,"resum_countdown":1496,"armed":false,"cand_t":null,"cand_depth":0.104'
+    '99999999999998,"switch_positions":{"P_s2":0.10499999999999998,"P_s3":null,"P_s4":null,"P_s5"'
+    ':null},"stop":false,"reason":null,"f_last":5.887402683686188,"raw_last":5.934290534250943}'
+)
+
+
+def test_a_version_1_state_is_resumed_where_it_stopped() -> None:
+    samples = list(curve_samples(noise_n=0.05, bias_n=1.3, seed=3))
+    r = Recognizer.from_state(STATE_V1)
+    assert r.state == DrillState.CORTICAL_1
+    assert r.bias_n == STATE_V1["bias"]
+    events = run(r, samples[2600:])
+    expected = {"P_s2": 0.10499999999999998, "P_s3": 1.0795, "P_s4": 5.061, "P_s5": 6.338}
+    assert r.switch_positions == pytest.approx(expected, abs=1e-12)
+    # the filtered thrust continues from the old float window within the quantum
+    fresh = make(stop_at=4)
+    ref = run(fresh, samples)[2600:]
+    assert max(abs(a.thrust_n - b.thrust_n) for a, b in zip(events, ref, strict=True)) < 1e-8
+    assert r.to_state()["version"] == 2
 
 
 # -- the filter -------------------------------------------------------------------------------
