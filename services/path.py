@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -95,7 +96,6 @@ class CloudIndex:
         order = np.argsort(key, kind="stable")
         key = key[order]
         starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-        self.cloud = cloud
         self.cell_mm = float(cell_mm)
         self.lo_mm = lo
         self.dims = dims
@@ -104,6 +104,13 @@ class CloudIndex:
         self.weights = None if w is None else np.asarray(w, dtype=np.float32)[order]
         self.cell_keys = key[starts]
         self.cell_starts = np.r_[starts, key.size].astype(np.int64)
+        # The cloud as the index holds it (sorted by cell): a view, not a second copy.
+        self.cloud = PointCloud(
+            self.points_mm,
+            weights=self.weights,
+            point_volume_mm3=cloud.point_volume_mm3,
+            threshold=cloud.threshold,
+        )
 
     @property
     def n_points(self) -> int:
@@ -129,35 +136,27 @@ class CloudIndex:
         Returns
         -------
         NearPoints
-            ``s = (p - E) . u`` and ``r = |(p - E) - s u|`` of the kept points.
+            ``s = (p - E) . u`` and ``r = |(p - E) - s u|`` of the kept points, in the order
+            of the index (cell by cell).
+
+        Notes
+        -----
+        The cells read are those whose centre lies within ``radius_mm`` plus half a cell
+        diagonal of the axis, over ``s`` extended by as much: every cell that can hold a
+        point of the cylinder. They are enumerated row by row (a row: the cells along x at
+        one (y, z)), each row's x-range solved from the distance to the axis, and a row is
+        one contiguous slice of the sorted points, so the work is O(rows), about
+        ``length / cell * (2 radius / cell + 3)``, for any orientation.
         """
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
         e, u = path.entry, path.axis
-        a, b = e + s0 * u, e + s1 * u
-        cell = self.cell_mm
-        reach = radius_mm + cell * math.sqrt(3) / 2
-        lo_c = np.floor((np.minimum(a, b) - reach - self.lo_mm) / cell).astype(np.int64)
-        hi_c = np.floor((np.maximum(a, b) + reach - self.lo_mm) / cell).astype(np.int64)
-        lo_c = np.maximum(lo_c, 0)
-        hi_c = np.minimum(hi_c, self.dims - 1)
-        if np.any(hi_c < lo_c):
-            return _empty_near(self.weights is not None)
-        gx, gy, gz = (np.arange(lo_c[i], hi_c[i] + 1) for i in range(3))
-        cz, cy, cx = np.meshgrid(gz, gy, gx, indexing="ij")
-        centres = (np.stack([cx, cy, cz], axis=-1).reshape(-1, 3) + 0.5) * cell + self.lo_mm
-        # distance of each cell centre to the segment [a, b]
-        t = np.clip((centres - a) @ u, 0.0, s1 - s0)
-        dist = np.linalg.norm(centres - (a + t[:, None] * u), axis=1)
-        keep = dist <= reach
-        keys = ((cz.ravel() * self.dims[1] + cy.ravel()) * self.dims[0] + cx.ravel())[keep]
-        pos = np.minimum(np.searchsorted(self.cell_keys, keys), self.cell_keys.size - 1)
-        pos = pos[self.cell_keys[pos] == keys]  # occupied cells only
-        begin, end = self.cell_starts[pos], self.cell_starts[pos + 1]
+        begin, end = self._row_slices(e, u, s0, s1, radius_mm)
         if begin.size == 0:
             return _empty_near(self.weights is not None)
-        # Cells next to each other along x are contiguous in memory: read whole runs as slices.
+        # Rows next to each other in memory (only when a row holds every cell up to the next
+        # occupied one) are read as one slice.
         new_run = np.r_[True, begin[1:] != end[:-1]]
         run_begin = begin[new_run]
         run_end = end[np.r_[new_run[1:], True]]
@@ -183,6 +182,85 @@ class CloudIndex:
             ws = self.weights
             w = np.concatenate([ws[b:f] for b, f in zip(run_begin, run_end, strict=True)])[inside]
         return NearPoints(s_mm=s[inside], r_mm=np.sqrt(r2[inside]), weights=w)
+
+    def _row_slices(
+        self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Slices ``points_mm[begin:end]`` of the occupied cells the cylinder can touch.
+
+        One slice per row of cells (fixed y and z cell, a range of x cells), in key order.
+        """
+        cell = self.cell_mm
+        lo = self.lo_mm
+        nx, ny, nz = (int(v) for v in self.dims)
+        rho = radius_mm + cell * math.sqrt(3) / 2  # cell centres within rho of the axis
+        sa, sb = s0 - rho, s1 + rho  # ... over s extended by rho: a capped cylinder
+        # The capped cylinder lies within rho * sqrt(2) of the segment [s0, s1] of the axis.
+        rho2 = rho * math.sqrt(2)
+        pa, pb = e + s0 * u, e + s1 * u
+        iz = np.arange(
+            max(0, _first_cell(min(pa[2], pb[2]) - rho2, lo[2], cell)),
+            min(nz - 1, _last_cell(max(pa[2], pb[2]) + rho2, lo[2], cell)) + 1,
+        )
+        if iz.size == 0:
+            return _NO_ROWS
+        zc = lo[2] + (iz + 0.5) * cell
+        # the part of the segment within rho2 of each z slab, and its y extent
+        if abs(u[2]) > 1e-12:
+            t1 = (zc - rho2 - e[2]) / u[2]
+            t2 = (zc + rho2 - e[2]) / u[2]
+            t_lo = np.maximum(np.minimum(t1, t2), s0)
+            t_hi = np.minimum(np.maximum(t1, t2), s1)
+        else:
+            near = np.abs(zc - e[2]) <= rho2
+            t_lo = np.where(near, s0, np.inf)
+            t_hi = np.where(near, s1, -np.inf)
+        ok = t_lo <= t_hi
+        iz, t_lo, t_hi = iz[ok], t_lo[ok], t_hi[ok]
+        y1, y2 = e[1] + t_lo * u[1], e[1] + t_hi * u[1]
+        iy_lo = np.maximum(0, _first_cell(np.minimum(y1, y2) - rho2, lo[1], cell))
+        iy_hi = np.minimum(ny - 1, _last_cell(np.maximum(y1, y2) + rho2, lo[1], cell))
+        n_rows = np.maximum(iy_hi - iy_lo + 1, 0)
+        total = int(n_rows.sum())
+        if total == 0:
+            return _NO_ROWS
+        row_z = np.repeat(iz, n_rows)
+        first = np.repeat(np.cumsum(n_rows) - n_rows, n_rows)
+        row_y = np.repeat(iy_lo, n_rows) + (np.arange(total) - first)
+        # Each row's x range: |w|^2 - (w . u)^2 <= rho^2 (distance to the axis) and
+        # sa <= w . u <= sb, with w = c - e the cell centre from the entry.
+        dy = lo[1] + (row_y + 0.5) * cell - e[1]
+        dz = lo[2] + (row_z + 0.5) * cell - e[2]
+        c0 = u[1] * dy + u[2] * dz
+        a2 = u[1] * u[1] + u[2] * u[2]  # 1 - u_x^2, accurate near |u_x| = 1
+        const = dy * dy + dz * dz - c0 * c0 - rho * rho
+        if a2 > 1e-12:
+            half_b = -u[0] * c0
+            disc = half_b * half_b - a2 * const
+            root = np.sqrt(np.maximum(disc, 0.0))
+            x_lo = np.where(disc >= 0, (-half_b - root) / a2, np.inf)
+            x_hi = np.where(disc >= 0, (-half_b + root) / a2, -np.inf)
+        else:  # along x: the distance does not depend on x
+            x_lo = np.where(const <= 0, -np.inf, np.inf)
+            x_hi = np.where(const <= 0, np.inf, -np.inf)
+        if abs(u[0]) > 1e-12:
+            xs1, xs2 = (sa - c0) / u[0], (sb - c0) / u[0]
+            x_lo = np.maximum(x_lo, np.minimum(xs1, xs2))
+            x_hi = np.minimum(x_hi, np.maximum(xs1, xs2))
+        else:
+            inside = (c0 >= sa) & (c0 <= sb)
+            x_lo = np.where(inside, x_lo, np.inf)
+            x_hi = np.where(inside, x_hi, -np.inf)
+        ix_lo = _first_cell(x_lo + e[0], lo[0], cell)  # +-inf for empty rows: dropped below
+        ix_hi = _last_cell(x_hi + e[0], lo[0], cell)
+        ix_lo = np.maximum(ix_lo, 0)
+        ix_hi = np.minimum(ix_hi, nx - 1)
+        keep = ix_lo <= ix_hi
+        row_key = (row_z[keep] * ny + row_y[keep]) * nx
+        pos_lo = np.searchsorted(self.cell_keys, row_key + ix_lo[keep], side="left")
+        pos_hi = np.searchsorted(self.cell_keys, row_key + ix_hi[keep], side="right")
+        occupied = pos_hi > pos_lo
+        return self.cell_starts[pos_lo[occupied]], self.cell_starts[pos_hi[occupied]]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The index as plain arrays (for an on-disk cache; see ``from_arrays``)."""
@@ -222,6 +300,22 @@ class CloudIndex:
         self.cell_keys = np.asarray(arrays["cell_keys"], dtype=np.int64)
         self.cell_starts = np.asarray(arrays["cell_starts"], dtype=np.int64)
         return self
+
+
+_NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+_CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
+
+
+def _first_cell(coord: Any, lo: float, cell: float) -> Any:
+    """Index of the first cell whose centre is at or after ``coord`` (clipped, int64)."""
+    f = np.ceil((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 - _CELL_EPS)
+    return np.clip(f, -1, 2**40).astype(np.int64)
+
+
+def _last_cell(coord: Any, lo: float, cell: float) -> Any:
+    """Index of the last cell whose centre is at or before ``coord`` (clipped, int64)."""
+    f = np.floor((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 + _CELL_EPS)
+    return np.clip(f, -1, 2**40).astype(np.int64)
 
 
 def _empty_near(weighted: bool) -> NearPoints:

@@ -35,6 +35,82 @@ def test_cylinder_query_equals_brute_force(cell_mm):
         assert np.all(near.r_mm <= radius + 1e-5)
 
 
+def _bbox_reference(index, path, radius, s0, s1):
+    """The query as it was before the row enumeration: every cell of the bounding box."""
+    e, u = path.entry, path.axis
+    a, b = e + s0 * u, e + s1 * u
+    cell = index.cell_mm
+    reach = radius + cell * np.sqrt(3) / 2
+    lo_c = np.maximum(np.floor((np.minimum(a, b) - reach - index.lo_mm) / cell), 0)
+    hi_c = np.minimum(np.floor((np.maximum(a, b) + reach - index.lo_mm) / cell), index.dims - 1)
+    g = [np.arange(lo_c[i], hi_c[i] + 1).astype(np.int64) for i in range(3)]
+    cz, cy, cx = np.meshgrid(g[2], g[1], g[0], indexing="ij")
+    centres = (np.stack([cx, cy, cz], axis=-1).reshape(-1, 3) + 0.5) * cell + index.lo_mm
+    t = np.clip((centres - a) @ u, 0.0, s1 - s0)
+    keep = np.linalg.norm(centres - (a + t[:, None] * u), axis=1) <= reach
+    keys = ((cz.ravel() * index.dims[1] + cy.ravel()) * index.dims[0] + cx.ravel())[keep]
+    pos = np.minimum(np.searchsorted(index.cell_keys, keys), index.cell_keys.size - 1)
+    pos = pos[index.cell_keys[pos] == keys]
+    rows = np.concatenate(
+        [np.arange(index.cell_starts[p], index.cell_starts[p + 1]) for p in pos] or [[]]
+    ).astype(np.int64)
+    d = index.points_mm[rows].astype(np.float64) - e
+    s = d @ u
+    r = np.linalg.norm(d - s[:, None] * u, axis=1)
+    inside = (r <= radius) & (s >= s0) & (s <= s1)
+    return rows[inside], s[inside], r[inside]
+
+
+@pytest.mark.parametrize(
+    "direction",
+    [(0, 0, 1), (0, 0, -1), (1, 0, 0), (0, -1, 0), (1, 1, 0), (1, -1, 1), (1e-13, 1, 0), None],
+)
+def test_row_enumeration_reads_the_same_points_as_the_bounding_box(direction):
+    # truth: the points the bounding-box query found (a superset of cells, then filtered);
+    # axis-aligned and diagonal directions, weights, a cloud with empty cells
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 12, size=(40_000, 3)).astype(np.float32)
+    pts = pts[np.sin(pts[:, 0]) + np.cos(1.3 * pts[:, 1]) > -0.5]  # holes
+    w = rng.uniform(0, 1, pts.shape[0]).astype(np.float32)
+    index = CloudIndex(PointCloud(pts, weights=w), cell_mm=0.4)
+    for _ in range(15):
+        e = rng.uniform(1, 11, 3)
+        d = rng.normal(size=3) if direction is None else np.asarray(direction, dtype=float)
+        path = ScrewPath(tuple(e), tuple(e + rng.uniform(1, 15) * d / np.linalg.norm(d)))
+        radius = rng.uniform(0.3, 2.5)
+        s0, s1 = -1.0, path.length_mm + 0.5
+        near = index.points_in_cylinder(path, radius_mm=radius, s_range_mm=(s0, s1))
+        rows, s, r = _bbox_reference(index, path, radius, s0, s1)
+        # float32 may classify a point on the surface either way
+        clear = (np.abs(r - radius) > 1e-4) & (np.abs(s - s0) > 1e-4) & (np.abs(s - s1) > 1e-4)
+        ref_w = index.weights[rows]
+        assert abs(near.s_mm.size - rows.size) <= np.count_nonzero(~clear)
+        if clear.all():
+            np.testing.assert_array_equal(near.weights, ref_w)  # same points, same order
+            np.testing.assert_allclose(near.r_mm, r, atol=2e-5)
+            np.testing.assert_allclose(near.s_mm, s, atol=2e-5)
+
+
+def test_a_long_oblique_query_reads_cells_along_the_axis_only():
+    # A sparse cloud spanning 200 mm: the bounding box of a corner-to-corner path has
+    # ~1.2e8 cells; the rows the cylinder crosses hold a small multiple of its volume.
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 200, size=(2_000_000, 3)).astype(np.float32)
+    index = CloudIndex(PointCloud(pts), cell_mm=0.4)
+    path = ScrewPath((5.0, 5.0, 5.0), (195.0, 195.0, 195.0))
+    radius = 1.0
+    begin, end = index._row_slices(path.entry, path.axis, 0.0, path.length_mm, radius)
+    n_read = int((end - begin).sum())
+    near = index.points_in_cylinder(path, radius_mm=radius)
+    want = _brute(pts, path, radius, 0.0, path.length_mm)
+    np.testing.assert_allclose(np.sort(near.s_mm), want, atol=1e-4)
+    assert want.size > 200
+    # rows are capped at radius + half a cell diagonal: (1 + 0.35)^2 / 1 ~ 1.8x the area,
+    # plus the x extent of whole cells: well under 4x the points inside
+    assert n_read < 4 * near.s_mm.size
+    assert begin.size < 2 * path.length_mm / 0.4 * (2 * 1.35 / 0.4 + 3)
+
+
 def test_path_outside_the_cloud_finds_nothing():
     pts = np.random.default_rng(1).uniform(0, 1, size=(1000, 3)).astype(np.float32)
     index = CloudIndex(PointCloud(pts))
