@@ -1,25 +1,40 @@
-"""Index build and per-path simulation time on 1 M, 5 M and 25 M point clouds.
+"""Index build, one path (vertical and diagonal, 5-120 mm) and the prediction.
 
-The clouds are the default-resolution phantom (0.05 mm voxels) tiled side by side, so the
-point density around a path is that of a real Micro-CT and only the cloud's size changes.
-Run: ``python bench/bench_core.py [--quick]``.
+Two kinds of cloud:
+- the default-resolution phantom (0.05 mm voxels, 1.16 M points per 6 x 6 mm tile) tiled
+  side by side, so the point density around a path is that of a Micro-CT and only the cloud's
+  size changes; paths through the plate, vertical or tilted 45 degrees;
+- a uniform random cloud filling a 130 mm cube, for paths of 5-120 mm in any direction (the
+  cost of enumerating the cells along a long oblique path).
+
+For each: the cylinder query, the whole ``simulate`` and ``with_predictions`` (p50 / p99 in
+ms) and the peak memory of one request (tracemalloc). ``--alternatives`` also times scipy's
+cKDTree and open3d's batched fixed-radius search for the same points (balls along the axis).
+Run: ``python bench/bench_core.py [--quick] [--alternatives]``; print the load average beside.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
-import statistics
+import sys
 import time
+import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
-from services.force import simulate
-from services.geometry import ScrewPath
-from services.path import CloudIndex
-from services.phantom import PhantomSpec, make_phantom
-from services.prediction import with_predictions
-from services.scan import PointCloud, volume_to_cloud
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.force import simulate  # noqa: E402
+from services.geometry import ScrewPath  # noqa: E402
+from services.path import CloudIndex  # noqa: E402
+from services.phantom import PhantomSpec, make_phantom  # noqa: E402
+from services.prediction import with_predictions  # noqa: E402
+from services.scan import PointCloud, volume_to_cloud  # noqa: E402
+
+RADIUS_MM = 1.5  # the default drill's cylinder
 
 
 def tiled(cloud: PointCloud, k: int, tile_mm: float) -> PointCloud:
@@ -27,42 +42,136 @@ def tiled(cloud: PointCloud, k: int, tile_mm: float) -> PointCloud:
     offsets = [
         np.array([i * tile_mm, j * tile_mm, 0], np.float32) for i in range(k) for j in range(k)
     ]
-    tiles = [pts + off for off in offsets]
-    return PointCloud(np.concatenate(tiles), point_volume_mm3=cloud.point_volume_mm3)
+    return PointCloud(
+        np.concatenate([pts + off for off in offsets]), point_volume_mm3=cloud.point_volume_mm3
+    )
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def timed(fn: object, n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()  # type: ignore[operator]
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
+def peak_mb(fn: object) -> float:
+    tracemalloc.start()
+    try:
+        fn()  # type: ignore[operator]
+        return tracemalloc.get_traced_memory()[1] / 1e6
+    finally:
+        tracemalloc.stop()
+
+
+def row(label: str, index: CloudIndex, path: ScrewPath, n: int) -> None:
+    q = timed(lambda: index.points_in_cylinder(path, radius_mm=RADIUS_MM), n)
+    near = index.points_in_cylinder(path, radius_mm=RADIUS_MM)
+    begin, end = index._row_slices(path.entry, path.axis, 0.0, path.length_mm, RADIUS_MM)
+    read = int((end - begin).sum())
+    sim = timed(lambda: simulate(index, path), n)
+    result = simulate(index, path)
+    pred = timed(lambda: with_predictions(result), n)
+    whole = [a + b for a, b in zip(sim, pred, strict=True)]
+    mem = peak_mb(lambda: with_predictions(simulate(index, path)))
+    # bandwidth floor: the points read, 12 B each, at ~16 GB/s
+    floor_ms = read * 12 / 16e9 * 1e3
+    print(
+        f"{label:<34} {path.length_mm:6.1f} {near.s_mm.size:9d} {read:9d} "
+        f"{pct(q, 50):7.2f} {q_ratio(pct(q, 50), floor_ms):6.1f} {pct(sim, 50):7.2f} "
+        f"{pct(pred, 50):7.2f} {pct(whole, 50):7.2f} {pct(whole, 99):7.2f} {mem:7.1f}"
+    )
+
+
+def q_ratio(query_ms: float, floor_ms: float) -> float:
+    return query_ms / floor_ms if floor_ms > 0 else math.nan
+
+
+def alternatives(cloud: PointCloud, index: CloudIndex, path: ScrewPath, n: int) -> None:
+    """cKDTree and open3d, each finding the same cylinder through balls along the axis."""
+    from scipy.spatial import cKDTree
+
+    pts = cloud.points_mm
+    step = RADIUS_MM / 2
+    centres = path.entry + np.arange(0.0, path.length_mm + step, step)[:, None] * path.axis
+    ball = math.hypot(RADIUS_MM, step / 2)
+    t = time.perf_counter()
+    tree = cKDTree(pts)
+    build_tree = time.perf_counter() - t
+
+    def kd() -> None:
+        hits = tree.query_ball_point(centres, ball, workers=1)
+        np.unique(np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]))
+
+    kd_ms = timed(kd, n)
+    grid_ms = timed(lambda: index.points_in_cylinder(path, radius_mm=RADIUS_MM), n)
+    print(f"  grid index query p50 {pct(grid_ms, 50):.2f} ms")
+    print(f"  cKDTree build {build_tree:.2f} s, query_ball_point p50 {pct(kd_ms, 50):.2f} ms")
+    try:
+        import open3d.core as o3c
+    except ImportError:
+        print("  open3d: not installed")
+        return
+    t = time.perf_counter()
+    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(pts))
+    nns.fixed_radius_index(ball)
+    build_o3 = time.perf_counter() - t
+    q = o3c.Tensor(centres.astype(np.float32))
+
+    def o3() -> None:
+        idx, _, _ = nns.fixed_radius_search(q, ball)
+        np.unique(idx.numpy())
+
+    o3_ms = timed(o3, n)
+    print(f"  open3d build {build_o3:.2f} s, fixed_radius_search p50 {pct(o3_ms, 50):.2f} ms")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="1 M and 5 M only")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, no 29 M cloud")
+    ap.add_argument("--alternatives", action="store_true", help="time cKDTree and open3d")
+    ap.add_argument("--repeat", type=int, default=30)
     args = ap.parse_args()
-    spec = PhantomSpec(lateral_mm=6.0)
-    ph = make_phantom(spec)
+    n = 10 if args.quick else args.repeat
+    print(f"cores: {os.cpu_count()}; load average {os.getloadavg()}")
+    ph = make_phantom(PhantomSpec(lateral_mm=6.0))
     base = volume_to_cloud(ph.volume)
-    path0 = ph.default_path()
-    rng = np.random.default_rng(0)
-    print(f"cores: {os.cpu_count()}; base tile {base.n_points / 1e6:.2f} M points")
-    print(f"{'cloud':>10} {'build s':>8} {'path ms p50':>12} {'p90':>6} {'+predict ms':>12}")
-    for k in (1, 2, 5)[: 2 if args.quick else 3]:
+    p0 = ph.default_path()
+    head = (
+        f"{'path':<34} {'L mm':>6} {'inside':>9} {'read':>9} {'query':>7} {'x bw':>6} "
+        f"{'simul':>7} {'pred':>7} {'whole':>7} {'p99':>7} {'MB':>7}"
+    )
+    for k in (1, 2) if args.quick else (1, 2, 5):
         cloud = tiled(base, k, 6.0)
         t = time.perf_counter()
         index = CloudIndex(cloud)
-        build = time.perf_counter() - t
-        times, pred = [], []
-        for _ in range(30):
-            off = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 0.0])
-            path = ScrewPath(tuple(path0.entry + off), tuple(path0.target + off))  # type: ignore[arg-type]
-            t = time.perf_counter()
-            r = simulate(index, path)
-            times.append((time.perf_counter() - t) * 1e3)
-            t = time.perf_counter()
-            with_predictions(r)
-            pred.append((time.perf_counter() - t) * 1e3)
-        times.sort()
-        print(
-            f"{cloud.n_points / 1e6:9.1f}M {build:8.2f} {statistics.median(times):12.2f} "
-            f"{times[int(0.9 * len(times))]:6.2f} {statistics.median(pred):12.1f}"
-        )
+        print(f"\n{cloud.n_points / 1e6:.1f} M points, index build {time.perf_counter() - t:.2f} s")
+        print(head)
+        mid = 0.5 * (p0.entry + p0.target) + np.array([3.0 * (k - 1), 3.0 * (k - 1), 0.0])
+        for tilt in (0.0, 45.0):
+            d = np.array([math.sin(math.radians(tilt)), 0.0, math.cos(math.radians(tilt))])
+            half = 0.5 * p0.length_mm / d[2]
+            path = ScrewPath(tuple(mid - half * d), tuple(mid + half * d))
+            row(f"phantom, tilt {tilt:.0f} deg", index, path, n)
+        if args.alternatives:
+            alternatives(cloud, index, p0, n)
         del index, cloud
+    rng = np.random.default_rng(0)
+    cube = PointCloud(rng.uniform(0, 130, (8_000_000, 3)).astype(np.float32))
+    index = CloudIndex(cube)
+    print(f"\nuniform cube 130 mm, {cube.n_points / 1e6:.0f} M points ({8e6 / 130**3:.1f} / mm^3)")
+    print(head)
+    for length in (5.0, 30.0, 60.0, 120.0):
+        for name, d in (("vertical", (0, 0, 1)), ("diagonal", (1, 1, 1))):
+            u = np.asarray(d, dtype=float) / np.linalg.norm(d)
+            c = np.full(3, 65.0)
+            path = ScrewPath(tuple(c - 0.5 * length * u), tuple(c + 0.5 * length * u))
+            row(f"cube, {name}", index, path, n)
 
 
 if __name__ == "__main__":

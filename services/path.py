@@ -3,11 +3,16 @@
 Spec sections 3 and 4 of ``drilling-model.md``.
 
 The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
-a cell are one contiguous slice. A cylinder query visits only the cells the cylinder can
-touch, so one path costs the same on a 1 M or a 25 M point cloud, and the whole index is
-two plain arrays besides the points (cheap to cache on disk). It was chosen over scipy's
-cKDTree (ball queries return Python lists: 6-9 ms per path on 5 M points) and open3d's
-KD-tree (one call per ball, no batch) because a cylinder is a union of whole cells here.
+a cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
+reads only the rows the cylinder crosses (O(length x radius / cell^2) rows, any orientation),
+so one path costs the same on a 1 M or a 29 M point cloud, and the whole index is two plain
+arrays besides the sorted points (cheap to cache on disk). Measured with
+``bench/bench_core.py --alternatives`` (9.5 mm path, 1.5 mm radius, 1.2 and 4.6 M points,
+2 cores at load average ~9, so absolute figures are inflated): the grid query 43-45 ms,
+scipy's ``cKDTree.query_ball_point`` over balls along the axis 655-826 ms, open3d's batched
+``core.nns.fixed_radius_search`` over the same balls 676-862 ms. Both alternatives return
+each point of overlapping balls several times and need a de-duplication the grid does not;
+the grid wins because a cylinder is a union of whole rows of cells here.
 """
 
 from __future__ import annotations

@@ -219,10 +219,16 @@ class _Machine:
         csum = np.concatenate(([0], np.cumsum(self._quantized(raw_ext))))
         t = t_ext[a - e :]
         cut = t - self.window_s + _TIME_EPS_S
-        lo = np.searchsorted(t_ext, cut, side="right")  # first sample with t_j > cut
         idx = np.arange(a - e, b - e)
-        lo = np.maximum(lo, idx - self.cap + 1)
-        lo = np.minimum(lo, idx)  # the recognizer keeps at least the new sample
+        # The window's first sample: the first j with t_j > cut (what the recognizer pops),
+        # but no more than cap samples. Start a few samples early and step forward on that
+        # very comparison (the samples are evenly spaced, so a few steps suffice).
+        lo = np.maximum(idx - self.lookback, 0)  # lookback <= cap - 1: within the slots
+        while True:
+            step = (t_ext[lo] <= cut) & (lo < idx)
+            if not step.any():
+                break
+            lo += step
         total = csum[idx + 1] - csum[lo]
         count = (idx - lo + 1).astype(np.float64)
         f = total.astype(np.float64) * THRUST_QUANTUM_N / count

@@ -99,10 +99,12 @@ def test_recognizer_states_only_advance_and_stop_is_sticky(steps, stop_at):
         if stall > 0.9:
             ev = rec.check_stall(t + 0.5)
         else:
+            before = rec.to_state()
             try:
                 ev = rec.update(Sample(t, depth, tuple(wrench)))  # type: ignore[arg-type]
             except DomainError:
-                ev = None  # refused: the state must be unchanged
+                ev = None
+                assert rec.to_state() == before, "a refused sample leaves the state unchanged"
         state = int(rec.state)
         assert last_state <= state <= 5
         assert state - last_state <= 1 or state == last_state, "no state is skipped"
