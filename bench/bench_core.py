@@ -118,10 +118,10 @@ def alternatives(cloud: PointCloud, index: CloudIndex, path: ScrewPath, n: int) 
         print("  open3d: not installed")
         return
     t = time.perf_counter()
-    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(pts))
+    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(pts))  # type: ignore[call-overload]
     nns.fixed_radius_index(ball)
     build_o3 = time.perf_counter() - t
-    q = o3c.Tensor(centres.astype(np.float32))
+    q = o3c.Tensor(centres.astype(np.float32))  # type: ignore[call-overload]
 
     def o3() -> None:
         idx, _, _ = nns.fixed_radius_search(q, ball)
@@ -167,8 +167,8 @@ def main() -> None:
     print(f"\nuniform cube 130 mm, {cube.n_points / 1e6:.0f} M points ({8e6 / 130**3:.1f} / mm^3)")
     print(head)
     for length in (5.0, 30.0, 60.0, 120.0):
-        for name, d in (("vertical", (0, 0, 1)), ("diagonal", (1, 1, 1))):
-            u = np.asarray(d, dtype=float) / np.linalg.norm(d)
+        for name, direction in (("vertical", (0, 0, 1)), ("diagonal", (1, 1, 1))):
+            u = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
             c = np.full(3, 65.0)
             path = ScrewPath(tuple(c - 0.5 * length * u), tuple(c + 0.5 * length * u))
             row(f"cube, {name}", index, path, n)

@@ -712,7 +712,8 @@ class Recognizer:
         while buf_t and (buf_t[0] <= cut or len(buf_t) == cap):
             buf_t.popleft()
             total -= buf_q.popleft()
-        q = quantize_thrust(raw)
+        # quantize_thrust(raw), inlined on the common path
+        q = round(raw * 1073741824.0) if -1e12 <= raw <= 1e12 else quantize_thrust(raw)
         buf_t.append(t)
         buf_q.append(q)
         total += q
