@@ -53,7 +53,7 @@ def simulate_wrench(
     Sample ``i`` is at ``t = t0_s + i / rate_hz`` with the tip at
     ``depth = start + feed * i / rate_hz`` (``start`` defaults to ``result.depth_mm[0]``; the
     stream ends at ``result.depth_mm[-1]``; the same schedule as
-    :func:`services.recognizer.predict_switch_positions`). With ``F`` the model thrust
+    :func:`services.prediction.predict_switch_positions`). With ``F`` the model thrust
     interpolated linearly at that depth, the wrench in the sensor frame is::
 
         force  = (F + A sin(2 pi f_spindle t + phi) + noise) n
