@@ -186,8 +186,16 @@ class _Machine:
         t = np.arange(a, b) / self.rate
         depth = self.depth_grid[0] + self.feed * t
         f = np.interp(depth, self.depth_grid, self.force_grid)
-        ux, uy, uz = self.axis
-        raw = (f * ux) * ux + (f * uy) * uy + (f * uz) * uz  # the recognizer's F . n
+        # The recognizer's F . n, ((f ux) ux + (f uy) uy) + (f uz) uz; a zero component adds
+        # an exact zero, so it is skipped (the usual axis (0, 0, 1) costs one term).
+        raw: np.ndarray | None = None
+        for c in self.axis:
+            if c != 0.0:
+                term = f * c
+                term *= c
+                raw = term if raw is None else raw + term
+        if raw is None:
+            raw = np.zeros_like(f)
         return t, depth, raw
 
     def _quantized(self, raw: np.ndarray) -> np.ndarray:
@@ -223,7 +231,16 @@ class _Machine:
         # The window's first sample: the first j with t_j > cut (what the recognizer pops),
         # but no more than cap samples. Start a few samples early and step forward on that
         # very comparison (the samples are evenly spaced, so a few steps suffice).
-        lo = np.maximum(idx - self.lookback, 0)  # lookback <= cap - 1: within the slots
+        floor_lo = np.maximum(idx - self.lookback, 0)  # lookback <= cap - 1: within the slots
+        # Evenly spaced samples: the window holds about round(window * rate) of them; start
+        # there and step back, then forward, on the recognizer's comparison t_j <= cut.
+        lo = np.clip(idx - (round(self.window_s * self.rate) - 1), floor_lo, idx)
+        while True:
+            back = lo > floor_lo
+            back &= t_ext[np.maximum(lo - 1, 0)] > cut
+            if not back.any():
+                break
+            lo -= back
         while True:
             step = (t_ext[lo] <= cut) & (lo < idx)
             if not step.any():
