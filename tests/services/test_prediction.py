@@ -218,3 +218,48 @@ def test_bad_curves_are_refused() -> None:
         switch_positions_of_curve(
             np.array([0.0, 1.0]), np.array([0.0, np.nan]), thresholds=th, feed_mm_s=1.0
         )
+
+
+# -- on the shared clinical CT (skipped without the shared data folder) ---------------------
+
+
+@pytest.fixture(scope="module")
+def ct_index() -> CloudIndex:
+    from services.scan import load_scan, volume_to_cloud
+    from tests.conftest import shared_data
+
+    return CloudIndex(volume_to_cloud(load_scan(shared_data("bonelab_clinicalCT_lowerleg"))))
+
+
+@pytest.mark.parametrize(
+    ("entry", "direction"),
+    [((-150.0, 74.0, -1381.9), (1.0, 0.0, 0.0)), ((-175.0, 60.0, -1383.5), (1.0, 0.12, 0.02))],
+)
+def test_array_form_equals_the_recognizer_on_the_clinical_ct(
+    ct_index: CloudIndex, entry: tuple[float, float, float], direction: tuple[float, float, float]
+) -> None:
+    # across the tibia: medio-lateral in the slice, and a 120 mm oblique plan
+    from services.geometry import Drill
+
+    u = np.asarray(direction) / np.linalg.norm(direction)
+    length = 50.0 if direction == (1.0, 0.0, 0.0) else 120.0
+    path = ScrewPath(entry, tuple(np.asarray(entry) + length * u))
+    result = force.simulate(ct_index, path, drill=Drill(diameter_mm=3.0), step_mm=1.0, w_seg_mm=2.0)
+    assert result.thresholds is not None
+    predicted = predict_switch_positions(result)
+    reference = loop_switch_positions(
+        result.depth_mm,
+        result.force_n,
+        thresholds=result.thresholds,
+        feed_mm_s=result.drill.feed_mm_s,
+        settings=RecognizerSettings(),
+    )
+    assert predicted == reference
+    assert all(v is not None for v in predicted.values()), "both cortices are recognized"
+    b = result.boundaries
+    # the predicted switches lie near the model's boundaries (0.84 mm pixels, 1 mm steps);
+    # P_s5 trails B4 the most (1.6-1.9 mm here): the thrust falls below f_th4 = f_s only
+    # once the drill's tip cone has left the far cortex
+    for name, boundary in zip(SWITCH_NAMES, (b.B1, b.B2, b.B3, b.B4), strict=True):
+        assert boundary is not None
+        assert -0.5 <= predicted[name] - boundary <= 2.0, name
