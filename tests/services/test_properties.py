@@ -13,7 +13,8 @@ from services.errors import DomainError
 from services.force import Material, Thresholds, simulate
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
-from services.recognizer import Recognizer, RecognizerSettings, Sample, predict_switch_positions
+from services.prediction import predict_switch_positions
+from services.recognizer import Recognizer, RecognizerSettings, Sample
 from services.safety import safety_verdict
 from services.scan import PointCloud, volume_from_array, volume_to_cloud
 
@@ -100,10 +101,12 @@ def test_recognizer_states_only_advance_and_stop_is_sticky(steps, stop_at):
         if stall > 0.9:
             ev = rec.check_stall(t + 0.5)
         else:
+            before = rec.to_state()
             try:
                 ev = rec.update(Sample(t, depth, tuple(wrench)))  # type: ignore[arg-type]
             except DomainError:
-                ev = None  # refused: the state must be unchanged
+                ev = None
+                assert rec.to_state() == before, "a refused sample leaves the state unchanged"
         state = int(rec.state)
         assert last_state <= state <= 5
         assert state - last_state <= 1 or state == last_state, "no state is skipped"

@@ -41,7 +41,7 @@ from services.errors import InvalidScan
 from services.force import SimulationResult, simulate
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
-from services.recognizer import predict_switch_positions
+from services.prediction import predict_switch_positions
 from services.safety import SafetyVerdict, safety_verdict
 from services.scan import Volume, load_scan, volume_from_array, volume_to_cloud
 from tests.conftest import shared_data

@@ -9,7 +9,7 @@ import pytest
 from services.errors import InvalidParameters
 from services.force import Material, simulate
 from services.geometry import ScrewPath
-from services.recognizer import predict_switch_positions
+from services.prediction import predict_switch_positions
 from services.safety import safety_verdict
 
 
