@@ -8,10 +8,9 @@ import re
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-from services import force, identify, phantom, recognizer
+from services import force, identify, phantom, recognizer, registration
 from services.geometry import Drill
 
 
@@ -552,22 +551,13 @@ ID_PATTERN = r"^[0-9a-f]{32}$"
 MAX_REGISTRATION_BYTES = 64 * 1024
 """Largest accepted ``registration`` field of an imported plan, as compact JSON (1,000
 fiducials' residuals take about 20 KB)."""
-_RIGID_TOL = 1e-6
 
 
 def _check_rigid(m: list[list[float]]) -> None:
-    a = np.asarray(m, dtype=np.float64)
-    r = a[:3, :3]
-    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], rtol=0, atol=_RIGID_TOL):
-        raise ValueError("bone_T_image must end with the row [0, 0, 0, 1]")
-    err = float(np.abs(r.T @ r - np.eye(3)).max())
-    if err > _RIGID_TOL:
-        raise ValueError(
-            f"bone_T_image is not rigid: its rotation part is not orthonormal (R^T R differs "
-            f"from I by {err:.3g}); scaling and shear are refused"
-        )
-    if np.linalg.det(r) < 0:
-        raise ValueError("bone_T_image is a reflection (det -1), not a rotation: refused")
+    try:
+        registration.validate_rigid(m)
+    except registration.InvalidTransform as exc:
+        raise ValueError(f"bone_T_image is not rigid: {exc}") from None
 
 
 def _finite_json(v: Any, where: str, depth: int = 0) -> None:

@@ -30,7 +30,7 @@ from scipy import ndimage
 
 from services.errors import InvalidParameters, InvalidScan
 from services.geometry import ScrewPath, orthonormal_frame
-from services.scan import PointCloud, otsu_threshold
+from services.scan import Calibration, PointCloud, otsu_threshold
 
 __all__ = [
     "CORTICAL_BVTV",
@@ -155,6 +155,8 @@ class CloudIndex:
             weights=self.weights,
             point_volume_mm3=cloud.point_volume_mm3,
             threshold=cloud.threshold,
+            calibration=cloud.calibration,
+            spacing_mm=cloud.spacing_mm,
         )
 
     @property
@@ -320,7 +322,15 @@ class CloudIndex:
                 np.nan if self.cloud.point_volume_mm3 is None else self.cloud.point_volume_mm3
             ),
             "threshold": np.array(np.nan if self.cloud.threshold is None else self.cloud.threshold),
+            # the voxel spacing sets the default step along a path (spec 11): keep it
+            "spacing_mm": np.array(
+                [np.nan] * 3 if self.cloud.spacing_mm is None else self.cloud.spacing_mm
+            ),
         }
+        cal = self.cloud.calibration
+        if cal is not None:
+            arrays["calibration_levels"] = np.array([cal.low, cal.high, cal.min_fraction])
+            arrays["calibration_text"] = np.array([cal.units, cal.source])
         if self.weights is not None:
             arrays["weights"] = self.weights
         return arrays
@@ -333,11 +343,21 @@ class CloudIndex:
         th = float(arrays["threshold"])
         self.points_mm = np.ascontiguousarray(arrays["points_mm"], dtype=np.float32)
         self.weights = arrays.get("weights")
+        spacing = arrays.get("spacing_mm")  # absent from caches written before spec 11
+        calibration = None
+        if "calibration_levels" in arrays:
+            low, high, min_fraction = (float(v) for v in arrays["calibration_levels"])
+            units, source = (str(v) for v in arrays["calibration_text"])
+            calibration = Calibration(low, high, units, source, min_fraction)
         self.cloud = PointCloud(
             self.points_mm,
             weights=self.weights,
             point_volume_mm3=None if math.isnan(pv) else pv,
             threshold=None if math.isnan(th) else th,
+            calibration=calibration,
+            spacing_mm=None
+            if spacing is None or np.isnan(spacing).any()
+            else (float(spacing[0]), float(spacing[1]), float(spacing[2])),
         )
         self.cell_mm = float(arrays["cell_mm"])
         self.lo_mm = np.asarray(arrays["lo_mm"], dtype=np.float64)

@@ -57,6 +57,7 @@ __all__ = [
     "fle_from_fre",
     "refine_with_surface",
     "register_rigid",
+    "solid_points",
     "similarity_scale",
     "tre_sentence",
     "validate_rigid",
@@ -932,6 +933,23 @@ def check_imported(
 
 
 # --- surface refinement --------------------------------------------------------------------
+
+
+def solid_points(points_mm: np.ndarray, bone_fraction: np.ndarray | None) -> np.ndarray:
+    """The points of voxels that are at least half bone.
+
+    A cloud carries partial-volume voxels down to a small bone fraction (spec 11); the bone's
+    surface lies where the fraction crosses one half (the half-maximum rule of spec section 4),
+    so the surface a pointer touches is that of these points.
+
+    Parameters
+    ----------
+    points_mm : ndarray, shape (N, 3)
+    bone_fraction : ndarray, shape (N,), or None (every point is bone)
+    """
+    if bone_fraction is None:
+        return points_mm
+    return points_mm[np.asarray(bone_fraction) >= 0.5]
 
 
 def bone_surface(

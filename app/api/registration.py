@@ -53,7 +53,7 @@ def _refine(
     return registration.refine_with_surface(
         paired,
         np.asarray(surface_points, dtype=np.float64),
-        index.points_mm,
+        registration.solid_points(index.points_mm, index.weights),
         points_image=_plan_points(row),
         point_names=NAMES,
         voxel_mm=max(0.3, min(sp)),

@@ -276,7 +276,7 @@ def test_imported_transforms_are_validated(client, plan):
 
     def attempt(mutate):
         d = json.loads(json.dumps(doc))
-        d["plan"]["id"] = f"imported-{rng.integers(1 << 30)}"
+        d["plan"]["id"] = f"{int(rng.integers(1 << 62)):032x}"  # a new id, of the exported form
         mutate(d)
         return client.post("/api/plans/import", json=d)
 

@@ -315,7 +315,7 @@ def test_import_accepts_a_rigid_registration_and_keeps_it(client, plan):
             "not rigid",
         ),
         (lambda m: m @ np.diag([1.0, 1.0, -1.0, 1.0]), "reflection"),
-        (lambda m: m + np.array([[0] * 4] * 3 + [[0, 0, 0.5, 0]]), "[0, 0, 0, 1]"),
+        (lambda m: m + np.array([[0] * 4] * 3 + [[0, 0, 0.5, 0]]), "last row must be 0 0 0 1"),
     ],
     ids=["scaled", "sheared", "reflected", "projective"],
 )

@@ -125,6 +125,11 @@ def test_index_round_trips_through_arrays(default_index):
     b = again.points_in_cylinder(path, radius_mm=1.5)
     np.testing.assert_array_equal(a.s_mm, b.s_mm)
     assert again.cloud.point_volume_mm3 == default_index.cloud.point_volume_mm3
+    # what the default step and the scan's answer are made from survives the cache
+    assert default_index.cloud.spacing_mm is not None
+    assert again.cloud.spacing_mm == default_index.cloud.spacing_mm
+    assert default_index.cloud.calibration is not None
+    assert again.cloud.calibration == default_index.cloud.calibration
 
 
 def test_bad_paths_are_refused():

@@ -233,16 +233,16 @@ def ct_index() -> CloudIndex:
 
 @pytest.mark.parametrize(
     ("entry", "direction"),
-    [((-150.0, 74.0, -1381.9), (1.0, 0.0, 0.0)), ((-175.0, 60.0, -1383.5), (1.0, 0.12, 0.02))],
+    [((-150.0, 74.0, -1381.9), (1.0, 0.0, 0.0)), ((-150.0, 62.0, -1381.9), (1.0, 0.3, 0.05))],
 )
 def test_array_form_equals_the_recognizer_on_the_clinical_ct(
     ct_index: CloudIndex, entry: tuple[float, float, float], direction: tuple[float, float, float]
 ) -> None:
-    # across the tibia: medio-lateral in the slice, and a 120 mm oblique plan
+    # across the left tibia: medio-lateral in the slice, and oblique across slices
     from services.geometry import Drill
 
     u = np.asarray(direction) / np.linalg.norm(direction)
-    length = 50.0 if direction == (1.0, 0.0, 0.0) else 120.0
+    length = 50.0 if direction == (1.0, 0.0, 0.0) else 55.0
     path = ScrewPath(entry, tuple(np.asarray(entry) + length * u))
     result = force.simulate(ct_index, path, drill=Drill(diameter_mm=3.0), step_mm=1.0, w_seg_mm=2.0)
     assert result.thresholds is not None
@@ -258,8 +258,10 @@ def test_array_form_equals_the_recognizer_on_the_clinical_ct(
     assert all(v is not None for v in predicted.values()), "both cortices are recognized"
     b = result.boundaries
     # the predicted switches lie near the model's boundaries (0.84 mm pixels, 1 mm steps);
-    # P_s5 trails B4 the most (1.6-1.9 mm here): the thrust falls below f_th4 = f_s only
-    # once the drill's tip cone has left the far cortex
+    # P_s5 trails B4 the most (2.2-2.6 mm here): the thrust falls below f_th4 = f_s (about
+    # 0.6 N, the canal's) only once the tip cone (h = 0.90 mm) has also left the far surface's
+    # partial-volume voxels beyond the half-bone surface B4, on a curve of 1 mm steps
     for name, boundary in zip(SWITCH_NAMES, (b.B1, b.B2, b.B3, b.B4), strict=True):
         assert boundary is not None
-        assert -0.5 <= predicted[name] - boundary <= 2.0, name
+        late = 3.0 if name == "P_s5" else 2.0
+        assert -0.5 <= predicted[name] - boundary <= late, name

@@ -154,6 +154,7 @@ from services.registration import (  # noqa: E402
     fle_from_fre,
     refine_with_surface,
     similarity_scale,
+    solid_points,
     tre_sentence,
     validate_rigid,
 )
@@ -404,7 +405,8 @@ def test_validate_rigid_accepts_a_rigid_transform_and_check_imported_rederives_i
 
 @pytest.fixture(scope="module")
 def cloud_points(phantom) -> np.ndarray:
-    return np.asarray(volume_to_cloud(phantom.volume).points_mm)
+    cloud = volume_to_cloud(phantom.volume)
+    return solid_points(np.asarray(cloud.points_mm), cloud.weights)
 
 
 def _surface_truth(phantom, rng: np.random.Generator, n: int, *, faces: str = "top+sides"):
