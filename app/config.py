@@ -38,6 +38,19 @@ class Settings(BaseSettings):
         default=False, description="Add server_ms (arrival to committed answer) to live answers."
     )
     stall_check_s: float = Field(default=0.01, gt=0, description="Watchdog period of live runs.")
+    live_rate_hz: float = Field(
+        default=14_000.0,
+        gt=0,
+        le=1_000_000,
+        description="Samples per second one live session or demo run may send (2x 7 kHz Net F/T).",
+    )
+    max_live_sessions: int = Field(
+        default=16, ge=1, le=10_000, description="Live websocket sessions connected at once."
+    )
+    max_demo_runs: int = Field(default=2, ge=0, le=100, description="Demo runs streaming at once.")
+    max_watchers: int = Field(
+        default=128, ge=0, le=100_000, description="Watch websockets connected at once."
+    )
 
     @property
     def sqlalchemy_url(self) -> str:

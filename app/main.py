@@ -20,7 +20,7 @@ from app import __version__, errors, schemas
 from app.api import interop, live, plans, registration, runs, scans
 from app.config import Settings
 from app.deps import require_token
-from app.live import RunManager, RunWriter
+from app.live import LiveLimits, RunManager, RunWriter
 from app.planning import SimulationCache
 from app.store import Store
 from services.phantom import PhantomSpec
@@ -149,7 +149,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sims = SimulationCache()
         writer = RunWriter(store)
         manager = RunManager(
-            store, writer, sims, watch_hz=settings.watch_hz, stall_check_s=settings.stall_check_s
+            store,
+            writer,
+            sims,
+            watch_hz=settings.watch_hz,
+            stall_check_s=settings.stall_check_s,
+            limits=LiveLimits(
+                rate_hz=settings.live_rate_hz,
+                max_live_sessions=settings.max_live_sessions,
+                max_demo_runs=settings.max_demo_runs,
+                max_watchers=settings.max_watchers,
+            ),
         )
         app.state.store, app.state.sims, app.state.manager = store, sims, manager
         if settings.demo:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import re
 import shutil
 import threading
@@ -22,7 +23,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from sqlalchemy import delete, func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
@@ -30,6 +31,8 @@ from app.db import PlanRow, RunRow, SampleRow, ScanRow, TransitionRow, make_engi
 from services import phantom, scan
 from services.errors import DomainError
 from services.path import CloudIndex
+
+log = logging.getLogger("bonedrill")
 
 
 class NotFound(LookupError):
@@ -84,6 +87,7 @@ class Store:
         self.data_dir = Path(settings.data_dir)
         self.scans_dir = self.data_dir / "scans"
         self.tmp_dir = self.data_dir / "tmp"
+        self.quarantine_dir = self.data_dir / "quarantine"
         for d in (self.scans_dir, self.tmp_dir):
             d.mkdir(parents=True, exist_ok=True)
         self.engine = make_engine(settings.sqlalchemy_url)
@@ -102,14 +106,37 @@ class Store:
             yield s
 
     def _sweep(self) -> None:
-        """Remove half-made scans: staging folders and scan folders without a row."""
+        """Clear the staging folders; move scan folders without a database row aside.
+
+        A scan folder with no row is either a half-made upload or the scans of another
+        database (a changed ``BONEDRILL_DATABASE_URL``): it is never deleted, but moved to
+        ``<data_dir>/quarantine/<name>-<time>`` and logged, for a person to judge.
+        """
         shutil.rmtree(self.tmp_dir, ignore_errors=True)
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
         with self.sessions() as s:
             known = set(s.scalars(select(ScanRow.id)))
-        for d in self.scans_dir.iterdir():
-            if d.is_dir() and d.name not in known:
-                shutil.rmtree(d, ignore_errors=True)
+        orphans = [d for d in self.scans_dir.iterdir() if d.is_dir() and d.name not in known]
+        if not orphans:
+            return
+        self.quarantine_dir.mkdir(parents=True, exist_ok=True)
+        stamp = utcnow().strftime("%Y%m%dT%H%M%SZ")
+        for d in orphans:
+            dest = self.quarantine_dir / f"{d.name}-{stamp}"
+            n = 1
+            while dest.exists():
+                dest, n = self.quarantine_dir / f"{d.name}-{stamp}-{n}", n + 1
+            try:
+                d.rename(dest)
+            except OSError:
+                log.exception("scan folder %s has no database row and could not be moved", d)
+                continue
+            log.warning(
+                "scan folder %s has no database row (another database, or a half-made "
+                "upload): moved to %s, not deleted",
+                d,
+                dest,
+            )
 
     def staging_dir(self) -> Path:
         d = self.tmp_dir / new_id()
@@ -327,17 +354,6 @@ class Store:
         with self.sessions() as s:
             q = select(SampleRow).where(SampleRow.run_id == run_id).order_by(SampleRow.seq)
             return list(s.scalars(q))
-
-    def sample_count(self, run_id: str) -> int:
-        with self.sessions() as s:
-            q = select(func.count()).select_from(SampleRow).where(SampleRow.run_id == run_id)
-            return int(s.scalar(q) or 0)
-
-    def delete_run(self, run_id: str) -> None:
-        with self.session() as s:
-            s.execute(delete(SampleRow).where(SampleRow.run_id == run_id))
-            s.execute(delete(TransitionRow).where(TransitionRow.run_id == run_id))
-            s.execute(delete(RunRow).where(RunRow.id == run_id))
 
 
 __all__ = ["Conflict", "DomainError", "NotFound", "Store", "new_id", "safe_filename"]

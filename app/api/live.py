@@ -1,49 +1,58 @@
-"""Websockets: the live wrench stream into the recognizer, and watchers of a run."""
+"""Websockets: the live wrench stream into the recognizer, and watchers of a run.
+
+Close codes (after accept, so that the client sees code and reason): 4404 unknown plan or
+run, 4409 conflict (another connected run of the plan, a run already streaming, taken
+over), 4429 a limit of the real-time path (sessions, watchers).
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 
 from app.deps import websocket_authorised
-from app.live import LiveRun, RunManager, parse_samples
+from app.live import Busy, LiveRun, RateLimit, RunManager, parse_samples
+from app.live.events import RunEvent, SamplesRecognized
+from app.live.messages import MAX_BATCH, dumps, loads
 from app.store import Conflict, NotFound
-from services.errors import DomainError, InvalidSample
+from services.errors import DomainError
 
 router = APIRouter(tags=["live"])
 log = logging.getLogger("bonedrill.live")
 
-_Pending = tuple[float, "asyncio.Future[None] | None", dict[str, Any]]
-"""A message's arrival (perf_counter, s), its commit (None for a refused message), its answer."""
-_encoder = json.JSONEncoder(allow_nan=False, default=float)
-MAX_MESSAGE_BYTES = 1024 * 1024
-"""Largest message read: twice a batch of MAX_BATCH samples at full float precision (about
-0.5 MB); a larger one is refused before it is parsed, which would hold up every session."""
+_Pending = tuple[float, dict[str, Any]]
+"""A message's arrival (perf_counter, s) and its answer."""
 
 
-def _dumps(msg: dict[str, Any]) -> str:
-    return _encoder.encode(msg)
+def _close_code(exc: Exception) -> int:
+    if isinstance(exc, NotFound):
+        return 4404
+    if isinstance(exc, Busy):
+        return 4429
+    return 4409
 
 
 @router.websocket("/api/plans/{plan_id}/live")
-async def live(ws: WebSocket, plan_id: str, run_id: str | None = None) -> None:
-    """Stream samples (spec section 10); one answer per message, after it is stored."""
+async def live(
+    ws: WebSocket, plan_id: str, run_id: str | None = None, takeover: bool = False
+) -> None:
+    """Stream samples (spec section 10); one answer per message, as soon as it is recognized."""
     if not await websocket_authorised(ws):
         return
     manager: RunManager = ws.app.state.manager
     try:
-        lr = await run_in_threadpool(manager.open_run, plan_id, run_id=run_id)
-    except (NotFound, Conflict, DomainError) as exc:
+        lr = await run_in_threadpool(manager.open_run, plan_id, run_id=run_id, takeover=takeover)
+    except (NotFound, Conflict, Busy, DomainError) as exc:
         # Accepted, then closed: a close before the handshake reaches the client as a bare
         # HTTP 403 (uvicorn), indistinguishable from a bad token; this way code and reason do.
-        await _refuse(ws, 4404 if isinstance(exc, NotFound) else 4409, str(exc))
+        await _refuse(ws, _close_code(exc), str(exc))
         return
     try:
         await ws.accept()
@@ -54,32 +63,38 @@ async def live(ws: WebSocket, plan_id: str, run_id: str | None = None) -> None:
 
     async def send(msg: dict[str, Any]) -> None:
         async with send_lock:
-            await ws.send_text(_dumps(msg))
+            await ws.send_text(dumps(msg))
 
     lr.notify = send
-    # Each message is recognized as it is read; its answer goes out, in order, once its
-    # samples are committed. Reading goes on meanwhile (up to 1024 answers pending).
+    # Each message is recognized as it is read and its answer queued at once; a sender task
+    # writes them in order, so a client that reads slowly never holds up the reading.
     answers: asyncio.Queue[_Pending | None] = asyncio.Queue(maxsize=1024)
     timing = bool(getattr(ws.app.state, "live_timing", False))
-    sender = asyncio.create_task(_send_answers(answers, send, lr.id, timing=timing))
+    sender = asyncio.create_task(_send_answers(answers, send, lr, timing=timing))
+    limit = RateLimit(manager.limits.rate_hz, burst=max(MAX_BATCH, manager.limits.rate_hz / 2))
     try:
         while True:
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 break
+            if lr.evicted is not None:  # another run of the plan took over
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(answers.put(None), timeout=5)
+                    await asyncio.wait_for(sender, timeout=5)
+                await ws.close(code=4409, reason=lr.evicted[:120])
+                break
             arrived = time.perf_counter()
             data = message.get("text")
             if data is None:
                 data = message.get("bytes") or b""
-            done, answer = _handle(manager, lr, data)
-            await answers.put((arrived, done, answer))
+            await answers.put((arrived, _handle(manager, lr, data, limit)))
     except WebSocketDisconnect:
         pass
     except Exception:
         log.exception("live connection of run %s failed", lr.id)
     finally:
         # Free the run first, so that the client may resume it at once; the answers still
-        # pending are sent (or, the socket being closed, dropped) below, their samples stored.
+        # pending are sent (or, the socket being closed, dropped) below.
         manager.release(lr)
         with contextlib.suppress(Exception):
             await asyncio.wait_for(answers.put(None), timeout=5)
@@ -93,60 +108,61 @@ async def _refuse(ws: WebSocket, code: int, reason: str) -> None:
     await ws.close(code=code, reason=reason.encode()[:120].decode(errors="ignore"))
 
 
-def _loads(data: str | bytes) -> Any:
-    """The message's JSON (a text frame, or a binary frame of UTF-8 JSON)."""
-    try:
-        return json.loads(data if isinstance(data, str) else data.decode())
-    except UnicodeDecodeError:
-        raise InvalidSample("a binary message must be UTF-8 encoded JSON") from None
-    except json.JSONDecodeError as exc:
-        raise InvalidSample(f"message is not JSON: {exc.msg} at position {exc.pos}") from None
-    except (ValueError, RecursionError) as exc:  # too many digits, too deeply nested
-        raise InvalidSample(f"message is not usable JSON: {exc}") from None
-
-
 def _handle(
-    manager: RunManager, lr: LiveRun, data: str | bytes
-) -> tuple[asyncio.Future[None] | None, dict[str, Any]]:
-    """Recognize one message now; its commit to wait for (None if refused) and its answer."""
+    manager: RunManager, lr: LiveRun, data: str | bytes, limit: RateLimit
+) -> dict[str, Any]:
+    """Recognize one message now (its samples queued for storage); the answer to send."""
     try:
-        if len(data) > MAX_MESSAGE_BYTES:
-            raise InvalidSample(
-                f"a message of {len(data) / 2**20:.1f} MB is larger than the "
-                f"{MAX_MESSAGE_BYTES / 2**20:.0f} MB accepted; send smaller batches"
+        samples = parse_samples(loads(data))
+        if not limit.take(len(samples)):
+            return lr.error_answer(
+                f"rate limit: more than {limit.rate_hz:g} samples/s on this session "
+                f"(bursts up to {limit.burst:g}); these {len(samples)} samples were not "
+                "recognized",
+                code="rate_limited",
             )
-        return manager.submit_samples(lr, parse_samples(_loads(data)))
+        _done, answer = manager.submit_samples(lr, samples)
+        return answer
     except DomainError as exc:
-        return None, {
-            "error": str(exc),
-            "run_id": lr.id,
-            "stop": lr.rec.stopped,
-            "state": int(lr.rec.state),
-            "n_samples": lr.n_samples,  # where the run is: a reconnected robot goes on from here
-        }
+        return lr.error_answer(str(exc))
 
 
 async def _send_answers(
-    answers: asyncio.Queue[_Pending | None], send: Any, run_id: str, *, timing: bool
+    answers: asyncio.Queue[_Pending | None], send: Any, lr: LiveRun, *, timing: bool
 ) -> None:
     while True:
         item = await answers.get()
         if item is None:
             return
-        arrived, done, msg = item
-        if done is not None:
-            try:
-                await done
-            except Exception as exc:  # storage failed: say so, never pretend it was stored
-                msg = {
-                    "error": f"recognized but not stored ({type(exc).__name__}): "
-                    "the stored run lacks these samples",
-                    "run_id": run_id,
-                }
-        if timing:  # arrival of the message to its answer, committed (a benchmark's setting)
+        arrived, msg = item
+        # storage goes on alongside: say how far it got when the answer leaves
+        if lr.stored_through > msg.get("stored_through", -1):
+            msg["stored_through"] = lr.stored_through
+        if timing:  # arrival of the message to its answer (a benchmark's setting)
             msg["server_ms"] = (time.perf_counter() - arrived) * 1e3
         with contextlib.suppress(Exception):
             await send(msg)
+
+
+def _watcher(
+    q: asyncio.Queue[dict[str, Any]], *, plan_id: str | None, run_id: str | None
+) -> Callable[[RunEvent], None]:
+    """A subscriber putting the watched run's state messages in ``q`` (newest kept)."""
+
+    def on_event(ev: RunEvent) -> None:
+        if not isinstance(ev, SamplesRecognized):
+            return  # state changes and stops arrive in the run's next state message
+        if run_id is not None:
+            if ev.run_id != run_id:
+                return
+        elif ev.plan_id != plan_id or not ev.current:  # a plan's watchers follow its run
+            return
+        if q.full():  # a slow watcher loses old messages, never slows the run
+            with contextlib.suppress(asyncio.QueueEmpty):
+                q.get_nowait()
+        q.put_nowait(ev.message)
+
+    return on_event
 
 
 async def _watch(ws: WebSocket, *, plan_id: str | None = None, run_id: str | None = None) -> None:
@@ -161,17 +177,29 @@ async def _watch(ws: WebSocket, *, plan_id: str | None = None, run_id: str | Non
     except NotFound as exc:
         await _refuse(ws, 4404, str(exc))
         return
-    await ws.accept()
-    q = manager.subscribe(plan_id=plan_id, run_id=run_id)
+    cap = manager.limits.max_watchers
+    if manager.n_watchers >= cap:
+        await _refuse(
+            ws, 4429, f"{manager.n_watchers} watchers connected, the most allowed (max_watchers)"
+        )
+        return
+    manager.n_watchers += 1
+    try:
+        await ws.accept()
+    except Exception:
+        manager.n_watchers -= 1
+        raise
+    q: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=256)
+    unsubscribe = manager.events.subscribe(_watcher(q, plan_id=plan_id, run_id=run_id))
     receiver = asyncio.create_task(ws.receive())  # notices the watcher leaving
     getter: asyncio.Task[dict[str, Any]] | None = None
     try:
-        await ws.send_text(_dumps(manager.hello(plan_id=plan_id, run_id=run_id)))
+        await ws.send_text(dumps(manager.hello(plan_id=plan_id, run_id=run_id)))
         while True:
             getter = asyncio.create_task(q.get())
             done, _ = await asyncio.wait({getter, receiver}, return_when=asyncio.FIRST_COMPLETED)
             if getter in done:
-                await ws.send_text(_dumps(getter.result()))
+                await ws.send_text(dumps(getter.result()))
             else:
                 getter.cancel()
             if receiver in done:  # whatever a watcher sends is ignored; it may only leave
@@ -183,7 +211,8 @@ async def _watch(ws: WebSocket, *, plan_id: str | None = None, run_id: str | Non
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
-        manager.unsubscribe(q)
+        unsubscribe()
+        manager.n_watchers -= 1
         for task in (receiver, getter):
             if task is not None:
                 task.cancel()
@@ -191,7 +220,7 @@ async def _watch(ws: WebSocket, *, plan_id: str | None = None, run_id: str | Non
 
 @router.websocket("/api/plans/{plan_id}/watch")
 async def watch_plan(ws: WebSocket, plan_id: str) -> None:
-    """The plan's current run: state, switch positions, stop, decimated thrust (~30 msg/s)."""
+    """The plan's connected run: state, switch positions, stop, decimated thrust (~30 msg/s)."""
     await _watch(ws, plan_id=plan_id)
 
 

@@ -6,7 +6,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, status
 
 from app import schemas
-from app.deps import StoreDep
+from app.deps import ManagerDep, StoreDep
 from services import registration
 
 router = APIRouter(
@@ -15,7 +15,9 @@ router = APIRouter(
 
 
 @router.post("")
-def register(body: schemas.RegistrationIn, store: StoreDep) -> schemas.RegistrationOut:
+def register(
+    body: schemas.RegistrationIn, store: StoreDep, manager: ManagerDep
+) -> schemas.RegistrationOut:
     """Kabsch/Umeyama without scale: bone_T_image, FRE and per-fiducial residuals."""
     reg = registration.register_rigid(np.asarray(body.image_points), np.asarray(body.bone_points))
     tre, target_errors = None, None
@@ -47,4 +49,5 @@ def register(body: schemas.RegistrationIn, store: StoreDep) -> schemas.Registrat
                 "n_fiducials": len(body.image_points),
             },
         )
+        manager.registration_changed(body.plan_id, out.bone_T_image)  # IGTL re-frames now
     return out

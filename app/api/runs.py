@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, HTTPException, Query, status
 from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel, ConfigDict, Field
 
 from app import schemas
 from app.db import RunRow
 from app.deps import ManagerDep, StoreDep
+from app.live import Busy
 from app.store import Store
 from services import recognizer
 from services.force import KeyParameters
@@ -50,8 +52,8 @@ def run_out(
         n_samples=n,
         state=state,
         state_name=DrillState(state).label,
-        stop=live.rec.stopped if live is not None else row.stop,
-        reason=live.rec.reason if live is not None else row.reason,
+        stop=live.stopped if live is not None else row.stop,
+        reason=live.reason if live is not None else row.reason,
         switch_positions=schemas.SwitchPositions(**switch),
         transitions=[
             schemas.TransitionOut(
@@ -79,15 +81,46 @@ def run_out(
     return out
 
 
+class StopIn(BaseModel):
+    """Why the run is stopped by hand (stored with the stop)."""
+
+    model_config = ConfigDict(extra="forbid")
+    reason: str = Field(default="from the live monitor", min_length=1, max_length=200)
+
+
+class StopOut(BaseModel):
+    run_id: str
+    stop: bool
+    reason: str | None
+    stored: bool
+
+
 @router.post("/api/plans/{plan_id}/demo-run", status_code=status.HTTP_202_ACCEPTED)
 async def demo_run(
-    plan_id: str, manager: ManagerDep, body: schemas.DemoRunIn | None = None
+    plan_id: str,
+    manager: ManagerDep,
+    body: schemas.DemoRunIn | None = None,
+    takeover: Annotated[
+        bool, Query(description="stop the plan's connected run and take its place")
+    ] = False,
 ) -> schemas.DemoRunOut:
     """Start the wrench simulator streaming into a new run of the plan, in the background."""
+    from app.live import demo
+
     opts = body or schemas.DemoRunIn()
-    prepared = await run_in_threadpool(manager.prepare_demo, plan_id, opts)
+    try:
+        prepared = await run_in_threadpool(demo.prepare, manager, plan_id, opts, takeover=takeover)
+    except Busy as exc:
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, str(exc)) from None
     lr = manager.launch_demo(*prepared, opts)
     return schemas.DemoRunOut(run_id=lr.id)
+
+
+@router.post("/api/runs/{run_id}/stop")
+async def stop_run(run_id: str, manager: ManagerDep, body: StopIn | None = None) -> StopOut:
+    """STOP a streaming run now: told to the robot in its next answer, stored with the reason."""
+    out = await manager.manual_stop(run_id, (body or StopIn()).reason.strip() or "manual")
+    return StopOut(**out)
 
 
 @router.get("/api/plans/{plan_id}/runs")
@@ -100,7 +133,7 @@ def plan_runs(plan_id: str, store: StoreDep, manager: ManagerDep) -> list[schema
 
 
 @router.get("/api/runs/{run_id}")
-def get_run(
+async def get_run(
     run_id: str,
     store: StoreDep,
     manager: ManagerDep,
@@ -108,4 +141,8 @@ def get_run(
     wrench: Annotated[bool, Query(description="include the raw wrenches")] = False,
 ) -> schemas.RunOut:
     """One run: samples, states, switch positions, stop events and the accuracy report."""
-    return run_out(store, manager.runs, store.run(run_id), samples=samples, wrench=wrench)
+    await manager.flushed(run_id)  # what was recognized before this request is in the store
+    row = await run_in_threadpool(store.run, run_id)
+    return await run_in_threadpool(
+        run_out, store, manager.runs, row, samples=samples, wrench=wrench
+    )

@@ -16,8 +16,11 @@ robot) frame, ``"frame": "bone"``; otherwise in the image frame written as Slice
 (x and y negated: the image frame is LPS, see :mod:`services.slicer`), ``"frame": "RAS"``,
 so the tip moves along the Line markup exported for the same plan.
 
-Meant for one drilling at a time: with several live runs, the devices carry the last one
-published. Off by default: the app starts it only when a port is configured (see
+The publisher subscribes to the run manager's events (:mod:`app.live.events`): it keeps the
+newest state of each run and sends those that changed on its own tick; a registration event
+replaces the plan's frame at once (and re-sends its runs in the new frame). Meant for one
+drilling at a time: with several live runs, the devices carry the last one published.
+Off by default: the app starts it only when a port is configured (see
 :func:`start_publisher`). pyigtl packs the messages; it is imported on start.
 """
 
@@ -37,7 +40,7 @@ from app import planning, schemas
 from services.wrench_sim import orthonormal_frame
 
 if TYPE_CHECKING:
-    from app.live import LiveRun, RunManager
+    from app.live import RunEvent, RunManager
 
 __all__ = ["IgtlPublisher", "PlanGeometry", "start_publisher", "tip_matrix"]
 
@@ -112,11 +115,15 @@ class IgtlPublisher:
         self._task: asyncio.Task[None] | None = None
         self._clients: set[asyncio.StreamWriter] = set()
         self._geometry: dict[str, PlanGeometry] = {}
-        self._seen: dict[str, tuple[int, bool, int]] = {}
+        self._latest: dict[str, tuple[str, dict[str, Any]]] = {}
+        """Run id -> (plan id, newest state message), from the manager's events."""
+        self._changed: set[str] = set()
+        self._unsubscribe: Any = None
 
     async def start(self) -> IgtlPublisher:
         import pyigtl  # noqa: F401  (fail at start, not at the first message, when absent)
 
+        self._unsubscribe = self.manager.events.subscribe(self.on_event)
         self._server = await asyncio.start_server(self._on_client, self.host, self.port)
         self.port = self._server.sockets[0].getsockname()[1]
         self._task = asyncio.create_task(self._loop(), name="bonedrill-igtl")
@@ -124,6 +131,8 @@ class IgtlPublisher:
         return self
 
     async def stop(self) -> None:
+        if self._unsubscribe is not None:
+            self._unsubscribe()
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -163,17 +172,31 @@ class IgtlPublisher:
         return geom
 
     def forget_plan(self, plan_id: str) -> None:
-        """Drop a plan's cached geometry (after its registration changed)."""
+        """Drop a plan's cached geometry (re-read from the store when next needed)."""
         self._geometry.pop(plan_id, None)
 
-    def messages(self, lr: LiveRun) -> list[Any]:
-        """The STRING and TRANSFORM messages of a run's current state (pyigtl messages)."""
+    def on_event(self, ev: RunEvent) -> None:
+        """The manager's events (on the event loop): keep the newest state, follow frames."""
+        from app.live import RegistrationChanged, SamplesRecognized
+
+        if isinstance(ev, SamplesRecognized):
+            self._latest[ev.run_id] = (ev.plan_id, ev.message)
+            self._changed.add(ev.run_id)
+        elif isinstance(ev, RegistrationChanged):
+            geom = self._geometry.get(ev.plan_id)
+            if geom is not None:
+                bone = None if ev.bone_T_image is None else np.asarray(ev.bone_T_image, float)
+                self._geometry[ev.plan_id] = PlanGeometry(geom.entry_mm, geom.axis, bone)
+            # the tip of the plan's runs, at once in the new frame
+            self._changed.update(r for r, (p, _) in self._latest.items() if p == ev.plan_id)
+
+    def messages(self, plan_id: str, state: dict[str, Any]) -> list[Any]:
+        """The STRING and TRANSFORM messages of a run's state message (pyigtl messages)."""
         import pyigtl
 
-        geom = self.geometry(lr.plan_id)
+        geom = self.geometry(plan_id)
         # the watchers' state message, without its trace, plus the frame of the tip
-        msg = lr.state_message([])
-        del msg["trace"], msg["type"]
+        msg = {k: v for k, v in state.items() if k not in ("trace", "type")}
         msg["frame"] = geom.frame
         for k, v in msg.items():
             if isinstance(v, float) and not math.isfinite(v):
@@ -194,15 +217,15 @@ class IgtlPublisher:
     def publish(self) -> int:
         """Send the runs that changed since the last call; the number of runs sent."""
         sent = 0
-        for lr in list(self.manager.runs.values()):
-            key = (lr.n_samples, lr.rec.stopped, int(lr.rec.state))
-            if self._seen.get(lr.id) == key or lr.last_event is None:
+        changed, self._changed = self._changed, set()
+        for run_id in sorted(changed, key=lambda r: self._latest[r][1].get("t") or 0.0):
+            plan_id, state = self._latest[run_id]
+            if state.get("t") is None:
                 continue
-            self._seen[lr.id] = key
             try:
-                packed = b"".join(m.pack() for m in self.messages(lr))
+                packed = b"".join(m.pack() for m in self.messages(plan_id, state))
             except Exception:  # a plan that vanished, a value pyigtl cannot pack
-                log.exception("OpenIGTLink: run %s could not be packed", lr.id)
+                log.exception("OpenIGTLink: run %s could not be packed", run_id)
                 continue
             for w in list(self._clients):
                 if w.transport.get_write_buffer_size() > _MAX_BUFFER:
@@ -213,6 +236,9 @@ class IgtlPublisher:
                     self._clients.discard(w)
             sent += 1
         self.n_published += sent
+        if len(self._latest) > 256:  # ended runs: keep the newest few
+            for r in list(self._latest)[: len(self._latest) - 256]:
+                del self._latest[r]
         return sent
 
     async def _loop(self) -> None:

@@ -29,7 +29,7 @@ from app.api import plans as plans_api
 from app.config import Settings
 from app.db import PlanRow, ScanRow
 from app.errors import validation_detail
-from app.live import RunManager
+from app.live import RunManager, SamplesRecognized
 from app.planning import SimulationCache
 from app.store import Conflict, NotFound, Store
 from app.viewer.scene import (
@@ -144,6 +144,9 @@ class Planner:
         self._plan_labels: dict[str, str] = {}
         self._gizmos: dict[str, viser.TransformControlsHandle] = {}
         self._live_key: tuple[Any, ...] | None = None
+        self._live: dict[str, tuple[str, bool, dict[str, Any]]] = {}
+        """Run id -> (plan id, current, newest state message), from the manager's events."""
+        self._unsubscribe = manager.events.subscribe(self._on_run_event)
         self._plan_paths: dict[str, ScrewPath] = {}
         self._view_dir: np.ndarray | None = None
 
@@ -819,18 +822,25 @@ class Planner:
         self._say(f"Demo run {lr.id[:8]} started.")
         return lr.id
 
-    def _watched_run(self) -> tuple[str, Any] | None:
-        """(plan id, LiveRun) to show: the current plan's run, else one on this scan's plans."""
-        runs = self.manager.runs
+    def _on_run_event(self, ev: Any) -> None:
+        """The run manager's events (on the app's loop): keep each run's newest state."""
+        if isinstance(ev, SamplesRecognized):
+            self._live[ev.run_id] = (ev.plan_id, ev.current, ev.message)
+            if len(self._live) > 256:  # ended runs: keep the newest few
+                for r in list(self._live)[: len(self._live) - 256]:
+                    self._live.pop(r, None)
+
+    def _watched_run(self) -> tuple[str, dict[str, Any]] | None:
+        """(plan id, state message) to show: the current plan's run, else one on this scan's."""
+        live = list(self._live.values())
         if self.plan_id is not None:
-            rid = self.manager.plan_current.get(self.plan_id)
-            lr = runs.get(rid) if rid else None
-            if lr is not None:
-                return self.plan_id, lr
+            for plan_id, current, msg in reversed(live):
+                if plan_id == self.plan_id and current:
+                    return plan_id, msg
         ours = set(self._plan_labels.values())
-        live = [lr for lr in list(runs.values()) if lr.plan_id in ours and lr.connected]
-        if live:
-            return live[-1].plan_id, live[-1]
+        streaming = [(p, m) for p, _c, m in live if p in ours and m.get("connected")]
+        if streaming:
+            return streaming[-1]
         return None
 
     def poll_live(self) -> None:
@@ -845,9 +855,9 @@ class Planner:
                     self.scene.show_tip(None, None, diameter_mm=1, state=1, stopped=False, text="")
                     self.g_live.content = "No live run."
                 return
-            plan_id, lr = watched
-            ev = lr.last_event
-            key = (lr.id, lr.n_samples, lr.rec.stopped, lr.connected)
+            plan_id, msg = watched
+            stopped = bool(msg["stop"])
+            key = (msg["run_id"], msg["n_samples"], stopped, msg["connected"])
             if key == self._live_key:
                 return
             self._live_key = key
@@ -856,10 +866,8 @@ class Planner:
                 params = schemas.PlanParams.model_validate(self.store.plan(plan_id).params)
                 path = planning.path_of(params)
                 self._plan_paths[plan_id] = path
-            state = DrillState(int(lr.rec.state))
-            depth = None if ev is None else ev.depth_mm
-            thrust = None if ev is None else ev.thrust_n
-            stopped = bool(lr.rec.stopped)
+            state = DrillState(int(msg["state"]))
+            depth, thrust = msg["depth_mm"], msg["thrust_N"]
             text = f"{state.label} {_fmt(depth)} mm" + (" STOP" if stopped else "")
             d = self.plan_params.drill.diameter_mm if self.plan_params else self.g_diameter.value
             self.scene.show_tip(
@@ -872,14 +880,15 @@ class Planner:
                 side=self._label_side(path),
             )
             switches = ", ".join(
-                f"{n} {_fmt(v)}" for n, v in lr.rec.switch_positions.items() if v is not None
+                f"{n} {_fmt(v)}" for n, v in msg["switch_positions"].items() if v is not None
             )
+            streaming = ", streaming" if msg["connected"] else ""
             self.g_live.content = (
-                f"Run **{lr.id[:8]}** ({lr.source}{', streaming' if lr.connected else ''}): "
+                f"Run **{msg['run_id'][:8]}** ({msg['source']}{streaming}): "
                 f"**{state.label}** at {_fmt(depth)} mm, thrust {_fmt(thrust, ' N')}, "
-                f"{lr.n_samples} samples."
+                f"{msg['n_samples']} samples."
                 + (f"\n\nSwitches: {switches} mm." if switches else "")
-                + (f"\n\n**Stopped:** {lr.rec.reason}" if stopped else "")
+                + (f"\n\n**Stopped:** {msg['reason']}" if stopped else "")
             )
         finally:
             self._lock.release()
@@ -897,6 +906,7 @@ class Planner:
                 log.exception("viewer poller failed")
 
     def stop(self) -> None:
+        self._unsubscribe()
         self._stop.set()
         if self._poller is not None:
             self._poller.join(timeout=5)

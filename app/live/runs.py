@@ -1,0 +1,801 @@
+"""Live runs: one run's recognizer and bookkeeping (``LiveRun``) and the app's ``RunManager``.
+
+Answer first, store alongside: ``RunManager.submit_samples`` validates a whole message (a
+malformed sample changes nothing), recognizes it at once (no ``await`` in between: on the
+event loop nothing interleaves), queues it for the writer and returns the answer to send
+now. What is committed is learnt from the writer's futures: ``LiveRun.stored_through`` (the
+last sample number committed, every earlier one committed too) goes out with each answer. A
+failed commit stops the run ("storage failed"), told to the robot at once; the writer then
+drops the run's later jobs, so what is stored is always a prefix, and a resume continues
+from the highest stored sample number + 1.
+
+One connected run per plan: a second one is refused (:class:`~app.store.Conflict`) unless it
+asks to take over, which stops the old one ("taken over by run ..."). The manager publishes
+typed events (:mod:`app.live.events`) that the watchers, the viewer and the OpenIGTLink
+publisher subscribe to; they are delivered on the watch tick, off the answer path.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import gc
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from app import planning, schemas
+from app.db import PlanRow, RunRow, utcnow
+from app.live.events import (
+    EventBus,
+    RegistrationChanged,
+    RunEnded,
+    SamplesRecognized,
+    StateChanged,
+    StopIssued,
+    StopOrigin,
+)
+from app.live.writer import RunWriter, WriteJob
+from app.store import Conflict, Store, new_id
+from services.errors import InvalidSample
+from services.recognizer import DrillState, Recognizer, RecognizerEvent, Sample
+
+log = logging.getLogger("bonedrill.live")
+
+MAX_IDLE_RUNS = 64
+"""Released runs kept in memory (the current run of each plan always is)."""
+
+STORAGE_FAILED = "storage failed"
+"""The start of the reason of a STOP issued because a commit failed."""
+
+
+class Busy(RuntimeError):
+    """A limit of the real-time path was reached (HTTP 429, websocket close 4429)."""
+
+
+@dataclass(frozen=True, slots=True)
+class LiveLimits:
+    """Limits of the real-time path (from :class:`app.config.Settings`)."""
+
+    rate_hz: float = 14_000.0
+    """Samples per second one session (a connection or a demo run) may send."""
+    max_live_sessions: int = 16
+    max_demo_runs: int = 2
+    max_watchers: int = 128
+
+
+class RateLimit:
+    """A token bucket of samples: ``rate_hz`` a second, bursts of ``burst`` samples."""
+
+    def __init__(self, rate_hz: float, *, burst: float) -> None:
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self._tokens = burst
+        self._t = time.monotonic()
+
+    def take(self, n: int) -> bool:
+        """Whether ``n`` samples may pass now (and if so, count them)."""
+        now = time.monotonic()
+        self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate_hz)
+        self._t = now
+        if n > self._tokens:
+            return False
+        self._tokens -= n
+        return True
+
+
+class LiveRun:
+    """One run in memory: its recognizer, sample counter, stop, storage progress, trace."""
+
+    def __init__(
+        self,
+        row: RunRow,
+        rec: Recognizer,
+        *,
+        n_samples: int,
+        last_t: float | None,
+        stop_reason: str | None = None,
+    ) -> None:
+        self.id = row.id
+        self.plan_id = row.plan_id
+        self.source = row.source
+        self.rec = rec
+        self.n_samples = n_samples
+        """The next sample's number (every earlier one recognized)."""
+        self.stored_through = n_samples - 1
+        """The last sample number committed (all earlier ones too); -1 for none."""
+        self.epoch = 0
+        """The writer's epoch of this run's jobs (a resume after a storage failure: +1)."""
+        self.storage_failed = False
+        self.gaps: list[tuple[int, int]] = []
+        """Sample numbers recognized but not stored (first, last), while storage failed."""
+        self.last_t = last_t
+        self.last_event: RecognizerEvent | None = None
+        self.stop_reason = stop_reason
+        """The run's first stop reason, from the recognizer or a halt (manual, storage...)."""
+        self.connected = False
+        self.evicted: str | None = None
+        """Why the connection must close (another run of the plan took over)."""
+        self.last_arrival = time.monotonic()
+        self.pending_trace: list[tuple[float, float]] = []
+        self.history: deque[tuple[float, float]] = deque(maxlen=6000)
+        self.dirty = True
+        self.notify: Callable[[dict[str, Any]], Awaitable[None]] | None = None
+        """Set by the connection: how a stop outside an answer reaches the client."""
+        self.task: asyncio.Task[None] | None = None
+        self.last_commit: asyncio.Future[None] | None = None
+        """The newest job's commit (what a reader of the stored run waits for)."""
+
+    @property
+    def stopped(self) -> bool:
+        return self.stop_reason is not None or self.rec.stopped
+
+    @property
+    def reason(self) -> str | None:
+        return self.stop_reason if self.stop_reason is not None else self.rec.reason
+
+    @property
+    def drilling(self) -> bool:
+        return self.rec.state in (
+            DrillState.CORTICAL_1,
+            DrillState.CANCELLOUS,
+            DrillState.CORTICAL_2,
+        )
+
+    @property
+    def streaming(self) -> bool:
+        """Connected, or a demo feeder still running."""
+        return self.connected or (self.task is not None and not self.task.done())
+
+    def answer(self, ev: RecognizerEvent | None, n_accepted: int) -> dict[str, Any]:
+        """The answer to a message (``n_samples`` counts the run's samples up to its last)."""
+        body: dict[str, Any] = (
+            ev.to_dict()
+            if ev is not None
+            else {
+                "t": self.last_t,
+                "state": int(self.rec.state),
+                "state_name": self.rec.state.label,
+                "thrust_N": None,
+                "switch_positions": self.rec.switch_positions,
+                "depth_mm": None if self.last_event is None else self.last_event.depth_mm,
+            }
+        )
+        body["stop"] = self.stopped
+        body["reason"] = self.reason
+        body["run_id"] = self.id
+        body["n_accepted"] = n_accepted
+        body["n_samples"] = self.n_samples
+        body["stored_through"] = self.stored_through
+        return body
+
+    def error_answer(self, error: str, *, code: str = "invalid") -> dict[str, Any]:
+        """The answer to a refused message: where the run is, a reconnected robot goes on."""
+        return {
+            "error": error,
+            "code": code,
+            "run_id": self.id,
+            "stop": self.stopped,
+            "reason": self.reason,
+            "state": int(self.rec.state),
+            "n_samples": self.n_samples,
+            "stored_through": self.stored_through,
+        }
+
+    def watch_message(self) -> dict[str, Any]:
+        """The watchers' next message; takes the trace gathered since the previous one."""
+        trace = self.pending_trace
+        self.pending_trace = []
+        if len(trace) > 40:
+            step = len(trace) / 40
+            trace = [trace[int(i * step)] for i in range(40)] + [trace[-1]]
+        self.history.extend(trace[:: max(1, len(trace) // 8)])
+        return self.state_message(trace)
+
+    def state_message(self, trace: list[tuple[float, float]]) -> dict[str, Any]:
+        ev = self.last_event
+        return {
+            "type": "state",
+            "run_id": self.id,
+            "plan_id": self.plan_id,
+            "source": self.source,
+            "t": None if ev is None else ev.t_s,
+            "depth_mm": None if ev is None else ev.depth_mm,
+            "thrust_N": None if ev is None else ev.thrust_n,
+            "state": int(self.rec.state),
+            "state_name": self.rec.state.label,
+            "switch_positions": dict(self.rec.switch_positions),
+            "stop": self.stopped,
+            "reason": self.reason,
+            "n_samples": self.n_samples,
+            "stored_through": self.stored_through,
+            "connected": self.connected,
+            "trace": [[d, f] for d, f in trace],
+        }
+
+
+def _transition(
+    run_id: str, seq: int, ev: RecognizerEvent, kind: str, watchdog: bool = False
+) -> dict[str, Any]:
+    """A transition row; for a state change its depth is the recognized switch position."""
+    depth = ev.depth_mm
+    if kind == "state":
+        depth = ev.switch_positions.get(f"P_s{int(ev.state)}") or depth
+    return {
+        "run_id": run_id,
+        "seq": seq,
+        "t_s": ev.t_s,
+        "depth_mm": depth,
+        "kind": kind,
+        "state": int(ev.state),
+        "reason": ev.reason if kind == "stop" else None,
+        "watchdog": watchdog,
+    }
+
+
+def replay(row: RunRow, samples: Sequence[Any], watchdog_stops: Sequence[Any]) -> Recognizer:
+    """Rebuild a run's recognizer from its first state and its stored samples (deterministic)."""
+    rec = Recognizer.from_state(row.recognizer)
+    stops = sorted(watchdog_stops, key=lambda t: t.seq)
+    k = 0
+    for s in samples:
+        while k < len(stops) and stops[k].seq <= s.seq:
+            rec.check_stall(stops[k].t_s)
+            k += 1
+        rec.update(Sample(s.t_s, s.depth_mm, (s.fx, s.fy, s.fz, s.tx, s.ty, s.tz)))
+    for st in stops[k:]:
+        rec.check_stall(st.t_s)
+    return rec
+
+
+Refusal = Callable[[PlanRow], str | None]
+"""A check before a run of the plan opens: a sentence (refused, HTTP 409) or None."""
+
+
+class RunManager:
+    """All live runs of the app, their events and background tasks."""
+
+    def __init__(
+        self,
+        store: Store,
+        writer: RunWriter,
+        sims: planning.SimulationCache,
+        *,
+        watch_hz: float,
+        stall_check_s: float,
+        limits: LiveLimits | None = None,
+    ) -> None:
+        self.store = store
+        self.writer = writer
+        self.sims = sims
+        self.watch_hz = watch_hz
+        self.stall_check_s = stall_check_s
+        self.limits = limits or LiveLimits()
+        self.runs: dict[str, LiveRun] = {}
+        self.plan_current: dict[str, str] = {}
+        self.events = EventBus()
+        self.refusals: list[Refusal] = []
+        """Checks called before a run opens (e.g. the plan's stop is not feasible)."""
+        self.n_watchers = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._halted: dict[str, str] = {}
+        """Stop reasons of runs dropped from memory after a storage failure (for the resume)."""
+        self._tasks: list[asyncio.Task[None]] = []
+        self._notices: set[asyncio.Task[None]] = set()
+        """Stops being told outside an answer (kept referenced until done)."""
+        self._open_lock = threading.Lock()
+        """open_run runs in worker threads: two opens on one plan must not both succeed."""
+
+    # --- lifecycle -----------------------------------------------------------------------
+
+    def start(self) -> None:
+        # What is alive at start (modules, routes, the store) is never garbage, yet a full
+        # collection walks all of it (180k objects: 20-100 ms with the event loop stopped,
+        # answers and the stall watchdog waiting). Frozen, it is left out of collections.
+        gc.collect()
+        gc.freeze()
+        self._loop = asyncio.get_running_loop()
+        self.events.bind(self._loop)
+        self._tasks = [
+            asyncio.create_task(self._watchdog(), name="bonedrill-watchdog"),
+            asyncio.create_task(self._broadcast(), name="bonedrill-broadcast"),
+        ]
+
+    async def stop(self) -> None:
+        for lr in list(self.runs.values()):
+            if lr.task is not None:
+                lr.task.cancel()
+        for t in self._tasks + list(self._notices):
+            t.cancel()
+        for t in self._tasks + [lr.task for lr in self.runs.values() if lr.task is not None]:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        gc.unfreeze()  # what start froze may be garbage now (an app of a test, say)
+
+    # --- opening runs --------------------------------------------------------------------
+
+    def _plan_recognizer(self, plan: PlanRow) -> Recognizer:
+        params = schemas.PlanParams.model_validate(plan.params)
+        result = self.sims.get(self.store.index(plan.scan_id), plan.scan_id, params)
+        th, key = result.thresholds, result.key
+        if th is None or key.f_peak2 is None:
+            missing = ", ".join(
+                n for n in ("B1", "B2", "B3", "B4") if n not in result.boundaries.found
+            )
+            raise Conflict(
+                "the plan's simulation has no thresholds to recognise against "
+                f"(boundaries not found: {missing or 'none'}); re-plan the path"
+            )
+        return Recognizer(
+            th,
+            f_peak2_n=key.f_peak2,
+            plan_end_mm=result.path.length_mm,
+            settings=planning.recognizer_settings_of(params),
+        )
+
+    def _check_refusals(self, plan: PlanRow) -> None:
+        for check in self.refusals:
+            why = check(plan)
+            if why:
+                raise Conflict(why)
+
+    def connected_run(self, plan_id: str) -> LiveRun | None:
+        """The plan's run that is streaming now (connected, or a demo feeding), if any."""
+        rid = self.plan_current.get(plan_id)
+        lr = self.runs.get(rid or "")
+        if lr is not None and lr.streaming and lr.evicted is None:
+            return lr
+        for lr in list(self.runs.values()):
+            if lr.plan_id == plan_id and lr.streaming and lr.evicted is None:
+                return lr
+        return None
+
+    def _claim_plan(self, plan_id: str, new_id_: str, *, takeover: bool) -> None:
+        """Refuse a second connected run of the plan, or stop the old one (takeover)."""
+        old = self.connected_run(plan_id)
+        if old is None or old.id == new_id_:
+            return
+        if not takeover:
+            raise Conflict(
+                f"plan {plan_id!r} already has a connected run {old.id!r} ({old.source}); "
+                "one connected run per plan: stop it first, or connect with takeover=true"
+            )
+        old.evicted = f"taken over by run {new_id_}"
+        old.connected = False
+        self._call_on_loop(self._evict, old)
+
+    def _evict(self, old: LiveRun) -> None:
+        if old.task is not None:
+            old.task.cancel()
+        self.halt(old, old.evicted or "taken over", origin="takeover")
+
+    def _call_on_loop(self, fn: Callable[..., Any], *args: Any) -> None:
+        loop = self._loop
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if loop is None or running is loop:
+            fn(*args)
+        else:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(fn, *args)
+
+    def _check_sessions(self, source: str) -> None:
+        lim = self.limits
+        if source == "demo":
+            n = sum(1 for r in self.runs.values() if r.source == "demo" and r.streaming)
+            if n >= lim.max_demo_runs:
+                raise Busy(
+                    f"{n} demo runs are streaming, the most allowed at once "
+                    f"(max_demo_runs = {lim.max_demo_runs}); wait for one to end"
+                )
+        elif source == "live":
+            n = sum(1 for r in self.runs.values() if r.source == "live" and r.connected)
+            if n >= lim.max_live_sessions:
+                raise Busy(
+                    f"{n} live sessions are connected, the most allowed at once "
+                    f"(max_live_sessions = {lim.max_live_sessions})"
+                )
+
+    def open_run(
+        self,
+        plan_id: str,
+        *,
+        run_id: str | None = None,
+        source: str = "live",
+        takeover: bool = False,
+    ) -> LiveRun:
+        """A new run of the plan, or the run ``run_id`` resumed where it was left.
+
+        Blocking (simulation, replay): call from a worker thread. Raises Conflict when
+        another run of the plan is connected (unless ``takeover``), Busy at a session cap.
+        A ``source="replay"`` run (a recording, fed at once) never claims the plan.
+        """
+        plan = self.store.plan(plan_id)
+        self._check_refusals(plan)
+        if run_id is not None:
+            with self._open_lock:
+                self._check_sessions(source)
+                lr = self._resume(plan_id, run_id)
+                self._claim_plan(plan_id, lr.id, takeover=takeover)
+                return self._take(lr)
+        rec = self._plan_recognizer(plan)
+        now = utcnow()
+        row = RunRow(
+            id=new_id(),
+            plan_id=plan_id,
+            source=source,
+            created_at=now,
+            updated_at=now,
+            n_samples=0,
+            state=1,
+            stop=False,
+            reason=None,
+            recognizer=rec.to_state(),
+        )
+        with self._open_lock:  # refuse before the row is stored: no orphan runs
+            if source != "replay":
+                self._check_sessions(source)
+                self._claim_plan(plan_id, row.id, takeover=takeover)
+            self.store.add_run(row)
+            lr = LiveRun(row, rec, n_samples=0, last_t=None)
+            self.runs[row.id] = lr
+            return self._take(lr, claim=source != "replay")
+
+    def _resume(self, plan_id: str, run_id: str) -> LiveRun:
+        lr = self.runs.get(run_id)
+        if lr is None:
+            row = self.store.run(run_id)
+            if row.plan_id != plan_id:
+                raise Conflict(f"run {run_id!r} belongs to plan {row.plan_id!r}, not {plan_id!r}")
+            samples = self.store.samples(run_id)
+            transitions = self.store.transitions(run_id)
+            rec = replay(row, samples, [t for t in transitions if t.watchdog])
+            stop_reasons = [t.reason for t in transitions if t.kind == "stop" and t.reason]
+            halted = self._halted.pop(run_id, None)
+            lr = LiveRun(
+                row,
+                rec,
+                # the highest stored sample number + 1: the next sample's number
+                n_samples=samples[-1].seq + 1 if samples else 0,
+                last_t=samples[-1].t_s if samples else None,
+                stop_reason=halted or (stop_reasons[0] if stop_reasons else None),
+            )
+            lr.epoch = self.writer.next_epoch(run_id)
+            self.runs[run_id] = lr
+        elif lr.plan_id != plan_id:
+            raise Conflict(f"run {run_id!r} belongs to plan {lr.plan_id!r}, not {plan_id!r}")
+        if lr.connected:
+            raise Conflict(f"run {run_id!r} is already streaming on another connection")
+        return lr
+
+    def _take(self, lr: LiveRun, *, claim: bool = True) -> LiveRun:
+        lr.connected = True
+        lr.evicted = None
+        lr.last_arrival = time.monotonic()
+        lr.dirty = True
+        if claim or lr.plan_id not in self.plan_current:
+            self.plan_current[lr.plan_id] = lr.id
+        return lr
+
+    def release(self, lr: LiveRun) -> None:
+        """The run's connection (or feeder) ended; it stays resumable."""
+        was = lr.connected
+        lr.connected = False
+        lr.notify = None
+        lr.dirty = True
+        if was or lr.task is not None:
+            self.events.publish(
+                RunEnded(lr.id, lr.plan_id, lr.n_samples, lr.stored_through, lr.stopped, lr.reason)
+            )
+        if lr.storage_failed and self.runs.get(lr.id) is lr:
+            # What is stored is a prefix of what was recognized: a resume replays it and
+            # continues from the highest stored sample number + 1, still stopped.
+            del self.runs[lr.id]
+            if lr.reason is not None:
+                self._halted[lr.id] = lr.reason
+            if self.plan_current.get(lr.plan_id) == lr.id:
+                del self.plan_current[lr.plan_id]
+        self._forget_idle_runs()
+
+    def _forget_idle_runs(self) -> None:
+        """Keep at most MAX_IDLE_RUNS released runs in memory; a resume replays the others."""
+        idle = [
+            r
+            for r in self.runs.values()
+            if not r.connected
+            and (r.task is None or r.task.done())
+            and self.plan_current.get(r.plan_id) != r.id
+        ]
+        idle.sort(key=lambda r: r.last_arrival)
+        for r in idle[: max(0, len(idle) - MAX_IDLE_RUNS)]:
+            del self.runs[r.id]
+
+    # --- samples -------------------------------------------------------------------------
+
+    def submit_samples(
+        self, lr: LiveRun, samples: list[Sample]
+    ) -> tuple[asyncio.Future[None], dict[str, Any]]:
+        """Feed a message's samples to the run and queue them for storage.
+
+        Returns the commit's future and the answer to send now (it carries the state, any
+        stop, and ``stored_through``). The whole message is checked before the recognizer
+        sees any of it, so a refused message changes nothing. There is no ``await`` in here:
+        on the event loop this runs whole, so the samples of concurrent messages (and the
+        watchdog's stop) never interleave.
+        """
+        last = lr.last_t
+        for i, s in enumerate(samples):
+            if last is not None and not s.t_s > last:
+                raise InvalidSample(
+                    f"sample {i}: t {s.t_s!r} s does not come after the previous sample's "
+                    f"t {last!r} s (time must increase)"
+                )
+            last = s.t_s
+        rows: list[tuple[Any, ...]] = []
+        transitions: list[dict[str, Any]] = []
+        ev: RecognizerEvent | None = None
+        run_id, plan_id = lr.id, lr.plan_id
+        update_rec = lr.rec.update
+        state_before = int(lr.rec.state)
+        stopped_before = lr.rec.stopped
+        first = seq = lr.n_samples
+        trace = lr.pending_trace
+        publish = self.events.publish
+        for s in samples:
+            ev = update_rec(s)
+            w = s.wrench
+            state = int(ev.state)
+            rows.append(
+                (run_id, seq, s.t_s, s.depth_mm, *w, ev.depth_mm, ev.thrust_n, state, ev.stop)
+            )
+            if state != state_before:
+                t = _transition(run_id, seq, ev, "state")
+                transitions.append(t)
+                publish(StateChanged(run_id, plan_id, seq, state, ev.state_name, t["depth_mm"]))
+                state_before = state
+            if ev.stop and not stopped_before:
+                transitions.append(_transition(run_id, seq, ev, "stop"))
+                stopped_before = True
+                if lr.stop_reason is None:
+                    lr.stop_reason = ev.reason
+                    publish(StopIssued(run_id, plan_id, seq, ev.reason or "", "recognizer"))
+            trace.append((ev.depth_mm, ev.thrust_n))
+            seq += 1
+        lr.n_samples = seq
+        lr.last_t = last
+        lr.last_event = ev
+        lr.last_arrival = time.monotonic()
+        lr.dirty = True
+        job = WriteJob(
+            run_id,
+            rows,
+            transitions,
+            {"n_samples": seq, "state": state_before, "stop": lr.stopped, "reason": lr.reason},
+            epoch=lr.epoch,
+        )
+        done = lr.last_commit = self.writer.submit(job)
+        done.add_done_callback(lambda f: self._committed(lr, first, seq, f))
+        return done, lr.answer(ev, len(samples))
+
+    def _committed(self, lr: LiveRun, first: int, end: int, fut: asyncio.Future[None]) -> None:
+        """A job's commit settled: advance ``stored_through``, or stop the run."""
+        if fut.cancelled():
+            return
+        exc = fut.exception()
+        if exc is None:
+            if end - 1 > lr.stored_through:
+                lr.stored_through = end - 1
+                lr.dirty = True
+            return
+        if end > first:
+            if lr.gaps and lr.gaps[-1][1] == first - 1:
+                lr.gaps[-1] = (lr.gaps[-1][0], end - 1)
+            else:
+                lr.gaps.append((first, end - 1))
+        if not lr.storage_failed:
+            lr.storage_failed = True
+            log.error("run %s: storing samples %d-%d failed: %r", lr.id, first, end - 1, exc)
+            self.halt(
+                lr,
+                f"{STORAGE_FAILED} ({type(exc).__name__}): samples from {first} on are not "
+                f"stored (stored through {lr.stored_through}); resume once storage works",
+                origin="storage",
+            )
+
+    async def flushed(self, run_id: str, *, timeout_s: float = 10.0) -> None:
+        """Wait until what the run has recognized so far is committed (or failed)."""
+        lr = self.runs.get(run_id)
+        fut = None if lr is None else lr.last_commit
+        if fut is not None and not fut.done():
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+
+    async def ingest(self, lr: LiveRun, samples: list[Sample]) -> dict[str, Any]:
+        """Feed a message's samples to the run; the answer, once they are committed."""
+        done, answer = self.submit_samples(lr, samples)
+        await done
+        answer["stored_through"] = lr.stored_through
+        return answer
+
+    # --- stops outside the recognizer ----------------------------------------------------
+
+    def halt(self, lr: LiveRun, reason: str, *, origin: StopOrigin) -> asyncio.Future[None] | None:
+        """Stop the run now (call on the loop): tell its client at once, store the stop.
+
+        A manual stop is stored even when the run had stopped already (the first reason
+        stays the run's). Returns the commit of the stop (None if nothing new to store).
+        """
+        first = lr.stop_reason is None and not lr.rec.stopped
+        if not first and origin != "manual":
+            return None
+        if lr.stop_reason is None:
+            lr.stop_reason = reason if first else lr.rec.reason
+        lr.dirty = True
+        ev = lr.last_event
+        t_s = lr.last_t if lr.last_t is not None else 0.0
+        depth = ev.depth_mm if ev is not None else 0.0
+        if first:
+            self.events.publish(StopIssued(lr.id, lr.plan_id, lr.n_samples, reason, origin))
+        job = WriteJob(
+            lr.id,
+            [],
+            [
+                {
+                    "run_id": lr.id,
+                    "seq": lr.n_samples,
+                    "t_s": t_s,
+                    "depth_mm": depth,
+                    "kind": "stop",
+                    "state": int(lr.rec.state),
+                    "reason": reason,
+                    "watchdog": False,
+                }
+            ],
+            {"stop": True, "reason": lr.reason},
+            epoch=None,  # a stop is always tried, even after a failed commit
+        )
+        done = lr.last_commit = self.writer.submit(job)
+        msg = lr.answer(None, 0)
+        msg[origin] = True
+        self._tell(lr, msg)
+        return done
+
+    def _tell(self, lr: LiveRun, msg: dict[str, Any]) -> None:
+        notify = lr.notify
+        if notify is None:
+            return
+        task = asyncio.create_task(self._send_notice(notify, msg))
+        self._notices.add(task)
+        task.add_done_callback(self._notices.discard)
+
+    @staticmethod
+    async def _send_notice(
+        notify: Callable[[dict[str, Any]], Awaitable[None]], msg: dict[str, Any]
+    ) -> None:
+        with contextlib.suppress(Exception):
+            await notify(msg)
+
+    async def manual_stop(self, run_id: str, reason: str) -> dict[str, Any]:
+        """Stop a live run from the monitor (or the API); once its stop is stored."""
+        lr = self.runs.get(run_id)
+        if lr is None or not lr.streaming:
+            self.store.run(run_id)  # NotFound for an unknown run
+            raise Conflict(f"run {run_id!r} is not streaming: there is nothing to stop")
+        done = self.halt(lr, f"manual stop: {reason}", origin="manual")
+        stored = False
+        if done is not None:
+            try:
+                await done
+                stored = True
+            except Exception:
+                log.exception("run %s: storing the manual stop failed", run_id)
+        return {"run_id": run_id, "stop": True, "reason": lr.reason, "stored": stored}
+
+    def registration_changed(self, plan_id: str, bone_T_image: Any) -> None:
+        """Tell subscribers the plan's registration changed (any thread)."""
+        m = None
+        if bone_T_image is not None:
+            m = tuple(tuple(float(v) for v in row) for row in bone_T_image)
+        self.events.publish_threadsafe(RegistrationChanged(plan_id, m))
+
+    # --- background: watchdog and event fan-out ------------------------------------------
+
+    async def _watchdog(self) -> None:
+        due = time.monotonic()
+        skipped = False
+        while True:
+            due += self.stall_check_s
+            await asyncio.sleep(max(0.0, due - time.monotonic()))
+            now = time.monotonic()
+            if now - due > self.stall_check_s and not skipped:
+                # The event loop itself was held up: samples may wait unread in the sockets.
+                # Judge one period later, once they have been read (never twice in a row, so
+                # a loop that is always late still gets its stalls stopped).
+                due, skipped = now, True
+                continue
+            skipped = False
+            for lr in list(self.runs.values()):
+                if not lr.connected or lr.stopped or lr.last_t is None or not lr.drilling:
+                    continue
+                self.check_stall(lr)
+
+    def check_stall(self, lr: LiveRun) -> None:
+        """Stop the run when its stream has stalled; tell its client at once, store it."""
+        if lr.last_t is None or lr.stopped:
+            return
+        t_now = lr.last_t + (time.monotonic() - lr.last_arrival)
+        ev = lr.rec.check_stall(t_now)
+        if ev is None:
+            return
+        lr.last_event = ev
+        lr.stop_reason = ev.reason
+        lr.dirty = True
+        reason = ev.reason or ""
+        self.events.publish(StopIssued(lr.id, lr.plan_id, lr.n_samples, reason, "watchdog"))
+        job = WriteJob(
+            lr.id,
+            [],
+            [_transition(lr.id, lr.n_samples, ev, "stop", watchdog=True)],
+            {"stop": True, "reason": ev.reason},
+            epoch=lr.epoch,
+        )
+        lr.last_commit = self.writer.submit(job)
+        msg = lr.answer(ev, 0)
+        msg["watchdog"] = True
+        self._tell(lr, msg)
+
+    def hello(self, *, plan_id: str | None = None, run_id: str | None = None) -> dict[str, Any]:
+        rid = run_id if run_id is not None else self.plan_current.get(plan_id or "")
+        lr = self.runs.get(rid or "")
+        if lr is None:
+            return {"type": "hello", "run": None, "history": []}
+        return {
+            "type": "hello",
+            "run": lr.state_message([]),  # the pending trace stays for the next broadcast
+            "history": [[d, f] for d, f in lr.history],
+        }
+
+    def fan_out(self) -> int:
+        """Deliver the queued events and one SamplesRecognized per changed run."""
+        snapshots = []
+        for lr in list(self.runs.values()):
+            if not lr.dirty:
+                continue
+            lr.dirty = False
+            snapshots.append(
+                SamplesRecognized(
+                    lr.id,
+                    lr.plan_id,
+                    lr.n_samples,
+                    lr.stored_through,
+                    self.plan_current.get(lr.plan_id) == lr.id,
+                    lr.watch_message(),
+                )
+            )
+        return self.events.deliver(snapshots)
+
+    async def _broadcast(self) -> None:
+        period = 1.0 / self.watch_hz
+        while True:
+            await asyncio.sleep(period)
+            self.fan_out()
+
+    # --- demo drilling (app.live.demo) ---------------------------------------------------
+
+    def prepare_demo(self, plan_id: str, opts: schemas.DemoRunIn) -> tuple[LiveRun, Any]:
+        """Open a demo run and its wrench stream (blocking work: call from a thread)."""
+        from app.live import demo
+
+        return demo.prepare(self, plan_id, opts)
+
+    def launch_demo(self, lr: LiveRun, stream: Any, opts: schemas.DemoRunIn) -> LiveRun:
+        """Stream the prepared demo into its run in the background (call from the loop)."""
+        from app.live import demo
+
+        return demo.launch(self, lr, stream, opts)

@@ -1,0 +1,337 @@
+"""The live runs' writer: one thread, group commit, into a sink (SQLite by hand, or Core).
+
+Jobs are queued from the event loop and committed many to a transaction; each job's future
+resolves (on its own loop) once its rows are committed, or carries the failure. Answers to
+the robot never wait for it: the run manager learns what is stored from these futures
+(``stored_through``) and stops a run whose commit failed.
+
+SQLite is written through the writer's own DBAPI connection, with WAL checkpoints on a thread
+of their own; other databases through SQLAlchemy Core. A test (or a future backend) may pass
+any :class:`Sink`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import queue
+import threading
+from typing import Any, Protocol
+
+from sqlalchemy import Boolean, Float, insert, update
+from sqlalchemy.engine import Engine
+
+from app.db import RunRow, SampleRow, TransitionRow, utcnow
+from app.store import Store
+
+log = logging.getLogger("bonedrill.live")
+
+MAX_GROUP = 2000
+"""Most jobs committed in one transaction."""
+
+
+class Sink(Protocol):
+    """Where the writer commits a group: all of it, or nothing (then it raises)."""
+
+    def write(
+        self,
+        samples: list[tuple[Any, ...]],
+        transitions: list[dict[str, Any]],
+        updates: dict[str, dict[str, Any]],
+    ) -> None: ...
+
+    def close(self) -> None: ...
+
+
+SAMPLE_COLUMNS: tuple[str, ...] = (
+    "run_id",
+    "seq",
+    "t_s",
+    "depth_mm",
+    "fx",
+    "fy",
+    "fz",
+    "tx",
+    "ty",
+    "tz",
+    "est_depth_mm",
+    "thrust_n",
+    "state",
+    "stop",
+)
+"""The order of the values in a sample row of a :class:`WriteJob` (``run_samples`` columns)."""
+
+
+class WriteJob:
+    """Rows of one message (or one stop) for the writer; ``done`` once committed.
+
+    ``samples`` are tuples in :data:`SAMPLE_COLUMNS` order, ``transitions`` dicts of
+    ``run_transitions`` columns, ``run_update`` the run's new column values. ``epoch``: once
+    a commit of the run failed, its later jobs of that epoch or earlier are dropped (failed
+    without writing), so the stored samples stay a prefix; None = always tried (a stop).
+    """
+
+    __slots__ = ("done", "epoch", "run_id", "run_update", "samples", "transitions")
+
+    def __init__(
+        self,
+        run_id: str,
+        samples: list[tuple[Any, ...]],
+        transitions: list[dict[str, Any]],
+        run_update: dict[str, Any],
+        *,
+        epoch: int | None = 0,
+    ) -> None:
+        self.run_id = run_id
+        self.samples = samples
+        self.transitions = transitions
+        self.run_update = run_update
+        self.epoch = epoch
+        self.done: asyncio.Future[None] | None = None
+
+
+class StorageFailed(RuntimeError):
+    """A job dropped because an earlier commit of its run failed."""
+
+
+def _settle(outcomes: list[tuple[asyncio.Future[None], BaseException | None]]) -> None:
+    for f, exc in outcomes:
+        if f.done():  # its connection went away
+            continue
+        if exc is None:
+            f.set_result(None)
+        else:
+            f.set_exception(exc)
+
+
+class _CoreSink:
+    """Any SQLAlchemy database: one Core transaction per group."""
+
+    def __init__(self, engine: Engine) -> None:
+        self._engine = engine
+
+    def write(
+        self,
+        samples: list[tuple[Any, ...]],
+        transitions: list[dict[str, Any]],
+        updates: dict[str, dict[str, Any]],
+    ) -> None:
+        with self._engine.begin() as conn:
+            if samples:
+                rows = [dict(zip(SAMPLE_COLUMNS, r, strict=True)) for r in samples]
+                conn.execute(insert(SampleRow), rows)
+            if transitions:
+                conn.execute(insert(TransitionRow), transitions)
+            for run_id, values in updates.items():
+                conn.execute(update(RunRow).where(RunRow.id == run_id).values(**values))
+
+    def close(self) -> None:
+        pass
+
+
+class _SqliteSink:
+    """A SQLite file through the writer's own DBAPI connection.
+
+    About a tenth of Core's cost per transaction (0.03 against 0.3 ms for a one-sample
+    message), which is most of a live answer's latency. The writer's connection does no
+    automatic checkpoint, which would put a WAL checkpoint (several ms, fsyncs) in front of
+    some answers; a checkpointer thread with its own connection runs passive checkpoints
+    instead, concurrently with the writes.
+    """
+
+    CHECKPOINT_S = 0.25
+
+    def __init__(self, engine: Engine) -> None:
+        dialect = engine.dialect
+        self._procs = {  # the dialect's own, e.g. a datetime to SQLite's text form
+            c.name: c.type.dialect_impl(dialect).bind_processor(dialect)
+            for c in RunRow.__table__.columns
+        }
+        cols = ", ".join(SAMPLE_COLUMNS)
+        marks = ", ".join("?" * len(SAMPLE_COLUMNS))
+        self._insert_samples = f"INSERT INTO {SampleRow.__tablename__} ({cols}) VALUES ({marks})"
+        self._transition_cols = tuple(
+            c.name for c in TransitionRow.__table__.columns if c.name != "id"
+        )
+        cols = ", ".join(self._transition_cols)
+        marks = ", ".join("?" * len(self._transition_cols))
+        self._insert_transitions = (
+            f"INSERT INTO {TransitionRow.__tablename__} ({cols}) VALUES ({marks})"
+        )
+        self._raws: list[Any] = []
+        self._db = self._connect(engine)
+        self._db.execute("PRAGMA wal_autocheckpoint=0")
+        self._checkpoint_db = self._connect(engine)
+        self._stop = threading.Event()
+        self._checkpointer = threading.Thread(
+            target=self._checkpoints, name="bonedrill-checkpoint", daemon=True
+        )
+        self._checkpointer.start()
+
+    @staticmethod
+    def fits(engine: Engine) -> bool:
+        """A SQLite file whose sample and transition columns take Python values as they are."""
+        url = engine.url
+        if url.get_backend_name() != "sqlite" or url.database in (None, "", ":memory:"):
+            return False
+        for table in (SampleRow.__table__, TransitionRow.__table__):
+            for c in table.columns:
+                # sqlite3 stores a bool as 0/1 by itself, and a float (or, with REAL affinity,
+                # an int) as REAL: the only processing these columns would get
+                if isinstance(c.type, Boolean | Float):
+                    continue
+                if c.type.dialect_impl(engine.dialect).bind_processor(engine.dialect):
+                    return False
+        return True
+
+    def _connect(self, engine: Engine) -> Any:
+        raw = engine.raw_connection()  # through the engine's hooks: WAL, synchronous, FKs
+        db = raw.driver_connection
+        if db is None:
+            raise RuntimeError("the SQLite engine gave no DBAPI connection")
+        raw.detach()  # the writer's own, never back to the pool
+        self._raws.append(raw)
+        db.isolation_level = None  # transactions by hand
+        return db
+
+    def write(
+        self,
+        samples: list[tuple[Any, ...]],
+        transitions: list[dict[str, Any]],
+        updates: dict[str, dict[str, Any]],
+    ) -> None:
+        db = self._db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            if samples:
+                db.executemany(self._insert_samples, samples)
+            if transitions:
+                cols = self._transition_cols
+                db.executemany(
+                    self._insert_transitions, [tuple(t[c] for c in cols) for t in transitions]
+                )
+            for run_id, values in updates.items():
+                names = sorted(values)
+                params = []
+                for n in names:
+                    to_db = self._procs[n]
+                    params.append(values[n] if to_db is None else to_db(values[n]))
+                sets = ", ".join(f"{n} = ?" for n in names)
+                db.execute(
+                    f"UPDATE {RunRow.__tablename__} SET {sets} WHERE id = ?", [*params, run_id]
+                )
+            db.execute("COMMIT")
+        except BaseException:
+            with contextlib.suppress(Exception):
+                db.execute("ROLLBACK")
+            raise
+
+    def _checkpoints(self) -> None:
+        while not self._stop.wait(self.CHECKPOINT_S):
+            try:
+                self._checkpoint_db.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            except Exception:  # a busy or failing checkpoint is retried next time
+                log.debug("WAL checkpoint failed", exc_info=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._checkpointer.join(timeout=10)
+        with contextlib.suppress(Exception):
+            self._checkpoint_db.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        for raw in self._raws:
+            with contextlib.suppress(Exception):
+                raw.close()
+
+
+class RunWriter:
+    """A single writer thread with group commit (SQLite allows one writer at a time anyway).
+
+    :meth:`submit` is called on the event loop and returns a future of that loop, resolved once
+    the job is committed. The thread commits whatever has queued up in one transaction and
+    settles all of its jobs with a single ``call_soon_threadsafe``, so a message costs the loop
+    a plain future, not a thread-safe future chained to one.
+    """
+
+    def __init__(self, store: Store, *, sink: Sink | None = None) -> None:
+        engine = store.engine
+        if sink is None:
+            sink = _SqliteSink(engine) if _SqliteSink.fits(engine) else _CoreSink(engine)
+        self.sink: Sink = sink
+        self._q: queue.SimpleQueue[WriteJob | None] = queue.SimpleQueue()
+        self._failed: dict[str, int] = {}
+        """Run id -> the newest epoch of it whose commit failed."""
+        self._failed_lock = threading.Lock()
+        self._thread = threading.Thread(target=self._loop, name="bonedrill-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, job: WriteJob) -> asyncio.Future[None]:
+        """Queue ``job`` (call from the event loop); the future resolves once it is committed."""
+        job.done = asyncio.get_running_loop().create_future()
+        self._q.put(job)
+        return job.done
+
+    def next_epoch(self, run_id: str) -> int:
+        """The epoch a resumed run writes in: past any that failed (call on resume)."""
+        with self._failed_lock:
+            return self._failed.get(run_id, -1) + 1
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join(timeout=10)
+        self.sink.close()
+
+    def _loop(self) -> None:
+        while True:
+            job = self._q.get()
+            if job is None:
+                return
+            jobs = [job]
+            while len(jobs) < MAX_GROUP:
+                try:
+                    nxt = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    self._commit(jobs)
+                    return
+                jobs.append(nxt)
+            self._commit(jobs)
+
+    def _commit(self, jobs: list[WriteJob]) -> None:
+        with self._failed_lock:
+            failed = dict(self._failed)
+        dropped: list[WriteJob] = []
+        todo: list[WriteJob] = []
+        for j in jobs:
+            late = j.epoch is not None and j.epoch <= failed.get(j.run_id, -1)
+            (dropped if late else todo).append(j)
+        samples = [r for j in todo for r in j.samples]
+        transitions = [r for j in todo for r in j.transitions]
+        updates: dict[str, dict[str, Any]] = {}
+        for j in todo:
+            updates.setdefault(j.run_id, {}).update(j.run_update)
+        now = utcnow()
+        for values in updates.values():
+            values["updated_at"] = now
+        error: Exception | None = None
+        if todo:
+            try:
+                self.sink.write(samples, transitions, updates)
+            except Exception as exc:  # the futures carry it to the runs
+                log.exception("writing %d samples failed", len(samples))
+                error = exc
+                with self._failed_lock:
+                    for j in todo:
+                        if j.epoch is not None:
+                            self._failed[j.run_id] = max(j.epoch, self._failed.get(j.run_id, -1))
+        skipped = StorageFailed("an earlier commit of this run failed; resume the run")
+        by_loop: dict[
+            asyncio.AbstractEventLoop, list[tuple[asyncio.Future[None], BaseException | None]]
+        ] = {}
+        for j, exc in [(j, error) for j in todo] + [(j, skipped) for j in dropped]:
+            if j.done is not None:
+                by_loop.setdefault(j.done.get_loop(), []).append((j.done, exc))
+        for loop, outcomes in by_loop.items():
+            with contextlib.suppress(RuntimeError):  # that loop has closed meanwhile
+                loop.call_soon_threadsafe(_settle, outcomes)
