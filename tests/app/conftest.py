@@ -17,7 +17,15 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def make_settings(data_dir: Path, **kw: Any) -> Settings:
-    base: dict[str, Any] = {"token": TOKEN, "demo": False, "viser_port": 0, "max_upload_mb": 20}
+    """Test settings; live sessions unthrottled: tests replay streams at CPU speed, not a
+    robot's rate (the rate limit's own tests set ``live_rate_hz``)."""
+    base: dict[str, Any] = {
+        "token": TOKEN,
+        "demo": False,
+        "viser_port": 0,
+        "max_upload_mb": 20,
+        "live_rate_hz": 1e6,
+    }
     return Settings(data_dir=data_dir, **(base | kw))
 
 

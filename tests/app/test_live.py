@@ -91,7 +91,8 @@ def index_past(samples: Sequence[Sample], depth_mm: float) -> int:
 
 
 def without_run(answer: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in answer.items() if k != "run_id"}
+    """The answer without what differs between runs and timings (its run, storage progress)."""
+    return {k: v for k, v in answer.items() if k not in ("run_id", "stored_through")}
 
 
 def make_plan(client: TestClient, scan: dict[str, Any], **recognition: Any) -> dict[str, Any]:
@@ -582,16 +583,16 @@ def test_the_sqlite_and_the_core_writers_store_the_same_rows(
     """SQLite goes through the writer's own DBAPI connection, other databases through Core."""
     import sqlite3
 
-    from app import live as live_module
+    from app.live import writer as writer_module
 
     part = samples[:1500]
     with live(client, plan["id"]) as ws:
         fast = stream(ws, part, batch=100)[-1]["run_id"]
-    monkeypatch.setattr(live_module._SqliteSink, "fits", staticmethod(lambda engine: False))
+    monkeypatch.setattr(writer_module._SqliteSink, "fits", staticmethod(lambda engine: False))
     with TestClient(create_app(make_settings(data_dir))) as core_client:
         core_client.headers.update(AUTH)
         writer = core_client.app.state.manager.writer  # type: ignore[attr-defined]
-        assert type(writer._sink).__name__ == "_CoreSink"
+        assert type(writer.sink).__name__ == "_CoreSink"
         with live(core_client, plan["id"]) as ws:
             core = stream(ws, part, batch=100)[-1]["run_id"]
     db = sqlite3.connect(data_dir / "bonedrill.sqlite3")
