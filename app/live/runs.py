@@ -360,9 +360,9 @@ class RunManager:
         if old is None or old.id == new_id_:
             return
         if not takeover:
-            raise Conflict(
-                f"plan {plan_id!r} already has a connected run {old.id!r} ({old.source}); "
-                "one connected run per plan: stop it first, or connect with takeover=true"
+            raise Conflict(  # short: a websocket close reason holds 123 bytes
+                f"run {old.id} ({old.source}) is connected: one connected run per plan "
+                "(stop it, or takeover=true)"
             )
         old.evicted = f"taken over by run {new_id_}"
         old.connected = False
@@ -467,6 +467,9 @@ class RunManager:
                 stop_reason=halted or (stop_reasons[0] if stop_reasons else None),
             )
             lr.epoch = self.writer.next_epoch(run_id)
+            if halted is not None and halted not in stop_reasons:
+                # the stop of a failed commit could not be stored then: store it now
+                self._call_on_loop(self._store_stop, lr, halted)
             self.runs[run_id] = lr
         elif lr.plan_id != plan_id:
             raise Conflict(f"run {run_id!r} belongs to plan {lr.plan_id!r}, not {plan_id!r}")
@@ -637,33 +640,30 @@ class RunManager:
         if lr.stop_reason is None:
             lr.stop_reason = reason if first else lr.rec.reason
         lr.dirty = True
-        ev = lr.last_event
-        t_s = lr.last_t if lr.last_t is not None else 0.0
-        depth = ev.depth_mm if ev is not None else 0.0
         if first:
             self.events.publish(StopIssued(lr.id, lr.plan_id, lr.n_samples, reason, origin))
-        job = WriteJob(
-            lr.id,
-            [],
-            [
-                {
-                    "run_id": lr.id,
-                    "seq": lr.n_samples,
-                    "t_s": t_s,
-                    "depth_mm": depth,
-                    "kind": "stop",
-                    "state": int(lr.rec.state),
-                    "reason": reason,
-                    "watchdog": False,
-                }
-            ],
-            {"stop": True, "reason": lr.reason},
-            epoch=None,  # a stop is always tried, even after a failed commit
-        )
-        done = lr.last_commit = self.writer.submit(job)
+        done = self._store_stop(lr, reason)
         msg = lr.answer(None, 0)
         msg[origin] = True
         self._tell(lr, msg)
+        return done
+
+    def _store_stop(self, lr: LiveRun, reason: str) -> asyncio.Future[None]:
+        """Queue a stop transition (and the run's stop) for the writer (on the loop)."""
+        ev = lr.last_event
+        row = {
+            "run_id": lr.id,
+            "seq": lr.n_samples,
+            "t_s": lr.last_t if lr.last_t is not None else 0.0,
+            "depth_mm": ev.depth_mm if ev is not None else 0.0,
+            "kind": "stop",
+            "state": int(lr.rec.state),
+            "reason": reason,
+            "watchdog": False,
+        }
+        # always tried, even after a failed commit of the run (epoch None)
+        job = WriteJob(lr.id, [], [row], {"stop": True, "reason": lr.reason}, epoch=None)
+        done = lr.last_commit = self.writer.submit(job)
         return done
 
     def _tell(self, lr: LiveRun, msg: dict[str, Any]) -> None:

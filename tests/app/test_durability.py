@@ -2,7 +2,8 @@
 
 A client streams a phantom plan's wrench stream (spec section 9) into a real uvicorn at 1 kHz
 in real time, 10 samples a message, without waiting for answers (as a robot does), and notes
-the highest ``n_samples`` the server acknowledged. In cortex 1 the server is killed with
+the highest ``stored_through`` the server acknowledged (answers go out on recognition;
+``stored_through`` is the last sample number committed). In cortex 1 the server is killed with
 SIGKILL (no shutdown, the writer thread dies mid-flight), then started again on the same data
 directory. The stored run must hold every acknowledged sample, exactly as sent and in order
 (only whole unacknowledged messages may be missing, none may be half stored); the run then
@@ -120,7 +121,7 @@ def test_kill_9_mid_run_keeps_every_acknowledged_sample_and_the_run_resumes(
         ws = await _ws(server.ws_url(f"/api/plans/{plan['id']}/live"))
         first = await _send_fast(ws, samples[:start])
         run_id = first[0]["run_id"]
-        acked = first[-1]["n_samples"]
+        acked = first[-1]["stored_through"] + 1  # answers go first; storage is acked apart
         sent = start
         n_answers = 0
 
@@ -130,8 +131,9 @@ def test_kill_9_mid_run_keeps_every_acknowledged_sample_and_the_run_resumes(
                 while True:
                     a = json.loads(await ws.recv())
                     assert "error" not in a, a
-                    assert a["n_samples"] >= acked
-                    acked = a["n_samples"]
+                    assert a["stored_through"] + 1 >= acked  # never goes back
+                    assert a["stored_through"] < a["n_samples"]
+                    acked = a["stored_through"] + 1
                     n_answers += 1
             except ConnectionClosed:
                 pass

@@ -58,7 +58,8 @@ def stream(url: str, samples: Sequence[Sample]) -> list[dict[str, Any]]:
 
 
 def without_run(answers: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in a.items() if k != "run_id"} for a in answers]
+    """Answers without what differs between runs and timings (run id, storage progress)."""
+    return [{k: v for k, v in a.items() if k not in ("run_id", "stored_through")} for a in answers]
 
 
 def states_seen(answers: list[dict[str, Any]]) -> list[int]:

@@ -27,7 +27,7 @@ import pytest
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
-from app.api.live import MAX_MESSAGE_BYTES
+from app.live.messages import MAX_MESSAGE_BYTES
 from app.live import MAX_BATCH
 from services.recognizer import Sample
 from tests.app.uvicorn_server import (
@@ -157,7 +157,8 @@ def _assert_stored_exactly(run: dict[str, Any], samples: Sequence[Sample]) -> No
 
 
 def _without_run(answers: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in a.items() if k != "run_id"} for a in answers]
+    """Answers without what differs between runs and timings (run id, storage progress)."""
+    return [{k: v for k, v in a.items() if k not in ("run_id", "stored_through")} for a in answers]
 
 
 # --- malformed messages ------------------------------------------------------------------------
