@@ -385,6 +385,16 @@ class RunManager:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(fn, *args)
 
+    def _wait_released(self, plan_id: str, run_id: str | None, timeout_s: float = 0.25) -> None:
+        """A robot that closed and at once reconnects may be quicker than the server's
+        reading of its close: give the plan's connected run a moment to be released."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            old = self.connected_run(plan_id)
+            if old is None or old.id == run_id:
+                return
+            time.sleep(0.01)
+
     def _check_sessions(self, source: str) -> None:
         lim = self.limits
         if source == "demo":
@@ -418,6 +428,8 @@ class RunManager:
         """
         plan = self.store.plan(plan_id)
         self._check_refusals(plan)
+        if source != "replay":
+            self._wait_released(plan_id, run_id)
         if run_id is not None:
             with self._open_lock:
                 self._check_sessions(source)

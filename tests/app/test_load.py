@@ -3,10 +3,11 @@
 Each session is a robot drilling hole after hole: it opens a run, streams the phantom plan's
 wrench stream (spec section 9) in real time as single-sample messages (1000 a second, sent on
 its own clock whatever the answers do), and when the stream ends opens the next run, until
-60 s have passed. The sessions start at different depths of the stream. Four watchers follow
-the plan's current run. Pass: every sample sent is stored, exactly, in its run; no error and
-no stall STOP; every watcher gets its ~30 messages a second; the round trip (send to answer)
-has p99 < 100 ms (generous: the machine is shared). ``bench/bench_live.py`` measures the same
+60 s have passed. The sessions start at different depths of the stream. Each session drills
+a plan of its own (one connected run per plan) on the same scan and path; four watchers
+follow the connected runs of the first four plans. Pass: every sample sent is stored,
+exactly, in its run; no error and no stall STOP; every watcher gets its ~30 messages a
+second; the round trip (send to answer) has p99 < 100 ms (generous: the machine is shared). ``bench/bench_live.py`` measures the same
 load in detail; this is the test that fails when it breaks.
 """
 
@@ -60,15 +61,19 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 
 @pytest.fixture(scope="module")
-def plan(server: LiveServer) -> dict[str, Any]:
+def plans(server: LiveServer) -> list[dict[str, Any]]:
+    """One plan per session, all on the same scan and path."""
     with httpx.Client(headers=AUTH, timeout=60) as http:
         r = http.post(server.url("/api/scans/phantom"), json=PHANTOM)
         assert r.status_code == 201, r.text
         scan = r.json()
         path = scan["ground_truth"]["default_path"]
-        r = http.post(server.url("/api/plans"), json={"scan_id": scan["id"], **path})
-        assert r.status_code == 201, r.text
-        return r.json()
+        out = []
+        for _ in range(N_SESSIONS):
+            r = http.post(server.url("/api/plans"), json={"scan_id": scan["id"], **path})
+            assert r.status_code == 201, r.text
+            out.append(r.json())
+        return out
 
 
 async def _one_run(
@@ -146,22 +151,23 @@ async def _watcher(server: LiveServer, plan_id: str, t_end: float) -> list[float
 
 @pytest.mark.slow
 def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
-    server: LiveServer, plan: dict[str, Any]
+    server: LiveServer, plans: list[dict[str, Any]]
 ) -> None:
-    samples = plan_stream(plan_simulation(PHANTOM, plan), plan)
+    samples = plan_stream(plan_simulation(PHANTOM, plans[0]), plans[0])
     sessions = [Session() for _ in range(N_SESSIONS)]
 
     async def run() -> list[list[float]]:
         t_start = time.perf_counter()
         t_end = t_start + DURATION_S
         watchers = [
-            asyncio.create_task(_watcher(server, plan["id"], t_end)) for _ in range(N_WATCHERS)
+            asyncio.create_task(_watcher(server, plans[k]["id"], t_end))
+            for k in range(N_WATCHERS)
         ]
         await asyncio.gather(
             *(
                 _session(
                     server,
-                    plan["id"],
+                    plans[k]["id"],
                     samples,
                     offset=k * len(samples) // N_SESSIONS,
                     t_end=t_end,

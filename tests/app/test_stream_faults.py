@@ -412,13 +412,18 @@ def _drilling_forever(samples: Sequence[Sample], drilling: int) -> Iterator[str]
 
 
 def test_a_client_that_stops_reading_blocks_no_other_session(
-    server: LiveServer, http: httpx.Client, strict: dict[str, Any], samples: list[Sample]
+    server: LiveServer,
+    http: httpx.Client,
+    scan: dict[str, Any],
+    strict: dict[str, Any],
+    samples: list[Sample],
 ) -> None:
     """A drills and streams on without ever reading its answers, until the server stops taking
     its messages (its answers back up to the socket); then A's stream has stalled, and the
     watchdog must stop A's run although it cannot tell A. Meanwhile B drills at 1 kHz and then
     stalls: B's answers stay quick, B's stall STOP comes on time, memory stays bounded."""
     drilling = next(i for i, s in enumerate(samples) if (s.depth_mm or 0) > 2.0)
+    other = _plan(server, http, scan)  # B drills another plan: one connected run per plan
 
     async def run() -> tuple[int, list[float], float, float, dict[str, Any], float, str]:
         rss0 = _rss_mb(server)
@@ -444,7 +449,7 @@ def test_a_client_that_stops_reading_blocks_no_other_session(
             await asyncio.sleep(1.0)
         runs = http.get(server.url(f"/api/plans/{strict['id']}/runs")).json()
         hog_run = next(r for r in runs if r["id"] not in runs_before)
-        async with _ws(server.ws_url(f"/api/plans/{strict['id']}/live")) as ws:
+        async with _ws(server.ws_url(f"/api/plans/{other['id']}/live")) as ws:
             await _send_all(ws, samples[:drilling])
             lat = []
             t_start = time.perf_counter()
