@@ -7,8 +7,9 @@ its own clock whatever the answers do), and when the stream ends opens the next 
 a plan of its own (one connected run per plan) on the same scan and path; four watchers
 follow the connected runs of the first four plans. Pass: every sample sent is stored,
 exactly, in its run; no error and no stall STOP; every watcher gets its ~30 messages a
-second; the round trip (send to answer) has p99 < 100 ms (generous: the machine is shared). ``bench/bench_live.py`` measures the same
-load in detail; this is the test that fails when it breaks.
+second; the round trip (send to answer) has p99 < 100 ms (generous: the machine is shared).
+``bench/bench_live.py`` measures the same load in detail; this is the test that fails when
+it breaks.
 """
 
 from __future__ import annotations
@@ -160,8 +161,7 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
         t_start = time.perf_counter()
         t_end = t_start + DURATION_S
         watchers = [
-            asyncio.create_task(_watcher(server, plans[k]["id"], t_end))
-            for k in range(N_WATCHERS)
+            asyncio.create_task(_watcher(server, plans[k]["id"], t_end)) for k in range(N_WATCHERS)
         ]
         await asyncio.gather(
             *(
