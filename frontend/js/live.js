@@ -100,6 +100,30 @@ export async function liveView(root, ctx, planId) {
   const vRun = h("span", { id: "readout-run", class: "mono" }, "\u2014");
   const readout = (k, v, unit) => h("div", { class: "readout" }, h("div", { class: "k" }, k), h("div", { class: "v" }, v, unit ? h("small", {}, ` ${unit}`) : null));
   const conn = h("div", { class: "conn", id: "conn" }, h("span", { class: "dot" }), h("span", { class: "conn-text" }, "connecting\u2026"));
+  const vStored = h("span", { id: "readout-stored" }, "\u2014");
+
+  // --- the manual STOP: delivered in the robot's next answer, stored with its reason ---
+  const stopBtn = h(
+    "button",
+    { type: "button", class: "stop-button", id: "stop-button", disabled: true, "aria-describedby": "stop-msg" },
+    "STOP",
+  );
+  const stopMsg = h("div", { class: "msg", id: "stop-msg" }, "Stops the connected run now; the robot is told in its next answer.");
+  let stopRunId = null; // the connected, not yet stopped run the button stops
+  stopBtn.addEventListener("click", async () => {
+    if (!stopRunId) return;
+    const id = stopRunId;
+    stopBtn.disabled = true;
+    try {
+      const out = await api(`/api/runs/${id}/stop`, { method: "POST", json: { reason: "STOP pressed in the live monitor" } });
+      say(stopMsg, out.stored ? "ok" : "warn", out.stored
+        ? `Run ${id.slice(0, 8)} stopped: ${out.reason}.`
+        : `Run ${id.slice(0, 8)} stopped, but the stop could not be stored: check the server.`);
+    } catch (exc) {
+      say(stopMsg, "error", `The STOP was not accepted: ${exc.detail || exc.message}`);
+      stopBtn.disabled = false;
+    }
+  });
 
   // --- recognized vs predicted switch positions (live) ---
   const switchBody = h("tbody", {});
@@ -167,7 +191,8 @@ export async function liveView(root, ctx, planId) {
           indicator, stepper,
           h("div", { class: "readouts" },
             readout("Depth", vDepth, "mm"), readout("Thrust", vThrust, "N"),
-            readout("Samples", vSamples), readout("Run", vRun)),
+            readout("Samples", vSamples), readout("Stored", vStored), readout("Run", vRun)),
+          stopBtn, stopMsg,
           conn),
         h("section", { class: "card", "aria-labelledby": "demo-h" }, h("h2", { id: "demo-h" }, "Demo drilling"), demoForm)),
       h("div", { class: "stack" },
@@ -313,6 +338,13 @@ export async function liveView(root, ctx, planId) {
     vDepth.textContent = fmt(msg.depth_mm, 2);
     vThrust.textContent = fmt(msg.thrust_N, 2);
     vSamples.textContent = (msg.n_samples || 0).toLocaleString();
+    // storage goes on alongside the answers: the lag is what the robot was told but not stored
+    if (typeof msg.stored_through === "number") {
+      const lag = (msg.n_samples || 0) - (msg.stored_through + 1);
+      vStored.textContent = lag > 0 ? `${(msg.stored_through + 1).toLocaleString()} (\u2212${lag.toLocaleString()})` : (msg.stored_through + 1).toLocaleString();
+    }
+    stopRunId = msg.connected && !msg.stop ? msg.run_id : null;
+    stopBtn.disabled = stopRunId === null;
     const rec = msg.switch_positions || {};
     const key = JSON.stringify(rec);
     if (key !== switchKey) {
