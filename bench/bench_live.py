@@ -14,9 +14,18 @@ needs more than its 25 s.
   and the server's own time per message (``server_ms``: arrival to committed answer).
   Goal: p99 server time <= 2 ms.
 - (c) ``--sessions`` concurrent 1 kHz sessions of single-sample messages for ``--duration-s``
-  (default 60 s): every sample counted in the database at the end, errors counted.
+  (default 60 s), each on a plan of its own (one connected run per plan): every sample
+  counted in the database at the end, errors counted.
+- (d) a hostile hospital, ``--hostile-runs`` times: a 1 kHz robot (single-sample messages)
+  drills its plan to the STOP while, from another process, ``--sims`` concurrent simulate
+  requests, ``--watchers`` watchers of the robot's plan, a client pipelining 2000-sample
+  messages on another plan, and a 5 s SQLite write lock (taken 2.5 s before the expected
+  STOP) go on together; the server has its default rate limit (14 kHz a session). Figures:
+  the STOP's delay after the triggering sample was sent, the round trip p99, false stall
+  STOPs, the storage lag. Goal (issue 14): STOP <= 20 ms, p99 <= 10 ms, no false stall STOP.
 
-Usage: ``.venv/bin/python bench/bench_live.py [--duration-s 60] [--latency-s 20] [--quick]``.
+Usage: ``.venv/bin/python bench/bench_live.py [--duration-s 60] [--latency-s 20] [--quick]
+[--only d]``.
 The machine's other load shares the cores; the table says how many there are.
 """
 
@@ -24,10 +33,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
+import multiprocessing
 import os
+import sqlite3
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -232,7 +245,7 @@ async def paced(
 
 async def sessions(
     server: LiveServer,
-    plan_id: str,
+    plan_ids: Sequence[str],
     samples: Sequence[Sample],
     *,
     n: int,
@@ -245,7 +258,7 @@ async def sessions(
         *(
             paced(
                 server,
-                plan_id,
+                plan_ids[k],
                 _cycled(samples, count, t_shift_s=0.0),
                 rate_hz=rate_hz,
                 start_at=start_at + k / (n * rate_hz),  # interleaved, not all at once
@@ -258,18 +271,236 @@ async def sessions(
 # --- the run ---------------------------------------------------------------------------------
 
 
-def _setup(server: LiveServer) -> tuple[str, list[Sample], httpx.Client]:
-    http = httpx.Client(headers=AUTH, timeout=120)
-    scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()
+def _new_plan(http: httpx.Client, server: LiveServer, scan: dict[str, Any], **rec: Any) -> Any:
     path = scan["ground_truth"]["default_path"]
     body = {
         "scan_id": scan["id"],
         "entry_mm": path["entry_mm"],
         "target_mm": path["target_mm"],
-        "recognition": {"stop_at": None},  # recognize the whole way; stops change nothing here
+        "recognition": rec,
     }
-    plan = http.post(server.url("/api/plans"), json=body).json()
-    return plan["id"], plan_stream(plan_simulation(PHANTOM, plan), plan), http
+    r = http.post(server.url("/api/plans"), json=body)
+    r.raise_for_status()
+    return r.json()
+
+
+def _setup(server: LiveServer) -> tuple[str, list[Sample], httpx.Client, dict[str, Any]]:
+    http = httpx.Client(headers=AUTH, timeout=120)
+    scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()
+    # recognize the whole way; stops change nothing here
+    plan = _new_plan(http, server, scan, stop_at=None)
+    return plan["id"], plan_stream(plan_simulation(PHANTOM, plan), plan), http, scan
+
+
+# --- (d) the hostile hospital ----------------------------------------------------------------
+
+
+def _hold_lock(db_path: str, hold_s: float, at: float) -> None:
+    """From ``at`` (perf_counter), hold SQLite's write lock for ``hold_s`` (another process's
+    backup or a stuck writer, say)."""
+    time.sleep(max(0.0, at - time.perf_counter()))
+    db = sqlite3.connect(db_path, timeout=30, isolation_level=None)
+    try:
+        db.execute("BEGIN IMMEDIATE")
+        time.sleep(hold_s)
+        db.execute("ROLLBACK")
+    finally:
+        db.close()
+
+
+def _adversaries(
+    base: str,
+    ws_base: str,
+    plan: dict[str, Any],
+    flood_plan: str,
+    n_sims: int,
+    n_watchers: int,
+    flood: list[str],
+    stop: Any,
+) -> None:
+    """The other process: simulations, watchers and a flooding client until ``stop`` is set."""
+
+    async def simulations() -> None:
+        async with httpx.AsyncClient(headers=AUTH, timeout=120) as http:
+            k = 0
+
+            async def one() -> None:
+                nonlocal k
+                while not stop.is_set():
+                    k += 1
+                    mat = {n: v * (1 + 1e-6 * k) for n, v in plan["material"].items()}
+                    await http.post(
+                        f"{base}/api/plans/{plan['id']}/simulate", json={"material": mat}
+                    )
+
+            await asyncio.gather(*(one() for _ in range(n_sims)))
+
+    async def watcher() -> None:
+        async with connect(f"{ws_base}/api/plans/{plan['id']}/watch", compression=None) as ws:
+            while not stop.is_set():
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.5)
+                except TimeoutError:
+                    pass
+
+    async def flooder() -> None:
+        async with connect(
+            f"{ws_base}/api/plans/{flood_plan}/live", compression=None, max_queue=None
+        ) as ws:
+
+            async def drain() -> None:
+                while True:
+                    await ws.recv()
+
+            reading = asyncio.create_task(drain())
+            i = 0
+            while not stop.is_set():
+                await ws.send(flood[i % len(flood)])
+                i += 1
+                await asyncio.sleep(0)
+            reading.cancel()
+
+    async def main() -> None:
+        tasks = [asyncio.create_task(simulations()), asyncio.create_task(flooder())]
+        tasks += [asyncio.create_task(watcher()) for _ in range(n_watchers)]
+        while not stop.is_set():
+            await asyncio.sleep(0.1)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+    asyncio.run(main())
+
+
+async def hostile_run(
+    server: LiveServer,
+    plan: dict[str, Any],
+    samples: Sequence[Sample],
+    *,
+    stop_index: int,
+    lock_s: float,
+) -> dict[str, Any]:
+    """The robot: single samples at 1 kHz until the STOP (plus 0.5 s); its delays."""
+    db_path = str(server.data_dir / "bonedrill.sqlite3")
+    ws = await _open(server, plan["id"])
+    texts = [batch_text(samples[i : i + 1]) for i in range(len(samples))]
+    sent_at = [0.0] * len(texts)
+    rtt_ms: list[float] = []
+    watchdog: list[str] = []
+    errors: list[str] = []
+    stop_ms: float | None = None
+    lag: list[int] = []
+    done = asyncio.Event()
+
+    async def reader() -> None:
+        nonlocal stop_ms
+        k = 0
+        while k < len(texts):
+            a = json.loads(await ws.recv())
+            if a.get("watchdog"):
+                watchdog.append(str(a.get("reason")))
+                continue
+            if "error" in a:
+                errors.append(a["error"])
+            rtt_ms.append((time.perf_counter() - sent_at[k]) * 1e3)
+            lag.append(a.get("n_samples", 0) - a.get("stored_through", -1) - 1)
+            if a.get("stop") and stop_ms is None:
+                stop_ms = rtt_ms[-1]  # the answer to the triggering sample carries the STOP
+                done.set()
+            k += 1
+
+    task = asyncio.create_task(reader())
+    t0 = time.perf_counter() + 0.2
+    lock_at = t0 + max(0.0, stop_index / 1000 - 2.5)
+    locker = threading.Thread(target=_hold_lock, args=(db_path, lock_s, lock_at), daemon=True)
+    locker.start()
+    end = len(texts)
+    for i, text in enumerate(texts):
+        due = t0 + i / 1000
+        delay = due - time.perf_counter()
+        if delay > 0.0005:
+            await asyncio.sleep(delay)
+        if done.is_set() and end == len(texts):
+            end = i + 500  # half a second past the STOP
+        if i >= end:
+            break
+        sent_at[i] = time.perf_counter()
+        await ws.send(text)
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(task, 10)
+    task.cancel()
+    await ws.close()
+    await asyncio.to_thread(locker.join, 30)
+    return {
+        "stop_ms": stop_ms,
+        "rtt_ms": rtt_ms,
+        "watchdog": watchdog,
+        "errors": errors,
+        "max_lag": max(lag) if lag else 0,
+    }
+
+
+def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: Any) -> Result:
+    robot = _new_plan(http, server, scan, stall_timeout_s=0.1)
+    flood_plan = _new_plan(http, server, scan)["id"]
+    samples = plan_stream(plan_simulation(PHANTOM, robot), robot)
+    p_s4 = robot["simulation_summary"]["predicted_switch_mm"]["P_s4"]
+    stop_index = next(i for i, s in enumerate(samples) if (s.depth_mm or 0) > p_s4) + 100
+    flood = [
+        batch_text(
+            [
+                Sample(1e4 + k * 2 + j * 1e-4, s.depth_mm, s.wrench)
+                for j, s in enumerate(samples[:2000])
+            ]
+        )
+        for k in range(200)
+    ]
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    other = ctx.Process(
+        target=_adversaries,
+        args=(
+            server.url(""),
+            server.ws_url("").split("?")[0].rstrip("/"),
+            robot,
+            flood_plan,
+            args.sims,
+            args.watchers,
+            flood,
+            stop,
+        ),
+        daemon=True,
+    )
+    other.start()
+    time.sleep(3.0)  # the adversaries connected and at work
+    runs = []
+    try:
+        for _ in range(args.hostile_runs):
+            runs.append(
+                _run(hostile_run(server, robot, samples, stop_index=stop_index, lock_s=5.0))
+            )
+            time.sleep(0.5)
+    finally:
+        stop.set()
+        other.join(30)
+    stops = [r["stop_ms"] for r in runs]
+    rtt = [v for r in runs for v in r["rtt_ms"]]
+    stalls = sum(len(r["watchdog"]) for r in runs)
+    errors = sum(len(r["errors"]) for r in runs)
+    known = [v for v in stops if v is not None]
+    res = Result(
+        f"(d) hostile: {args.sims} simulations, {args.watchers} watchers, a flood, 5 s DB lock;"
+        f" {len(runs)} runs",
+        {
+            "STOP after trigger ms": ", ".join("none" if v is None else f"{v:.1f}" for v in stops),
+            "rtt p50/p99/max ms": _pcts(rtt),
+            "false stall stops": str(stalls),
+            "errors": str(errors),
+            "storage lag max": f"{max(r['max_lag'] for r in runs)} samples",
+        },
+    )
+    res.ok = len(known) == len(stops) and max(known) <= 20 and _q(rtt, 0.99) <= 10 and stalls == 0
+    return res
 
 
 def _run(coro: Any) -> Any:
@@ -297,18 +528,21 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--window", type=int, default=256, help="(a) messages in flight")
     ap.add_argument("--quick", action="store_true", help="short runs: (b) 5 s, (c) 10 s")
-    ap.add_argument("--only", choices=["a", "b", "c"], action="append", help="run only these")
+    ap.add_argument("--only", choices=["a", "b", "c", "d"], action="append", help="run only these")
+    ap.add_argument("--hostile-runs", type=int, default=10, help="(d) robot runs to the STOP")
+    ap.add_argument("--sims", type=int, default=40, help="(d) concurrent simulate requests")
+    ap.add_argument("--watchers", type=int, default=100, help="(d) watchers of the robot's plan")
     args = ap.parse_args()
     if args.quick:
         args.duration_s = min(args.duration_s, 10.0)
         args.latency_s = min(args.latency_s, 5.0)
-    parts = set(args.only or ["a", "b", "c"])
+    parts = set(args.only or ["a", "b", "c", "d"])
     results: list[Result] = []
     with (
         tempfile.TemporaryDirectory(prefix="bench-live-") as tmp,
         LiveServer(Path(tmp), timing=True) as server,
     ):
-        plan_id, samples, http = _setup(server)
+        plan_id, samples, http, scan = _setup(server)
         if "a" in parts:
             for batch, n in ((100, 100_000), (10, 50_000), (1, 20_000)):
                 stream = _cycled(samples, n)
@@ -360,7 +594,10 @@ def main() -> None:
                 runs = _run(
                     sessions(
                         server,
-                        plan_id,
+                        [
+                            _new_plan(http, server, scan, stop_at=None)["id"]
+                            for _ in range(args.sessions)
+                        ],
                         samples,
                         n=args.sessions,
                         rate_hz=args.rate_hz,
@@ -388,6 +625,15 @@ def main() -> None:
             res.ok = all(s == count for s in stored_c) and errors == 0
             results.append(res)
         http.close()
+    if "d" in parts:  # its own server: the default limits (rate limit 14 kHz, caps)
+        with (
+            tempfile.TemporaryDirectory(prefix="bench-live-d-") as tmp,
+            LiveServer(Path(tmp), settings={"live_rate_hz": 14_000.0}) as server,
+        ):
+            http = httpx.Client(headers=AUTH, timeout=120)
+            scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()
+            results.append(hostile(server, http, scan, args))
+            http.close()
     print(
         f"\nbench_live: uvicorn on 127.0.0.1, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
     )

@@ -29,7 +29,7 @@ from app.api import plans as plans_api
 from app.config import Settings
 from app.db import PlanRow, ScanRow
 from app.errors import validation_detail
-from app.live import RunManager, SamplesRecognized
+from app.live import Busy, RunManager, SamplesRecognized
 from app.planning import SimulationCache
 from app.store import Conflict, NotFound, Store
 from app.viewer.scene import (
@@ -264,7 +264,7 @@ class Planner:
                 fn(event)
             except ValidationError as exc:
                 self._say(f"Invalid parameters: {validation_detail(exc.errors())}")
-            except (DomainError, NotFound, Conflict) as exc:
+            except (DomainError, NotFound, Conflict, Busy) as exc:
                 self._say(str(exc))
             except Exception as exc:  # a callback error must not kill the viewer
                 log.exception("viewer callback failed")

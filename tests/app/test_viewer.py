@@ -435,7 +435,7 @@ def test_demo_run_moves_the_tip_along_the_path(planner, scan):
     planner.set_entry(path["entry_mm"])
     planner.set_target(path["target_mm"])
     planner.simulate()
-    _assign_value(planner.g_demo_speed, 40.0)
+    _assign_value(planner.g_demo_speed, 12.0)  # within the live rate limit (14 kHz)
     run_id = planner.start_demo()
     lr = planner.manager.runs[run_id]
     depths: list[float] = []
