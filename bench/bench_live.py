@@ -361,7 +361,9 @@ def _adversaries(
             reading.cancel()
 
     async def main() -> None:
-        tasks = [asyncio.create_task(simulations()), asyncio.create_task(flooder())]
+        tasks = [asyncio.create_task(simulations())]
+        if flood:
+            tasks.append(asyncio.create_task(flooder()))
         tasks += [asyncio.create_task(watcher()) for _ in range(n_watchers)]
         while not stop.is_set():
             await asyncio.sleep(0.1)
@@ -413,7 +415,8 @@ async def hostile_run(
     t0 = time.perf_counter() + 0.2
     lock_at = t0 + max(0.0, stop_index / 1000 - 2.5)
     locker = threading.Thread(target=_hold_lock, args=(db_path, lock_s, lock_at), daemon=True)
-    locker.start()
+    if lock_s > 0:
+        locker.start()
     end = len(texts)
     for i, text in enumerate(texts):
         due = t0 + i / 1000
@@ -430,7 +433,8 @@ async def hostile_run(
         await asyncio.wait_for(task, 10)
     task.cancel()
     await ws.close()
-    await asyncio.to_thread(locker.join, 30)
+    if lock_s > 0:
+        await asyncio.to_thread(locker.join, 30)
     return {
         "stop_ms": stop_ms,
         "rtt_ms": rtt_ms,
@@ -453,7 +457,7 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
                 for j, s in enumerate(samples[:2000])
             ]
         )
-        for k in range(200)
+        for k in range(0 if args.no_flood else 200)
     ]
     ctx = multiprocessing.get_context("spawn")
     stop = ctx.Event()
@@ -477,7 +481,7 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
     try:
         for _ in range(args.hostile_runs):
             runs.append(
-                _run(hostile_run(server, robot, samples, stop_index=stop_index, lock_s=5.0))
+                _run(hostile_run(server, robot, samples, stop_index=stop_index, lock_s=args.lock_s))
             )
             time.sleep(0.5)
     finally:
@@ -489,8 +493,9 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
     errors = sum(len(r["errors"]) for r in runs)
     known = [v for v in stops if v is not None]
     res = Result(
-        f"(d) hostile: {args.sims} simulations, {args.watchers} watchers, a flood, 5 s DB lock;"
-        f" {len(runs)} runs",
+        f"(d) hostile: {args.sims} simulations, {args.watchers} watchers, "
+        f"{'no flood' if args.no_flood else 'a flood'}, {args.lock_s:g} s DB lock; "
+        f"{len(runs)} runs",
         {
             "STOP after trigger ms": ", ".join("none" if v is None else f"{v:.1f}" for v in stops),
             "rtt p50/p99/max ms": _pcts(rtt),
@@ -532,6 +537,8 @@ def main() -> None:
     ap.add_argument("--hostile-runs", type=int, default=10, help="(d) robot runs to the STOP")
     ap.add_argument("--sims", type=int, default=40, help="(d) concurrent simulate requests")
     ap.add_argument("--watchers", type=int, default=100, help="(d) watchers of the robot's plan")
+    ap.add_argument("--no-flood", action="store_true", help="(d) without the flooding client")
+    ap.add_argument("--lock-s", type=float, default=5.0, help="(d) the DB lock held (s); 0: none")
     args = ap.parse_args()
     if args.quick:
         args.duration_s = min(args.duration_s, 10.0)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import time
 from collections.abc import Callable
 from typing import Any
 
+from anyio import CapacityLimiter, to_thread
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 
@@ -48,7 +50,11 @@ async def live(
         return
     manager: RunManager = ws.app.state.manager
     try:
-        lr = await run_in_threadpool(manager.open_run, plan_id, run_id=run_id, takeover=takeover)
+        # its own few threads: a robot connects even while simulations fill the worker pool
+        lr = await to_thread.run_sync(
+            functools.partial(manager.open_run, plan_id, run_id=run_id, takeover=takeover),
+            limiter=_open_limiter(),
+        )
     except (NotFound, Conflict, Busy, DomainError) as exc:
         # Accepted, then closed: a close before the handshake reaches the client as a bare
         # HTTP 403 (uvicorn), indistinguishable from a bad token; this way code and reason do.
@@ -87,7 +93,7 @@ async def live(
             data = message.get("text")
             if data is None:
                 data = message.get("bytes") or b""
-            await answers.put((arrived, _handle(manager, lr, data, limit)))
+            await answers.put((arrived, await _handle(manager, lr, data, limit)))
     except WebSocketDisconnect:
         pass
     except Exception:
@@ -108,21 +114,35 @@ async def _refuse(ws: WebSocket, code: int, reason: str) -> None:
     await ws.close(code=code, reason=reason.encode()[:120].decode(errors="ignore"))
 
 
-def _handle(
+_OPEN_LIMITER: list[CapacityLimiter] = []
+
+
+def _open_limiter() -> CapacityLimiter:
+    if not _OPEN_LIMITER:
+        _OPEN_LIMITER.append(CapacityLimiter(4))
+    return _OPEN_LIMITER[0]
+
+
+def _rate_limited(lr: LiveRun, limit: RateLimit, n: int | None) -> dict[str, Any]:
+    what = "this message was" if n is None else f"these {n} samples were"
+    return lr.error_answer(
+        f"rate limit: more than {limit.rate_hz:g} samples/s on this session (bursts up to "
+        f"{limit.burst:g}); {what} not recognized",
+        code="rate_limited",
+    )
+
+
+async def _handle(
     manager: RunManager, lr: LiveRun, data: str | bytes, limit: RateLimit
 ) -> dict[str, Any]:
     """Recognize one message now (its samples queued for storage); the answer to send."""
+    if limit.empty():  # the bucket is empty: refused before the costly parse
+        return _rate_limited(lr, limit, None)
     try:
         samples = parse_samples(loads(data))
         if not limit.take(len(samples)):
-            return lr.error_answer(
-                f"rate limit: more than {limit.rate_hz:g} samples/s on this session "
-                f"(bursts up to {limit.burst:g}); these {len(samples)} samples were not "
-                "recognized",
-                code="rate_limited",
-            )
-        _done, answer = manager.submit_samples(lr, samples)
-        return answer
+            return _rate_limited(lr, limit, len(samples))
+        return await manager.submit_message(lr, samples)
     except DomainError as exc:
         return lr.error_answer(str(exc))
 
@@ -145,7 +165,7 @@ async def _send_answers(
 
 
 def _watcher(
-    q: asyncio.Queue[dict[str, Any]], *, plan_id: str | None, run_id: str | None
+    q: asyncio.Queue[str], *, plan_id: str | None, run_id: str | None
 ) -> Callable[[RunEvent], None]:
     """A subscriber putting the watched run's state messages in ``q`` (newest kept)."""
 
@@ -160,7 +180,7 @@ def _watcher(
         if q.full():  # a slow watcher loses old messages, never slows the run
             with contextlib.suppress(asyncio.QueueEmpty):
                 q.get_nowait()
-        q.put_nowait(ev.message)
+        q.put_nowait(ev.text or dumps(ev.message))
 
     return on_event
 
@@ -189,17 +209,17 @@ async def _watch(ws: WebSocket, *, plan_id: str | None = None, run_id: str | Non
     except Exception:
         manager.n_watchers -= 1
         raise
-    q: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=256)
+    q: asyncio.Queue[str] = asyncio.Queue(maxsize=256)
     unsubscribe = manager.events.subscribe(_watcher(q, plan_id=plan_id, run_id=run_id))
     receiver = asyncio.create_task(ws.receive())  # notices the watcher leaving
-    getter: asyncio.Task[dict[str, Any]] | None = None
+    getter: asyncio.Task[str] | None = None
     try:
         await ws.send_text(dumps(manager.hello(plan_id=plan_id, run_id=run_id)))
         while True:
             getter = asyncio.create_task(q.get())
             done, _ = await asyncio.wait({getter, receiver}, return_when=asyncio.FIRST_COMPLETED)
             if getter in done:
-                await ws.send_text(dumps(getter.result()))
+                await ws.send_text(getter.result())
             else:
                 getter.cancel()
             if receiver in done:  # whatever a watcher sends is ignored; it may only leave

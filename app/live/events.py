@@ -27,8 +27,9 @@ class SamplesRecognized:
     """Samples of a run were recognized since the previous tick (one event per run a tick).
 
     ``message`` is the watchers' state message (JSON types: state, depth, thrust, switch
-    positions, stop, ``n_samples``, ``stored_through``, decimated ``trace``); ``current``
-    says whether the run is its plan's connected (watched) run.
+    positions, stop, ``n_samples``, ``stored_through``, decimated ``trace``), ``text`` the
+    same as JSON (encoded once for all watchers); ``current`` says whether the run is its
+    plan's connected (watched) run.
     """
 
     run_id: str
@@ -37,6 +38,7 @@ class SamplesRecognized:
     stored_through: int
     current: bool
     message: dict[str, Any] = field(hash=False, compare=False)
+    text: str = field(default="", compare=False)
 
 
 @dataclass(frozen=True, slots=True)

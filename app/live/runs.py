@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import gc
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -28,17 +29,21 @@ from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from anyio import to_thread
+
 from app import planning, schemas
 from app.db import PlanRow, RunRow, utcnow
 from app.live.events import (
     EventBus,
     RegistrationChanged,
     RunEnded,
+    RunEvent,
     SamplesRecognized,
     StateChanged,
     StopIssued,
     StopOrigin,
 )
+from app.live.messages import dumps
 from app.live.writer import RunWriter, WriteJob
 from app.store import Conflict, Store, new_id
 from services.errors import InvalidSample
@@ -48,6 +53,9 @@ log = logging.getLogger("bonedrill.live")
 
 MAX_IDLE_RUNS = 64
 """Released runs kept in memory (the current run of each plan always is)."""
+
+RECOGNIZE_CHUNK = 250
+"""Samples recognized at once before the event loop is let go (about 3 ms of work)."""
 
 STORAGE_FAILED = "storage failed"
 """The start of the reason of a STOP issued because a commit failed."""
@@ -66,6 +74,12 @@ class LiveLimits:
     max_live_sessions: int = 16
     max_demo_runs: int = 2
     max_watchers: int = 128
+    worker_threads: int = 8
+    """Threads of the default worker pool (sync routes, simulations): each CPU-bound thread
+    competes for the GIL with the event loop, so fewer of them keep the answers quick."""
+    switch_interval_s: float = 0.001
+    """The interpreter's GIL switch interval: how long the event loop may wait for the GIL
+    behind a CPU-bound thread (Python's default is 0.005 s)."""
 
 
 class RateLimit:
@@ -77,11 +91,19 @@ class RateLimit:
         self._tokens = burst
         self._t = time.monotonic()
 
-    def take(self, n: int) -> bool:
-        """Whether ``n`` samples may pass now (and if so, count them)."""
+    def _refill(self) -> None:
         now = time.monotonic()
         self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate_hz)
         self._t = now
+
+    def empty(self) -> bool:
+        """No sample may pass now (a message may be refused before it is parsed)."""
+        self._refill()
+        return self._tokens < 1
+
+    def take(self, n: int) -> bool:
+        """Whether ``n`` samples may pass now (and if so, count them)."""
+        self._refill()
         if n > self._tokens:
             return False
         self._tokens -= n
@@ -300,6 +322,10 @@ class RunManager:
         gc.freeze()
         self._loop = asyncio.get_running_loop()
         self.events.bind(self._loop)
+        # The real-time path shares the interpreter with simulations and uploads in worker
+        # threads: bound them, and let the loop take the GIL back sooner.
+        sys.setswitchinterval(self.limits.switch_interval_s)
+        to_thread.current_default_thread_limiter().total_tokens = self.limits.worker_threads
         self._tasks = [
             asyncio.create_task(self._watchdog(), name="bonedrill-watchdog"),
             asyncio.create_task(self._broadcast(), name="bonedrill-broadcast"),
@@ -533,8 +559,38 @@ class RunManager:
 
     # --- samples -------------------------------------------------------------------------
 
+    def check_order(self, lr: LiveRun, samples: Sequence[Sample]) -> None:
+        """Refuse a message whose times do not increase (nothing of it is recognized)."""
+        last = lr.last_t
+        for i, s in enumerate(samples):
+            if last is not None and not s.t_s > last:
+                raise InvalidSample(
+                    f"sample {i}: t {s.t_s!r} s does not come after the previous sample's "
+                    f"t {last!r} s (time must increase)"
+                )
+            last = s.t_s
+
+    async def submit_message(self, lr: LiveRun, samples: list[Sample]) -> dict[str, Any]:
+        """A message's samples recognized, in chunks of RECOGNIZE_CHUNK with the loop free
+        in between (a 2000-sample message would hold it ~20 ms); the answer to send now.
+
+        The whole message is checked first, so a refused message changes nothing. Chunks of
+        one message may be committed in different transactions; ``stored_through`` says.
+        """
+        self.check_order(lr, samples)
+        n = len(samples)
+        if n <= RECOGNIZE_CHUNK:
+            return self.submit_samples(lr, samples, checked=True)[1]
+        answer: dict[str, Any] = {}
+        for i in range(0, n, RECOGNIZE_CHUNK):
+            if i:
+                await asyncio.sleep(0)
+            _done, answer = self.submit_samples(lr, samples[i : i + RECOGNIZE_CHUNK], checked=True)
+        answer["n_accepted"] = n
+        return answer
+
     def submit_samples(
-        self, lr: LiveRun, samples: list[Sample]
+        self, lr: LiveRun, samples: list[Sample], *, checked: bool = False
     ) -> tuple[asyncio.Future[None], dict[str, Any]]:
         """Feed a message's samples to the run and queue them for storage.
 
@@ -544,14 +600,9 @@ class RunManager:
         on the event loop this runs whole, so the samples of concurrent messages (and the
         watchdog's stop) never interleave.
         """
-        last = lr.last_t
-        for i, s in enumerate(samples):
-            if last is not None and not s.t_s > last:
-                raise InvalidSample(
-                    f"sample {i}: t {s.t_s!r} s does not come after the previous sample's "
-                    f"t {last!r} s (time must increase)"
-                )
-            last = s.t_s
+        if not checked:
+            self.check_order(lr, samples)
+        last = samples[-1].t_s if samples else lr.last_t
         rows: list[tuple[Any, ...]] = []
         transitions: list[dict[str, Any]] = []
         ev: RecognizerEvent | None = None
@@ -775,11 +826,12 @@ class RunManager:
 
     def fan_out(self) -> int:
         """Deliver the queued events and one SamplesRecognized per changed run."""
-        snapshots = []
+        snapshots: list[RunEvent] = []
         for lr in list(self.runs.values()):
             if not lr.dirty:
                 continue
             lr.dirty = False
+            msg = lr.watch_message()
             snapshots.append(
                 SamplesRecognized(
                     lr.id,
@@ -787,7 +839,8 @@ class RunManager:
                     lr.n_samples,
                     lr.stored_through,
                     self.plan_current.get(lr.plan_id) == lr.id,
-                    lr.watch_message(),
+                    msg,
+                    dumps(msg),  # encoded once for every watcher
                 )
             )
         return self.events.deliver(snapshots)

@@ -329,9 +329,11 @@ class RunWriter:
         by_loop: dict[
             asyncio.AbstractEventLoop, list[tuple[asyncio.Future[None], BaseException | None]]
         ] = {}
-        for j, exc in [(j, error) for j in todo] + [(j, skipped) for j in dropped]:
+        outcome: list[tuple[WriteJob, BaseException | None]] = [(j, error) for j in todo]
+        outcome += [(j, skipped) for j in dropped]
+        for j, failure in outcome:
             if j.done is not None:
-                by_loop.setdefault(j.done.get_loop(), []).append((j.done, exc))
+                by_loop.setdefault(j.done.get_loop(), []).append((j.done, failure))
         for loop, outcomes in by_loop.items():
             with contextlib.suppress(RuntimeError):  # that loop has closed meanwhile
                 loop.call_soon_threadsafe(_settle, outcomes)
