@@ -392,6 +392,7 @@ async def hostile_run(
     errors: list[str] = []
     stop_ms: float | None = None
     lag: list[int] = []
+    late_ms = 0.0  # the robot's own lateness (this process starved): a stall it really made
     done = asyncio.Event()
 
     async def reader() -> None:
@@ -428,6 +429,7 @@ async def hostile_run(
         if i >= end:
             break
         sent_at[i] = time.perf_counter()
+        late_ms = max(late_ms, (sent_at[i] - due) * 1e3)
         await ws.send(text)
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(task, 10)
@@ -441,6 +443,7 @@ async def hostile_run(
         "watchdog": watchdog,
         "errors": errors,
         "max_lag": max(lag) if lag else 0,
+        "late_ms": late_ms,
     }
 
 
@@ -502,6 +505,7 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
             "false stall stops": str(stalls),
             "errors": str(errors),
             "storage lag max": f"{max(r['max_lag'] for r in runs)} samples",
+            "robot's own send late max ms": ", ".join(f"{r['late_ms']:.0f}" for r in runs),
         },
     )
     res.ok = len(known) == len(stops) and max(known) <= 20 and _q(rtt, 0.99) <= 10 and stalls == 0
@@ -545,93 +549,97 @@ def main() -> None:
         args.latency_s = min(args.latency_s, 5.0)
     parts = set(args.only or ["a", "b", "c", "d"])
     results: list[Result] = []
-    with (
-        tempfile.TemporaryDirectory(prefix="bench-live-") as tmp,
-        LiveServer(Path(tmp), timing=True) as server,
-    ):
-        plan_id, samples, http, scan = _setup(server)
-        if "a" in parts:
-            for batch, n in ((100, 100_000), (10, 50_000), (1, 20_000)):
+    if parts & {"a", "b", "c"}:
+        with (
+            tempfile.TemporaryDirectory(prefix="bench-live-") as tmp,
+            LiveServer(Path(tmp), timing=True) as server,
+        ):
+            plan_id, samples, http, scan = _setup(server)
+            if "a" in parts:
+                for batch, n in ((100, 100_000), (10, 50_000), (1, 20_000)):
+                    stream = _cycled(samples, n)
+                    with _Cpu(server) as cpu:
+                        r = _run(
+                            throughput(server, plan_id, stream, batch=batch, window=args.window)
+                        )
+                    stored = _stored(http, server, r["run_id"])
+                    res = Result(
+                        f"(a) one session, batches of {batch}"
+                        + (" (pipelined)" if batch == 1 else ""),
+                        {
+                            "samples/s": f"{r['samples_s']:,.0f}",
+                            "messages/s": f"{r['messages_s']:,.0f}",
+                            "stored": f"{stored}/{n}",
+                            "errors": str(r["errors"]),
+                        }
+                        | cpu.figures(-(-n // batch), n),
+                    )
+                    res.ok = stored == n and r["errors"] == 0
+                    if batch == 10:
+                        res.ok = res.ok and r["samples_s"] >= 7000
+                    results.append(res)
+            if "b" in parts:
+                n = int(args.latency_s * args.rate_hz)
                 stream = _cycled(samples, n)
                 with _Cpu(server) as cpu:
-                    r = _run(throughput(server, plan_id, stream, batch=batch, window=args.window))
-                stored = _stored(http, server, r["run_id"])
+                    r = _run(
+                        paced(
+                            server,
+                            plan_id,
+                            stream,
+                            rate_hz=args.rate_hz,
+                            start_at=time.perf_counter() + 0.5,
+                        )
+                    )
+                rtt, srv = r["rtt_ms"], r["server_ms"]
                 res = Result(
-                    f"(a) one session, batches of {batch}" + (" (pipelined)" if batch == 1 else ""),
+                    f"(b) 1 session, {args.rate_hz:.0f} Hz single samples, {args.latency_s:g} s",
                     {
-                        "samples/s": f"{r['samples_s']:,.0f}",
-                        "messages/s": f"{r['messages_s']:,.0f}",
-                        "stored": f"{stored}/{n}",
-                        "errors": str(r["errors"]),
+                        "sent Hz": f"{r['send_rate_hz']:.0f}",
+                        "rtt p50/p99/max ms": _pcts(rtt),
+                        "server p50/p99/max ms": _pcts(srv),
+                        "errors": str(len(r["errors"])),
                     }
-                    | cpu.figures(-(-n // batch), n),
+                    | cpu.figures(n, n),
                 )
-                res.ok = stored == n and r["errors"] == 0
-                if batch == 10:
-                    res.ok = res.ok and r["samples_s"] >= 7000
+                res.ok = bool(srv) and _q(srv, 0.99) <= 2.0 and not r["errors"]
                 results.append(res)
-        if "b" in parts:
-            n = int(args.latency_s * args.rate_hz)
-            stream = _cycled(samples, n)
-            with _Cpu(server) as cpu:
-                r = _run(
-                    paced(
-                        server,
-                        plan_id,
-                        stream,
-                        rate_hz=args.rate_hz,
-                        start_at=time.perf_counter() + 0.5,
+            if "c" in parts:
+                with _Cpu(server) as cpu:
+                    runs = _run(
+                        sessions(
+                            server,
+                            [
+                                _new_plan(http, server, scan, stop_at=None)["id"]
+                                for _ in range(args.sessions)
+                            ],
+                            samples,
+                            n=args.sessions,
+                            rate_hz=args.rate_hz,
+                            duration_s=args.duration_s,
+                        )
                     )
+                count = int(args.duration_s * args.rate_hz)
+                stored_c = [_stored(http, server, r["run_id"]) for r in runs]
+                rtt = [v for r in runs for v in r["rtt_ms"]]
+                srv = [v for r in runs for v in r["server_ms"]]
+                errors = sum(len(r["errors"]) for r in runs)
+                stalls = sum(len(r["watchdog"]) for r in runs)
+                res = Result(
+                    f"(c) {args.sessions} sessions x {args.rate_hz:.0f} Hz, {args.duration_s:g} s",
+                    {
+                        "sent Hz (min)": f"{min(r['send_rate_hz'] for r in runs):.0f}",
+                        "stored": f"{sum(stored_c)}/{count * len(runs)}",
+                        "rtt p50/p99/max ms": _pcts(rtt),
+                        "server p50/p99/max ms": _pcts(srv),
+                        "errors": str(errors),
+                        "stall stops": str(stalls),
+                    }
+                    | cpu.figures(count * len(runs), count * len(runs)),
                 )
-            rtt, srv = r["rtt_ms"], r["server_ms"]
-            res = Result(
-                f"(b) 1 session, {args.rate_hz:.0f} Hz single samples, {args.latency_s:g} s",
-                {
-                    "sent Hz": f"{r['send_rate_hz']:.0f}",
-                    "rtt p50/p99/max ms": _pcts(rtt),
-                    "server p50/p99/max ms": _pcts(srv),
-                    "errors": str(len(r["errors"])),
-                }
-                | cpu.figures(n, n),
-            )
-            res.ok = bool(srv) and _q(srv, 0.99) <= 2.0 and not r["errors"]
-            results.append(res)
-        if "c" in parts:
-            with _Cpu(server) as cpu:
-                runs = _run(
-                    sessions(
-                        server,
-                        [
-                            _new_plan(http, server, scan, stop_at=None)["id"]
-                            for _ in range(args.sessions)
-                        ],
-                        samples,
-                        n=args.sessions,
-                        rate_hz=args.rate_hz,
-                        duration_s=args.duration_s,
-                    )
-                )
-            count = int(args.duration_s * args.rate_hz)
-            stored_c = [_stored(http, server, r["run_id"]) for r in runs]
-            rtt = [v for r in runs for v in r["rtt_ms"]]
-            srv = [v for r in runs for v in r["server_ms"]]
-            errors = sum(len(r["errors"]) for r in runs)
-            stalls = sum(len(r["watchdog"]) for r in runs)
-            res = Result(
-                f"(c) {args.sessions} sessions x {args.rate_hz:.0f} Hz, {args.duration_s:g} s",
-                {
-                    "sent Hz (min)": f"{min(r['send_rate_hz'] for r in runs):.0f}",
-                    "stored": f"{sum(stored_c)}/{count * len(runs)}",
-                    "rtt p50/p99/max ms": _pcts(rtt),
-                    "server p50/p99/max ms": _pcts(srv),
-                    "errors": str(errors),
-                    "stall stops": str(stalls),
-                }
-                | cpu.figures(count * len(runs), count * len(runs)),
-            )
-            res.ok = all(s == count for s in stored_c) and errors == 0
-            results.append(res)
-        http.close()
+                res.ok = all(s == count for s in stored_c) and errors == 0
+                results.append(res)
+            http.close()
     if "d" in parts:  # its own server: the default limits (rate limit 14 kHz, caps)
         with (
             tempfile.TemporaryDirectory(prefix="bench-live-d-") as tmp,

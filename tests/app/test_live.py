@@ -119,11 +119,17 @@ def plan(client: TestClient, phantom_scan: dict[str, Any]) -> dict[str, Any]:
     return make_plan(client, phantom_scan, stall_timeout_s=2.0)
 
 
+STALL_S = 0.5
+"""The watchdog tests' stall timeout: 5x the default 0.1 s, so that a loaded 2-core machine
+pausing the test client while it streams does not fake a stall (the timing itself is measured
+on a real uvicorn in test_stream_faults.py, marked slow)."""
+
+
 @pytest.fixture(scope="module")
 def stall_plan(client: TestClient, phantom_scan: dict[str, Any]) -> dict[str, Any]:
-    """The default plan: stall timeout 0.1 s."""
-    p = make_plan(client, phantom_scan)
-    assert p["recognition"]["stall_timeout_s"] == 0.1
+    """The default plan with a stall timeout of STALL_S."""
+    p = make_plan(client, phantom_scan, stall_timeout_s=STALL_S)
+    assert p["recognition"]["stall_timeout_s"] == STALL_S
     return p
 
 
@@ -431,8 +437,8 @@ def test_the_stall_watchdog_stops_a_silent_drilling_run(client, stall_plan, samp
         answers = stream(ws, samples[:into_cortex], batch=100)
         assert answers[-1]["state"] == 2
         assert not answers[-1]["stop"]
-        time.sleep(0.3)  # the real clock: stall timeout 0.1 s, watchdog period 0.01 s
-        stop = receive(ws, timeout_s=2.0)
+        time.sleep(STALL_S + 0.2)  # the real clock: watchdog period 0.01 s
+        stop = receive(ws, timeout_s=5.0)
         assert stop["stop"] is True
         assert stop.get("watchdog") is True
         assert "stalled" in stop["reason"]
@@ -448,7 +454,7 @@ def test_the_stall_watchdog_stops_a_silent_drilling_run(client, stall_plan, samp
 def test_no_stall_stop_in_air(client, stall_plan, samples):
     with live(client, stall_plan["id"]) as ws:
         stream(ws, samples[:500], batch=100)
-        time.sleep(0.25)
+        time.sleep(STALL_S + 0.25)  # silent longer than the timeout, but not drilling
         a = stream(ws, samples[500:510], batch=10)[0]  # the next message is its answer
     assert a["state"] == 1
     assert a["stop"] is False

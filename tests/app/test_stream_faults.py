@@ -411,6 +411,7 @@ def _drilling_forever(samples: Sequence[Sample], drilling: int) -> Iterator[str]
         k += BATCH
 
 
+@pytest.mark.slow  # wall-clock bounds (p99, stall STOP delay): not for a loaded machine
 def test_a_client_that_stops_reading_blocks_no_other_session(
     server: LiveServer,
     http: httpx.Client,
@@ -551,6 +552,7 @@ def test_an_abrupt_disconnect_mid_run_and_a_reconnect_lose_nothing(
 # --- a stalled stream --------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # wall-clock bounds (STOP <= timeout + 100 ms): not for a loaded machine
 def test_a_stalled_stream_stops_within_100_ms_of_the_deadline(
     server: LiveServer, http: httpx.Client, strict: dict[str, Any], samples: list[Sample]
 ) -> None:
