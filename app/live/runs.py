@@ -530,7 +530,7 @@ class RunManager:
         lr.connected = False
         lr.notify = None
         lr.dirty = True
-        if was or lr.task is not None:
+        if was or lr.task is not None or lr.evicted is not None:
             self.events.publish(
                 RunEnded(lr.id, lr.plan_id, lr.n_samples, lr.stored_through, lr.stopped, lr.reason)
             )

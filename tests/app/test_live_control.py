@@ -386,3 +386,26 @@ def test_start_up_quarantines_scan_folders_without_a_row(tmp_path, caplog):
     assert any(
         "moved to" in r.getMessage() and orphan.name in r.getMessage() for r in caplog.records
     )
+
+
+def test_a_large_message_is_recognized_in_chunks_and_answered_as_one(app_client, plan, samples):
+    """2000 samples are recognized 250 at a time (the loop free between): one answer, the
+    same state as in small messages, every sample stored in order."""
+    from app.live.runs import RECOGNIZE_CHUNK
+
+    assert RECOGNIZE_CHUNK < 2000
+    c = app_client
+    part = samples[:6000]
+    with live(c, plan["id"]) as ws:
+        big = stream(ws, part, batch=2000)
+    with live(c, plan["id"]) as ws:
+        small = stream(ws, part, batch=100)
+
+    def same(a: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in a.items() if k not in ("run_id", "stored_through", "n_accepted")}
+
+    assert [a["n_accepted"] for a in big] == [2000] * 3
+    assert [same(a) for a in big] == [same(small[k]) for k in (19, 39, 59)]
+    assert big[-1]["state"] == 2  # the run went into cortex 1 within the chunks
+    run = c.get(f"/api/runs/{big[0]['run_id']}").json()
+    assert run["samples"]["t_s"] == [s.t_s for s in part]
