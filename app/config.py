@@ -51,6 +51,20 @@ class Settings(BaseSettings):
     max_watchers: int = Field(
         default=128, ge=0, le=100_000, description="Watch websockets connected at once."
     )
+    worker_threads: int = Field(
+        default=2,
+        ge=1,
+        le=256,
+        description="Worker threads of sync routes (simulations): each competes with the live "
+        "event loop for the GIL.",
+    )
+    gil_switch_interval_s: float = Field(
+        default=0.0005,
+        gt=0,
+        le=0.1,
+        description="Python's GIL switch interval: the live loop's longest wait behind a "
+        "CPU-bound thread.",
+    )
 
     @property
     def sqlalchemy_url(self) -> str:

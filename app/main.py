@@ -159,6 +159,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 max_live_sessions=settings.max_live_sessions,
                 max_demo_runs=settings.max_demo_runs,
                 max_watchers=settings.max_watchers,
+                worker_threads=settings.worker_threads,
+                switch_interval_s=settings.gil_switch_interval_s,
             ),
         )
         app.state.store, app.state.sims, app.state.manager = store, sims, manager

@@ -543,6 +543,9 @@ def main() -> None:
     ap.add_argument("--watchers", type=int, default=100, help="(d) watchers of the robot's plan")
     ap.add_argument("--no-flood", action="store_true", help="(d) without the flooding client")
     ap.add_argument("--lock-s", type=float, default=5.0, help="(d) the DB lock held (s); 0: none")
+    ap.add_argument(
+        "--worker-threads", type=int, default=None, help="(d) the server's worker threads"
+    )
     args = ap.parse_args()
     if args.quick:
         args.duration_s = min(args.duration_s, 10.0)
@@ -643,7 +646,11 @@ def main() -> None:
     if "d" in parts:  # its own server: the default limits (rate limit 14 kHz, caps)
         with (
             tempfile.TemporaryDirectory(prefix="bench-live-d-") as tmp,
-            LiveServer(Path(tmp), settings={"live_rate_hz": 14_000.0}) as server,
+            LiveServer(
+                Path(tmp),
+                settings={"live_rate_hz": 14_000.0}
+                | ({} if args.worker_threads is None else {"worker_threads": args.worker_threads}),
+            ) as server,
         ):
             http = httpx.Client(headers=AUTH, timeout=120)
             scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()

@@ -74,10 +74,10 @@ class LiveLimits:
     max_live_sessions: int = 16
     max_demo_runs: int = 2
     max_watchers: int = 128
-    worker_threads: int = 8
+    worker_threads: int = 2
     """Threads of the default worker pool (sync routes, simulations): each CPU-bound thread
     competes for the GIL with the event loop, so fewer of them keep the answers quick."""
-    switch_interval_s: float = 0.001
+    switch_interval_s: float = 0.0005
     """The interpreter's GIL switch interval: how long the event loop may wait for the GIL
     behind a CPU-bound thread (Python's default is 0.005 s)."""
 
