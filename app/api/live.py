@@ -211,31 +211,27 @@ async def _watch(ws: WebSocket, *, plan_id: str | None = None, run_id: str | Non
         raise
     q: asyncio.Queue[str] = asyncio.Queue(maxsize=256)
     unsubscribe = manager.events.subscribe(_watcher(q, plan_id=plan_id, run_id=run_id))
-    receiver = asyncio.create_task(ws.receive())  # notices the watcher leaving
-    getter: asyncio.Task[str] | None = None
+
+    async def pump() -> None:  # one task per watcher, no task per message
+        with contextlib.suppress(Exception):
+            await ws.send_text(dumps(manager.hello(plan_id=plan_id, run_id=run_id)))
+            while True:
+                await ws.send_text(await q.get())
+
+    pumper = asyncio.create_task(pump())
     try:
-        await ws.send_text(dumps(manager.hello(plan_id=plan_id, run_id=run_id)))
-        while True:
-            getter = asyncio.create_task(q.get())
-            done, _ = await asyncio.wait({getter, receiver}, return_when=asyncio.FIRST_COMPLETED)
-            if getter in done:
-                await ws.send_text(getter.result())
-            else:
-                getter.cancel()
-            if receiver in done:  # whatever a watcher sends is ignored; it may only leave
-                if receiver.exception() is not None:
-                    break
-                if receiver.result()["type"] == "websocket.disconnect":
-                    break
-                receiver = asyncio.create_task(ws.receive())
+        while True:  # whatever a watcher sends is ignored; it may only leave
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect" or pumper.done():
+                break
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
         unsubscribe()
         manager.n_watchers -= 1
-        for task in (receiver, getter):
-            if task is not None:
-                task.cancel()
+        pumper.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await pumper
 
 
 @router.websocket("/api/plans/{plan_id}/watch")
