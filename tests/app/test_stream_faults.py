@@ -27,8 +27,8 @@ import pytest
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
-from app.live.messages import MAX_MESSAGE_BYTES
 from app.live import MAX_BATCH
+from app.live.messages import MAX_MESSAGE_BYTES
 from services.recognizer import Sample
 from tests.app.uvicorn_server import (
     AUTH,
