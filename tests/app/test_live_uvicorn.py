@@ -178,13 +178,19 @@ def test_a_server_restart_resumes_the_run_from_the_database(
     first = stream(url, samples[:split])
     run_id = first[0]["run_id"]
     assert first[-1]["state"] == 2
-    server.stop(kill=how == "killed")  # killed: what was answered was committed (WAL)
+    acked = first[-1]["stored_through"] + 1  # answers go first; storage is acked apart
+    server.stop(kill=how == "killed")  # killed: what was acknowledged stored is (WAL)
     server.start()
     r = http.get(server.url(f"/api/runs/{run_id}"), params={"samples": "false"})
-    assert r.json()["n_samples"] == split
+    n = r.json()["n_samples"]
+    if how == "stopped":  # a graceful stop commits everything recognized
+        assert n == split
+    assert acked <= n <= split
+    assert n % BATCH == 0  # whole messages
+    # the robot goes on from the highest stored sample + 1
     resumed = server.ws_url(f"/api/plans/{plan['id']}/live", run_id=run_id)
-    rest = stream(resumed, samples[split:])
-    assert without_run(first + rest) == without_run(unbroken)
+    rest = stream(resumed, samples[n:])
+    assert without_run(first[: n // BATCH] + rest) == without_run(unbroken)
     run = stored_run(server, http, run_id)
     assert_stored_exactly(run, samples)
     assert run["switch_positions"] == unbroken[-1]["switch_positions"]
