@@ -21,7 +21,7 @@ from app import __version__, errors, schemas
 from app.api import interop, live, plans, registration, runs, scans, slices
 from app.config import Settings
 from app.deps import require_token
-from app.live import RunManager, RunWriter
+from app.live import LiveLimits, RunManager, RunWriter
 from app.openapi import add_body_schemas
 from app.plans import Plans, SimulationCache
 from app.store import Store
@@ -238,10 +238,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sims = SimulationCache(spacing_of=lambda sid: store.scan(sid).meta.get("spacing_mm"))
         writer = RunWriter(store)
         manager = RunManager(
-            store, writer, sims, watch_hz=settings.watch_hz, stall_check_s=settings.stall_check_s
+            store,
+            writer,
+            sims,
+            watch_hz=settings.watch_hz,
+            stall_check_s=settings.stall_check_s,
+            limits=LiveLimits(
+                rate_hz=settings.live_rate_hz,
+                max_live_sessions=settings.max_live_sessions,
+                max_demo_runs=settings.max_demo_runs,
+                max_watchers=settings.max_watchers,
+                worker_threads=settings.worker_threads,
+                switch_interval_s=settings.gil_switch_interval_s,
+            ),
         )
         app.state.store, app.state.sims, app.state.manager = store, sims, manager
-        app.state.plans = Plans(store, sims)
+        app.state.plans = manager.plans
+        # a run of a plan whose armed stop cannot work never opens (live and demo: 409)
+        manager.refusals.append(manager.plans.stop_refusal)
         if settings.demo:
             await run_in_threadpool(seed_demo, app.state.plans)
         manager.start()
@@ -259,7 +273,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             from app.bridges.igtl import start_publisher
 
             igtl = await start_publisher(manager, host=settings.igtl_host, port=settings.igtl_port)
-        app.state.igtl = igtl  # a new registration drops its cached plan frame
         try:
             yield
         finally:

@@ -430,6 +430,14 @@ class Plans:
         if not verdict["stop_feasible"]:
             raise StopNotFeasible(plan.id, verdict["reasons"])
 
+    def stop_refusal(self, row: PlanRow) -> str | None:
+        """Why a run of the plan may not open (its armed stop cannot work), or None."""
+        try:
+            self.require_stop_feasible(self.of_row(row))
+        except StopNotFeasible as exc:
+            return str(exc)
+        return None
+
     def recognizer_for(self, plan: Plan) -> recognizer.Recognizer:
         """A fresh recognizer armed with the plan's thresholds (Conflict when it has none)."""
         result = self.simulate(plan)

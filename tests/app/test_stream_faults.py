@@ -27,8 +27,8 @@ import pytest
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
-from app.api.live import MAX_MESSAGE_BYTES
 from app.live import MAX_BATCH
+from app.live.messages import MAX_MESSAGE_BYTES
 from services.recognizer import Sample
 from tests.app.uvicorn_server import (
     AUTH,
@@ -157,7 +157,8 @@ def _assert_stored_exactly(run: dict[str, Any], samples: Sequence[Sample]) -> No
 
 
 def _without_run(answers: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in a.items() if k != "run_id"} for a in answers]
+    """Answers without what differs between runs and timings (run id, storage progress)."""
+    return [{k: v for k, v in a.items() if k not in ("run_id", "stored_through")} for a in answers]
 
 
 # --- malformed messages ------------------------------------------------------------------------
@@ -410,14 +411,20 @@ def _drilling_forever(samples: Sequence[Sample], drilling: int) -> Iterator[str]
         k += BATCH
 
 
+@pytest.mark.slow  # wall-clock bounds (p99, stall STOP delay): not for a loaded machine
 def test_a_client_that_stops_reading_blocks_no_other_session(
-    server: LiveServer, http: httpx.Client, strict: dict[str, Any], samples: list[Sample]
+    server: LiveServer,
+    http: httpx.Client,
+    scan: dict[str, Any],
+    strict: dict[str, Any],
+    samples: list[Sample],
 ) -> None:
     """A drills and streams on without ever reading its answers, until the server stops taking
     its messages (its answers back up to the socket); then A's stream has stalled, and the
     watchdog must stop A's run although it cannot tell A. Meanwhile B drills at 1 kHz and then
     stalls: B's answers stay quick, B's stall STOP comes on time, memory stays bounded."""
     drilling = next(i for i, s in enumerate(samples) if (s.depth_mm or 0) > 2.0)
+    other = _plan(server, http, scan)  # B drills another plan: one connected run per plan
 
     async def run() -> tuple[int, list[float], float, float, dict[str, Any], float, str]:
         rss0 = _rss_mb(server)
@@ -443,7 +450,7 @@ def test_a_client_that_stops_reading_blocks_no_other_session(
             await asyncio.sleep(1.0)
         runs = http.get(server.url(f"/api/plans/{strict['id']}/runs")).json()
         hog_run = next(r for r in runs if r["id"] not in runs_before)
-        async with _ws(server.ws_url(f"/api/plans/{strict['id']}/live")) as ws:
+        async with _ws(server.ws_url(f"/api/plans/{other['id']}/live")) as ws:
             await _send_all(ws, samples[:drilling])
             lat = []
             t_start = time.perf_counter()
@@ -545,6 +552,7 @@ def test_an_abrupt_disconnect_mid_run_and_a_reconnect_lose_nothing(
 # --- a stalled stream --------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # wall-clock bounds (STOP <= timeout + 100 ms): not for a loaded machine
 def test_a_stalled_stream_stops_within_100_ms_of_the_deadline(
     server: LiveServer, http: httpx.Client, strict: dict[str, Any], samples: list[Sample]
 ) -> None:
