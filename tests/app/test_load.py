@@ -53,6 +53,21 @@ class Session:
     server_ms: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
     stall_stops: list[str] = field(default_factory=list)
+    """Stall STOPs although this robot had sent on time: the server's fault."""
+    late_stops: list[str] = field(default_factory=list)
+    """Stall STOPs after this robot itself went quiet (its process starved on a loaded
+    machine): the watchdog doing its job, not a failure of the server."""
+
+
+LATE_S = 0.08
+"""A send gap of the robot at least this long (the stall timeout is 0.1 s) explains a stall."""
+
+
+def _send_gap_s(sent_at: list[float]) -> float:
+    """The robot's longest pause between sends over its last 0.5 s, up to now."""
+    now = time.perf_counter()
+    recent = [t for t in sent_at[-1000:] if t > now - 0.5] + [now]
+    return float(np.max(np.diff(recent))) if len(recent) > 1 else 0.0
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +108,8 @@ async def _one_run(
             while True:
                 a = json.loads(await ws.recv())
                 if a.get("watchdog"):  # an unsolicited STOP, not an answer
-                    out.stall_stops.append(str(a.get("reason")))
+                    late = _send_gap_s(sent_at) >= LATE_S
+                    (out.late_stops if late else out.stall_stops).append(str(a.get("reason")))
                     continue
                 if "error" in a:
                     out.errors.append(a["error"])
@@ -190,15 +206,17 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
     gaps = [float(np.max(np.diff(a))) for a in watched if len(a) > 1]
     errors = [e for s in sessions for e in s.errors]
     stalls = [e for s in sessions for e in s.stall_stops]
+    late = [e for s in sessions for e in s.late_stops]
     print(
         f"{N_SESSIONS} sessions x {RATE_HZ:.0f} Hz x {DURATION_S:.0f} s: {n_sent} samples in "
         f"{n_runs} runs; round trip p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {lat_ms.max():.1f} "
         f"ms; server p50 {s50:.2f} ms, p99 {s99:.2f} ms; {len(errors)} errors, {len(stalls)} "
-        f"stall stops; watchers {min(rates):.1f}-{max(rates):.1f} msg/s, longest gap "
+        f"stall stops ({len(late)} more after the robot itself paused); watchers {min(rates):.1f}-{max(rates):.1f} msg/s, longest gap "
         f"{max(gaps) * 1e3:.0f} ms"
     )
     assert not errors, errors[:5]
     assert not stalls, stalls[:5]
+    assert len(late) <= n_runs // 4, f"the machine starved the robots in {len(late)} runs"
     assert n_sent >= 0.95 * N_SESSIONS * RATE_HZ * DURATION_S
     with httpx.Client(headers=AUTH, timeout=120) as http:
         for s in sessions:

@@ -119,7 +119,15 @@ def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_
             lambda: np.linalg.norm(np.array(client.camera.position) - before) > 1.0,
             what="the camera moves to the other side",
         )
-        time.sleep(1.0)  # let a frame render from there
+        # the camera glides there: wait until it has stood still for a while (a click during
+        # the move casts its ray from wherever the camera is, on a loaded machine half-way)
+        still_since, last = time.monotonic(), np.array(client.camera.position)
+        deadline = still_since + 30.0
+        while time.monotonic() - still_since < 1.0 and time.monotonic() < deadline:
+            time.sleep(0.1)
+            now = np.array(client.camera.position)
+            if np.linalg.norm(now - last) > 1e-3:
+                still_since, last = time.monotonic(), now
         page.mouse.click(cx + 40, cy + 25)
         _wait(lambda: planner.target is not None, what="the second click sets the target")
         page.get_by_text("Target picked at").first.wait_for()
