@@ -211,7 +211,8 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
         f"{N_SESSIONS} sessions x {RATE_HZ:.0f} Hz x {DURATION_S:.0f} s: {n_sent} samples in "
         f"{n_runs} runs; round trip p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {lat_ms.max():.1f} "
         f"ms; server p50 {s50:.2f} ms, p99 {s99:.2f} ms; {len(errors)} errors, {len(stalls)} "
-        f"stall stops ({len(late)} more after the robot itself paused); watchers {min(rates):.1f}-{max(rates):.1f} msg/s, longest gap "
+        f"stall stops ({len(late)} more after the robot itself paused); watchers "
+        f"{min(rates):.1f}-{max(rates):.1f} msg/s, longest gap "
         f"{max(gaps) * 1e3:.0f} ms"
     )
     assert not errors, errors[:5]
