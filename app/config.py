@@ -44,6 +44,9 @@ class Settings(BaseSettings):
         description="FRE above which a registration is not stored on a plan unless accepted.",
     )
     stall_check_s: float = Field(default=0.01, gt=0, description="Watchdog period of live runs.")
+    show_patient_name: bool = Field(
+        default=False, description="Show a DICOM scan's patient name in answers and on the page."
+    )
 
     @property
     def sqlalchemy_url(self) -> str:

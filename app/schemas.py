@@ -9,7 +9,7 @@ from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services import force, identify, phantom, recognizer
 from services.geometry import Drill
@@ -114,6 +114,39 @@ class ScanOut(BaseModel):
     warnings: list[str] = Field(
         default_factory=list, description="what was read but may surprise (plain sentences)"
     )
+    study: StudyOut | None = Field(
+        default=None, description="DICOM scans: what the series says of its study"
+    )
+
+
+class StudyOut(BaseModel):
+    """A DICOM scan's study information, read at upload."""
+
+    modality: str | None = None
+    series_description: str | None = None
+    study_date: str | None = Field(default=None, description="YYYY-MM-DD")
+    laterality: str | None = Field(default=None, description="R, L, B (both) or U (unpaired)")
+    body_part: str | None = None
+    patient_name: str | None = Field(
+        default=None,
+        description="only when the server's BONEDRILL_SHOW_PATIENT_NAME allows it; else null",
+    )
+
+
+class RenameIn(BaseModel):
+    """A new display name for a scan or a plan."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=255, description="shown in lists; not empty")
+
+    @field_validator("name")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        v = v.strip()
+        if not v:
+            raise ValueError("name must not be empty or only spaces")
+        return v
 
 
 _PH = phantom.PhantomSpec()

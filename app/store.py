@@ -39,6 +39,7 @@ from app.db import (
 from services import phantom, scan, slices
 from services.errors import DomainError
 from services.path import CloudIndex
+from services.scan.dicom import read_study_info
 
 
 class NotFound(LookupError):
@@ -84,6 +85,12 @@ def cloud_meta(cloud: scan.PointCloud, volume: scan.Volume | None) -> dict[str, 
         "point_volume_mm3": cloud.point_volume_mm3,
         "warnings": [] if volume is None else list(volume.warnings),
     }
+
+
+def _study_meta(upload: Path) -> dict[str, Any]:
+    """``{"study": {...}}`` for a DICOM upload (modality, series, date, laterality), else {}."""
+    info = read_study_info(upload)
+    return {} if info is None else {"study": info.as_dict()}
 
 
 class Store:
@@ -161,7 +168,7 @@ class Store:
                 kind=kind,
                 original_filename=filename,
                 sha256=_sha256(upload),
-                extra={},
+                extra=_study_meta(upload) if kind == "volume" else {},
             )
         finally:
             shutil.rmtree(staging, ignore_errors=True)
@@ -299,6 +306,74 @@ class Store:
         with self.sessions() as s:
             return list(s.scalars(select(ScanRow).order_by(ScanRow.created_at, ScanRow.id)))
 
+    def scans_with_sha256(self, sha256: str) -> list[ScanRow]:
+        """The scans whose file (or phantom volume) has this checksum, oldest first."""
+        q = select(ScanRow).where(ScanRow.sha256 == sha256)
+        with self.sessions() as s:
+            return list(s.scalars(q.order_by(ScanRow.created_at, ScanRow.id)))
+
+    def scan_for_import(self, doc_scan: dict[str, Any], doc_scan_id: str) -> ScanRow:
+        """The scan here that a plan document refers to, found by its checksum.
+
+        Ids differ between installations; the checksum of the scan's file does not. The scan
+        with the document's id is preferred when it has that checksum, else the oldest one
+        that has it. Conflict, naming the document's scan, when none does.
+        """
+        sha = doc_scan.get("sha256")
+        if not isinstance(sha, str) or not re.fullmatch(r"[0-9a-f]{64}", sha):
+            raise Conflict(
+                "the document's scan has no sha256 checksum (64 hex digits): the scan it was "
+                "planned on cannot be found"
+            )
+        matches = self.scans_with_sha256(sha)
+        if not matches:
+            name = str(doc_scan.get("name") or doc_scan_id)[:120]
+            raise Conflict(
+                f"the plan's scan {name!r} (sha256 {sha[:12]}...) is not stored here: upload "
+                "that scan first, then import the plan again"
+            )
+        return next((m for m in matches if m.id == doc_scan_id), matches[0])
+
+    def rename_scan(self, scan_id: str, name: str) -> ScanRow:
+        with self.session() as s:
+            row = s.get(ScanRow, scan_id)
+            if row is None:
+                raise NotFound(f"no scan with id {scan_id!r}")
+            row.name = name
+        return row
+
+    def delete_scan(self, scan_id: str, *, cascade: bool = False) -> list[str]:
+        """Remove a scan: its row (with its plans and their runs when ``cascade``), then its folder.
+
+        Returns the ids of the plans removed with it. A scan that has plans is refused
+        (Conflict naming how many) unless ``cascade``. The rows go in one transaction; the
+        folder is moved into the staging area only after that commit and then removed, so a
+        failure at any step leaves either everything or a folder without a row, which the
+        next start clears away (as for a half-made upload), never a row without its files.
+        """
+        with self.session() as s:
+            if s.get(ScanRow, scan_id) is None:
+                raise NotFound(f"no scan with id {scan_id!r}")
+            plan_ids = list(s.scalars(select(PlanRow.id).where(PlanRow.scan_id == scan_id)))
+            if plan_ids and not cascade:
+                raise Conflict(
+                    f"scan {scan_id!r} has {len(plan_ids)} plan(s): delete them first, or "
+                    "send ?cascade=true to delete the scan with its plans and their runs"
+                )
+            _delete_plans(s, plan_ids)
+            s.execute(delete(ScanRow).where(ScanRow.id == scan_id))
+        with self._lock:
+            self._indexes.pop(scan_id, None)
+        folder = self.scans_dir / scan_id
+        if folder.exists():
+            trash = self.tmp_dir / f"deleted-{scan_id}"
+            try:
+                folder.rename(trash)
+            except OSError:  # left for the next start's sweep: it has no row any more
+                return plan_ids
+            shutil.rmtree(trash, ignore_errors=True)
+        return plan_ids
+
     def _remember(self, scan_id: str, index: CloudIndex) -> None:
         with self._lock:
             self._indexes[scan_id] = index
@@ -335,12 +410,24 @@ class Store:
     def plan(self, plan_id: str) -> PlanRow:
         return self._get(PlanRow, plan_id, "plan")
 
+    def find_plan(self, plan_id: str) -> PlanRow | None:
+        """The plan with this id, or None."""
+        with self.sessions() as s:
+            return s.get(PlanRow, plan_id)
+
     def plans(self, scan_id: str | None = None) -> list[PlanRow]:
         q = select(PlanRow).order_by(PlanRow.created_at, PlanRow.id)
         if scan_id is not None:
             q = q.where(PlanRow.scan_id == scan_id)
         with self.sessions() as s:
             return list(s.scalars(q))
+
+    def delete_plan(self, plan_id: str) -> None:
+        """Remove a plan with its runs, their samples and transitions, in one transaction."""
+        with self.session() as s:
+            if s.get(PlanRow, plan_id) is None:
+                raise NotFound(f"no plan with id {plan_id!r}")
+            _delete_plans(s, [plan_id])
 
     def update_plan(self, plan_id: str, **fields: Any) -> PlanRow:
         with self.session() as s:
@@ -386,6 +473,17 @@ class Store:
             s.execute(delete(SampleRow).where(SampleRow.run_id == run_id))
             s.execute(delete(TransitionRow).where(TransitionRow.run_id == run_id))
             s.execute(delete(RunRow).where(RunRow.id == run_id))
+
+
+def _delete_plans(s: Session, plan_ids: list[str]) -> None:
+    """Delete plans and everything that refers to them, children first (foreign keys)."""
+    if not plan_ids:
+        return
+    run_ids = select(RunRow.id).where(RunRow.plan_id.in_(plan_ids))
+    s.execute(delete(SampleRow).where(SampleRow.run_id.in_(run_ids)))
+    s.execute(delete(TransitionRow).where(TransitionRow.run_id.in_(run_ids)))
+    s.execute(delete(RunRow).where(RunRow.plan_id.in_(plan_ids)))
+    s.execute(delete(PlanRow).where(PlanRow.id.in_(plan_ids)))
 
 
 __all__ = ["Conflict", "DomainError", "NotFound", "Store", "new_id", "safe_filename"]

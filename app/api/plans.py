@@ -11,8 +11,9 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app import planning, plots, schemas
+from app.api.scans import live_runs
 from app.db import PlanRow, utcnow
-from app.deps import SimsDep, StoreDep
+from app.deps import ManagerDep, SimsDep, StoreDep
 from app.errors import validation_detail
 from app.http import content_disposition
 from app.store import Conflict, Store, new_id
@@ -232,20 +233,29 @@ def export_plan(plan_id: str, store: StoreDep) -> Response:
     )
 
 
-@router.post("/import", status_code=status.HTTP_201_CREATED)
-def import_plan(doc: schemas.ImportDoc, store: StoreDep, sims: SimsDep) -> schemas.PlanOut:
-    """Store a plan from its exported document (same id; it exports again identically)."""
+@router.post(
+    "/import",
+    status_code=status.HTTP_201_CREATED,
+    responses={200: {"description": "the same plan is stored already: the stored plan"}},
+)
+def import_plan(
+    doc: schemas.ImportDoc, store: StoreDep, sims: SimsDep, response: Response
+) -> schemas.PlanOut:
+    """Store a plan from its exported document, on any installation holding its scan.
+
+    The scan is found by its checksum, whatever its id here. A plan whose id is taken gets a
+    copy under a new id (201), unless it is the same plan (200, nothing stored).
+    """
     p = doc.plan
-    scan = store.scan(p.scan_id)
-    if scan.sha256 != doc.scan.get("sha256"):
-        raise Conflict(
-            f"scan {p.scan_id!r} here has checksum {scan.sha256[:12]}..., the document's scan "
-            f"{str(doc.scan.get('sha256'))[:12]}...: not the same scan"
-        )
+    scan = store.scan_for_import(doc.scan, p.scan_id)
     params = schemas.PlanParams.model_validate(
         p.model_dump(include=set(schemas.PlanParams.model_fields))
     )
-    result = sims.get(store.index(p.scan_id), p.scan_id, params)
+    existing = store.find_plan(p.id)
+    if existing is not None and same_plan(existing, scan.id, p, params):
+        response.status_code = status.HTTP_200_OK
+        return plan_out(existing)
+    result = sims.get(store.index(scan.id), scan.id, params)
     if p.bone_T_image is not None:  # issue 17: rigid, bounded, and agreeing with its fiducials
         reg = p.registration or {}
         paired = reg.get("method", "paired-point") == "paired-point"
@@ -256,13 +266,43 @@ def import_plan(doc: schemas.ImportDoc, store: StoreDep, sims: SimsDep) -> schem
             points_image=np.array([params.entry_mm, params.target_mm]),
         )
     row = PlanRow(
-        id=p.id,
-        scan_id=p.scan_id,
+        id=p.id if existing is None else new_id(),
+        scan_id=scan.id,
         name=p.name,
-        created_at=p.created_at,
+        created_at=p.created_at if existing is None else utcnow(),
         params=params.model_dump(),
         bone_T_image=p.bone_T_image,
         registration=p.registration,
         simulation=planning.summary_of(result),
     )
     return plan_out(store.add_plan(row))
+
+
+def same_plan(
+    row: PlanRow, scan_id: str, doc_plan: schemas.PlanOut, params: schemas.PlanParams
+) -> bool:
+    """Whether a stored plan is the document's plan: same scan, name, parameters and frame."""
+    return (
+        row.scan_id == scan_id
+        and row.name == doc_plan.name
+        and schemas.PlanParams.model_validate(row.params) == params
+        and row.bone_T_image == doc_plan.bone_T_image
+        and (row.registration or None) == (doc_plan.registration or None)
+    )
+
+
+@router.patch("/{plan_id}")
+def rename_plan(plan_id: str, body: schemas.RenameIn, store: StoreDep) -> schemas.PlanOut:
+    """Rename a plan (its display name; the path, parameters and runs stay)."""
+    return plan_out(store.update_plan(plan_id, name=body.name))
+
+
+@router.delete("/{plan_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_plan(plan_id: str, store: StoreDep, manager: ManagerDep) -> Response:
+    """Delete a plan with its stored runs; refused while one of its runs is live."""
+    store.plan(plan_id)
+    busy = live_runs(manager, [plan_id])
+    if busy:
+        raise Conflict(f"plan {plan_id!r} has a live run ({', '.join(busy)}): stop it first")
+    store.delete_plan(plan_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

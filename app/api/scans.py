@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import math
 import shutil
+from collections.abc import Collection
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile, status
+from fastapi import APIRouter, File, Form, HTTPException, Query, Response, UploadFile, status
 
 from app import schemas
 from app.db import IDENTITY_4X4, ScanRow
-from app.deps import StoreDep
-from app.store import safe_filename
+from app.deps import ManagerDep, StoreDep
+from app.live import RunManager
+from app.store import Conflict, Store, safe_filename
 from services.phantom import PhantomSpec
 
 router = APIRouter(prefix="/api/scans", tags=["scans"], responses=schemas.ERROR_RESPONSES)
@@ -20,8 +22,12 @@ router = APIRouter(prefix="/api/scans", tags=["scans"], responses=schemas.ERROR_
 SUFFIXES = (".npy", ".npz", ".tif", ".tiff", ".zip", ".ply", ".pcd", ".nii", ".nii.gz", ".dcm")
 
 
-def scan_out(row: ScanRow) -> schemas.ScanOut:
+def scan_out(row: ScanRow, *, show_patient_name: bool = False) -> schemas.ScanOut:
+    """A scan row as the HTTP answer; the patient's name only when the settings allow."""
     m = row.meta
+    study = dict(m["study"]) if m.get("study") else None
+    if study is not None and not show_patient_name:
+        study["patient_name"] = None
     return schemas.ScanOut(
         id=row.id,
         name=row.name,
@@ -40,7 +46,22 @@ def scan_out(row: ScanRow) -> schemas.ScanOut:
         patient_T_image=row.patient_T_image or IDENTITY_4X4,
         frame_source=row.frame_source or "assumed",  # type: ignore[arg-type]
         warnings=m.get("warnings") or [],
+        study=None if study is None else schemas.StudyOut(**study),
     )
+
+
+def _out(row: ScanRow, store: Store) -> schemas.ScanOut:
+    return scan_out(row, show_patient_name=store.settings.show_patient_name)
+
+
+def live_runs(manager: RunManager, plan_ids: Collection[str]) -> list[str]:
+    """Ids of the runs of these plans that are streaming now (a connection or a demo feeder)."""
+    wanted = set(plan_ids)
+    return [
+        lr.id
+        for lr in list(manager.runs.values())
+        if lr.plan_id in wanted and (lr.connected or (lr.task is not None and not lr.task.done()))
+    ]
 
 
 def _floats(text: str | None, name: str, n: tuple[int, ...]) -> tuple[float, ...] | None:
@@ -104,26 +125,53 @@ def upload_scan(
         threshold=threshold,
         point_volume_mm3=point_volume_mm3,
     )
-    return scan_out(row)
+    return _out(row, store)
 
 
 @router.post("/phantom", status_code=status.HTTP_201_CREATED)
 def make_phantom_scan(store: StoreDep, body: schemas.PhantomIn | None = None) -> schemas.ScanOut:
     """Generate a synthetic lamellar bone phantom with known layers."""
     spec = PhantomSpec(**(body or schemas.PhantomIn()).model_dump())
-    return scan_out(store.add_phantom(spec))
+    return _out(store.add_phantom(spec), store)
 
 
 @router.get("")
 def list_scans(store: StoreDep) -> list[schemas.ScanOut]:
     """All stored scans, oldest first."""
-    return [scan_out(r) for r in store.scans()]
+    return [_out(r, store) for r in store.scans()]
 
 
 @router.get("/{scan_id}")
 def get_scan(scan_id: str, store: StoreDep) -> schemas.ScanOut:
     """One scan's metadata."""
-    return scan_out(store.scan(scan_id))
+    return _out(store.scan(scan_id), store)
+
+
+@router.patch("/{scan_id}")
+def rename_scan(scan_id: str, body: schemas.RenameIn, store: StoreDep) -> schemas.ScanOut:
+    """Rename a scan (its display name; the id and the data stay)."""
+    return _out(store.rename_scan(scan_id, body.name), store)
+
+
+@router.delete("/{scan_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_scan(
+    scan_id: str,
+    store: StoreDep,
+    manager: ManagerDep,
+    cascade: Annotated[
+        bool, Query(description="also delete the scan's plans and their runs")
+    ] = False,
+) -> Response:
+    """Delete a scan and its files; refused while one of its plans has a live run."""
+    store.scan(scan_id)
+    plan_ids = [p.id for p in store.plans(scan_id)]
+    busy = live_runs(manager, plan_ids)
+    if busy:
+        raise Conflict(
+            f"scan {scan_id!r} has a live run ({', '.join(busy)}): stop the drilling first"
+        )
+    store.delete_scan(scan_id, cascade=cascade)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.get("/{scan_id}/points")

@@ -14,14 +14,16 @@ from __future__ import annotations
 
 import math
 import warnings
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import numpy as np
 
 from services.errors import InvalidScan
-from services.scan.sources import Loaded, Member
+from services.scan.sources import Loaded, Member, _file_opener, _ignored, _zip_members
 from services.scan.volume import _as_spacing, _check_expansion, _check_voxel_count
 
 _T = TypeVar("_T")
@@ -499,3 +501,98 @@ def _load_dicom_series(members: list[Member], what: str) -> Loaded:
 def sniff(path: object, head: bytes) -> bool:
     """The ``DICM`` marker after the preamble, or a raw stream without it."""
     return head[128:132] == b"DICM" or _plausible_raw_dicom(head)
+
+
+# --- study information (issue 15: shown on the scan, read at upload) ------------------------
+
+
+@dataclass(frozen=True)
+class StudyInfo:
+    """What a DICOM series says of its study, for the surgeon to recognise the scan.
+
+    Attributes
+    ----------
+    modality : str or None
+        ``Modality`` (0008,0060), e.g. ``"CT"``.
+    series_description : str or None
+        ``SeriesDescription`` (0008,103E).
+    study_date : str or None
+        ``StudyDate`` (0008,0020) as ``YYYY-MM-DD`` (the raw text when it is not a date).
+    laterality : str or None
+        ``Laterality`` (0020,0060), else ``ImageLaterality`` (0020,0062): ``"R"``, ``"L"``,
+        ``"B"`` (both) or ``"U"`` (unpaired); None when the file does not say.
+    body_part : str or None
+        ``BodyPartExamined`` (0018,0015).
+    patient_name : str or None
+        ``PatientName`` (0010,0010). Kept with the scan (its original file holds it anyway);
+        the application shows it only when its settings allow.
+    """
+
+    modality: str | None = None
+    series_description: str | None = None
+    study_date: str | None = None
+    laterality: str | None = None
+    body_part: str | None = None
+    patient_name: str | None = None
+
+    def as_dict(self) -> dict[str, str | None]:
+        return {
+            "modality": self.modality,
+            "series_description": self.series_description,
+            "study_date": self.study_date,
+            "laterality": self.laterality,
+            "body_part": self.body_part,
+            "patient_name": self.patient_name,
+        }
+
+
+def _text(ds: Any, keyword: str) -> str | None:
+    value = ds.get(keyword)
+    text = "" if value is None else str(value).strip().replace("^", " ").strip()
+    return text[:200] or None
+
+
+def _iso_date(text: str | None) -> str | None:
+    if text is not None and len(text) == 8 and text.isdigit():
+        return f"{text[:4]}-{text[4:6]}-{text[6:]}"
+    return text
+
+
+def study_info_of(ds: Any) -> StudyInfo:
+    """The study information of one DICOM data set (header only)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return StudyInfo(
+            modality=_text(ds, "Modality"),
+            series_description=_text(ds, "SeriesDescription"),
+            study_date=_iso_date(_text(ds, "StudyDate")),
+            laterality=_text(ds, "Laterality") or _text(ds, "ImageLaterality"),
+            body_part=_text(ds, "BodyPartExamined"),
+            patient_name=_text(ds, "PatientName"),
+        )
+
+
+def read_study_info(path: Path) -> StudyInfo | None:
+    """The study information of a DICOM file or of the first DICOM slice in a zip.
+
+    None for a file that is neither (a TIFF, a NIfTI, a cloud...) or whose header cannot be
+    read: the information is a help for recognising the scan, never a reason to refuse it.
+    """
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(512)
+        if head.startswith(b"PK"):
+            with zipfile.ZipFile(path) as zf:
+                members = [m for m in _zip_members(zf, path.name) if not _ignored(m.name)]
+                for m in sorted(members, key=lambda m: m.name)[:8]:
+                    try:
+                        return study_info_of(_read_dicom(m, stop_before_pixels=True))
+                    except InvalidScan:
+                        continue
+            return None
+        if not sniff(path, head):
+            return None
+        member = Member(name=path.name, open=_file_opener(path))
+        return study_info_of(_read_dicom(member, stop_before_pixels=True))
+    except (InvalidScan, OSError, zipfile.BadZipFile):
+        return None
