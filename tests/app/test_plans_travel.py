@@ -105,6 +105,8 @@ def test_import_on_another_installation_exports_identically(away, exported):
 
 
 def test_importing_the_same_plan_again_answers_200_and_stores_nothing(away, exported):
+    if not any(x["sha256"] == exported["scan"]["sha256"] for x in away.get("/api/scans").json()):
+        _phantom(away)
     n_before = len(away.get("/api/plans").json())
     first = away.post("/api/plans/import", json=exported)  # 200 when the test above ran
     assert first.status_code in (200, 201), first.text
