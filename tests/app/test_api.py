@@ -140,8 +140,12 @@ def test_export_import_round_trip(client, plan, data_dir):
     assert d["format"] == "bonedrill-plan"
     assert d["version"] == 1
     assert d["scan"]["sha256"] == client.get(f"/api/scans/{plan['scan_id']}").json()["sha256"]
-    # importing where the plan exists is a conflict
-    assert client.post("/api/plans/import", json=d).status_code == 409
+    # importing where the same plan exists answers it, storing nothing
+    n_plans = len(client.get("/api/plans").json())
+    r = client.post("/api/plans/import", json=d)
+    assert r.status_code == 200, r.text
+    assert r.json()["id"] == plan["id"]
+    assert len(client.get("/api/plans").json()) == n_plans
     # into a fresh server holding the same scan: identical once exported again
     other = data_dir.parent / (data_dir.name + "-import")
     with TestClient(create_app(make_settings(other))) as c2:
@@ -154,14 +158,15 @@ def test_export_import_round_trip(client, plan, data_dir):
         assert r.status_code == 201, r.text
         again = c2.get(f"/api/plans/{d['plan']['id']}/export").json()
         assert again == d2
-        # a different scan (other checksum) is refused
-        s3 = c2.post("/api/scans/phantom", json={"seed": 2, "lateral_mm": 4.0}).json()
+        # a scan whose checksum no scan here has is refused, naming it
+        c2.post("/api/scans/phantom", json={"seed": 2, "lateral_mm": 4.0})
         d3 = json.loads(json.dumps(d2))
-        d3["plan"]["scan_id"] = s3["id"]
+        d3["scan"]["sha256"] = "ab" * 32
         d3["plan"]["id"] = "0123456789abcdef" * 2  # a valid new id (import checks its form)
         r = c2.post("/api/plans/import", json=d3)
         assert r.status_code == 409
-        assert "checksum" in r.json()["detail"]
+        assert "abababababab" in r.json()["detail"]
+        assert d3["scan"]["name"] in r.json()["detail"]
 
 
 def test_identify_json_and_csv(client, plan):
