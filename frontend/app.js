@@ -6,6 +6,9 @@ import { forceFigure, plotlyReady } from "./js/plots.js";
 import { liveView } from "./js/live.js";
 import { registrationSummary, registrationView } from "./js/registration.js";
 import { slicesView } from "./js/slices.js";
+import {
+  identifyCard, planActions, replayCard, resolvePlanPrefix, scanActions, slicerExportButton, slicerImportControl, studyText,
+} from "./js/manage.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
@@ -17,7 +20,7 @@ const routes = [
   [/^\/scans$/, "scans", (root, ctx) => scansView(root, ctx)],
   [/^\/plans$/, "plans", (root, ctx) => plansView(root, ctx)],
   [/^\/plans\/([\w-]+)$/, "plans", (root, ctx, id) => planView(root, ctx, id)],
-  [/^\/plans\/([\w-]+)\/live$/, "plans", (root, ctx, id) => liveView(root, ctx, id)],
+  [/^\/plans\/([\w-]+)\/live$/, "plans", (root, ctx, id) => liveWithReplay(root, ctx, id)],
   [/^\/registration$/, "registration", (root, ctx) => registrationView(root, ctx)],
   [/^\/scans\/([\w-]+)\/slices$/, "scans", (root, ctx, id) => slicesView(root, ctx, { scanId: id })],
   [/^\/plans\/([\w-]+)\/slices$/, "plans", (root, ctx, id) => slicesView(root, ctx, { planId: id })],
@@ -95,7 +98,7 @@ async function route() {
 
 const SCAN_ACCEPT = ".zip,.dcm,.tif,.tiff,.npy,.npz,.nii,.nii.gz,.ply,.pcd";
 
-function scanRows(scans) {
+function scanRows(scans, msgEl, refresh) {
   if (!scans.length) return h("p", { class: "empty" }, "No scans yet: upload one or create a demo phantom.");
   return h(
     "div",
@@ -108,6 +111,7 @@ function scanRows(scans) {
         { label: "Bounds (mm)" },
         { label: "Voxel (mm)" },
         { label: "Threshold", num: true },
+        { label: "Study" },
         { label: "Created" },
         { label: "" },
       ],
@@ -118,9 +122,11 @@ function scanRows(scans) {
         h("span", { class: "mono" }, `${fmtVec(s.bounds_mm[0], 1)} \u2013 ${fmtVec(s.bounds_mm[1], 1)}`),
         s.spacing_mm ? h("span", { class: "mono" }, s.spacing_mm.map((v) => fmt(v, 3)).join(" \u00d7 ")) : "\u2014",
         s.threshold === null ? "\u2014" : fmt(s.threshold, 1),
+        h("span", { class: "study small" }, studyText(s) || "\u2014"),
         fmtDate(s.created_at),
-        h("span", {}, h("a", { href: `#/plans?scan=${encodeURIComponent(s.id)}` }, "Plan a path \u2192"),
-          s.kind === "cloud" ? null : [" \u00b7 ", h("a", { href: `#/scans/${s.id}/slices`, class: "slices-link" }, "on slices")]),
+        h("span", { class: "row-actions" }, h("a", { href: `#/plans?scan=${encodeURIComponent(s.id)}` }, "Plan a path \u2192"),
+          s.kind === "cloud" ? null : [" \u00b7 ", h("a", { href: `#/scans/${s.id}/slices`, class: "slices-link" }, "on slices")],
+          " ", scanActions(s, msgEl, refresh)),
       ]),
       { rowAttrs: (i) => ({ "data-scan-id": scans[i].id }) },
     ),
@@ -129,7 +135,8 @@ function scanRows(scans) {
 
 async function scansView(root, ctx) {
   const listBox = h("div", { id: "scans-list" }, h("p", { class: "muted" }, "Loading\u2026"));
-  const refresh = async () => clear(listBox, scanRows(await api("/api/scans")));
+  const listMsg = h("div", { class: "msg", id: "scans-msg" });
+  const refresh = async () => clear(listBox, scanRows(await api("/api/scans"), listMsg, refresh));
 
   // demo phantom
   const seed = h("input", { type: "number", id: "phantom-seed", min: 0, step: 1, value: 0 });
@@ -224,7 +231,7 @@ async function scansView(root, ctx) {
     root,
     h("div", { class: "page-head" }, h("div", { class: "titles" }, h("h1", {}, "Scans"),
       h("div", { class: "sub" }, "Micro-CT volumes and point clouds of the bone, reconstructed on the server."))),
-    h("section", { class: "card", "aria-labelledby": "scans-h" }, h("h2", { id: "scans-h" }, "Stored scans"), listBox),
+    h("section", { class: "card", "aria-labelledby": "scans-h" }, h("h2", { id: "scans-h" }, "Stored scans"), listMsg, listBox),
     h(
       "div",
       { class: "grid grid-2" },
@@ -305,8 +312,10 @@ async function plansView(root, ctx) {
             foundCount(p.simulation_summary),
             p.registration ? h("span", { class: p.registration.accepted_high_fre ? "bad" : null }, `FRE ${fmt(p.registration.fre_mm, 2)} mm${p.registration.accepted_high_fre ? " (above the limit)" : ""}`) : "no",
             fmtDate(p.created_at),
-            h("a", { href: `#/plans/${p.id}/live` }, "Live monitor"),
+            h("span", { class: "row-actions" }, h("a", { href: `#/plans/${p.id}/live` }, "Live monitor"), " ",
+              planActions(p, listMsg, { renamed: () => route(), deleted: () => route() })),
           ]),
+          { rowAttrs: (i) => ({ "data-plan-id": plans[plans.length - 1 - i].id }) },
         ),
       )
     : h("p", { class: "empty" }, "No plans yet: create one below.");
@@ -412,7 +421,20 @@ async function plansView(root, ctx) {
     createBtn.disabled = true;
     say(createMsg, "info", "Simulating the thrust force along the path\u2026");
     try {
-      const plan = await api("/api/plans", { method: "POST", json: body });
+      // require_bone: the server refuses, before storing, a path that meets no bone at all
+      const plan = await api("/api/plans?require_bone=true", { method: "POST", json: body });
+      const summ = plan.simulation_summary || {};
+      if (Array.isArray(summ.layers) && summ.layers.length === 0) {
+        // the server found no bone along the path: say so here, before the plan is used
+        const words = (summ.warnings || []).join(" ") || "The path does not meet bone.";
+        clear(createMsg, h("div", { class: "banner-danger", id: "no-bone-warning", role: "alert" },
+          h("strong", {}, "This path misses the bone. "), words,
+          h("p", { class: "small" }, "Check the entry and target against the scan bounds above. The plan was stored as ",
+            h("a", { href: `#/plans/${plan.id}` }, planName(plan)), "; delete it or re-plan.")));
+        createMsg.className = "msg";
+        createBtn.disabled = false;
+        return;
+      }
       location.hash = `#/plans/${plan.id}`;
     } catch (exc) {
       say(createMsg, "error", `The plan was not created: ${exc.detail || exc.message}`);
@@ -424,7 +446,7 @@ async function plansView(root, ctx) {
     root,
     h("div", { class: "page-head" },
       h("div", { class: "titles" }, h("h1", {}, "Plans"), h("div", { class: "sub" }, "Screw paths on a scan, with their simulated thrust force.")),
-      h("div", { class: "toolbar" }, importControl(listMsg))),
+      h("div", { class: "toolbar" }, importControl(listMsg), slicerImportControl(() => scanSel.value, listMsg))),
     h("section", { class: "card", "aria-labelledby": "plans-h" }, h("h2", { id: "plans-h" }, "Stored plans"), listMsg, list),
     h("section", { class: "card", "aria-labelledby": "new-plan-h" }, h("h2", { id: "new-plan-h" }, "New plan"),
       scans.length ? form : h("p", { class: "empty" }, h("a", { href: "#/scans" }, "Upload a scan or create a demo phantom"), " first.")),
@@ -577,6 +599,11 @@ function overridesForm(plan, onRun) {
 }
 
 async function planView(root, ctx, planId) {
+  if (!/^[0-9a-f]{32}$/.test(planId)) {
+    // #/plans/<short id>: a unique prefix of a plan id stands for the plan
+    location.replace(`#/plans/${await resolvePlanPrefix(planId)}`);
+    return;
+  }
   const plan = await api(`/api/plans/${planId}`);
   const scan = await api(`/api/scans/${plan.scan_id}`).catch(() => null);
   const summary = plan.simulation_summary;
@@ -632,7 +659,14 @@ async function planView(root, ctx, planId) {
         h("a", { class: "button primary", href: `#/plans/${planId}/live`, id: "open-live" }, "Live monitor"),
         h("a", { class: "button", href: `#/plans/${planId}/slices`, id: "open-slices" }, "Slices"),
         h("a", { class: "button", href: viewerUrl, target: "_blank", rel: "noopener", id: "open-viewer" }, "Open in 3D viewer \u2197"),
-        again, dl, importControl(msg))),
+        again, dl, slicerExportButton(planId, msg), importControl(msg),
+        planActions(plan, msg, {
+          renamed: (p) => {
+            plan.name = p.name;
+            document.getElementById("plan-title").textContent = planName(p);
+          },
+          deleted: () => location.replace("#/plans"),
+        }))),
     msg,
     h("section", { class: "card", "aria-labelledby": "force-h" },
       h("h2", { id: "force-h" }, "Thrust force along the path"),
@@ -656,8 +690,15 @@ async function planView(root, ctx, planId) {
         h("section", { class: "card", "aria-labelledby": "kp-h" }, h("h2", { id: "kp-h" }, "Key parameters"), keyBox),
         pathCard(plan, summary)),
       settingsCard(plan, summary)),
+    identifyCard(plan, ctx),
   );
   await simulate();
+}
+
+/** The live monitor (js/live.js) with a card below it that replays a recording into it. */
+async function liveWithReplay(root, ctx, planId) {
+  await liveView(root, ctx, planId);
+  if (ctx.alive) root.append(replayCard(planId, ctx));
 }
 
 // --- start -------------------------------------------------------------------------------
