@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app import planning, plots, schemas
-from app.api.scans import live_runs
+from app.api.scans import forget_runs, live_runs
 from app.db import PlanRow, utcnow
 from app.deps import ManagerDep, SimsDep, StoreDep
 from app.errors import validation_detail
@@ -305,4 +305,5 @@ def delete_plan(plan_id: str, store: StoreDep, manager: ManagerDep) -> Response:
     if busy:
         raise Conflict(f"plan {plan_id!r} has a live run ({', '.join(busy)}): stop it first")
     store.delete_plan(plan_id)
+    forget_runs(manager, [plan_id])
     return Response(status_code=status.HTTP_204_NO_CONTENT)

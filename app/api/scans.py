@@ -64,6 +64,16 @@ def live_runs(manager: RunManager, plan_ids: Collection[str]) -> list[str]:
     ]
 
 
+def forget_runs(manager: RunManager, plan_ids: Collection[str]) -> None:
+    """Drop the idle in-memory runs of deleted plans (their rows are gone: nothing to resume)."""
+    gone = set(plan_ids)
+    for run_id, lr in list(manager.runs.items()):
+        if lr.plan_id in gone:
+            manager.runs.pop(run_id, None)
+    for plan_id in gone:
+        manager.plan_current.pop(plan_id, None)
+
+
 def _floats(text: str | None, name: str, n: tuple[int, ...]) -> tuple[float, ...] | None:
     if text is None or not text.strip():
         return None
@@ -170,7 +180,7 @@ def delete_scan(
         raise Conflict(
             f"scan {scan_id!r} has a live run ({', '.join(busy)}): stop the drilling first"
         )
-    store.delete_scan(scan_id, cascade=cascade)
+    forget_runs(manager, store.delete_scan(scan_id, cascade=cascade))
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

@@ -231,6 +231,9 @@ def test_delete_plan_refused_while_live_then_removes_it_with_its_runs(tmp_path):
         assert c.get(f"/api/plans/{plan['id']}").status_code == 404
         assert c.get(f"/api/runs/{runs[0]['id']}").status_code == 404
         assert c.get(f"/api/scans/{scan['id']}").status_code == 200  # the scan stays
+        manager = c.app.state.manager  # type: ignore[attr-defined]
+        assert runs[0]["id"] not in manager.runs  # nothing left to resume in memory
+        assert plan["id"] not in manager.plan_current
 
 
 def test_delete_scan_with_plans_needs_cascade(tmp_path):
