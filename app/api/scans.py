@@ -56,12 +56,8 @@ def _out(row: ScanRow, store: Store) -> schemas.ScanOut:
 
 def live_runs(manager: RunManager, plan_ids: Collection[str]) -> list[str]:
     """Ids of the runs of these plans that are streaming now (a connection or a demo feeder)."""
-    wanted = set(plan_ids)
-    return [
-        lr.id
-        for lr in list(manager.runs.values())
-        if lr.plan_id in wanted and (lr.connected or (lr.task is not None and not lr.task.done()))
-    ]
+    runs = (manager.connected_run(pid) for pid in plan_ids)
+    return [lr.id for lr in runs if lr is not None]
 
 
 def forget_runs(manager: RunManager, plan_ids: Collection[str]) -> None:

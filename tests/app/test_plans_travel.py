@@ -355,3 +355,33 @@ def test_non_dicom_scans_have_no_study(home):
     )
     assert r.status_code == 201, r.text
     assert r.json()["study"] is None
+
+
+# --- a path that misses the bone --------------------------------------------------------------
+
+
+def test_require_bone_refuses_a_path_beside_the_bone_before_storing(home):
+    scan = _phantom(home)
+    hi = scan["bounds_mm"][1]
+    beside = {"entry_mm": [hi[0] + 10, hi[1] + 10, 0.0], "target_mm": [hi[0] + 10, hi[1] + 10, 9.0]}
+    n_before = len(home.get("/api/plans").json())
+    r = home.post(
+        "/api/plans", params={"require_bone": "true"}, json={"scan_id": scan["id"], **beside}
+    )
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert "meets no bone" in detail
+    assert scan["name"] in detail
+    assert "nothing was stored" in detail
+    assert len(home.get("/api/plans").json()) == n_before
+    # a path through the bone passes the same check; without it a miss is stored with warnings
+    path = scan["ground_truth"]["default_path"]
+    ok = home.post(
+        "/api/plans", params={"require_bone": "true"}, json={"scan_id": scan["id"], **path}
+    )
+    assert ok.status_code == 201, ok.text
+    assert ok.json()["simulation_summary"]["layers"]
+    stored = home.post("/api/plans", json={"scan_id": scan["id"], **beside})
+    assert stored.status_code == 201
+    assert stored.json()["simulation_summary"]["layers"] == []
+    assert stored.json()["simulation_summary"]["warnings"]

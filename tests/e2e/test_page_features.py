@@ -214,6 +214,7 @@ def test_identify_from_a_recording_shows_the_fit_over_the_model(
     names = page.evaluate("document.getElementById('fit-plot').data.map(t => t.name)")
     assert "model, the plan's material" in names
     assert "model, fitted material" in names
+    assert "recording" in names  # the measured curve the server fitted, drawn over the model
     page.screenshot(path=artifacts / "identify-fit.png", full_page=True)
     rows = page.locator("#identify-out table").first.locator("tbody tr")
     shown = {}

@@ -276,7 +276,7 @@ def test_too_few_samples_in_a_layer(planned, truth):
 def test_degenerate_columns_are_reported_not_raised(planned, truth):
     plan, r_true = planned[0], truth[0]
     curve = (r_true.depth_mm, r_true.force_n)
-    no_canc = dataclasses.replace(plan, n_removed=plan.n_removed * [1.0, 0.0, 1.0])
+    no_canc = dataclasses.replace(plan, area_removed_mm2=plan.area_removed_mm2 * [1.0, 0.0, 1.0])
     fit = fit_material(no_canc, curve)
     canc = fit.layers["cancellous"]
     assert not canc.fitted
@@ -285,8 +285,8 @@ def test_degenerate_columns_are_reported_not_raised(planned, truth):
     assert "all zero" in canc.reason
     assert fit.material.K_s == PRIOR.K_s
     # two layers with identical columns cannot be told apart
-    n = plan.n_removed
-    twin = dataclasses.replace(plan, n_removed=np.stack([n[:, 0], n[:, 1], n[:, 0]], axis=1))
+    n = plan.area_removed_mm2
+    twin = dataclasses.replace(plan, area_removed_mm2=np.stack([n[:, 0], n[:, 1], n[:, 0]], axis=1))
     fit = fit_material(twin, curve)
     assert not fit.converged
     assert "linearly dependent" in fit.message
@@ -331,9 +331,9 @@ def test_invalid_inputs(default_index, planned, truth):
         assert isinstance(kwargs, dict)
         with pytest.raises(InvalidParameters, match=match):
             fit_material(*args, **kwargs)
+    # K_area carries across steps (spec section 11): curves simulated at two steps fit together
     coarse = simulate(default_index, plan.path, step_mm=0.1)
-    with pytest.raises(InvalidParameters, match="step"):
-        fit_material([plan, coarse], [(x, f), (x, f)])
+    assert fit_material([plan, coarse], [(x, f), (x, f)]).converged
     tip = simulate(default_index, plan.path, layer_rule="tip")
     with pytest.raises(InvalidParameters, match="mix layer rules"):
         fit_material([plan, tip], [(x, f), (x, f)])
@@ -365,7 +365,9 @@ def test_csv_wrench_layout_from_the_simulated_sensor(planned, truth, tmp_path):
     d_csv, f_csv = read_force_csv(path, axis_sensor=(0.0, 3.0, 4.0), tare_s=0.2)
     np.testing.assert_allclose(d_csv, depth, rtol=1e-15)
     thrust = wrench[:, :3] @ axis
-    np.testing.assert_allclose(f_csv, thrust - thrust[t <= 0.2].mean(), rtol=1e-12, atol=1e-12)
+    in_tare = t - t[0] < 0.2 - 1e-9  # the recognizer's rule: the sample at 0.2 s is not in it
+    assert np.count_nonzero(in_tare) == 200
+    np.testing.assert_allclose(f_csv, thrust - thrust[in_tare].mean(), rtol=1e-12, atol=1e-12)
     assert abs(f_csv[depth < 0].mean()) < 0.02, "tared: no bias left in air"
     fit = fit_material(planned[0], (d_csv, f_csv))
     rel = _rel_err(fit.material)
