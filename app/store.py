@@ -376,8 +376,15 @@ class Store:
         (Conflict naming how many) unless ``cascade``. The rows go in one transaction; the
         folder is moved into the staging area only after that commit and then removed, so a
         failure at any step leaves either everything or a folder without a row, which the
-        next start clears away (as for a half-made upload), never a row without its files.
+        next start moves out of ``scans/`` (as for a half-made upload), never a row without
+        its files.
         """
+        plan_ids = self.delete_scan_rows(scan_id, cascade=cascade)
+        self.remove_scan_files(scan_id)
+        return plan_ids
+
+    def delete_scan_rows(self, scan_id: str, *, cascade: bool = False) -> list[str]:
+        """The database half of :meth:`delete_scan` (one transaction); the removed plans' ids."""
         with self.session() as s:
             if s.get(ScanRow, scan_id) is None:
                 raise NotFound(f"no scan with id {scan_id!r}")
@@ -391,15 +398,22 @@ class Store:
             s.execute(delete(ScanRow).where(ScanRow.id == scan_id))
         with self._lock:
             self._indexes.pop(scan_id, None)
-        folder = self.scans_dir / scan_id
-        if folder.exists():
-            trash = self.tmp_dir / f"deleted-{scan_id}"
-            try:
-                folder.rename(trash)
-            except OSError:  # left for the next start's sweep: it has no row any more
-                return plan_ids
-            shutil.rmtree(trash, ignore_errors=True)
         return plan_ids
+
+    def remove_scan_files(self, scan_id: str) -> None:
+        """The files half of :meth:`delete_scan`: only for a scan whose row is gone."""
+        folder = self.scans_dir / scan_id
+        if not folder.exists():
+            return
+        with self.sessions() as s:
+            if s.get(ScanRow, scan_id) is not None:
+                raise Conflict(f"scan {scan_id!r} is still stored: its files stay")
+        trash = self.tmp_dir / f"deleted-{scan_id}"
+        try:
+            folder.rename(trash)  # one step out of scans/; the removal may take a while
+        except OSError:  # left for the next start's sweep: it has no row any more
+            return
+        shutil.rmtree(trash, ignore_errors=True)
 
     def _remember(self, scan_id: str, index: CloudIndex) -> None:
         with self._lock:
@@ -469,6 +483,8 @@ class Store:
 
     def add_run(self, row: RunRow) -> RunRow:
         with self.session() as s:
+            if s.get(PlanRow, row.plan_id) is None:  # deleted while the run was being opened
+                raise NotFound(f"no plan with id {row.plan_id!r}")
             s.add(row)
         return row
 

@@ -10,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app import plots, schemas
-from app.api.scans import forget_runs, live_runs
+from app.api.scans import forget_runs, live_runs, runs_paused
 from app.deps import ManagerDep, PlansDep
 from app.errors import validation_detail
 from app.http import content_disposition
@@ -193,6 +193,7 @@ def rename_plan(plan_id: str, body: schemas.RenameIn, plans: PlansDep) -> schema
 def delete_plan(plan_id: str, plans: PlansDep, manager: ManagerDep) -> Response:
     """Delete a plan with its stored runs; refused while one of its runs is live."""
     plan = plans.get(plan_id)
-    plans.delete(plan, live_run_ids=live_runs(manager, [plan_id]))
+    with runs_paused(manager):
+        plans.delete(plan, live_run_ids=live_runs(manager, [plan_id]))
     forget_runs(manager, [plan_id])
     return Response(status_code=status.HTTP_204_NO_CONTENT)

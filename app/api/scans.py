@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Collection
+from collections.abc import Collection, Iterator
+from contextlib import contextmanager
 from typing import Annotated
 
 import numpy as np
@@ -58,6 +59,21 @@ def live_runs(manager: RunManager, plan_ids: Collection[str]) -> list[str]:
     """Ids of the runs of these plans that are streaming now (a connection or a demo feeder)."""
     runs = (manager.connected_run(pid) for pid in plan_ids)
     return [lr.id for lr in runs if lr is not None]
+
+
+@contextmanager
+def runs_paused(manager: RunManager) -> Iterator[None]:
+    """No run opens meanwhile: between a live-run check and the delete it guards.
+
+    Holds the run manager's opening lock (``RunManager.open_run`` stores a new run under it);
+    a run opened just before is seen as live, one opened just after finds no plan (404).
+    """
+    lock = getattr(manager, "_open_lock", None)
+    if lock is None:
+        yield
+        return
+    with lock:
+        yield
 
 
 def forget_runs(manager: RunManager, plan_ids: Collection[str]) -> None:
@@ -170,13 +186,15 @@ def delete_scan(
 ) -> Response:
     """Delete a scan and its files; refused while one of its plans has a live run."""
     store.scan(scan_id)
-    plan_ids = [p.id for p in store.plans(scan_id)]
-    busy = live_runs(manager, plan_ids)
-    if busy:
-        raise Conflict(
-            f"scan {scan_id!r} has a live run ({', '.join(busy)}): stop the drilling first"
-        )
-    forget_runs(manager, store.delete_scan(scan_id, cascade=cascade))
+    with runs_paused(manager):
+        busy = live_runs(manager, [p.id for p in store.plans(scan_id)])
+        if busy:
+            raise Conflict(
+                f"scan {scan_id!r} has a live run ({', '.join(busy)}): stop the drilling first"
+            )
+        plan_ids = store.delete_scan_rows(scan_id, cascade=cascade)
+    forget_runs(manager, plan_ids)
+    store.remove_scan_files(scan_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

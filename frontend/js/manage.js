@@ -323,7 +323,7 @@ export function identifyCard(plan, ctx) {
         `${fit.converged ? "Fitted" : "The fit did not converge"}: ${fit.message}` +
           (rec ? ` (${rec.n_samples.toLocaleString()} samples, ${fmt(rec.duration_s, 1)} s, topic ${rec.topic})` : ""));
       clear(out, fitTable(fit),
-        h("p", { class: "muted small" }, "Not stored: to use the fitted material, simulate with it below (What if) or make a plan with it."));
+        h("p", { class: "muted small" }, "Not stored: to use the fitted material, simulate with it (What if, above) or make a plan with it."));
       await drawFit(plotBox, modelSim, fittedSim, fit, ctx);
     } catch (exc) {
       say(msg, "error", `The material could not be fitted: ${errText(exc)}`);

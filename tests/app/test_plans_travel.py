@@ -15,7 +15,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 import app.store as store_module
+from app.db import RunRow
 from app.main import create_app
+from app.store import NotFound, new_id
 from tests.app.conftest import AUTH, TOKEN, make_settings
 from tests.conftest import TEST_DATA
 
@@ -236,6 +238,20 @@ def test_delete_plan_refused_while_live_then_removes_it_with_its_runs(tmp_path):
         assert plan["id"] not in manager.plan_current
 
 
+def test_a_run_opened_on_a_plan_deleted_meanwhile_is_refused_not_orphaned(tmp_path):
+    with _client(tmp_path) as c:
+        scan = _phantom(c)
+        plan = _plan(c, scan)
+        store = c.app.state.store  # type: ignore[attr-defined]
+        assert c.delete(f"/api/plans/{plan['id']}").status_code == 204
+        # what RunManager.open_run stores once its checks passed, had the delete come between
+        row = RunRow(id=new_id(), plan_id=plan["id"], recognizer={})
+        with pytest.raises(NotFound, match=plan["id"]):
+            store.add_run(row)
+        with pytest.raises(NotFound):
+            store.run(row.id)
+
+
 def test_delete_scan_with_plans_needs_cascade(tmp_path):
     with _client(tmp_path) as c:
         keep = _phantom(c, seed=2)
@@ -306,7 +322,7 @@ def test_delete_scan_whose_folder_cannot_move_leaves_no_row_and_next_start_clear
         assert c.delete(f"/api/scans/{scan['id']}").status_code == 204
         monkeypatch.undo()
         assert c.get(f"/api/scans/{scan['id']}").status_code == 404
-        assert folder.exists()  # a folder without a row: what the start-up sweep clears
+        assert folder.exists()  # a folder without a row: the start-up sweep moves it out
     with _client(tmp_path) as c:
         assert not folder.exists()
         assert c.get("/api/scans").json() == []
