@@ -191,7 +191,8 @@ def test_rename_scan_and_plan(home):
     ],
 )
 def test_rename_refuses_bad_names(home, body, word):
-    scan = home.get("/api/scans").json()[0]
+    scans = home.get("/api/scans").json()
+    scan = scans[0] if scans else _phantom(home)
     r = home.patch(f"/api/scans/{scan['id']}", json=body)
     assert r.status_code == 422
     assert word in r.json()["detail"]
@@ -358,8 +359,30 @@ def test_dicom_study_information_on_the_scan(tmp_path, show):
             assert "SUBJECT005B" not in c.get("/api/scans").text
 
 
+def test_study_laterality_and_series_as_the_files_say(tmp_path):
+    import pydicom
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for f in sorted((TEST_DATA / "clinicalct_3slices").iterdir()):
+            ds = pydicom.dcmread(f, force=True)
+            ds.Laterality = "R"
+            ds.SeriesDescription = "TIBIA 3MM"
+            ds.PatientName = "Doe^Jane"
+            one = io.BytesIO()
+            ds.save_as(one)
+            zf.writestr(f.name, one.getvalue())
+    with _client(tmp_path, show_patient_name=True) as c:
+        r = c.post("/api/scans", files={"file": ("ct.zip", buf.getvalue())})
+        assert r.status_code == 201, r.text
+        study = r.json()["study"]
+        assert study["laterality"] == "R"
+        assert study["series_description"] == "TIBIA 3MM"
+        assert study["patient_name"] == "Doe Jane"  # DICOM's ^ between name parts as a space
+
+
 def test_non_dicom_scans_have_no_study(home):
-    scan = home.get("/api/scans").json()[0]
+    scan = _phantom(home)
     assert scan["kind"] == "phantom"
     assert scan["study"] is None
     data = np.zeros((4, 4, 4), dtype=np.uint8)
