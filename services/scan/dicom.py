@@ -594,5 +594,5 @@ def read_study_info(path: Path) -> StudyInfo | None:
             return None
         member = Member(name=path.name, open=_file_opener(path))
         return study_info_of(_read_dicom(member, stop_before_pixels=True))
-    except (InvalidScan, OSError, zipfile.BadZipFile):
+    except (InvalidScan, OSError, zipfile.BadZipFile, ValueError, TypeError, KeyError):
         return None

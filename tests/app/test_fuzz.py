@@ -132,6 +132,10 @@ def api_schema(server: LiveServer, known_ids: dict[str, str]) -> Any:
     def flatmap_path_parameters(ctx: Any, path_parameters: dict[str, Any] | None) -> Any:
         if not path_parameters:
             return st.just(path_parameters)
+        if ctx.operation is not None and ctx.operation.method.upper() == "DELETE":
+            # the known scan and plan must outlive the fuzzing (tests/app/test_plans_travel.py
+            # deletes real ones); a DELETE gets generated ids only
+            return st.just(path_parameters)
         real = {k: known_ids.get(k, v) for k, v in path_parameters.items()}
         return st.sampled_from([path_parameters, real])
 
