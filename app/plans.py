@@ -24,6 +24,7 @@ from app import schemas
 from app.db import PlanRow, ScanRow, utcnow
 from app.store import Conflict, Store, new_id
 from services import force, identify, labels, recognizer, registration, safety
+from services.errors import DomainError
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
 from services.prediction import with_predictions
@@ -357,6 +358,14 @@ def simulation_out(r: force.SimulationResult, *, stop_at: int | None) -> schemas
 # --- the service ---------------------------------------------------------------------------
 
 
+def _xyz(v: Sequence[float]) -> str:
+    return "(" + ", ".join(f"{float(c):.2f}" for c in v) + ")"
+
+
+class PathMissesBone(DomainError):
+    """A new plan whose path meets no bone, refused before it is stored (mapped to 422)."""
+
+
 class StopNotFeasible(Conflict):
     """A plan whose automatic stop cannot work was asked to arm it (409 with the reasons)."""
 
@@ -475,9 +484,12 @@ class Plans:
         params: schemas.PlanParams,
         bone_T_image: list[list[float]] | None = None,
         registration: dict[str, Any] | None = None,
+        require_bone: bool = False,
     ) -> Plan:
         path_of(params)  # refuses a zero-length or non-finite path before storing
         result = self.simulate_params(scan_id, params)
+        if require_bone and not result.layers:
+            raise PathMissesBone(self._miss_message(scan_id, params, result))
         row = PlanRow(
             id=plan_id,
             scan_id=scan_id,
@@ -490,8 +502,13 @@ class Plans:
         )
         return self.of_row(self.store.add_plan(row))
 
-    def create(self, body: schemas.PlanIn) -> Plan:
-        """Store a new plan on its scan, simulated."""
+    def create(self, body: schemas.PlanIn, *, require_bone: bool = False) -> Plan:
+        """Store a new plan on its scan, simulated.
+
+        With ``require_bone`` a path along which no bone layer is found is refused
+        (:class:`PathMissesBone`) before anything is stored; without it, such a plan is
+        stored and its simulation says so (warnings, safety verdict).
+        """
         params = schemas.PlanParams.model_validate(body.model_dump(exclude={"scan_id", "name"}))
         return self._store(
             plan_id=new_id(),
@@ -499,6 +516,20 @@ class Plans:
             name=body.name,
             created_at=utcnow(),
             params=params,
+            require_bone=require_bone,
+        )
+
+    def _miss_message(
+        self, scan_id: str, params: schemas.PlanParams, result: force.SimulationResult
+    ) -> str:
+        scan = self.store.scan(scan_id)
+        lo, hi = scan.meta["bounds_mm"]
+        said = " ".join(result.warnings)
+        return (
+            f"the path from entry {_xyz(params.entry_mm)} to target {_xyz(params.target_mm)} mm "
+            f"meets no bone of scan {scan.name!r} (its bone lies within {_xyz(lo)} to "
+            f"{_xyz(hi)} mm, image frame): check the coordinates; nothing was stored."
+            + (f" {said}" if said else "")
         )
 
     def export(self, plan: Plan) -> schemas.ExportDoc:
@@ -526,21 +557,31 @@ class Plans:
         )
 
     def import_(self, doc: schemas.ExportDoc) -> Plan:
-        """Store a plan from its exported document (same id; it exports again identically).
+        """Store a plan from its exported document; the stored plan (see :meth:`import_doc`)."""
+        return self.import_doc(doc)[0]
+
+    def import_doc(self, doc: schemas.ExportDoc) -> tuple[Plan, bool]:
+        """Store a plan from its exported document, on any installation holding its scan.
+
+        The scan is found by its checksum (``doc.scan["sha256"]``), whatever its id here
+        (:meth:`Store.scan_for_import`; Conflict naming the scan when none holds it). The
+        plan keeps its id when that is free. When the id is taken by the same plan (same
+        scan, name, parameters, registration) nothing is stored: ``(that plan, False)``; by
+        another plan, a copy is stored under a new id. Returns ``(plan, created)``.
 
         A version-1 document (per-point K) is migrated with the scan's voxel volume and step.
         """
         p = doc.plan
-        scan = self.store.scan(p.scan_id)
-        if scan.sha256 != doc.scan.get("sha256"):
-            raise Conflict(
-                f"scan {p.scan_id!r} here has checksum {scan.sha256[:12]}..., the document's scan "
-                f"{str(doc.scan.get('sha256'))[:12]}...: not the same scan"
-            )
+        scan = self.store.scan_for_import(doc.scan, p.scan_id)
         raw = p.model_dump(include=set(schemas.PlanParams.model_fields))
         if doc.version != 1:
             raw["params_version"] = PARAMS_VERSION
         params, _ = params_from_stored(raw, scan)
+        existing = self.store.find_plan(p.id)
+        if existing is not None:
+            same = self.of_row(existing)
+            if _same_plan(same, scan.id, p, params):
+                return same, False
         if p.bone_T_image is not None:  # issue 17: rigid, bounded, and agreeing with its fiducials
             reg = p.registration or {}
             paired = reg.get("method", "paired-point") == "paired-point"
@@ -550,22 +591,45 @@ class Plans:
                 bone_points=reg.get("bone_points") if paired else None,
                 points_image=np.array([params.entry_mm, params.target_mm]),
             )
-        return self._store(
-            plan_id=p.id,
-            scan_id=p.scan_id,
+        plan = self._store(
+            plan_id=p.id if existing is None else new_id(),
+            scan_id=scan.id,
             name=p.name,
-            created_at=p.created_at,
+            created_at=p.created_at if existing is None else utcnow(),
             params=params,
             bone_T_image=p.bone_T_image,
             registration=p.registration,
         )
+        return plan, True
 
     def rename(self, plan: Plan, name: str) -> Plan:
         return self.of_row(self.store.update_plan(plan.id, name=name))
 
+    def delete(self, plan: Plan, *, live_run_ids: Sequence[str] = ()) -> None:
+        """Delete the plan with its stored runs; Conflict while one of its runs is live."""
+        if live_run_ids:
+            raise Conflict(
+                f"plan {plan.id!r} has a live run ({', '.join(live_run_ids)}): stop it first"
+            )
+        self.store.delete_plan(plan.id)
+
+
+def _same_plan(
+    plan: Plan, scan_id: str, doc_plan: schemas.PlanOut, params: schemas.PlanParams
+) -> bool:
+    """Whether a stored plan is the document's plan: same scan, name, parameters and frame."""
+    return (
+        plan.scan_id == scan_id
+        and plan.name == doc_plan.name
+        and plan.params == params
+        and plan.bone_T_image == doc_plan.bone_T_image
+        and (plan.registration or None) == (doc_plan.registration or None)
+    )
+
 
 __all__ = [
     "Plan",
+    "PathMissesBone",
     "Plans",
     "SimulationCache",
     "StopNotFeasible",

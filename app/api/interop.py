@@ -21,6 +21,9 @@ from services import slicer
 
 router = APIRouter(tags=["interop"], responses=schemas.ERROR_RESPONSES)
 
+MEASURED_POINTS = 4000
+"""Points of the recorded curve returned with a material fit (for the page's plot)."""
+
 REPLAY_BATCH = 500  # ~8 ms of recognizer work: the event loop stays free for live robots
 """Samples per recognizer batch when a recording is replayed."""
 
@@ -49,6 +52,11 @@ class RecordingOut(BaseModel):
 
 class IdentifyRecordingOut(schemas.IdentifyOut):
     recording: RecordingOut
+    measured: dict[str, list[float]] | None = Field(
+        default=None,
+        description="the recorded thrust that was fitted: depth_mm and force_N (N), at most "
+        f"{MEASURED_POINTS} points (evenly thinned), for drawing over the model",
+    )
 
 
 class ReplayOut(BaseModel):
@@ -199,6 +207,8 @@ async def identify_recording(
     rec = await _read(store, file, topic=topic, depth_topic=depth_topic, depth_scale=depth_scale)
     params = plan.params
 
+    measured: dict[str, list[float]] = {}
+
     def work() -> dict[str, Any]:
         curve = ros.thrust_curve(
             rec,
@@ -208,10 +218,13 @@ async def identify_recording(
             start_time_s=start_time_s,
             tare_s=tare_s,
         )
+        every = max(1, -(-curve[0].size // MEASURED_POINTS))
+        measured["depth_mm"] = curve[0][::every].tolist()
+        measured["force_N"] = curve[1][::every].tolist()
         return plans.identify(plan, curve, layer_rule=layer_rule)
 
     fields = await run_in_threadpool(work)
-    return IdentifyRecordingOut(**fields, recording=_recording_out(rec))
+    return IdentifyRecordingOut(**fields, recording=_recording_out(rec), measured=measured)
 
 
 @router.post("/api/plans/{plan_id}/replay", status_code=status.HTTP_201_CREATED)

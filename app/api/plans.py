@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app import plots, schemas
-from app.deps import PlansDep
+from app.api.scans import forget_runs, live_runs, runs_paused
+from app.deps import ManagerDep, PlansDep
 from app.errors import validation_detail
 from app.http import content_disposition
 from app.plans import Plans, safety_of
@@ -20,9 +21,16 @@ router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_
 
 
 @router.post("", status_code=status.HTTP_201_CREATED)
-def create_plan(body: schemas.PlanIn, plans: PlansDep) -> schemas.PlanOut:
+def create_plan(
+    body: schemas.PlanIn,
+    plans: PlansDep,
+    require_bone: Annotated[
+        bool,
+        Query(description="refuse (422, nothing stored) a path along which no bone is found"),
+    ] = False,
+) -> schemas.PlanOut:
     """Store a screw path with its drill, material and recognition settings, and simulate it."""
-    return plans.create(body).out()
+    return plans.create(body, require_bone=require_bone).out()
 
 
 @router.get("")
@@ -158,7 +166,34 @@ def export_plan(plan_id: str, plans: PlansDep) -> Response:
     )
 
 
-@router.post("/import", status_code=status.HTTP_201_CREATED)
-def import_plan(doc: schemas.ImportDoc, plans: PlansDep) -> schemas.PlanOut:
-    """Store a plan from its exported document (same id; it exports again identically)."""
-    return plans.import_(doc).out()
+@router.post(
+    "/import",
+    status_code=status.HTTP_201_CREATED,
+    responses={200: {"description": "the same plan is stored already: the stored plan"}},
+)
+def import_plan(doc: schemas.ImportDoc, plans: PlansDep, response: Response) -> schemas.PlanOut:
+    """Store a plan from its exported document, on any installation holding its scan.
+
+    The scan is found by its checksum, whatever its id here. A plan whose id is taken gets a
+    copy under a new id (201), unless it is the same plan (200, nothing stored).
+    """
+    plan, created = plans.import_doc(doc)
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return plan.out()
+
+
+@router.patch("/{plan_id}")
+def rename_plan(plan_id: str, body: schemas.RenameIn, plans: PlansDep) -> schemas.PlanOut:
+    """Rename a plan (its display name; the path, parameters and runs stay)."""
+    return plans.rename(plans.get(plan_id), body.name).out()
+
+
+@router.delete("/{plan_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_plan(plan_id: str, plans: PlansDep, manager: ManagerDep) -> Response:
+    """Delete a plan with its stored runs; refused while one of its runs is live."""
+    plan = plans.get(plan_id)
+    with runs_paused(manager):
+        plans.delete(plan, live_run_ids=live_runs(manager, [plan_id]))
+    forget_runs(manager, [plan_id])
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
