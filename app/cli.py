@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     base = f"http://{host}:{port}"
     print(f"bonedrill {base}/  (API docs {base}/docs)", flush=True)
     if settings.viser_port:
-        print(f"3D viewer http://{settings.viser_host}:{settings.viser_port}/", flush=True)
+        print(f"3D viewer {base}/viewer/  (viser on 127.0.0.1:{settings.viser_port})", flush=True)
     if app.state.token_generated:
         print(f"access token (set BONEDRILL_TOKEN to choose one): {app.state.token}", flush=True)
     print(f"data directory: {os.path.abspath(settings.data_dir)}  (Ctrl-C stops)", flush=True)

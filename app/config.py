@@ -23,8 +23,13 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(default=1024.0, gt=0, description="Largest accepted upload.")
     host: str = "127.0.0.1"
     port: int = 8000
-    viser_host: str = "127.0.0.1"
-    viser_port: int = Field(default=8080, ge=0, le=65535, description="0 turns the 3D viewer off.")
+    viser_port: int = Field(
+        default=8080,
+        ge=0,
+        le=65535,
+        description="Port of the 3D viewer's viser server, bound to 127.0.0.1 only: browsers "
+        "reach it through the app at /viewer/ (behind the token); 0 turns the viewer off.",
+    )
     viewer_max_points: int = Field(
         default=1_000_000, ge=1000, le=50_000_000, description="Points the 3D viewer shows at most."
     )

@@ -157,6 +157,17 @@ DOCS_CSP = (
 """For /docs and /redoc (Swagger UI and ReDoc, served from this server's own assets): their
 pages start with an inline script, and ReDoc runs its search in a blob: worker."""
 _DOCS_PATHS = ("/docs", "/redoc")
+VIEWER_CSP = (
+    "default-src 'self'; "
+    # viser's page is one HTML file: an inline loader unpacks its bundle with a WASM decoder,
+    # and its bundle evaluates strings (a page error under a CSP without 'unsafe-eval')
+    "script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob:; "
+    "worker-src 'self' blob:; "
+    "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
+    "connect-src 'self' data: blob:; "
+    "object-src 'none'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+)
+"""For the 3D viewer under /viewer/ (viser's client, see app/viewer/proxy.py)."""
 
 
 class SecurityHeaders:
@@ -171,6 +182,8 @@ class SecurityHeaders:
             return
         path = scope.get("path", "")
         csp = DOCS_CSP if path.startswith(_DOCS_PATHS) else PAGE_CSP
+        if path == "/viewer" or path.startswith("/viewer/"):
+            csp = VIEWER_CSP
         extra = [
             (b"content-security-policy", csp.encode()),
             (b"x-frame-options", b"DENY"),
@@ -227,7 +240,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             try:
                 viewer = await run_in_threadpool(start_viewer, app, settings)
             except Exception:  # the API stays up without its 3D viewer
-                where = f"{settings.viser_host}:{settings.viser_port}"
+                where = f"127.0.0.1:{settings.viser_port}"
                 log.exception("the 3D viewer could not start on %s", where)
         igtl: Any = None
         if settings.igtl_port:
@@ -278,6 +291,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from app.api import frontend_assets  # plot library and API docs assets, from wheels
 
     app.include_router(frontend_assets.router)
+    from app.viewer import proxy  # the 3D viewer under /viewer/, behind the token
+
+    app.include_router(proxy.session_router)
+    app.include_router(proxy.router)
     add_body_schemas(app, [schemas.IdentifyIn])  # read by hand: JSON, CSV or multipart
     if FRONTEND.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")

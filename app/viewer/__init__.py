@@ -1,14 +1,17 @@
 """The viser 3D planner, started from the application's lifespan.
 
-``start_viewer(app, settings)`` runs one viser server on ``settings.viser_host:viser_port``
+``start_viewer(app, settings)`` runs one viser server on ``127.0.0.1:settings.viser_port``
 over the application's store, simulation cache and run manager (``app.state``), and returns a
-handle whose ``stop()`` shuts it down. ``app.state.viewer`` holds the same handle.
+handle whose ``stop()`` shuts it down. ``app.state.viewer`` holds the same handle. Browsers
+reach it through the app under ``/viewer/`` (``app.viewer.proxy``), behind the API's token;
+viser itself has no authentication, so its port is never bound beyond the loopback.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +23,8 @@ from app.viewer.planner import Planner
 __all__ = ["Planner", "ViewerHandle", "start_viewer"]
 
 log = logging.getLogger("bonedrill.viewer")
+VISER_HOST = "127.0.0.1"
+"""viser has no authentication: its port is reachable from this machine only."""
 
 
 @dataclass
@@ -29,6 +34,9 @@ class ViewerHandle:
     server: viser.ViserServer
     planner: Planner
     url: str
+    """viser's own address (loopback only); browsers use the app's ``/viewer/``."""
+    gate: str
+    """Secret first path segment of the proxy's websocket to viser (see ``app.viewer.proxy``)."""
 
     def stop(self) -> None:
         self.planner.stop()
@@ -50,8 +58,9 @@ def start_viewer(
 ) -> ViewerHandle:
     """Start the planner's viser server (call from a worker thread of the app's lifespan)."""
     server = viser.ViserServer(
-        host=settings.viser_host, port=settings.viser_port, label="bonedrill", verbose=False
+        host=VISER_HOST, port=settings.viser_port, label="bonedrill", verbose=False
     )
+    gate = secrets.token_urlsafe(18)
     try:
         planner = Planner(
             server,
@@ -67,10 +76,10 @@ def start_viewer(
         server.stop()
         raise
     port = server.get_port()
-    url = f"http://{settings.viser_host}:{port}"
+    url = f"http://{VISER_HOST}:{port}"
     if port != settings.viser_port:
         log.warning("viser port %d was busy; the 3D planner is on %s", settings.viser_port, url)
     log.info("3D planner on %s", url)
-    handle = ViewerHandle(server=server, planner=planner, url=url)
+    handle = ViewerHandle(server=server, planner=planner, url=url, gate=gate)
     app.state.viewer = handle
     return handle
