@@ -18,9 +18,9 @@ from typing import Any
 import viser
 
 from app.config import Settings
-from app.viewer.planner import Planner
+from app.viewer.planner import Planner, Session
 
-__all__ = ["Planner", "ViewerHandle", "start_viewer"]
+__all__ = ["Planner", "Session", "ViewerHandle", "start_viewer"]
 
 log = logging.getLogger("bonedrill.viewer")
 VISER_HOST = "127.0.0.1"
@@ -71,6 +71,7 @@ def start_viewer(
             loop=_app_loop(),
             max_points=getattr(app.state, "viewer_max_points", settings.viewer_max_points),
             poll_hz=poll_hz,
+            gate=gate,
         )
     except Exception:
         server.stop()

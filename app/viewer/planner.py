@@ -1,17 +1,25 @@
 """The 3D planner: pick a screw path on a scan's cloud, simulate it, save it as a plan.
 
-One ``Planner`` serves every browser connected to the viser server (the GUI and the scene are
-shared, as in viser's examples). It works on the application's own store, simulation cache
-and run manager, so a plan saved here is a plan of the HTTP API, and a live or demo run of a
-plan moves the drill's tip here.
+Every browser has its own planner: the ``Planner`` of the viser server opens a ``Session``
+per connected client, with that client's own GUI and scene (viser's ``client.gui`` and
+``client.scene``), scan, plan and picks, so two surgeons never overwrite each other. They work
+on the application's own store, simulation cache and run manager, so a plan saved here is a
+plan of the HTTP API, and a live or demo run of a plan moves the drill's tip in every session
+watching that plan (or a plan of the scan it shows).
+
+A client's websocket path names its plan: the app's proxy (``app.viewer.proxy``) connects
+``/<gate>/plan/<id>`` for the browser's ``/viewer/?plan=<id>``, and ``/<gate>`` otherwise. A
+client whose path does not start with the gate came to viser's port directly, around the
+token: it gets a notice and no data.
 
 Threads: viser runs GUI and click callbacks on its thread pool; a poller thread follows live
-runs at ``poll_hz``. Every change of the planner's state happens under one lock.
+runs at ``poll_hz`` for every session. Each session changes its state under its own lock.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hmac
 import io
 import logging
 import math
@@ -83,12 +91,8 @@ def _assign(handle: Any, value: Any) -> None:
     handle.value = value
 
 
-def _public_host(host: str) -> str:
-    return "127.0.0.1" if host in ("", "0.0.0.0", "::") else host
-
-
 class Planner:
-    """State, scene and GUI of the planner (see the module docstring).
+    """The viser server's planners: one ``Session`` per connected browser.
 
     Parameters
     ----------
@@ -100,9 +104,12 @@ class Planner:
     loop : asyncio.AbstractEventLoop, optional
         The application's event loop; demo runs need it (they are tasks of the run manager).
     max_points : int
-        Display budget of the cloud.
+        Display budget of the cloud (each session can lower or raise its own).
     poll_hz : float
         Rate of following live runs; 0 starts no poller thread (tests call ``poll_live``).
+    gate : str, optional
+        The secret first segment of a client's websocket path (set by the app's proxy);
+        None lets every client in (a viser server used on its own, in tests).
     """
 
     def __init__(
@@ -116,6 +123,7 @@ class Planner:
         loop: asyncio.AbstractEventLoop | None = None,
         max_points: int = 1_000_000,
         poll_hz: float = 15.0,
+        gate: str | None = None,
     ) -> None:
         self.server = server
         self.store = store
@@ -124,9 +132,171 @@ class Planner:
         self.settings = settings
         self.loop = loop
         self.max_points = max_points
-        self.scene = PlannerScene(server.scene)
-        self._lock = threading.RLock()
+        self.gate = gate
+        self.sessions: dict[int, Session] = {}
+        """Client id -> its session (connected browsers; negative ids: ``open_session``)."""
+        self.refused: set[int] = set()
+        """Clients that came around the proxy (no gate in their path): shown nothing."""
+        self._lock = threading.Lock()
+        self._gone: set[int] = set()
+        self._displays: dict[tuple[str, int], DisplayCloud] = {}
         self._stop = threading.Event()
+        server.gui.configure_theme(control_width="large", show_share_button=False)
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        self._poller: threading.Thread | None = None
+        if poll_hz > 0:
+            self._poller = threading.Thread(
+                target=self._poll_loop, args=(poll_hz,), name="bonedrill-viewer-poll", daemon=True
+            )
+            self._poller.start()
+
+    # --- clients ---------------------------------------------------------------------------
+
+    def client_path(self, client: viser.ClientHandle) -> str | None:
+        """The path of the client's websocket request (``/<gate>/plan/<id>``), None if unknown.
+
+        viser does not expose it; this reads its websocket server's connection (tested in
+        tests/app/test_viewer_proxy.py, so a viser upgrade that moves it fails a test)."""
+        try:
+            ws_server: Any = self.server._websock_server
+            conn = ws_server._live_connections[client.client_id]
+            return str(conn.request.path)
+        except (AttributeError, KeyError):
+            return None
+
+    def route(self, path: str | None) -> tuple[bool, str | None]:
+        """(admitted, plan id) of a client's websocket path."""
+        parts = [p for p in (path or "").partition("?")[0].split("/") if p]
+        if self.gate is not None:
+            if not parts or not hmac.compare_digest(parts[0].encode(), self.gate.encode()):
+                return False, None
+            parts = parts[1:]
+        plan_id = parts[1] if len(parts) == 2 and parts[0] == "plan" else None
+        return True, plan_id
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        admitted, plan_id = self.route(self.client_path(client))
+        if not admitted:
+            with self._lock:
+                self.refused.add(client.client_id)
+            client.gui.add_markdown(
+                "**This port of the 3D viewer is not for browsers.** Open the viewer through "
+                "the application (its page's *Open in 3D viewer* link, or `/viewer/` on the "
+                "application's address): it checks the access token."
+            )
+            return
+        try:
+            session = Session(client, hub=self, plan_id=plan_id)
+        except Exception:
+            log.exception("the viewer could not open a session for client %d", client.client_id)
+            return
+        with self._lock:
+            if client.client_id in self._gone:  # it left while its session was being built
+                self._gone.discard(client.client_id)
+                return
+            self.sessions[client.client_id] = session
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self.refused.discard(client.client_id)
+            if self.sessions.pop(client.client_id, None) is None:
+                self._gone.add(client.client_id)
+
+    def session(self, client_id: int) -> Session:
+        """The session of a connected client."""
+        with self._lock:
+            return self.sessions[client_id]
+
+    def open_session(
+        self, ui: viser.ClientHandle | viser.ViserServer, plan_id: str | None = None
+    ) -> Session:
+        """A session drawn on ``ui`` (a client, or the server: every browser), followed by the
+        poller like a client's. For tests and scripts; browsers get theirs on connect."""
+        session = Session(ui, hub=self, plan_id=plan_id)
+        with self._lock:
+            self.sessions[-1 - len(self.sessions)] = session
+        return session
+
+    def display(self, scan_id: str, index: Any, max_points: int) -> DisplayCloud:
+        """The display subsample of a scan (shared by the sessions showing it)."""
+        key = (scan_id, max_points)
+        with self._lock:
+            hit = self._displays.get(key)
+        if hit is not None:
+            return hit
+        cloud = display_subsample(index, max_points)
+        with self._lock:
+            self._displays[key] = cloud
+            while len(self._displays) > 4:  # the newest few: each is up to ~30 MB
+                self._displays.pop(next(iter(self._displays)))
+        return cloud
+
+    # --- every session ---------------------------------------------------------------------
+
+    def _sessions(self) -> list[Session]:
+        with self._lock:
+            return list(self.sessions.values())
+
+    def poll_live(self) -> None:
+        """Move the drill's tip in every session watching a live run."""
+        for s in self._sessions():
+            s.poll_live()
+
+    def refresh_lists(self) -> None:
+        """New scans and plans (from the API) into every session's dropdowns."""
+        for s in self._sessions():
+            s.refresh_lists()
+
+    def _poll_loop(self, hz: float) -> None:
+        period = 1.0 / hz
+        n = 0
+        while not self._stop.wait(period):
+            n += 1
+            try:
+                self.poll_live()
+                if n % max(1, int(2 * hz)) == 0:  # new scans and plans from the API, every 2 s
+                    self.refresh_lists()
+            except Exception:
+                log.exception("viewer poller failed")
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._poller is not None:
+            self._poller.join(timeout=5)
+
+
+class Session:
+    """One browser's planner: its GUI, scene, scan, plan and picks (see the module docstring).
+
+    Parameters
+    ----------
+    ui : viser.ClientHandle or viser.ViserServer
+        Where the GUI and the scene go: one client, or the server (every browser).
+    hub : Planner
+        The server's planner: the store, the run manager and the shared display clouds.
+    plan_id : str, optional
+        A plan to open (its scan shown); else the newest scan.
+    """
+
+    def __init__(
+        self,
+        ui: viser.ClientHandle | viser.ViserServer,
+        *,
+        hub: Planner,
+        plan_id: str | None = None,
+    ) -> None:
+        self.ui = ui
+        self.hub = hub
+        self.server = hub.server
+        self.store = hub.store
+        self.sims = hub.sims
+        self.manager = hub.manager
+        self.settings = hub.settings
+        self.loop = hub.loop
+        self.max_points = hub.max_points
+        self.scene = PlannerScene(ui.scene)
+        self._lock = threading.RLock()
 
         self.scan_id: str | None = None
         self.cloud: DisplayCloud | None = None
@@ -151,26 +321,29 @@ class Planner:
         self._patient_T_image = np.eye(4)
         self._frame_known = False  # the scan's file gave its patient orientation
 
-        self._build_gui(max_points)
-        self.slice_planes = SlicePlanes(server, store)  # issue 16: the image in the scene
-        server.scene.on_click()(self._on_click)
-        server.on_client_connect(self._on_connect)
+        self._build_gui(self.max_points)
+        self.slice_planes = SlicePlanes(ui, self.store)  # issue 16: the image in the scene
+        ui.scene.on_click()(self._on_click)
         self.refresh_lists()
-        scans = self.store.scans()
-        if scans:
-            self.select_scan(scans[-1].id)
+        opened = False
+        if plan_id is not None:
+            try:
+                self.load_plan(plan_id)
+                opened = True
+            except NotFound:
+                self.message = f"There is no plan {plan_id}: showing the newest scan instead."
+        if not opened:
+            scans = self.store.scans()
+            if scans:
+                message = self.message
+                self.select_scan(scans[-1].id)
+                self.message = message
         self._update_status()
-        self._poller: threading.Thread | None = None
-        if poll_hz > 0:
-            self._poller = threading.Thread(
-                target=self._poll_loop, args=(poll_hz,), name="bonedrill-viewer-poll", daemon=True
-            )
-            self._poller.start()
 
     # --- GUI -------------------------------------------------------------------------------
 
     def _build_gui(self, max_points: int) -> None:
-        gui = self.server.gui
+        gui = self.ui.gui
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.main_panel.dock_right()  # the canvas keeps the rest: the scene is not behind the panel
         d, rec, mat = schemas.DrillIn(), schemas.RecognitionIn(), schemas.MaterialIn()
@@ -341,10 +514,13 @@ class Planner:
             self.scene.show_orientation(
                 self._patient_T_image, lo, hi, assumed=not self._frame_known
             )
+            # nothing of the previous scan stays: its cut-away, path, result and live tip
+            _assign(self.g_cut_axis, CUT_AXES[0])
             self._set_cut_range()
             self._show_cloud()
             self.slice_planes.set_scan(scan_id)
             self._clear_path()
+            self._clear_live()
             self.refresh_lists()
             _assign(self.g_scan, self._label_of(self._scan_labels, scan_id))
             self._scan_info()
@@ -354,7 +530,8 @@ class Planner:
             self._update_status()
 
     def _subsample(self) -> None:
-        self.cloud = display_subsample(self.index, self.max_points)
+        assert self.scan_id is not None
+        self.cloud = self.hub.display(self.scan_id, self.index, self.max_points)
         # the ray may pass between displayed points: pick within about a point's size
         self.pick_radius_mm = max(1.6 * self.cloud.spacing_mm, 1e-3)
 
@@ -540,7 +717,7 @@ class Planner:
             return
         ext = float(np.max(self.hi_mm - self.lo_mm))
         limits = tuple((float(self.lo_mm[i]) - ext, float(self.hi_mm[i]) + ext) for i in range(3))
-        g = self.server.scene.add_transform_controls(
+        g = self.ui.scene.add_transform_controls(
             f"{PlannerScene.ROOT}/gizmo_{which}",
             scale=90.0,
             fixed=True,  # scale in pixels
@@ -744,7 +921,7 @@ class Planner:
         return side_direction(path.axis, view=view)
 
     def _show_links(self, plan_id: str) -> None:
-        base = f"http://{_public_host(self.settings.host)}:{self.settings.port}"
+        base = ""  # the viewer is served by the app itself (under /viewer/): same origin
         self.g_links.content = (
             f"Plan **{plan_id[:8]}**: [page in the web app]({base}/#/plans/{plan_id}) · "
             f"[JSON export]({base}/api/plans/{plan_id}/export) "
@@ -765,16 +942,23 @@ class Planner:
             client.camera.position = pos
             client.camera.look_at = look
 
+    def _clients(self) -> list[viser.ClientHandle]:
+        """The browsers this session draws on: its client, or all of them."""
+        if isinstance(self.ui, viser.ClientHandle):
+            return [self.ui]
+        return list(self.server.get_clients().values())
+
+    def _initial_camera(self) -> Any:
+        """The server's camera for new browsers, when this session draws on all of them."""
+        return None if isinstance(self.ui, viser.ClientHandle) else self.server.initial_camera
+
     def _aim_cameras(self) -> None:
         pos, look, up = self._camera()
-        ic = self.server.initial_camera
-        ic.up, ic.position, ic.look_at = up, pos, look
-        ic.far = float(np.linalg.norm(pos - look)) * 20 + 100.0
-        for client in self.server.get_clients().values():
-            self._aim(client)
-
-    def _on_connect(self, client: viser.ClientHandle) -> None:
-        with self._lock:
+        ic = self._initial_camera()
+        if ic is not None:
+            ic.up, ic.position, ic.look_at = up, pos, look
+            ic.far = float(np.linalg.norm(pos - look)) * 20 + 100.0
+        for client in self._clients():
             self._aim(client)
 
     def flip_view(self) -> None:
@@ -783,10 +967,11 @@ class Planner:
         with self._lock:
             pos, look, _ = self._camera()
             self._view_dir = (pos - look) / np.linalg.norm(pos - look)
-            ic = self.server.initial_camera
-            ic.position = 2 * look - pos
-            ic.look_at = look
-            for client in self.server.get_clients().values():
+            ic = self._initial_camera()
+            if ic is not None:
+                ic.position = 2 * look - pos
+                ic.look_at = look
+            for client in self._clients():
                 cam = client.camera
                 c_pos, c_look = np.asarray(cam.position), np.asarray(cam.look_at)
                 with client.atomic():
@@ -803,9 +988,10 @@ class Planner:
             pos, look, up, k = side_view(path, self.lo_mm, self.hi_mm)
             self.set_cut("xyz"[k], float(look[k]))  # type: ignore[arg-type]
             self._view_dir = (look - pos) / np.linalg.norm(look - pos)
-            ic = self.server.initial_camera
-            ic.up, ic.position, ic.look_at = up, pos, look
-            for client in self.server.get_clients().values():
+            ic = self._initial_camera()
+            if ic is not None:
+                ic.up, ic.position, ic.look_at = up, pos, look
+            for client in self._clients():
                 with client.atomic():
                     client.camera.up_direction = up
                     client.camera.position = pos
@@ -846,6 +1032,11 @@ class Planner:
             return live[-1].plan_id, live[-1]
         return None
 
+    def _clear_live(self) -> None:
+        self._live_key = None
+        self.scene.show_tip(None, None, diameter_mm=1, state=1, stopped=False, text="")
+        self.g_live.content = "No live run."
+
     def poll_live(self) -> None:
         """Move the drill's tip to the watched run's depth, coloured by its state."""
         if not self._lock.acquire(timeout=0.05):
@@ -854,9 +1045,7 @@ class Planner:
             watched = self._watched_run()
             if watched is None:
                 if self._live_key is not None:
-                    self._live_key = None
-                    self.scene.show_tip(None, None, diameter_mm=1, state=1, stopped=False, text="")
-                    self.g_live.content = "No live run."
+                    self._clear_live()
                 return
             plan_id, lr = watched
             ev = lr.last_event
@@ -896,20 +1085,3 @@ class Planner:
             )
         finally:
             self._lock.release()
-
-    def _poll_loop(self, hz: float) -> None:
-        period = 1.0 / hz
-        n = 0
-        while not self._stop.wait(period):
-            n += 1
-            try:
-                self.poll_live()
-                if n % max(1, int(2 * hz)) == 0:  # new scans and plans from the API, every 2 s
-                    self.refresh_lists()
-            except Exception:
-                log.exception("viewer poller failed")
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._poller is not None:
-            self._poller.join(timeout=5)

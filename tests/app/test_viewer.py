@@ -17,7 +17,7 @@ from app.config import Settings
 from app.main import create_app
 from app.planning import simulate_plan
 from app.viewer import ViewerHandle
-from app.viewer.planner import PRESET_CUSTOM, Planner, png_to_array
+from app.viewer.planner import PRESET_CUSTOM, Session, png_to_array
 from app.viewer.scene import (
     LAYER_COLOURS,
     STOP_COLOUR,
@@ -225,17 +225,25 @@ def viewer(app_client: TestClient) -> ViewerHandle:
 
 
 @pytest.fixture(scope="module")
-def scan(app_client: TestClient, viewer: ViewerHandle) -> dict[str, Any]:
-    assert viewer.planner.scan_id is None  # no scan yet: nothing to show
+def session(viewer: ViewerHandle) -> Session:
+    """A session drawn on the server (every browser), opened before any scan exists."""
+    s = viewer.planner.open_session(viewer.server)
+    assert s.scan_id is None  # no scan yet: nothing to show
+    assert "Upload a scan" in s.g_status.content
+    return s
+
+
+@pytest.fixture(scope="module")
+def scan(app_client: TestClient, session: Session) -> dict[str, Any]:
     r = app_client.post("/api/scans/phantom", json={"seed": 2, "lateral_mm": 6.0})
     assert r.status_code == 201, r.text
     return r.json()
 
 
 @pytest.fixture
-def planner(viewer: ViewerHandle, scan: dict[str, Any]) -> Planner:
-    """The planner on the phantom, nothing picked, nothing cut away."""
-    pl = viewer.planner
+def planner(session: Session, scan: dict[str, Any]) -> Session:
+    """The session on the phantom, nothing picked, nothing cut away."""
+    pl = session
     _wait(lambda: scan["id"] in pl._scan_labels.values())  # the poller lists new scans
     if pl.scan_id != scan["id"]:
         pl.select_scan(scan["id"])
@@ -244,7 +252,7 @@ def planner(viewer: ViewerHandle, scan: dict[str, Any]) -> Planner:
     return pl
 
 
-def _pick_through(pl: Planner, scan: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def _pick_through(pl: Session, scan: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """Entry clicked on the near cortex from below, target on the far one from above."""
     (x0, y0, z0), (x1, y1, z1) = scan["bounds_mm"]
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
