@@ -9,7 +9,6 @@ import { slicesView } from "./js/slices.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
-const VIEWER_PORT = 8080;
 
 // --- router ------------------------------------------------------------------------------
 
@@ -576,6 +575,28 @@ function overridesForm(plan, onRun) {
   return h("details", { class: "section-gap" }, h("summary", {}, "What if: simulate with other material or model values"), form);
 }
 
+/**
+ * The "Open in 3D viewer" link. The viewer is served by this server (its address comes from
+ * the server) behind the token: the authenticated call sets the viewer's session cookie
+ * (HttpOnly, so this page never holds it), then the link opens the plan there.
+ */
+function viewerLink(planId) {
+  const q = `?plan=${encodeURIComponent(planId)}`;
+  const a = h("a", { class: "button", href: `/viewer/${q}`, target: "_blank", rel: "noopener", id: "open-viewer" }, "Open in 3D viewer \u2197");
+  api("/api/viewer/session", { method: "POST" })
+    .then((s) => {
+      a.href = `${s.url}${q}`;
+      if (!s.running) {
+        a.setAttribute("aria-disabled", "true");
+        a.title = "The 3D viewer is off on this server (BONEDRILL_VISER_PORT=0) or could not start.";
+      }
+    })
+    .catch((exc) => {
+      a.title = `The 3D viewer could not be signed in: ${exc.detail || exc.message}`;
+    });
+  return a;
+}
+
 async function planView(root, ctx, planId) {
   const plan = await api(`/api/plans/${planId}`);
   const scan = await api(`/api/scans/${plan.scan_id}`).catch(() => null);
@@ -584,7 +605,6 @@ async function planView(root, ctx, planId) {
   const plotBox = h("div", { id: "force-plot-box" }, h("p", { class: "muted" }, "Simulating\u2026"));
   const keyBox = h("div", { id: "key-parameters" }, summary ? keyParameterTable(summary) : null);
   const warnBox = h("div", { id: "sim-warnings" });
-  const viewerUrl = `http://${location.hostname}:${VIEWER_PORT}/?plan=${encodeURIComponent(planId)}`;
 
   const simulate = async (overrides) => {
     const t0 = performance.now();
@@ -631,7 +651,7 @@ async function planView(root, ctx, planId) {
       h("div", { class: "toolbar" },
         h("a", { class: "button primary", href: `#/plans/${planId}/live`, id: "open-live" }, "Live monitor"),
         h("a", { class: "button", href: `#/plans/${planId}/slices`, id: "open-slices" }, "Slices"),
-        h("a", { class: "button", href: viewerUrl, target: "_blank", rel: "noopener", id: "open-viewer" }, "Open in 3D viewer \u2197"),
+        viewerLink(planId),
         again, dl, importControl(msg))),
     msg,
     h("section", { class: "card", "aria-labelledby": "force-h" },

@@ -97,8 +97,14 @@ def test_plan_page_draws_the_force_plot_and_downloads_the_export(
     key_text = page.inner_text("#key-parameters")
     assert f"{kp['f_peak1']:.2f} N" in key_text
     assert f"{kp['h_s']:.2f} mm" in key_text
-    viewer = page.get_attribute("#open-viewer", "href")
-    assert viewer == f"http://127.0.0.1:8080/?plan={pid}"
+    # the viewer is this server's /viewer/ (the address the session call answers)
+    page.wait_for_function("document.querySelector('#open-viewer').hasAttribute('aria-disabled')")
+    assert page.get_attribute("#open-viewer", "href") == f"/viewer/?plan={pid}"
+    assert "off on this server" in page.get_attribute("#open-viewer", "title")  # viser_port=0
+    cookies = {c["name"]: c for c in page.context.cookies()}
+    assert cookies["bonedrill_viewer"]["httpOnly"]
+    assert cookies["bonedrill_viewer"]["sameSite"] == "Strict"
+    assert cookies["bonedrill_viewer"]["path"] == "/viewer"
     page.screenshot(path=artifacts / "plan-detail.png", full_page=True)
 
     # hover shows values; a drag zooms the depth axis
