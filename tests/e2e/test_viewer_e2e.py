@@ -91,16 +91,17 @@ def swiftshader_browser(playwright_driver: Any, chromium_exe: str) -> Iterator[A
 def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_browser):
     base, app = planner_app
     viewer = app.state.viewer
-    planner = viewer.planner
-    page = swiftshader_browser.new_page(viewport=VIEWPORT)
+    page = swiftshader_browser.new_page(viewport=VIEWPORT)  # the viewer's own CSP enforced
     page.set_default_timeout(30_000)
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     try:
-        page.goto(viewer.url)
+        page.goto(f"{base}/viewer/?token={TOKEN}")  # through the app: sets the cookie
+        assert page.url == f"{base}/viewer/"  # the token left the address
         canvas = page.locator("canvas").first
         canvas.wait_for()
-        _wait(lambda: viewer.server.get_clients(), what="the browser connects to viser")
+        _wait(lambda: viewer.planner.sessions, what="the browser connects to viser")
+        (planner,) = viewer.planner.sessions.values()
         page.get_by_text("Click the bone").first.wait_for()
         box = canvas.bounding_box()
         assert box is not None
@@ -153,7 +154,7 @@ def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "viewer_e2e.png"))
         link = page.get_by_role("link", name="page in the web app")
-        assert link.get_attribute("href") == f"{base}/#/plans/{ours[0]['id']}"
+        assert link.get_attribute("href") == f"/#/plans/{ours[0]['id']}"  # same origin
         link.scroll_into_view_if_needed()
         time.sleep(1.0)
         page.screenshot(path=str(ARTIFACTS / "viewer_e2e_panel.png"))
