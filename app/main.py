@@ -21,10 +21,11 @@ from app import __version__, errors, schemas
 from app.api import interop, live, plans, registration, runs, scans, slices
 from app.config import Settings
 from app.deps import require_token
-from app.live import RunManager, RunWriter
+from app.live import LiveLimits, RunManager, RunWriter
 from app.openapi import add_body_schemas
-from app.planning import SimulationCache
+from app.plans import Plans, SimulationCache
 from app.store import Store
+from services import labels
 from services.phantom import PhantomSpec
 
 log = logging.getLogger("bonedrill")
@@ -200,8 +201,9 @@ class SecurityHeaders:
         await self.app(scope, receive, with_headers)
 
 
-def seed_demo(store: Store, sims: SimulationCache) -> None:
+def seed_demo(service: Plans) -> None:
     """The demo phantom and a plan straight through it, when the database has no scan yet."""
+    store = service.store
     if store.scans():
         return
     row = store.add_phantom(PhantomSpec())
@@ -212,7 +214,29 @@ def seed_demo(store: Store, sims: SimulationCache) -> None:
         entry_mm=path["entry_mm"],
         target_mm=path["target_mm"],
     )
-    plans.create_plan(body, store, sims)
+    service.create(body)
+
+
+meta_router = APIRouter(tags=["meta"], responses=schemas.ERROR_RESPONSES)
+
+
+def _labels_out(table: dict[Any, labels.Label]) -> list[schemas.LabelOut]:
+    return [
+        schemas.LabelOut(code=la.code, key=la.key, name=la.name, colour=la.colour)
+        for la in table.values()
+    ]
+
+
+@meta_router.get("/api/meta")
+def get_meta() -> schemas.MetaOut:
+    """Names, units and colours of the drilling states and layers (for the page's tables)."""
+    return schemas.MetaOut(
+        states=_labels_out(labels.STATES),
+        layers=_labels_out(labels.LAYERS),
+        layer_kinds=_labels_out(labels.LAYER_KINDS),
+        stop_colour=labels.STOP_COLOUR,
+        units=dict(labels.UNITS),
+    )
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -224,14 +248,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = await run_in_threadpool(Store, settings)
-        sims = SimulationCache()
+        sims = SimulationCache(spacing_of=lambda sid: store.scan(sid).meta.get("spacing_mm"))
         writer = RunWriter(store)
         manager = RunManager(
-            store, writer, sims, watch_hz=settings.watch_hz, stall_check_s=settings.stall_check_s
+            store,
+            writer,
+            sims,
+            watch_hz=settings.watch_hz,
+            stall_check_s=settings.stall_check_s,
+            limits=LiveLimits(
+                rate_hz=settings.live_rate_hz,
+                max_live_sessions=settings.max_live_sessions,
+                max_demo_runs=settings.max_demo_runs,
+                max_watchers=settings.max_watchers,
+                worker_threads=settings.worker_threads,
+                switch_interval_s=settings.gil_switch_interval_s,
+            ),
         )
         app.state.store, app.state.sims, app.state.manager = store, sims, manager
+        app.state.plans = manager.plans
+        # a run of a plan whose armed stop cannot work never opens (live and demo: 409)
+        manager.refusals.append(manager.plans.stop_refusal)
         if settings.demo:
-            await run_in_threadpool(seed_demo, store, sims)
+            await run_in_threadpool(seed_demo, app.state.plans)
         manager.start()
         viewer: Any = None
         if settings.viser_port:
@@ -247,7 +286,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             from app.bridges.igtl import start_publisher
 
             igtl = await start_publisher(manager, host=settings.igtl_host, port=settings.igtl_port)
-        app.state.igtl = igtl  # a new registration drops its cached plan frame
         try:
             yield
         finally:
@@ -284,6 +322,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.include_router(health)
     secured = [Depends(require_token)]
+    app.include_router(meta_router, dependencies=secured)
     for r in (scans.router, plans.router, registration.router, runs.router, interop.router):
         app.include_router(r, dependencies=secured)
     app.include_router(slices.router, dependencies=secured)  # issue 16: slice views

@@ -8,10 +8,9 @@ import re
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-from services import force, identify, phantom, recognizer
+from services import force, identify, phantom, recognizer, registration
 from services.geometry import Drill
 
 
@@ -150,7 +149,7 @@ class PointsOut(BaseModel):
 # --- plans -----------------------------------------------------------------------------------
 
 _DR = Drill()
-_MAT = force.Material()
+_MAT = force.Material()  # K_area and E, N/mm^2 (drilling-model.md section 11)
 _REC = recognizer.RecognizerSettings()
 
 
@@ -166,17 +165,23 @@ class DrillIn(Strict):
 
 
 class SimulationIn(Strict):
+    """Simulation options; ``step_mm`` and ``w_seg_mm`` null: chosen from the scan's voxels."""
+
     # 1 um is far below any scan's point spacing; smaller steps only make huge arrays.
-    step_mm: Finite = Field(default=0.05, ge=0.001, le=1)
+    step_mm: Finite | None = Field(
+        default=None, ge=0.001, le=1, description="simulation step dx; null: from the scan"
+    )
     a: Finite = Field(default=0.5, gt=0, lt=1)
     layer_rule: Literal["point", "tip"] = "point"
     x_start_mm: Finite = Field(default=-1.0, ge=-50, le=0)
     overrun_mm: Finite = Field(default=2.0, ge=0, le=50)
-    w_seg_mm: Finite = Field(default=0.3, gt=0, le=10)
+    w_seg_mm: Finite | None = Field(
+        default=None, gt=0, le=10, description="smoothing window; null: from the scan"
+    )
 
 
 class MaterialIn(Strict):
-    """K: N per point per simulation step (tied to the cloud's density and the step); E: N/mm^2."""
+    """K_area: N per mm^2 of bone cross-section removed; E: N/mm^2 (drilling-model.md 11)."""
 
     K_p1: Finite = Field(default=_MAT.K_p1, ge=0)
     K_s: Finite = Field(default=_MAT.K_s, ge=0)
@@ -222,6 +227,19 @@ class PlanParams(Strict):
                 f"{MAX_PATH_MM:.0f} mm is accepted"
             )
         return self
+
+    @model_validator(mode="before")
+    @classmethod
+    def _stored_format_marker(cls, data: Any) -> Any:
+        # Stored rows carry "params_version" (app/plans.py reads it to migrate old ones);
+        # a reader that validates a current row directly must not fail on it.
+        if isinstance(data, dict) and data.get("params_version") == STORED_PARAMS_VERSION:
+            data = {k: v for k, v in data.items() if k != "params_version"}
+        return data
+
+
+STORED_PARAMS_VERSION = 2
+"""``params_version`` of ``PlanRow.params`` holding the material in K_area."""
 
 
 class PlanIn(PlanParams):
@@ -280,21 +298,47 @@ class SwitchPositions(BaseModel):
     P_s5: float | None = None
 
 
+class LayerOut(BaseModel):
+    """One layer the path crosses, judged on the swept bone volume fraction."""
+
+    kind: Literal["cortical", "cancellous", "marrow"]
+    start_mm: float
+    end_mm: float
+    bvtv: float = Field(description="mean bone volume fraction in the layer, 0..1")
+
+
+class SafetyOut(BaseModel):
+    """Whether the plan's automatic stop can work, and why not (plain sentences)."""
+
+    stop_feasible: bool
+    reasons: list[str]
+    stop_depth_mm: float | None = Field(description="predicted depth of the automatic STOP")
+    margin_to_far_surface_mm: float | None = Field(
+        description="far bone surface (B4) minus the predicted stop depth"
+    )
+
+
 class SimulationOut(BaseModel):
     depth_mm: list[float]
     force_N: list[float]
     cutting_N: list[float]
     elastic_N: list[float]
-    density: list[float] = Field(description="points per mm^3 in the drill's cylinder")
+    density: list[float] = Field(
+        description="bone volume removed per mm of feed (mm^3/mm), all layers together"
+    )
     tip_layer: list[int] = Field(description="0 air, 1 cortical 1, 2 cancellous, 3 cortical 2")
     boundaries_mm: Boundaries
     key_parameters: KeyParametersOut
     thresholds: ThresholdsOut
     predicted_switch_mm: SwitchPositions
-    step_mm: float
+    step_mm: float = Field(description="the step used (the plan's, or chosen from the scan)")
+    w_seg_mm: float = Field(description="the smoothing window used")
     a: float
     layer_rule: str
     point_volume_mm3: float | None
+    bvtv: list[float] = Field(description="swept bone volume fraction per depth, 0..1")
+    layers: list[LayerOut]
+    safety: SafetyOut
     K_area_N_mm2: dict[str, float] | None = Field(
         description="resolution-independent K (N per mm^2 of bone cross-section removed)"
     )
@@ -507,22 +551,13 @@ ID_PATTERN = r"^[0-9a-f]{32}$"
 MAX_REGISTRATION_BYTES = 64 * 1024
 """Largest accepted ``registration`` field of an imported plan, as compact JSON (1,000
 fiducials' residuals take about 20 KB)."""
-_RIGID_TOL = 1e-6
 
 
 def _check_rigid(m: list[list[float]]) -> None:
-    a = np.asarray(m, dtype=np.float64)
-    r = a[:3, :3]
-    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], rtol=0, atol=_RIGID_TOL):
-        raise ValueError("bone_T_image must end with the row [0, 0, 0, 1]")
-    err = float(np.abs(r.T @ r - np.eye(3)).max())
-    if err > _RIGID_TOL:
-        raise ValueError(
-            f"bone_T_image is not rigid: its rotation part is not orthonormal (R^T R differs "
-            f"from I by {err:.3g}); scaling and shear are refused"
-        )
-    if np.linalg.det(r) < 0:
-        raise ValueError("bone_T_image is a reflection (det -1), not a rotation: refused")
+    try:
+        registration.validate_rigid(m)
+    except registration.InvalidTransform as exc:
+        raise ValueError(f"bone_T_image is not rigid: {exc}") from None
 
 
 def _finite_json(v: Any, where: str, depth: int = 0) -> None:
@@ -544,7 +579,9 @@ class ExportDoc(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     format: Literal["bonedrill-plan"] = "bonedrill-plan"
-    version: Literal[1] = 1
+    version: Literal[1, 2] = Field(
+        default=2, description="2: material in K_area; 1: per-point K (migrated on import)"
+    )
     plan: PlanOut
     scan: dict[str, Any] = Field(description="scan reference: id, name, kind, sha256, n_points...")
     path_bone: dict[str, Any] | None = Field(
@@ -581,3 +618,23 @@ class ImportDoc(ExportDoc):
         if p.bone_T_image is not None:
             _check_rigid(p.bone_T_image)
         return self
+
+
+# --- meta ----------------------------------------------------------------------------------
+
+
+class LabelOut(BaseModel):
+    code: int
+    key: str
+    name: str
+    colour: str = Field(description="#rrggbb")
+
+
+class MetaOut(BaseModel):
+    """Names, units and colours of drilling states and layers (one source: services.labels)."""
+
+    states: list[LabelOut]
+    layers: list[LabelOut]
+    layer_kinds: list[LabelOut]
+    stop_colour: str
+    units: dict[str, str]

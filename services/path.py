@@ -1,35 +1,81 @@
-"""Points near a screw path, the density profile along it and the layer boundaries.
+"""Points near a screw path, the bone volume fraction profile along it and its layers.
 
-Spec sections 3 and 4 of ``drilling-model.md``.
+Spec sections 3, 4 and 11 of ``drilling-model.md``: the profile is the swept bone volume
+fraction ``bvtv`` (0..1, independent of the voxel size), the boundaries follow section 4's
+half-maximum rules applied to it, and a layer is cortical only where the smoothed ``bvtv``
+reaches the cortical level (default 0.6: compact bone has a porosity of a few to ~15 %,
+trabecular bone a BV/TV of about 0.05-0.4).
 
 The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
-a cell are one contiguous slice. A cylinder query visits only the cells the cylinder can
-touch, so one path costs the same on a 1 M or a 25 M point cloud, and the whole index is
-two plain arrays besides the points (cheap to cache on disk). It was chosen over scipy's
-cKDTree (ball queries return Python lists: 6-9 ms per path on 5 M points) and open3d's
-KD-tree (one call per ball, no batch) because a cylinder is a union of whole cells here.
+a cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
+reads only the rows the cylinder crosses (O(length x radius / cell^2) rows, any orientation),
+so one path costs the same on a 1 M or a 29 M point cloud, and the whole index is two plain
+arrays besides the sorted points (cheap to cache on disk). Measured with
+``bench/bench_core.py --alternatives`` (9.5 mm path, 1.5 mm radius, 1.2 and 4.6 M points,
+2 cores at load average ~9, so absolute figures are inflated): the grid query 43-45 ms,
+scipy's ``cKDTree.query_ball_point`` over balls along the axis 655-826 ms, open3d's batched
+``core.nns.fixed_radius_search`` over the same balls 676-862 ms. Both alternatives return
+each point of overlapping balls several times and need a de-duplication the grid does not;
+the grid wins because a cylinder is a union of whole rows of cells here.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 from scipy import ndimage
 
 from services.errors import InvalidParameters, InvalidScan
 from services.geometry import ScrewPath, orthonormal_frame
-from services.scan import PointCloud, otsu_threshold
+from services.scan import Calibration, PointCloud, otsu_threshold
 
 __all__ = [
+    "CORTICAL_BVTV",
     "Boundaries",
     "CloudIndex",
+    "Layer",
+    "LayerKind",
     "NearPoints",
     "SegmentationLevels",
+    "bvtv_profile",
     "density_profile",
+    "layers_along",
     "segment_layers",
 ]
+
+CORTICAL_BVTV = 0.6
+"""Default cortical level of the smoothed BV/TV (spec section 11)."""
+BONE_BVTV = 0.05
+"""Smoothed BV/TV at or above which a non-cortical stretch counts as bone (not air)."""
+MARROW_BVTV = 0.05
+"""Mean BV/TV below which a non-cortical stretch inside the bone is a marrow canal."""
+
+LayerKind = Literal["cortical", "cancellous", "marrow"]
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One layer the path crosses: its kind, depth range (mm) and mean swept BV/TV (0..1)."""
+
+    kind: LayerKind
+    start_mm: float
+    end_mm: float
+    bvtv: float
+
+    @property
+    def thickness_mm(self) -> float:
+        return self.end_mm - self.start_mm
+
+    def as_dict(self) -> dict[str, float | str]:
+        return {
+            "kind": self.kind,
+            "start_mm": self.start_mm,
+            "end_mm": self.end_mm,
+            "bvtv": self.bvtv,
+        }
 
 
 @dataclass(frozen=True)
@@ -95,7 +141,6 @@ class CloudIndex:
         order = np.argsort(key, kind="stable")
         key = key[order]
         starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-        self.cloud = cloud
         self.cell_mm = float(cell_mm)
         self.lo_mm = lo
         self.dims = dims
@@ -104,6 +149,15 @@ class CloudIndex:
         self.weights = None if w is None else np.asarray(w, dtype=np.float32)[order]
         self.cell_keys = key[starts]
         self.cell_starts = np.r_[starts, key.size].astype(np.int64)
+        # The cloud as the index holds it (sorted by cell): a view, not a second copy.
+        self.cloud = PointCloud(
+            self.points_mm,
+            weights=self.weights,
+            point_volume_mm3=cloud.point_volume_mm3,
+            threshold=cloud.threshold,
+            calibration=cloud.calibration,
+            spacing_mm=cloud.spacing_mm,
+        )
 
     @property
     def n_points(self) -> int:
@@ -129,35 +183,27 @@ class CloudIndex:
         Returns
         -------
         NearPoints
-            ``s = (p - E) . u`` and ``r = |(p - E) - s u|`` of the kept points.
+            ``s = (p - E) . u`` and ``r = |(p - E) - s u|`` of the kept points, in the order
+            of the index (cell by cell).
+
+        Notes
+        -----
+        The cells read are those whose centre lies within ``radius_mm`` plus half a cell
+        diagonal of the axis, over ``s`` extended by as much: every cell that can hold a
+        point of the cylinder. They are enumerated row by row (a row: the cells along x at
+        one (y, z)), each row's x-range solved from the distance to the axis, and a row is
+        one contiguous slice of the sorted points, so the work is O(rows), about
+        ``length / cell * (2 radius / cell + 3)``, for any orientation.
         """
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
         e, u = path.entry, path.axis
-        a, b = e + s0 * u, e + s1 * u
-        cell = self.cell_mm
-        reach = radius_mm + cell * math.sqrt(3) / 2
-        lo_c = np.floor((np.minimum(a, b) - reach - self.lo_mm) / cell).astype(np.int64)
-        hi_c = np.floor((np.maximum(a, b) + reach - self.lo_mm) / cell).astype(np.int64)
-        lo_c = np.maximum(lo_c, 0)
-        hi_c = np.minimum(hi_c, self.dims - 1)
-        if np.any(hi_c < lo_c):
-            return _empty_near(self.weights is not None)
-        gx, gy, gz = (np.arange(lo_c[i], hi_c[i] + 1) for i in range(3))
-        cz, cy, cx = np.meshgrid(gz, gy, gx, indexing="ij")
-        centres = (np.stack([cx, cy, cz], axis=-1).reshape(-1, 3) + 0.5) * cell + self.lo_mm
-        # distance of each cell centre to the segment [a, b]
-        t = np.clip((centres - a) @ u, 0.0, s1 - s0)
-        dist = np.linalg.norm(centres - (a + t[:, None] * u), axis=1)
-        keep = dist <= reach
-        keys = ((cz.ravel() * self.dims[1] + cy.ravel()) * self.dims[0] + cx.ravel())[keep]
-        pos = np.minimum(np.searchsorted(self.cell_keys, keys), self.cell_keys.size - 1)
-        pos = pos[self.cell_keys[pos] == keys]  # occupied cells only
-        begin, end = self.cell_starts[pos], self.cell_starts[pos + 1]
+        begin, end = self._row_slices(e, u, s0, s1, radius_mm)
         if begin.size == 0:
             return _empty_near(self.weights is not None)
-        # Cells next to each other along x are contiguous in memory: read whole runs as slices.
+        # Rows next to each other in memory (only when a row holds every cell up to the next
+        # occupied one) are read as one slice.
         new_run = np.r_[True, begin[1:] != end[:-1]]
         run_begin = begin[new_run]
         run_end = end[np.r_[new_run[1:], True]]
@@ -184,6 +230,85 @@ class CloudIndex:
             w = np.concatenate([ws[b:f] for b, f in zip(run_begin, run_end, strict=True)])[inside]
         return NearPoints(s_mm=s[inside], r_mm=np.sqrt(r2[inside]), weights=w)
 
+    def _row_slices(
+        self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Slices ``points_mm[begin:end]`` of the occupied cells the cylinder can touch.
+
+        One slice per row of cells (fixed y and z cell, a range of x cells), in key order.
+        """
+        cell = self.cell_mm
+        lo = self.lo_mm
+        nx, ny, nz = (int(v) for v in self.dims)
+        rho = radius_mm + cell * math.sqrt(3) / 2  # cell centres within rho of the axis
+        sa, sb = s0 - rho, s1 + rho  # ... over s extended by rho: a capped cylinder
+        # The capped cylinder lies within rho * sqrt(2) of the segment [s0, s1] of the axis.
+        rho2 = rho * math.sqrt(2)
+        pa, pb = e + s0 * u, e + s1 * u
+        iz = np.arange(
+            max(0, _first_cell(min(pa[2], pb[2]) - rho2, lo[2], cell)),
+            min(nz - 1, _last_cell(max(pa[2], pb[2]) + rho2, lo[2], cell)) + 1,
+        )
+        if iz.size == 0:
+            return _NO_ROWS
+        zc = lo[2] + (iz + 0.5) * cell
+        # the part of the segment within rho2 of each z slab, and its y extent
+        if abs(u[2]) > 1e-12:
+            t1 = (zc - rho2 - e[2]) / u[2]
+            t2 = (zc + rho2 - e[2]) / u[2]
+            t_lo = np.maximum(np.minimum(t1, t2), s0)
+            t_hi = np.minimum(np.maximum(t1, t2), s1)
+        else:
+            near = np.abs(zc - e[2]) <= rho2
+            t_lo = np.where(near, s0, np.inf)
+            t_hi = np.where(near, s1, -np.inf)
+        ok = t_lo <= t_hi
+        iz, t_lo, t_hi = iz[ok], t_lo[ok], t_hi[ok]
+        y1, y2 = e[1] + t_lo * u[1], e[1] + t_hi * u[1]
+        iy_lo = np.maximum(0, _first_cell(np.minimum(y1, y2) - rho2, lo[1], cell))
+        iy_hi = np.minimum(ny - 1, _last_cell(np.maximum(y1, y2) + rho2, lo[1], cell))
+        n_rows = np.maximum(iy_hi - iy_lo + 1, 0)
+        total = int(n_rows.sum())
+        if total == 0:
+            return _NO_ROWS
+        row_z = np.repeat(iz, n_rows)
+        first = np.repeat(np.cumsum(n_rows) - n_rows, n_rows)
+        row_y = np.repeat(iy_lo, n_rows) + (np.arange(total) - first)
+        # Each row's x range: |w|^2 - (w . u)^2 <= rho^2 (distance to the axis) and
+        # sa <= w . u <= sb, with w = c - e the cell centre from the entry.
+        dy = lo[1] + (row_y + 0.5) * cell - e[1]
+        dz = lo[2] + (row_z + 0.5) * cell - e[2]
+        c0 = u[1] * dy + u[2] * dz
+        a2 = u[1] * u[1] + u[2] * u[2]  # 1 - u_x^2, accurate near |u_x| = 1
+        const = dy * dy + dz * dz - c0 * c0 - rho * rho
+        if a2 > 1e-12:
+            half_b = -u[0] * c0
+            disc = half_b * half_b - a2 * const
+            root = np.sqrt(np.maximum(disc, 0.0))
+            x_lo = np.where(disc >= 0, (-half_b - root) / a2, np.inf)
+            x_hi = np.where(disc >= 0, (-half_b + root) / a2, -np.inf)
+        else:  # along x: the distance does not depend on x
+            x_lo = np.where(const <= 0, -np.inf, np.inf)
+            x_hi = np.where(const <= 0, np.inf, -np.inf)
+        if abs(u[0]) > 1e-12:
+            xs1, xs2 = (sa - c0) / u[0], (sb - c0) / u[0]
+            x_lo = np.maximum(x_lo, np.minimum(xs1, xs2))
+            x_hi = np.minimum(x_hi, np.maximum(xs1, xs2))
+        else:
+            inside = (c0 >= sa) & (c0 <= sb)
+            x_lo = np.where(inside, x_lo, np.inf)
+            x_hi = np.where(inside, x_hi, -np.inf)
+        ix_lo = _first_cell(x_lo + e[0], lo[0], cell)  # +-inf for empty rows: dropped below
+        ix_hi = _last_cell(x_hi + e[0], lo[0], cell)
+        ix_lo = np.maximum(ix_lo, 0)
+        ix_hi = np.minimum(ix_hi, nx - 1)
+        keep = ix_lo <= ix_hi
+        row_key = (row_z[keep] * ny + row_y[keep]) * nx
+        pos_lo = np.searchsorted(self.cell_keys, row_key + ix_lo[keep], side="left")
+        pos_hi = np.searchsorted(self.cell_keys, row_key + ix_hi[keep], side="right")
+        occupied = pos_hi > pos_lo
+        return self.cell_starts[pos_lo[occupied]], self.cell_starts[pos_hi[occupied]]
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The index as plain arrays (for an on-disk cache; see ``from_arrays``)."""
         arrays = {
@@ -197,7 +322,15 @@ class CloudIndex:
                 np.nan if self.cloud.point_volume_mm3 is None else self.cloud.point_volume_mm3
             ),
             "threshold": np.array(np.nan if self.cloud.threshold is None else self.cloud.threshold),
+            # the voxel spacing sets the default step along a path (spec 11): keep it
+            "spacing_mm": np.array(
+                [np.nan] * 3 if self.cloud.spacing_mm is None else self.cloud.spacing_mm
+            ),
         }
+        cal = self.cloud.calibration
+        if cal is not None:
+            arrays["calibration_levels"] = np.array([cal.low, cal.high, cal.min_fraction])
+            arrays["calibration_text"] = np.array([cal.units, cal.source])
         if self.weights is not None:
             arrays["weights"] = self.weights
         return arrays
@@ -210,11 +343,21 @@ class CloudIndex:
         th = float(arrays["threshold"])
         self.points_mm = np.ascontiguousarray(arrays["points_mm"], dtype=np.float32)
         self.weights = arrays.get("weights")
+        spacing = arrays.get("spacing_mm")  # absent from caches written before spec 11
+        calibration = None
+        if "calibration_levels" in arrays:
+            low, high, min_fraction = (float(v) for v in arrays["calibration_levels"])
+            units, source = (str(v) for v in arrays["calibration_text"])
+            calibration = Calibration(low, high, units, source, min_fraction)
         self.cloud = PointCloud(
             self.points_mm,
             weights=self.weights,
             point_volume_mm3=None if math.isnan(pv) else pv,
             threshold=None if math.isnan(th) else th,
+            calibration=calibration,
+            spacing_mm=None
+            if spacing is None or np.isnan(spacing).any()
+            else (float(spacing[0]), float(spacing[1]), float(spacing[2])),
         )
         self.cell_mm = float(arrays["cell_mm"])
         self.lo_mm = np.asarray(arrays["lo_mm"], dtype=np.float64)
@@ -222,6 +365,22 @@ class CloudIndex:
         self.cell_keys = np.asarray(arrays["cell_keys"], dtype=np.int64)
         self.cell_starts = np.asarray(arrays["cell_starts"], dtype=np.int64)
         return self
+
+
+_NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+_CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
+
+
+def _first_cell(coord: Any, lo: float, cell: float) -> Any:
+    """Index of the first cell whose centre is at or after ``coord`` (clipped, int64)."""
+    f = np.ceil((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 - _CELL_EPS)
+    return np.clip(f, -1, 2**40).astype(np.int64)
+
+
+def _last_cell(coord: Any, lo: float, cell: float) -> Any:
+    """Index of the last cell whose centre is at or before ``coord`` (clipped, int64)."""
+    f = np.floor((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 + _CELL_EPS)
+    return np.clip(f, -1, 2**40).astype(np.int64)
 
 
 def _empty_near(weighted: bool) -> NearPoints:
@@ -235,7 +394,10 @@ _FINE_BINS = 8
 def density_profile(
     near: NearPoints, depth_mm: np.ndarray, *, radius_mm: float, step_mm: float
 ) -> np.ndarray:
-    """Points per mm^3 inside the drill's cylinder, binned along the path (spec section 3).
+    """Weight per mm^3 inside the drill's cylinder, binned along the path (spec section 3).
+
+    With bone volume fractions as weights, ``density_profile * v_point`` is the swept BV/TV
+    (see :func:`bvtv_profile`).
 
     Parameters
     ----------
@@ -277,13 +439,50 @@ def density_profile(
     return counts[:m] / (math.pi * radius_mm**2 * step_mm)
 
 
+def bvtv_profile(
+    near: NearPoints,
+    depth_mm: np.ndarray,
+    *,
+    radius_mm: float,
+    step_mm: float,
+    point_volume_mm3: float,
+) -> np.ndarray:
+    """Swept bone volume fraction along the path (spec section 11), 0..1 for a calibrated scan.
+
+    ``bvtv_i = v_point * sum(phi in the bin of x_i) / (pi r^2 dx)``: the bone volume in the
+    drill's cylinder over the slice ``dx`` divided by the slice's volume. It does not depend on
+    the voxel size (a voxel twice as large holds twice the bone and counts once).
+
+    Parameters
+    ----------
+    near : NearPoints
+        Points of the cylinder, weights = bone volume fractions (None = 1).
+    depth_mm : ndarray, shape (M,)
+        Bin centres, evenly spaced by ``step_mm`` (mm).
+    radius_mm, step_mm : float
+        Drill radius and step (mm).
+    point_volume_mm3 : float
+        Volume one point stands for (mm^3).
+    """
+    if not (math.isfinite(point_volume_mm3) and point_volume_mm3 > 0):
+        raise InvalidParameters(f"point_volume_mm3 must be > 0, got {point_volume_mm3!r}")
+    rho = density_profile(near, depth_mm, radius_mm=radius_mm, step_mm=step_mm)
+    return rho * point_volume_mm3
+
+
 @dataclass(frozen=True)
 class SegmentationLevels:
-    """Density levels of spec section 4 (points per mm^3); None means the default rule."""
+    """BV/TV levels of spec sections 4 and 11 (0..1); None means the default rule.
+
+    ``rho_max``: the cortical plateau (99th percentile of the smoothed profile); ``surface``:
+    the half-maximum surface level; ``rho_cort``: the dense/porous split (Otsu); ``cortical``:
+    the level a layer must reach to be cortical (default :data:`CORTICAL_BVTV`).
+    """
 
     rho_max: float | None = None
     surface: float | None = None
     rho_cort: float | None = None
+    cortical: float | None = None
 
 
 def _crossing(x: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
@@ -306,6 +505,16 @@ def _first_run(mask: np.ndarray, start: int, min_len: int) -> int | None:
     return None if hits.size == 0 else start + int(hits[0])
 
 
+def _smoothed(depth_mm: np.ndarray, profile: np.ndarray, w_seg_mm: float) -> tuple[np.ndarray, int]:
+    step = float(depth_mm[1] - depth_mm[0]) if depth_mm.size > 1 else 1.0
+    if not (math.isfinite(w_seg_mm) and w_seg_mm > 0):
+        raise InvalidParameters(f"w_seg_mm must be > 0, got {w_seg_mm!r}")
+    n_win = max(1, round(w_seg_mm / step))
+    size = n_win if n_win % 2 == 1 else n_win + 1
+    smooth = ndimage.median_filter(np.asarray(profile, dtype=np.float64), size=size, mode="nearest")
+    return smooth, n_win
+
+
 def segment_layers(
     depth_mm: np.ndarray,
     density: np.ndarray,
@@ -313,38 +522,40 @@ def segment_layers(
     w_seg_mm: float = 0.3,
     levels: SegmentationLevels | None = None,
 ) -> tuple[Boundaries, np.ndarray, SegmentationLevels]:
-    """Layer boundaries ``B1..B4`` from a density profile (spec section 4).
+    """Cortical boundaries ``B1..B4`` from a BV/TV profile (spec sections 4 and 11).
 
     Parameters
     ----------
     depth_mm : ndarray, shape (M,)
-        Evenly spaced depths.
+        Evenly spaced depths (mm).
     density : ndarray, shape (M,)
-        ``rho`` (points per mm^3).
+        Swept BV/TV (0..1), see :func:`bvtv_profile`.
     w_seg_mm : float
         Width of the centred moving median and the minimum run for B2/B3 (mm).
     levels : SegmentationLevels, optional
-        Overrides of ``rho_max``, the surface level and ``rho_cort``.
+        Overrides of the plateau, surface, dense/porous and cortical levels.
 
     Returns
     -------
     boundaries : Boundaries
-        Depths are interpolated linearly between samples; missing ones are None.
+        Depths are interpolated linearly between samples; missing ones are None. No
+        boundary at all when the smoothed profile never reaches the cortical level (bone
+        without a cortex: trabecular bone, a marrow canal); B3/B4 are None when the second
+        dense run does not reach it either.
     smoothed : ndarray, shape (M,)
         The median-smoothed profile.
     used : SegmentationLevels
         The levels actually used.
     """
-    step = float(depth_mm[1] - depth_mm[0]) if depth_mm.size > 1 else 1.0
-    if not (math.isfinite(w_seg_mm) and w_seg_mm > 0):
-        raise InvalidParameters(f"w_seg_mm must be > 0, got {w_seg_mm!r}")
-    n_win = max(1, round(w_seg_mm / step))
-    size = n_win if n_win % 2 == 1 else n_win + 1
-    smooth = ndimage.median_filter(np.asarray(density, dtype=np.float64), size=size, mode="nearest")
+    smooth, n_win = _smoothed(depth_mm, density, w_seg_mm)
     lv = levels or SegmentationLevels()
+    cortical = lv.cortical if lv.cortical is not None else CORTICAL_BVTV
+    if not (math.isfinite(cortical) and cortical > 0):
+        raise InvalidParameters(f"the cortical level must be > 0, got {cortical!r}")
+    none = Boundaries(None, None, None, None)
     rho_max = lv.rho_max if lv.rho_max is not None else float(np.percentile(smooth, 99))
-    if rho_max <= 0:
-        return Boundaries(None, None, None, None), smooth, SegmentationLevels(rho_max, None, None)
+    if rho_max <= 0 or smooth.max() < cortical:
+        return none, smooth, SegmentationLevels(rho_max, None, None, cortical)
     surface = lv.surface if lv.surface is not None else rho_max / 2
     if lv.rho_cort is not None:
         rho_cort = lv.rho_cort
@@ -352,34 +563,108 @@ def segment_layers(
         above = smooth[smooth > 0.05 * rho_max]
         distinct = above.size > 1 and above.min() < above.max()
         rho_cort = otsu_threshold(above) if distinct else surface
-    used = SegmentationLevels(rho_max=rho_max, surface=surface, rho_cort=rho_cort)
-
-    at_surface = np.flatnonzero(smooth >= surface)
-    if at_surface.size == 0:
-        return Boundaries(None, None, None, None), smooth, used
-    i1, i4 = int(at_surface[0]), int(at_surface[-1])
-    b1 = _crossing(depth_mm, smooth, i1, surface)
-    b4 = (
-        None
-        if i4 == smooth.size - 1
-        else _crossing(depth_mm, smooth, i4 + 1, surface)  # last sample at or above, then below
+        rho_cort = min(rho_cort, cortical)
+    used = SegmentationLevels(
+        rho_max=rho_max, surface=surface, rho_cort=rho_cort, cortical=cortical
     )
 
-    b2 = b3 = None
+    # the first cortex: the first dense run that reaches the cortical level
     dense = smooth >= rho_cort
-    reached = np.flatnonzero(dense[i1:])
-    i2 = _first_run(~dense, i1 + int(reached[0]), n_win) if reached.size else None
+    solid = np.flatnonzero(smooth >= cortical)
+    i_solid = int(solid[0])
+    before = np.flatnonzero(smooth[: i_solid + 1] < surface)
+    i1 = int(before[-1]) + 1 if before.size else 0
+    b1 = _crossing(depth_mm, smooth, i1, surface)
+    at_surface = np.flatnonzero(smooth >= surface)
+    i4 = int(at_surface[-1])
+    b4 = None if i4 == smooth.size - 1 else _crossing(depth_mm, smooth, i4 + 1, surface)
+
+    b2 = b3 = None
+    i2 = _first_run(~dense, i_solid, n_win)
     if i2 is not None:
         i3 = _first_run(dense, i2, n_win)
+        end3 = None
         if i3 is not None:
-            # a dense run follows: what lies between is cancellous bone (or a marrow canal)
+            gap = _first_run(~dense, i3, n_win)
+            end3 = gap if gap is not None else smooth.size
+        if i3 is not None and end3 is not None and smooth[i3:end3].max() >= cortical:
+            # a second cortex follows: what lies between is cancellous bone or a marrow canal
             b2 = _crossing(depth_mm, smooth, i2, rho_cort)
             b3 = _crossing(depth_mm, smooth, i3, rho_cort)
             if i4 < i3:
                 b4 = None
-        elif smooth[i2:].mean() >= 0.05 * rho_max:
+        elif smooth[i2:].max() >= BONE_BVTV and smooth[i2:].mean() >= 0.05 * rho_max:
             # bone, but no second cortex: cancellous to the end (or out through it)
             b2 = _crossing(depth_mm, smooth, i2, rho_cort)
             b4 = None
-        # else: nothing but air after the cortex: a single-layer bone with far surface B4
+        # else: nothing but air after the cortex: a single plate with far surface B4
     return Boundaries(B1=b1, B2=b2, B3=b3, B4=b4), smooth, used
+
+
+def _mean_between(x: np.ndarray, y: np.ndarray, lo: float, hi: float) -> float:
+    sel = (x >= lo) & (x < hi)
+    if not sel.any():
+        return float(np.interp(0.5 * (lo + hi), x, y))
+    return float(y[sel].mean())
+
+
+def layers_along(
+    depth_mm: np.ndarray,
+    smoothed: np.ndarray,
+    boundaries: Boundaries,
+    *,
+    w_seg_mm: float,
+) -> tuple[Layer, ...]:
+    """The layers a path crosses, in depth order (spec section 11).
+
+    Cortical layers are ``[B1, B2 or B4]`` and ``[B3, B4]``; every other stretch of bone
+    (smoothed BV/TV at or above :data:`BONE_BVTV`, bounded by the bone level's crossings or
+    by a cortex) is ``cancellous``, or ``marrow`` when its mean BV/TV is below
+    :data:`MARROW_BVTV` and it lies between two cortices. Non-cortical stretches shorter
+    than ``w_seg_mm`` (the surface ramp of a cortex) are not reported. A layer still open at
+    the end of the profile ends there. ``bvtv`` is the mean smoothed BV/TV of the layer.
+    """
+    x, y = depth_mm, smoothed
+    end_all = float(x[-1])
+    b = boundaries
+    cortices: list[tuple[float, float]] = []
+    if b.B1 is not None:
+        e1 = b.B2 if b.B2 is not None else (b.B4 if b.B4 is not None else end_all)
+        cortices.append((b.B1, e1))
+        if b.B3 is not None:
+            cortices.append((b.B3, b.B4 if b.B4 is not None else end_all))
+    layers = [Layer("cortical", lo, hi, _mean_between(x, y, lo, hi)) for lo, hi in cortices]
+    # The stretch between two cortices is inside the bone even where BV/TV is ~0 (a canal).
+    blocked = list(cortices)
+    inner: list[tuple[float, float]] = []
+    if len(cortices) == 2 and cortices[1][0] > cortices[0][1]:
+        inner.append((cortices[0][1], cortices[1][0]))
+        blocked.append(inner[0])
+    # Elsewhere, non-cortical bone is a run of smoothed BV/TV >= BONE_BVTV outside the above.
+    bone = y >= BONE_BVTV
+    edges = np.flatnonzero(np.diff(np.r_[0, bone.astype(np.int8), 0]))
+    for i0, i1 in zip(edges[::2], edges[1::2], strict=True):
+        lo = _crossing(x, y, int(i0), BONE_BVTV) if i0 > 0 else float(x[0])
+        hi = end_all if i1 >= x.size else _crossing(x, y, int(i1), BONE_BVTV)
+        pieces = [(lo, hi)]
+        for c_lo, c_hi in blocked:
+            cut: list[tuple[float, float]] = []
+            for p_lo, p_hi in pieces:
+                if c_hi <= p_lo or c_lo >= p_hi:
+                    cut.append((p_lo, p_hi))
+                    continue
+                if p_lo < c_lo:
+                    cut.append((p_lo, c_lo))
+                if c_hi < p_hi:
+                    cut.append((c_hi, p_hi))
+            pieces = cut
+        inner.extend(pieces)
+    for lo, hi in inner:
+        if hi - lo < w_seg_mm:
+            continue
+        mean = _mean_between(x, y, lo, hi)
+        between = len(cortices) == 2 and cortices[0][1] - 1e-9 <= lo and hi <= cortices[1][0] + 1e-9
+        kind: LayerKind = "marrow" if between and mean < MARROW_BVTV else "cancellous"
+        layers.append(Layer(kind, lo, hi, mean))
+    layers.sort(key=lambda layer: layer.start_mm)
+    return tuple(layers)

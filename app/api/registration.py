@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException, Request, status
 
 from app import schemas
 from app.db import PlanRow
-from app.deps import StoreDep
+from app.deps import ManagerDep, StoreDep
 from app.store import Conflict, Store
 from services import registration
 
@@ -53,7 +53,7 @@ def _refine(
     return registration.refine_with_surface(
         paired,
         np.asarray(surface_points, dtype=np.float64),
-        index.points_mm,
+        registration.solid_points(index.points_mm, index.weights),
         points_image=_plan_points(row),
         point_names=NAMES,
         voxel_mm=max(0.3, min(sp)),
@@ -82,7 +82,7 @@ def _refinement_out(ref: registration.SurfaceRefinement) -> schemas.RefinementOu
 
 @router.post("")
 def register(
-    body: schemas.RegistrationIn, store: StoreDep, request: Request
+    body: schemas.RegistrationIn, store: StoreDep, manager: ManagerDep, request: Request
 ) -> schemas.RegistrationOut:
     """Register paired fiducials: bone_T_image, FRE, residuals, warnings and TRE at the plan."""
     if (body.target_image_points is None) != (body.target_bone_points is None):
@@ -188,7 +188,5 @@ def register(
         "refinement": None if refinement is None else refinement.model_dump(),
     }
     store.update_plan(row.id, bone_T_image=out.bone_T_image, registration=record)
-    igtl = getattr(request.app.state, "igtl", None)
-    if igtl is not None:  # its cached frame of this plan is stale now
-        igtl.forget_plan(row.id)
+    manager.registration_changed(row.id, out.bone_T_image)  # the IGTL tip re-frames now
     return out.model_copy(update={"stored": True, "accepted_high_fre": high})

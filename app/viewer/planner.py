@@ -32,13 +32,12 @@ import viser
 from matplotlib import image as mpimg
 from pydantic import ValidationError
 
-from app import planning, plots, schemas
-from app.api import plans as plans_api
+from app import plots, schemas
 from app.config import Settings
-from app.db import PlanRow, ScanRow
+from app.db import ScanRow
 from app.errors import validation_detail
-from app.live import RunManager
-from app.planning import SimulationCache
+from app.live import Busy, RunManager, SamplesRecognized
+from app.plans import Plans, SimulationCache, path_of, summary_of
 from app.store import Conflict, NotFound, Store
 from app.viewer.scene import (
     DisplayCloud,
@@ -61,7 +60,7 @@ from services.recognizer import DrillState
 
 log = logging.getLogger("bonedrill.viewer")
 
-PRESET_PAPER = "paper: pig lamellar bone"
+PRESET_PAPER = "preset: K_area of drilling-model.md 11"
 PRESET_CUSTOM = "custom"
 NO_SCAN = "(no scans yet)"
 CUT_AXES = ("nothing", "x >", "y >", "z >")
@@ -75,6 +74,21 @@ def _fmt(v: float | None, unit: str = "") -> str:
     if v is None or not math.isfinite(v):
         return "-"
     return f"{v:.3g}{unit}" if abs(v) < 1e-3 and v != 0 else f"{v:.2f}{unit}"
+
+
+def verdict_lines(safety: dict[str, Any]) -> list[str]:
+    """The safety verdict as markdown lines: a red warning when the stop cannot work."""
+    stop = f"predicted stop {_fmt(safety['stop_depth_mm'])} mm"
+    margin = f"margin to the far surface {_fmt(safety['margin_to_far_surface_mm'])} mm"
+    if safety["stop_feasible"]:
+        return [f"**Automatic stop feasible**: {stop}, {margin}.", ""]
+    reasons = " ".join(safety["reasons"])
+    return [
+        f'<span style="color:#b91c1c">**AUTOMATIC STOP NOT FEASIBLE.** {reasons}</span>',
+        "",
+        f"{stop}, {margin}.",
+        "",
+    ]
 
 
 def png_to_array(png: bytes) -> np.ndarray:
@@ -128,6 +142,7 @@ class Planner:
         self.server = server
         self.store = store
         self.sims = sims
+        self.plans = Plans(store, sims)
         self.manager = manager
         self.settings = settings
         self.loop = loop
@@ -141,6 +156,10 @@ class Planner:
         self._gone: set[int] = set()
         self._displays: dict[tuple[str, int], DisplayCloud] = {}
         self._stop = threading.Event()
+        self.live: dict[str, tuple[str, bool, dict[str, Any]]] = {}
+        """Run id -> (plan id, current, newest state message), from the manager's events: what
+        every session shows of the runs of its plan."""
+        self._unsubscribe = manager.events.subscribe(self._on_run_event)
         server.gui.configure_theme(control_width="large", show_share_button=False)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -232,6 +251,14 @@ class Planner:
                 self._displays.pop(next(iter(self._displays)))
         return cloud
 
+    def _on_run_event(self, ev: Any) -> None:
+        """The run manager's events (on the app's loop): keep each run's newest state."""
+        if isinstance(ev, SamplesRecognized):
+            self.live[ev.run_id] = (ev.plan_id, ev.current, ev.message)
+            if len(self.live) > 256:  # ended runs: keep the newest few
+                for r in list(self.live)[: len(self.live) - 256]:
+                    self.live.pop(r, None)
+
     # --- every session ---------------------------------------------------------------------
 
     def _sessions(self) -> list[Session]:
@@ -261,6 +288,7 @@ class Planner:
                 log.exception("viewer poller failed")
 
     def stop(self) -> None:
+        self._unsubscribe()
         self._stop.set()
         if self._poller is not None:
             self._poller.join(timeout=5)
@@ -291,6 +319,7 @@ class Session:
         self.server = hub.server
         self.store = hub.store
         self.sims = hub.sims
+        self.plans = hub.plans
         self.manager = hub.manager
         self.settings = hub.settings
         self.loop = hub.loop
@@ -386,10 +415,10 @@ class Session:
             self.g_preset = gui.add_dropdown("Preset", (PRESET_PAPER, PRESET_CUSTOM))
             self.g_material = {
                 n: gui.add_number(
-                    n + (" (N/pt/step)" if n.startswith("K") else " (N/mm^2)"),
+                    n + " (N/mm^2)",
                     float(getattr(mat, n)),
                     min=0.0,
-                    step=1e-4,
+                    step=1e-3,
                     disabled=True,
                 )
                 for n in _MATERIAL_FIELDS
@@ -439,7 +468,7 @@ class Session:
                 fn(event)
             except ValidationError as exc:
                 self._say(f"Invalid parameters: {validation_detail(exc.errors())}")
-            except (DomainError, NotFound, Conflict) as exc:
+            except (DomainError, NotFound, Conflict, Busy) as exc:
                 self._say(str(exc))
             except Exception as exc:  # a callback error must not kill the viewer
                 log.exception("viewer callback failed")
@@ -614,20 +643,20 @@ class Session:
     def load_plan(self, plan_id: str) -> None:
         """Put a stored plan's path and parameters into the planner (and its scan on screen)."""
         with self._lock:
-            row: PlanRow = self.store.plan(plan_id)
-            if row.scan_id != self.scan_id:
-                self.select_scan(row.scan_id)
-            params = schemas.PlanParams.model_validate(row.params)
+            plan = self.plans.get(plan_id)
+            if plan.scan_id != self.scan_id:
+                self.select_scan(plan.scan_id)
+            params = plan.params
             self.base = params
             self._set_gui_params(params)
-            _assign(self.g_name, row.name)
+            _assign(self.g_name, plan.name)
             self.entry = np.asarray(params.entry_mm, dtype=np.float64)
             self.target = np.asarray(params.target_mm, dtype=np.float64)
             self.plan_id, self.plan_params = plan_id, params
             self._refresh_plans()
             _assign(self.g_plan, self._label_of(self._plan_labels, plan_id))
             self._path_changed()
-            self._show_result(self.sims.get(self.index, row.scan_id, params), params)
+            self._show_result(self.plans.simulate(plan), params)
             self.show_side_view()
 
     # --- picking ---------------------------------------------------------------------------
@@ -824,13 +853,13 @@ class Session:
             "stop_at": STOP_OPTIONS[self.g_stop.value],
         }
         params = schemas.PlanParams.model_validate(b)
-        planning.path_of(params)  # refuses a zero-length path
+        path_of(params)  # refuses a zero-length path
         return params
 
     # --- simulate and save -----------------------------------------------------------------
 
     def _ensure_plan(self, params: schemas.PlanParams) -> str:
-        """The stored plan with these parameters: the current one, or a new one (via the API)."""
+        """The stored plan with these parameters: the current one, or a new one."""
         name = self.g_name.value.strip()[:255]
         if self.plan_id is not None and self.plan_params == params:
             row = self.store.plan(self.plan_id)
@@ -839,7 +868,7 @@ class Session:
             return self.plan_id
         assert self.scan_id is not None  # params() needs a picked path, so a scan
         body = schemas.PlanIn(scan_id=self.scan_id, name=name, **params.model_dump())
-        out = plans_api.create_plan(body, self.store, self.sims)
+        out = self.plans.create(body)
         self.plan_id, self.plan_params = out.id, params
         self._refresh_plans()
         return out.id
@@ -851,7 +880,7 @@ class Session:
             params = self.params()
             plan_id = self._ensure_plan(params)
             assert self.scan_id is not None
-            result = self.sims.get(self.index, self.scan_id, params)
+            result = self.plans.simulate_params(self.scan_id, params)
             self._show_result(result, params)
             self.show_side_view()
             self.message = f"Simulated and stored as plan {plan_id[:8]}."
@@ -885,7 +914,7 @@ class Session:
             switches=path_markers(path, result.predicted_switch_mm or {}),
             side=self._label_side(path),
         )
-        summ = planning.summary_of(result)
+        summ = summary_of(result, stop_at=params.recognition.stop_at)
         k, b, th, ps = (
             summ["key_parameters"],
             summ["boundaries_mm"],
@@ -905,10 +934,25 @@ class Session:
             "| P_s2 .. P_s5 | "
             + " / ".join(_fmt(ps[n]) for n in ("P_s2", "P_s3", "P_s4", "P_s5"))
             + " mm |",
+            "| Layers | "
+            + (
+                " · ".join(
+                    f"{la['kind']} {_fmt(la['start_mm'])}-{_fmt(la['end_mm'])}"
+                    for la in summ["layers"]
+                )
+                or "none found"
+            )
+            + " |",
         ]
-        warnings = "".join(f"\n\n*{w}*" for w in summ["warnings"])
-        self.g_result.content = "\n".join(lines) + warnings
-        png = plots.force_plot(result, fmt="png", title=self.g_name.value or "viewer plan")
+        self.g_result.content = "\n".join([*verdict_lines(summ["safety"]), *lines]) + "".join(
+            f"\n\n*{w}*" for w in summ["warnings"]
+        )
+        png = plots.force_plot(
+            result,
+            fmt="png",
+            title=self.g_name.value or "viewer plan",
+            safety=summ["safety"],
+        )
         self.g_plot.image = png_to_array(png)
         self.g_plot.visible = True
         if self.plan_id is not None and self.plan_params == params:
@@ -1009,6 +1053,7 @@ class Session:
                 if self.plan_params != self.params():
                     plan_id = self.simulate()
         opts = schemas.DemoRunIn(speed=float(self.g_demo_speed.value))
+        self.plans.require_stop_feasible(self.plans.get(plan_id))
         lr, stream = self.manager.prepare_demo(plan_id, opts)
 
         async def launch() -> None:
@@ -1018,18 +1063,17 @@ class Session:
         self._say(f"Demo run {lr.id[:8]} started.")
         return lr.id
 
-    def _watched_run(self) -> tuple[str, Any] | None:
-        """(plan id, LiveRun) to show: the current plan's run, else one on this scan's plans."""
-        runs = self.manager.runs
+    def _watched_run(self) -> tuple[str, dict[str, Any]] | None:
+        """(plan id, state message) to show: the current plan's run, else one on this scan's."""
+        live = list(self.hub.live.values())
         if self.plan_id is not None:
-            rid = self.manager.plan_current.get(self.plan_id)
-            lr = runs.get(rid) if rid else None
-            if lr is not None:
-                return self.plan_id, lr
+            for plan_id, current, msg in reversed(live):
+                if plan_id == self.plan_id and current:
+                    return plan_id, msg
         ours = set(self._plan_labels.values())
-        live = [lr for lr in list(runs.values()) if lr.plan_id in ours and lr.connected]
-        if live:
-            return live[-1].plan_id, live[-1]
+        streaming = [(p, m) for p, _c, m in live if p in ours and m.get("connected")]
+        if streaming:
+            return streaming[-1]
         return None
 
     def _clear_live(self) -> None:
@@ -1047,21 +1091,18 @@ class Session:
                 if self._live_key is not None:
                     self._clear_live()
                 return
-            plan_id, lr = watched
-            ev = lr.last_event
-            key = (lr.id, lr.n_samples, lr.rec.stopped, lr.connected)
+            plan_id, msg = watched
+            stopped = bool(msg["stop"])
+            key = (msg["run_id"], msg["n_samples"], stopped, msg["connected"])
             if key == self._live_key:
                 return
             self._live_key = key
             path = self._plan_paths.get(plan_id)
             if path is None:
-                params = schemas.PlanParams.model_validate(self.store.plan(plan_id).params)
-                path = planning.path_of(params)
+                path = self.plans.get(plan_id).path
                 self._plan_paths[plan_id] = path
-            state = DrillState(int(lr.rec.state))
-            depth = None if ev is None else ev.depth_mm
-            thrust = None if ev is None else ev.thrust_n
-            stopped = bool(lr.rec.stopped)
+            state = DrillState(int(msg["state"]))
+            depth, thrust = msg["depth_mm"], msg["thrust_N"]
             text = f"{state.label} {_fmt(depth)} mm" + (" STOP" if stopped else "")
             d = self.plan_params.drill.diameter_mm if self.plan_params else self.g_diameter.value
             self.scene.show_tip(
@@ -1074,14 +1115,15 @@ class Session:
                 side=self._label_side(path),
             )
             switches = ", ".join(
-                f"{n} {_fmt(v)}" for n, v in lr.rec.switch_positions.items() if v is not None
+                f"{n} {_fmt(v)}" for n, v in msg["switch_positions"].items() if v is not None
             )
+            streaming = ", streaming" if msg["connected"] else ""
             self.g_live.content = (
-                f"Run **{lr.id[:8]}** ({lr.source}{', streaming' if lr.connected else ''}): "
+                f"Run **{msg['run_id'][:8]}** ({msg['source']}{streaming}): "
                 f"**{state.label}** at {_fmt(depth)} mm, thrust {_fmt(thrust, ' N')}, "
-                f"{lr.n_samples} samples."
+                f"{msg['n_samples']} samples."
                 + (f"\n\nSwitches: {switches} mm." if switches else "")
-                + (f"\n\n**Stopped:** {lr.rec.reason}" if stopped else "")
+                + (f"\n\n**Stopped:** {msg['reason']}" if stopped else "")
             )
         finally:
             self._lock.release()

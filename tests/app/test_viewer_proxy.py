@@ -351,8 +351,10 @@ def test_each_browser_has_its_own_session(
         assert s2.pick((cx + 1.0, cy + 0.5, z1 + 40.0), (0.0, 0.0, -1.0)) is not None
         assert s1.entry is not None
         assert s2.entry is not None
-        assert s1.entry[0] == pytest.approx(cx - 1.0, abs=0.1)
-        assert s2.entry[0] == pytest.approx(cx + 1.0, abs=0.1)
+        # the picks are cloud points within the pick radius of each one's ray
+        assert s1.entry[0] == pytest.approx(cx - 1.0, abs=s1.pick_radius_mm)
+        assert s2.entry[0] == pytest.approx(cx + 1.0, abs=s2.pick_radius_mm)
+        assert s1.pick_radius_mm < 0.5  # so the two entries are at least 1 mm apart
         s1.g_name.value = "surgeon one"
         s2.g_name.value = "surgeon two"
         id1, id2 = s1.simulate(), s2.simulate()
@@ -429,7 +431,7 @@ def test_a_live_run_moves_the_tip_in_every_session_watching_its_plan(
     b2, s2 = _browser(base, f"/viewer/plan/{plan['id']}", cookie, viewer)
     b3, s3 = _browser(base, "/viewer", cookie, viewer)  # the other scan: not watching
     try:
-        r = api.post(f"/api/plans/{plan['id']}/demo-run", json={"speed": 40.0})
+        r = api.post(f"/api/plans/{plan['id']}/demo-run", json={"speed": 12.0})
         assert r.status_code == 202, r.text
         run_id = r.json()["run_id"]
 
