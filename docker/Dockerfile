@@ -54,7 +54,6 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     MPLCONFIGDIR=/tmp/matplotlib \
     BONEDRILL_DATA_DIR=/data \
-    BONEDRILL_VISER_HOST=0.0.0.0 \
     BONEDRILL_VISER_PORT=8080
 
 VOLUME ["/data"]
@@ -62,8 +61,9 @@ VOLUME ["/data"]
 USER 10001:10001
 WORKDIR /home/bonedrill
 
-# 8000: HTTP API, browser page and websockets; 8080: the 3D viewer (viser).
-EXPOSE 8000 8080
+# 8000: HTTP API, browser page, websockets and the 3D viewer (/viewer/, behind the token; viser
+# itself listens on the container's loopback, port 8080, and is not published).
+EXPOSE 8000
 
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=4)"]

@@ -20,7 +20,6 @@ services:
     ports:
       # Published on the host's loopback only; change to "8000:8000" to reach it from others.
       - "127.0.0.1:8000:8000"
-      - "127.0.0.1:8080:8080"
     volumes:
       - bonedrill-data:/data
     depends_on:

@@ -118,12 +118,12 @@ def test_data_volume_ports_health_and_command(instructions: list[tuple[str, str]
     runtime = _stages(instructions)[-1]
     env = " ".join(a for w, a in runtime if w == "ENV")
     assert "BONEDRILL_DATA_DIR=/data" in env.split()
-    assert "BONEDRILL_VISER_HOST=0.0.0.0" in env.split()
+    assert "BONEDRILL_VISER_HOST" not in env  # viser binds to the loopback; /viewer/ proxies it
     volumes = [a for w, a in runtime if w == "VOLUME"]
     assert volumes
     assert "/data" in _exec_form(volumes[0])
     exposed = {p for w, a in runtime if w == "EXPOSE" for p in a.split()}
-    assert {"8000", "8080"} <= exposed
+    assert exposed == {"8000"}  # the viewer is served through the app, behind the token
     (health,) = [a for w, a in runtime if w == "HEALTHCHECK"]
     opts, _, cmd = health.partition("CMD ")
     assert "--interval" in opts
