@@ -40,6 +40,7 @@ from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.typing import Subprotocol
 
+from app import schemas
 from app.deps import require_token, token_matches
 
 log = logging.getLogger("bonedrill.viewer")
@@ -52,7 +53,7 @@ _PLAN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _UPSTREAM_TIMEOUT_S = 10.0
 
 router = APIRouter(include_in_schema=False)
-session_router = APIRouter(tags=["viewer"])
+session_router = APIRouter(tags=["viewer"], responses=schemas.ERROR_RESPONSES)
 
 
 class ViewerSessionOut(BaseModel):

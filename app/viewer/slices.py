@@ -52,8 +52,14 @@ class SlicePlanes:
 
     ROOT = "/slices"
 
-    def __init__(self, server: viser.ViserServer, store: Store, *, side_px: int = 256) -> None:
-        self.server = server
+    def __init__(
+        self,
+        server: viser.ViserServer | viser.ClientHandle,
+        store: Store,
+        *,
+        side_px: int = 256,
+    ) -> None:
+        self.server = server  # or one browser's client: its own GUI and scene
         self.store = store
         self.side_px = side_px
         self.image: slices.StoredImage | None = None
