@@ -145,6 +145,9 @@ def uvicorn_options(limits: ServerLimits | None = None) -> dict[str, Any]:
         "backlog": lim.backlog,
         "timeout_graceful_shutdown": lim.timeout_graceful_shutdown_s,
         "ws_max_size": 16 * 1024 * 1024,
+        # permessage-deflate compresses on the event loop: the 3D viewer's cloud (15 MB for
+        # 1 M points) held the loop, and every live run, for up to 1.5 s per browser opening
+        "ws_per_message_deflate": False,
         # a robot whose link dies without a close frees its run for a resume within ~10 s
         "ws_ping_interval": 5.0,
         "ws_ping_timeout": 5.0,

@@ -26,6 +26,7 @@ from websockets.sync.client import ClientConnection, connect
 
 from app.config import Settings
 from app.main import VIEWER_CSP, create_app
+from app.serving import uvicorn_options
 from app.viewer import ViewerHandle
 from app.viewer.planner import CUT_AXES, NEW_PLAN, Session
 from app.viewer.proxy import COOKIE, SESSION_S, cookie_valid, session_cookie
@@ -110,9 +111,10 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]
     )
     app = create_app(settings)
     app.state.viewer_max_points = 20_000
-    srv = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", log_level="warning", ws="websockets-sansio")
+    config = uvicorn.Config(  # as `bonedrill serve` runs it
+        app, host="127.0.0.1", log_level="warning", ws="websockets-sansio", **uvicorn_options()
     )
+    srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, kwargs={"sockets": [api_sock]}, daemon=True)
     thread.start()
     _wait(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
@@ -308,6 +310,19 @@ def test_viewer_websocket_is_refused_without_the_cookie(
     assert len(viewer.planner.sessions) == n
 
 
+def test_the_viewer_websocket_is_not_compressed(base: str, viewer: ViewerHandle, cookie: str):
+    """permessage-deflate would compress the cloud (15 MB for 1 M points) on the app's event
+    loop, stalling live runs; the client offers it (as browsers do), the server declines."""
+    b, _s = _browser(base, "/viewer", cookie, viewer)
+    try:
+        assert b.ws.response is not None
+        assert b.ws.response.headers.get("Sec-WebSocket-Extensions") is None
+        assert b.ws.request is not None
+        assert "permessage-deflate" in b.ws.request.headers["Sec-WebSocket-Extensions"]
+    finally:
+        b.close()
+
+
 def test_a_client_around_the_proxy_gets_no_session(
     viewer: ViewerHandle, scans: list[dict[str, Any]]
 ):
@@ -319,7 +334,8 @@ def test_a_client_around_the_proxy_gets_no_session(
         (client_id,) = new
         path = viewer.planner.client_path(viewer.server.get_clients()[client_id])
         assert path == "/"  # viser's connection is read: a viser upgrade that hides it fails here
-        assert len(viewer.planner.sessions) == n
+        assert client_id not in viewer.planner.sessions
+        assert len(viewer.planner.sessions) <= n
         time.sleep(0.5)
         assert b.n_bytes < 50_000  # a notice, not a cloud of 20 000 points (240 kB of float32)
     finally:
