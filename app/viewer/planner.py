@@ -207,8 +207,12 @@ class Planner:
             return
         try:
             session = Session(client, hub=self, plan_id=plan_id)
-        except Exception:
+        except Exception as exc:
             log.exception("the viewer could not open a session for client %d", client.client_id)
+            client.gui.add_markdown(
+                f"**The planner could not open** ({type(exc).__name__}); the server log has the "
+                "details. Reload the page to try again."
+            )
             return
         with self._lock:
             if client.client_id in self._gone:  # it left while its session was being built
