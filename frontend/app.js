@@ -5,7 +5,7 @@ import { api, askToken, download, ensureToken, forgetToken, loadMeta, meta, uplo
 import { forceFigure, layerKind, plotlyReady, rgba } from "./js/plots.js";
 import { liveView } from "./js/live.js";
 import { registrationSummary, registrationView } from "./js/registration.js";
-import { slicesView } from "./js/slices.js";
+import { frameView, slicesView } from "./js/slices.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
@@ -108,6 +108,7 @@ function scanRows(scans) {
         { label: "Bounds (mm)" },
         { label: "Voxel (mm)" },
         { label: "Threshold", num: true },
+        { label: "Patient frame" },
         { label: "Created" },
         { label: "" },
       ],
@@ -118,6 +119,7 @@ function scanRows(scans) {
         h("span", { class: "mono" }, `${fmtVec(s.bounds_mm[0], 1)} \u2013 ${fmtVec(s.bounds_mm[1], 1)}`),
         s.spacing_mm ? h("span", { class: "mono" }, s.spacing_mm.map((v) => fmt(v, 3)).join(" \u00d7 ")) : "\u2014",
         s.threshold === null ? "\u2014" : fmt(s.threshold, 1),
+        frameView(s, { compact: true }),
         fmtDate(s.created_at),
         h("span", {}, h("a", { href: `#/plans?scan=${encodeURIComponent(s.id)}` }, "Plan a path \u2192"),
           s.kind === "cloud" ? null : [" \u00b7 ", h("a", { href: `#/scans/${s.id}/slices`, class: "slices-link" }, "on slices")]),

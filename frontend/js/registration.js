@@ -2,6 +2,9 @@
 // FRE, per-fiducial residuals, the checks (outlier, swapped pair, units, configuration) and
 // the expected error at the plan's entry and target (POST /api/registration); optionally
 // refined with points digitized on the bone surface and stored on a plan.
+// The image side can come from the planning view's fiducial mode (slices.js): those points are
+// kept per scan in sessionStorage with the flagged_fiducials of their last registration, so the
+// slices show the outlier too. No arithmetic on the points here: the server judges them.
 
 import { api } from "./api.js";
 import { clear, fmt, fmtVec, h, planName, say, table } from "./ui.js";
@@ -10,6 +13,32 @@ const EXAMPLE_IMAGE = "0.00 0.00 0.00\n8.00 0.00 1.00\n0.00 8.00 2.00\n8.00 8.00
 const EXAMPLE_BONE = "12.51 -4.01 30.05\n19.44 -0.28 31.71\n8.60 2.55 33.12\n15.33 5.67 37.81\n13.78 -0.20 39.71";
 
 const isNum = (s) => s !== "" && Number.isFinite(Number(s));
+const PICKED_KEY = (scanId) => `bonedrill.fiducials.${scanId}`;
+
+/** The image-frame fiducials picked on a scan's slices: {points, flagged} or null. */
+export function loadPicked(scanId) {
+  try {
+    const v = JSON.parse(sessionStorage.getItem(PICKED_KEY(scanId)) || "null");
+    if (!v || !Array.isArray(v.points)) return null;
+    const points = v.points.filter((p) => Array.isArray(p) && p.length === 3 && p.every(Number.isFinite));
+    const flagged = (Array.isArray(v.flagged) ? v.flagged : []).filter((i) => Number.isInteger(i) && i >= 0 && i < points.length);
+    return { points, flagged };
+  } catch {
+    return null;
+  }
+}
+
+export function savePicked(scanId, { points, flagged = [] }) {
+  try {
+    if (!points.length) sessionStorage.removeItem(PICKED_KEY(scanId));
+    else sessionStorage.setItem(PICKED_KEY(scanId), JSON.stringify({ points, flagged }));
+  } catch {
+    /* storage full or off: the picks stay on the page only */
+  }
+}
+
+const pointsText = (points) => points.map((p) => p.map((v) => v.toFixed(3)).join(" ")).join("\n");
+const samePoints = (a, b) => a.length === b.length && a.every((p, i) => p.every((v, k) => Math.abs(v - b[i][k]) < 5e-4));
 
 /**
  * Lines of "x y z" (spaces, commas, semicolons or tabs) -> [[x, y, z], ...]; throws with the line.
@@ -75,6 +104,26 @@ export async function registrationView(root, ctx) {
   );
   const want = ctx.query.get("plan");
   if (want && plans.some((p) => p.id === want)) planSel.value = want;
+  // fiducials picked on a scan's slices (slices.js, "Use for registration")
+  const pickedScan = ctx.query.get("fiducials") === "slices" ? ctx.query.get("scan") : null;
+  const picked = pickedScan ? loadPicked(pickedScan) : null;
+  const pickedBox = h("div", { id: "reg-picked" });
+  if (pickedScan && !picked) {
+    pickedBox.append(h("p", { class: "msg warn" }, "No fiducials picked on that scan's slices are kept in this tab: pick them again on the slices."));
+  }
+  if (picked) imageText.value = pointsText(picked.points);
+  const scanOfPlan = (id) => (plans.find((p) => p.id === id) || {}).scan_id;
+  function showPicked(flaggedNow) {
+    if (!picked) return;
+    const flagged = new Set(flaggedNow ?? picked.flagged);
+    const back = h("a", { href: `#/scans/${pickedScan}/slices`, id: "reg-picked-back" }, "Show them on the slices");
+    clear(pickedBox, h("div", { class: "msg info", id: "reg-picked-info" },
+      `${picked.points.length} image fiducials picked on the slices of scan ${pickedScan.slice(0, 8)}, filled in below in their order (F1 = line 1). `, back),
+    h("ol", { id: "reg-picked-list", class: "small mono", "data-flagged": JSON.stringify([...flagged]) },
+      picked.points.map((p, i) => h("li", { class: flagged.has(i) ? "bad outlier" : null },
+        `F${i + 1} (${p.map((v) => fmt(v, 2)).join(", ")})`, flagged.has(i) ? " \u26a0 stands out" : ""))));
+  }
+  showPicked();
   const acceptHigh = h("input", { type: "checkbox", id: "reg-accept-high" });
   const exampleOk = h("input", { type: "checkbox", id: "reg-example-ok" });
   const exampleNote = h(
@@ -122,6 +171,13 @@ export async function registrationView(root, ctx) {
     msg,
   );
 
+  /** The server's flagged fiducials go back to the slices, which highlight them. */
+  function keepFlags(flagged) {
+    savePicked(pickedScan, { points: picked.points, flagged });
+    picked.flagged = flagged;
+    showPicked(flagged);
+  }
+
   form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
     let image;
@@ -133,6 +189,11 @@ export async function registrationView(root, ctx) {
       surface = parsePoints(surfaceText.value, "surface points");
     } catch (exc) {
       say(msg, "error", exc.message);
+      return;
+    }
+    const fromSlices = picked && samePoints(image, picked.points);
+    if (fromSlices && planSel.value && scanOfPlan(planSel.value) !== pickedScan) {
+      say(msg, "error", "These image fiducials were picked on another scan's slices than the chosen plan's scan: their coordinates mean nothing in that plan's image. Choose a plan on the same scan.");
       return;
     }
     if (image.length !== bone.length) {
@@ -164,6 +225,7 @@ export async function registrationView(root, ctx) {
           : warned ? "Registered, with warnings: read them below." : "Registered.";
       say(msg, out.accepted_high_fre ? "error" : warned || held ? "warn" : "ok", text);
       clear(result, resultView(out, image, bone));
+      if (fromSlices) keepFlags(out.flagged_fiducials);
     } catch (exc) {
       const why = exc.detail || exc.message;
       clear(result);
@@ -172,7 +234,9 @@ export async function registrationView(root, ctx) {
         say(msg, "error", why);
         try {
           const judged = { ...body, store: false };
-          clear(result, resultView(await api("/api/registration", { method: "POST", json: judged }), image, bone));
+          const out = await api("/api/registration", { method: "POST", json: judged });
+          clear(result, resultView(out, image, bone));
+          if (fromSlices) keepFlags(out.flagged_fiducials);
         } catch {
           /* the refusal above says enough */
         }
@@ -188,7 +252,7 @@ export async function registrationView(root, ctx) {
     root,
     h("div", { class: "page-head" }, h("div", { class: "titles" }, h("h1", {}, "Registration"),
       h("div", { class: "sub" }, "Point-based rigid registration of the image to the bone (navigation / robot) frame."))),
-    h("section", { class: "card", "aria-labelledby": "fid-h" }, h("h2", { id: "fid-h" }, "Paired fiducials"), form),
+    h("section", { class: "card", "aria-labelledby": "fid-h" }, h("h2", { id: "fid-h" }, "Paired fiducials"), pickedBox, form),
     result,
   );
 }

@@ -4,9 +4,13 @@
 // a marker to adjust it, then Simulate: the plan is stored with the picked coordinates.
 // Every slice is drawn by the server (GET /api/scans/{id}/slice); this file only overlays
 // markers, using the plane geometry the server sends in X-Slice-Geometry.
+// Fiducial mode (issue 17): each click appends a numbered image-frame fiducial, drawn on every
+// slice; "Use for registration" opens the registration page with them filled in, and the
+// fiducials that page's answer flags (flagged_fiducials) stay highlighted here.
 
 import { api } from "./api.js";
 import { forceFigure, plotlyReady } from "./plots.js";
+import { loadPicked, savePicked } from "./registration.js";
 import { clear, fmt, h, say } from "./ui.js";
 
 const ORTHO = ["axial", "coronal", "sagittal"];
@@ -21,6 +25,7 @@ const PLOT_MARGIN = { l: 56, r: 12 }; // the reslice is padded the same, so dept
 const COLOUR = {
   entry: "#22c55e", target: "#ef4444", path: "#facc15", drill: "rgba(250, 204, 21, 0.85)",
   boundary: "#38bdf8", predicted: "#fb923c", cross: "rgba(96, 165, 250, 0.55)", text: "#f8fafc",
+  fiducial: "#22d3ee", flagged: "#ff00ff",
 };
 const PRESET_LABEL = { bone: "Bone", soft_tissue: "Soft tissue", full: "Full range" };
 
@@ -38,6 +43,10 @@ const STYLE = `
 .slices-toolbar button[aria-pressed="true"] { background: #0b5cad; color: #fff; border-color: #0b5cad; }
 .slices-readout { font-variant-numeric: tabular-nums; min-width: 22rem; }
 #slices-force { background: #fff; }
+.slices-fiducials { display: flex; gap: 0.6rem; flex-wrap: wrap; align-items: center; margin: 0.4rem 0; }
+.slices-fiducials ol { display: flex; flex-wrap: wrap; gap: 0.2rem 0.9rem; margin: 0; padding-left: 1.4rem; }
+.slices-fiducials li.outlier { color: var(--danger, #b00020); font-weight: 700; }
+.slices-fiducials li button { padding: 0 0.3rem; margin-left: 0.2rem; font-size: 0.75rem; }
 `;
 
 /** A plane geometry from the server: pixel (row, col) at origin + col u + row v (mm). */
@@ -66,6 +75,48 @@ function niceLength(mm) {
   let best = steps[0];
   for (const s of steps) if (s <= mm) best = s;
   return best;
+}
+
+const FRAME_LABEL = {
+  dicom: "patient LPS from the DICOM header",
+  nifti: "patient LPS from the NIfTI sform/qform",
+  assumed: "assumed: image axes taken as patient LPS",
+};
+
+/** The plain warning for a scan whose file says nothing about the patient's orientation. */
+export const ASSUMED_FRAME_WARNING =
+  "This file does not say how the patient lay in the scanner: left and right, and the patient axes "
+  + "(anterior/posterior, superior/inferior), are not known from it. bonedrill takes the image axes as "
+  + "patient LPS, so the 3D Slicer export and the OpenIGTLink tip assume that identity too. Check "
+  + "left and right on the anatomy before relying on them.";
+
+/**
+ * A scan's frame: where patient_T_image comes from, the 4x4 itself (image mm -> patient LPS mm)
+ * and, when it is only assumed, the plain warning. `compact`: the matrix folded away (lists).
+ */
+export function frameView(scan, { compact = false, id = null, warn = true } = {}) {
+  const source = scan.frame_source || "assumed";
+  const m = scan.patient_T_image;
+  const matrix = Array.isArray(m)
+    ? h("table", { class: "matrix frame-matrix", "aria-label": "patient_T_image, 4 by 4 (image frame to patient LPS, mm)",
+        "data-matrix": JSON.stringify(m) },
+      h("tbody", {}, m.map((row) => h("tr", {}, row.map((v) => h("td", {}, fmt(v, 3)))))))
+    : null;
+  const tag = h("span", { class: `tag frame-${source}${source === "assumed" ? " stop" : ""}`, "data-frame-source": source },
+    source === "assumed" ? "frame assumed \u26a0" : `frame: ${source}`);
+  const warning = source === "assumed" && warn
+    ? h("p", { class: compact ? "bad small frame-warning" : "msg warn frame-warning", role: compact ? null : "alert" }, ASSUMED_FRAME_WARNING)
+    : null;
+  if (compact) {
+    return h("div", { class: "scan-frame", id, "data-frame-source": source },
+      tag,
+      matrix ? h("details", {}, h("summary", { class: "small" }, "patient_T_image"), matrix) : null,
+      source === "assumed" ? h("details", { class: "frame-warning-box" }, h("summary", { class: "small bad" }, "left/right not known"), warning) : null);
+  }
+  return h("section", { class: "card scan-frame", id, "data-frame-source": source, "aria-label": "The scan's patient frame" },
+    h("h2", {}, "Patient frame ", tag),
+    h("p", { class: "small" }, `patient_T_image (image frame \u2192 patient LPS, mm): ${FRAME_LABEL[source] || source}.`),
+    matrix, warning);
 }
 
 /**
@@ -111,7 +162,18 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
     sim: null,
     hoverDepth: null,
     planId: plan ? plan.id : null,
+    // image-frame fiducials picked here; `flagged`: 0-based indices the last registration of
+    // exactly these points named (outlier, swapped pair)
+    fiducials: [],
+    flagged: [],
   };
+  {
+    const kept = loadPicked(scanId);
+    if (kept) {
+      state.fiducials = kept.points;
+      state.flagged = kept.flagged || [];
+    }
+  }
   if (state.entry) {
     state.pos = { axial: state.entry[2], coronal: state.entry[1], sagittal: state.entry[0] };
     for (const k of ORTHO) state.pos[k] = clamp(state.pos[k], lo[NORMAL_AXIS[k]], hi[NORMAL_AXIS[k]]);
@@ -128,9 +190,10 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
 
   // --- toolbar -------------------------------------------------------------------------
   const modeButtons = {};
-  for (const m of ["entry", "target"]) {
+  const MODE_LABEL = { entry: "Click sets entry", target: "Click sets target", fiducial: "Click adds a fiducial" };
+  for (const m of ["entry", "target", "fiducial"]) {
     modeButtons[m] = h("button", { type: "button", id: `slices-mode-${m}`, "aria-pressed": String(state.mode === m) },
-      m === "entry" ? "Click sets entry" : "Click sets target");
+      MODE_LABEL[m]);
     modeButtons[m].addEventListener("click", () => setMode(m));
   }
   const presetButtons = {};
@@ -366,6 +429,10 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
         if (p) marker(c, px(p), slab, COLOUR[name], name);
       }
     }
+    if (panel.kind !== "probe") {
+      const flagged = new Set(state.flagged);
+      state.fiducials.forEach((p, i) => fiducialMarker(c, px(p), slab, i, flagged.has(i)));
+    }
     letters(c, panel, g.letters);
     scaleBar(c, panel, g.pixel_mm);
     c.restore();
@@ -390,6 +457,26 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
     c.font = "11px system-ui, sans-serif";
     // entry above, target below its marker: the two labels never overlap when seen end-on
     c.fillText(label, q.col + 7, label === "entry" ? q.row - 7 : q.row + 15);
+  }
+
+  /** A numbered fiducial: filled in (or near) this plane, a ring elsewhere; flagged: magenta, ringed twice. */
+  function fiducialMarker(c, q, slab, i, flagged) {
+    const near = Math.abs(q.dist) <= slab;
+    const colour = flagged ? COLOUR.flagged : COLOUR.fiducial;
+    c.strokeStyle = colour;
+    c.fillStyle = colour;
+    c.lineWidth = 2;
+    c.beginPath();
+    c.rect(q.col - 4, q.row - 4, 8, 8);
+    if (near) c.fill();
+    else c.stroke();
+    if (flagged) {
+      c.beginPath();
+      c.arc(q.col, q.row, 10, 0, 2 * Math.PI);
+      c.stroke();
+    }
+    c.font = "bold 11px system-ui, sans-serif";
+    c.fillText(`F${i + 1}${flagged ? " \u26a0" : ""}`, q.col + 8, q.row + 4);
   }
 
   function letters(c, panel, L) {
@@ -485,8 +572,9 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
       }
       if (ev.button !== 0 || panel.kind === "probe") return;
       const { col, row } = eventPixel(panel, ev);
-      // grab a marker within 8 pixels that lies in (or near) this plane
-      for (const which of ["entry", "target"]) {
+      // grab a marker within 8 pixels that lies in (or near) this plane (not while picking
+      // fiducials: a fiducial on the entry must not move the plan's entry)
+      for (const which of state.mode === "fiducial" ? [] : ["entry", "target"]) {
         const p = state[which];
         if (!p) continue;
         const q = project(panel.geom, p);
@@ -531,7 +619,9 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
       }
       const d = drag;
       drag = null;
-      if (d.kind === "pick") {
+      if (d.kind === "pick" && d.which === "fiducial") {
+        addFiducial(pointAt(panel, ev));
+      } else if (d.kind === "pick") {
         setPoint(d.which, pointAt(panel, ev));
         if (d.which === "entry" && !state.target) setMode("target");
         refreshAll();
@@ -565,6 +655,62 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
         refresh(panels.probe);
       }
     }, { passive: false });
+  }
+
+  // --- fiducials: picked here, registered on the registration page ----------------------
+  const fidList = h("ol", { id: "slices-fiducial-list", "aria-label": "Fiducials picked in the image frame" });
+  const fidCount = h("span", { class: "small", id: "slices-fiducial-count" });
+  const fidUse = h("button", { type: "button", id: "slices-use-fiducials" }, "Use for registration");
+  const fidUndo = h("button", { type: "button", id: "slices-fiducial-undo" }, "Remove last");
+  const fidClear = h("button", { type: "button", id: "slices-fiducial-clear" }, "Clear fiducials");
+  fidUse.addEventListener("click", () => {
+    savePicked(scanId, { points: state.fiducials, flagged: state.flagged });
+    const q = new URLSearchParams({ scan: scanId, fiducials: "slices" });
+    if (state.planId) q.set("plan", state.planId);
+    window.location.hash = `#/registration?${q}`;
+  });
+  fidUndo.addEventListener("click", () => removeFiducial(state.fiducials.length - 1));
+  fidClear.addEventListener("click", () => {
+    state.fiducials = [];
+    state.flagged = [];
+    fiducialsChanged();
+  });
+
+  function addFiducial(p) {
+    state.fiducials = [...state.fiducials, p];
+    state.flagged = []; // a flag belongs to the registered set, not to a changed one
+    fiducialsChanged();
+  }
+
+  function removeFiducial(i) {
+    if (i < 0 || i >= state.fiducials.length) return;
+    state.fiducials = state.fiducials.filter((_, k) => k !== i);
+    state.flagged = [];
+    fiducialsChanged();
+  }
+
+  function fiducialsChanged() {
+    savePicked(scanId, { points: state.fiducials, flagged: state.flagged });
+    showFiducials();
+    drawAll();
+  }
+
+  function showFiducials() {
+    const flagged = new Set(state.flagged);
+    clear(fidList, state.fiducials.map((p, i) => {
+      const rm = h("button", { type: "button", title: `remove fiducial ${i + 1}`, "aria-label": `remove fiducial ${i + 1}` }, "\u00d7");
+      rm.addEventListener("click", () => removeFiducial(i));
+      return h("li", { class: flagged.has(i) ? "outlier" : null, "data-index": String(i),
+        title: flagged.has(i) ? "the last registration named this fiducial: it stands out" : null },
+      h("span", { class: "mono" }, `(${vecText(p)})`), flagged.has(i) ? " \u26a0 stands out" : null, rm);
+    }));
+    fidList.dataset.points = JSON.stringify(state.fiducials);
+    fidList.dataset.flagged = JSON.stringify(state.flagged);
+    const n = state.fiducials.length;
+    fidCount.textContent = n ? `${n} fiducial${n === 1 ? "" : "s"} (image frame, mm)${n < 3 ? ": a registration needs at least 3" : ""}` : "No fiducial picked: choose \u201cClick adds a fiducial\u201d and click on a slice.";
+    fidUse.disabled = n < 3;
+    fidUndo.disabled = n === 0;
+    fidClear.disabled = n === 0;
   }
 
   // --- the force plot, sharing the reslice's depth axis ---------------------------------
@@ -656,23 +802,29 @@ export async function slicesView(root, ctx, { scanId, planId } = {}) {
     h("div", { class: "page-head" },
       h("div", { class: "titles" },
         h("h1", { id: "slices-title" }, "Plan on the slices"),
-        h("div", { class: "sub" }, "scan ", scan.name, ` \u00b7 ${info.shape[2]}\u00d7${info.shape[1]}\u00d7${info.shape[0]} voxels of ${info.spacing_mm.map((v) => fmt(v, 3)).join(" \u00d7 ")} mm \u00b7 ${info.units === "HU" ? "CT (HU)" : "raw intensities"} \u00b7 letters ${info.patient_T_image ? "in the patient frame" : "name image axes (no patient frame)"}`)),
+        h("div", { class: "sub" }, "scan ", scan.name, " \u00b7 ", h("span", { class: `tag${scan.frame_source === "assumed" ? " stop" : ""}`, id: "slices-frame-tag" }, `frame: ${scan.frame_source || "assumed"}`), ` \u00b7 ${info.shape[2]}\u00d7${info.shape[1]}\u00d7${info.shape[0]} voxels of ${info.spacing_mm.map((v) => fmt(v, 3)).join(" \u00d7 ")} mm \u00b7 ${info.units === "HU" ? "CT (HU)" : "raw intensities"} \u00b7 letters ${info.patient_T_image ? "in the patient frame" : "name image axes (no patient frame)"}`)),
       h("div", { class: "toolbar" }, plan ? h("a", { class: "button", href: `#/plans/${plan.id}` }, "Back to the plan") : null)),
     h("div", { class: "slices-toolbar" },
-      h("div", { class: "group", role: "group", "aria-label": "What a click sets" }, modeButtons.entry, modeButtons.target),
+      h("div", { class: "group", role: "group", "aria-label": "What a click sets" }, modeButtons.entry, modeButtons.target, modeButtons.fiducial),
       h("div", { class: "group", role: "group", "aria-label": "Window presets" }, ...Object.values(presetButtons), windowText),
       h("label", { class: "group" }, "Reslice angle", angle),
       simulateBtn, simTime),
     h("p", { class: "muted small" }, "Click to set the entry or the target; drag a marker to move it; scroll to move through slices (Shift: 5 at a time); right- or Shift-drag for window (left-right) and level (up-down). Scroll on the reslice rotates it; on the probe view, moves it along the path."),
     h("div", { class: "small" }, readout, " ", picks),
+    h("div", { class: "slices-fiducials", id: "slices-fiducials" }, fidCount, fidList, fidUse, fidUndo, fidClear),
     msg,
+    scan.frame_source === "assumed" || !scan.frame_source
+      ? h("p", { class: "msg warn frame-warning", role: "alert", id: "slices-frame-warning" }, ASSUMED_FRAME_WARNING)
+      : null,
     h("div", { class: "slices-grid" }, ...ORTHO.map((k) => panels[k].el)),
     h("div", { class: "slices-row2" },
       h("div", {}, panels.inline.el, plotBox),
       panels.probe.el),
     warnBox,
+    frameView(scan, { id: "slices-frame", warn: false }),
   );
   showPicks();
+  showFiducials();
   refreshAll();
   if (plan) {
     try {
