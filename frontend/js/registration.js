@@ -116,7 +116,9 @@ export async function registrationView(root, ctx) {
   function showPicked(flaggedNow) {
     if (!picked) return;
     const flagged = new Set(flaggedNow ?? picked.flagged);
-    const back = h("a", { href: `#/scans/${pickedScan}/slices`, id: "reg-picked-back" }, "Show them on the slices");
+    // back to the plan's slices when the chosen plan is on that scan (its planes start at its entry)
+    const onPlan = planSel.value && scanOfPlan(planSel.value) === pickedScan;
+    const back = h("a", { href: onPlan ? `#/plans/${planSel.value}/slices` : `#/scans/${pickedScan}/slices`, id: "reg-picked-back" }, "Show them on the slices");
     clear(pickedBox, h("div", { class: "msg info", id: "reg-picked-info" },
       `${picked.points.length} image fiducials picked on the slices of scan ${pickedScan.slice(0, 8)}, filled in below in their order (F1 = line 1). `, back),
     h("ol", { id: "reg-picked-list", class: "small mono", "data-flagged": JSON.stringify([...flagged]) },
@@ -124,6 +126,7 @@ export async function registrationView(root, ctx) {
         `F${i + 1} (${p.map((v) => fmt(v, 2)).join(", ")})`, flagged.has(i) ? " \u26a0 stands out" : ""))));
   }
   showPicked();
+  planSel.addEventListener("change", () => showPicked());
   const acceptHigh = h("input", { type: "checkbox", id: "reg-accept-high" });
   const exampleOk = h("input", { type: "checkbox", id: "reg-example-ok" });
   const exampleNote = h(

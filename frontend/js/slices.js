@@ -44,7 +44,7 @@ const STYLE = `
 .slices-readout { font-variant-numeric: tabular-nums; min-width: 22rem; }
 #slices-force { background: #fff; }
 .slices-fiducials { display: flex; gap: 0.6rem; flex-wrap: wrap; align-items: center; margin: 0.4rem 0; }
-.slices-fiducials ol { display: flex; flex-wrap: wrap; gap: 0.2rem 0.9rem; margin: 0; padding-left: 1.4rem; }
+.slices-fiducials ol { flex-basis: 100%; order: 1; display: flex; flex-wrap: wrap; gap: 0.2rem 0.9rem; margin: 0; padding-left: 1.4rem; }
 .slices-fiducials li.outlier { color: var(--danger, #b00020); font-weight: 700; }
 .slices-fiducials li button { padding: 0 0.3rem; margin-left: 0.2rem; font-size: 0.75rem; }
 `;
@@ -90,6 +90,11 @@ export const ASSUMED_FRAME_WARNING =
   + "patient LPS, so the 3D Slicer export and the OpenIGTLink tip assume that identity too. Check "
   + "left and right on the anatomy before relying on them.";
 
+/** The same, short enough for a table cell (the full text is its tooltip). */
+export const ASSUMED_FRAME_SHORT =
+  "Left and right, and the patient axes, are not known from this file: the 3D Slicer export and "
+  + "the OpenIGTLink tip assume identity (image axes = patient LPS).";
+
 /**
  * A scan's frame: where patient_T_image comes from, the 4x4 itself (image mm -> patient LPS mm)
  * and, when it is only assumed, the plain warning. `compact`: the matrix folded away (lists).
@@ -105,13 +110,13 @@ export function frameView(scan, { compact = false, id = null, warn = true } = {}
   const tag = h("span", { class: `tag frame-${source}${source === "assumed" ? " stop" : ""}`, "data-frame-source": source },
     source === "assumed" ? "frame assumed \u26a0" : `frame: ${source}`);
   const warning = source === "assumed" && warn
-    ? h("p", { class: compact ? "bad small frame-warning" : "msg warn frame-warning", role: compact ? null : "alert" }, ASSUMED_FRAME_WARNING)
+    ? h("p", { class: "msg warn frame-warning", role: "alert" }, ASSUMED_FRAME_WARNING)
     : null;
   if (compact) {
     return h("div", { class: "scan-frame", id, "data-frame-source": source },
       tag,
       matrix ? h("details", {}, h("summary", { class: "small" }, "patient_T_image"), matrix) : null,
-      source === "assumed" ? h("details", { class: "frame-warning-box" }, h("summary", { class: "small bad" }, "left/right not known"), warning) : null);
+      source === "assumed" && warn ? h("p", { class: "bad small frame-warning", title: ASSUMED_FRAME_WARNING }, ASSUMED_FRAME_SHORT) : null);
   }
   return h("section", { class: "card scan-frame", id, "data-frame-source": source, "aria-label": "The scan's patient frame" },
     h("h2", {}, "Patient frame ", tag),
