@@ -4,8 +4,9 @@
 import { api, askToken, download, ensureToken, forgetToken, loadMeta, meta, upload } from "./js/api.js";
 import { forceFigure, layerKind, plotlyReady, rgba } from "./js/plots.js";
 import { liveView } from "./js/live.js";
+import { frameView } from "./js/slices.js"; // the scan list's frame column (issue 13)
 import { registrationSummary, registrationView } from "./js/registration.js";
-import { frameView, slicesView } from "./js/slices.js";
+import { slicesView } from "./js/slices.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
