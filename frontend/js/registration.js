@@ -157,7 +157,7 @@ export async function registrationView(root, ctx) {
     { id: "reg-form", novalidate: true },
     h("div", { class: "grid grid-2" },
       h("div", { class: "field" }, h("label", { for: "fid-image" }, "Fiducials in the image frame (mm)"),
-        h("span", { class: "hint" }, "one \u201cx y z\u201d per line"), imageText,
+        h("span", { class: "hint" }, "one \u201cx y z\u201d per line, or picked on a scan\u2019s slices (\u201cClick adds a fiducial\u201d, then \u201cUse for registration\u201d)"), imageText,
         fileInto(imageText, "fid-image-file", "or a CSV file:")),
       h("div", { class: "field" }, h("label", { for: "fid-bone" }, "The same fiducials in the bone / robot frame (mm)"),
         h("span", { class: "hint" }, "same order, one \u201cx y z\u201d per line, pasted or uploaded as CSV"), boneText,

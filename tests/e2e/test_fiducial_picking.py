@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from tests.conftest import TEST_DATA
+
 ORTHO_AXIS = {"axial": 2, "coronal": 1, "sagittal": 0}
 FIDUCIAL_RGB = (0x22, 0xD3, 0xEE)  # slices.js COLOUR.fiducial
 FLAGGED_RGB = (0xFF, 0x00, 0xFF)  # slices.js COLOUR.flagged
@@ -92,6 +94,24 @@ def test_fiducials_picked_on_the_slices_register_and_the_outlier_is_highlighted(
     assert r.status_code == 201, r.text
     plan_id = r.json()["id"]
     entry = np.asarray(path["entry_mm"])
+    # a plan on another scan (the real NIfTI cube), to choose by mistake
+    r = api.post(
+        "/api/scans", files={"file": ("test25a.nii", (TEST_DATA / "test25a.nii").read_bytes())}
+    )
+    assert r.status_code == 201, r.text
+    other = r.json()
+    o, sp = np.asarray(other["origin_mm"]), np.asarray(other["spacing_mm"])
+    r = api.post(
+        "/api/plans",
+        json={
+            "scan_id": other["id"],
+            "name": "e2e plan on another scan",
+            "entry_mm": (o + np.array([12.0, 12.0, 0.0]) * sp).tolist(),
+            "target_mm": (o + np.array([12.0, 12.0, 24.0]) * sp).tolist(),
+        },
+    )
+    assert r.status_code == 201, r.text
+    other_plan_id = r.json()["id"]
 
     page.goto(f"/#/plans/{plan_id}/slices")
     for kind in ORTHO_AXIS:
@@ -156,6 +176,17 @@ def test_fiducials_picked_on_the_slices_register_and_the_outlier_is_highlighted(
     bone_T_image[:3, :3] = rot.as_matrix()
     bone_T_image[:3, 3] = (12.0, -40.0, 105.0)
     bone = image @ bone_T_image[:3, :3].T + bone_T_image[:3, 3]
+
+    # a plan on another scan is refused before anything is sent: these points are this scan's
+    page.select_option("#reg-plan", other_plan_id)
+    page.fill("#fid-bone", "\n".join(" ".join(f"{v:.6f}" for v in p) for p in bone))
+    page.click("#reg-submit")
+    page.wait_for_selector("#reg-msg.error")
+    assert "another scan" in page.inner_text("#reg-msg")
+    assert page.locator("#reg-fre").count() == 0
+    assert api.get(f"/api/plans/{other_plan_id}").json()["registration"] is None
+    page.select_option("#reg-plan", plan_id)
+
     _register(page, bone)
     page.wait_for_function(
         "document.getElementById('reg-msg').textContent.includes('stored on the plan')"
