@@ -4,6 +4,7 @@
 import { api, askToken, download, ensureToken, forgetToken, loadMeta, meta, upload } from "./js/api.js";
 import { forceFigure, layerKind, plotlyReady, rgba } from "./js/plots.js";
 import { liveView } from "./js/live.js";
+import { frameView } from "./js/slices.js"; // the scan list's frame column (issue 13)
 import { registrationSummary, registrationView } from "./js/registration.js";
 import { slicesView } from "./js/slices.js";
 import {
@@ -106,6 +107,7 @@ function scanRows(scans, msgEl, refresh) {
       [
         { label: "Name" },
         { label: "Kind" },
+        { label: "Patient frame" },
         { label: "Points", num: true },
         { label: "Bounds (mm)" },
         { label: "Voxel (mm)" },
@@ -117,6 +119,7 @@ function scanRows(scans, msgEl, refresh) {
       scans.map((s) => [
         h("span", { class: "scan-name" }, s.name),
         h("span", { class: `tag ${s.kind}` }, s.kind),
+        frameView(s, { compact: true }),
         s.n_points.toLocaleString(),
         h("span", { class: "mono" }, `${fmtVec(s.bounds_mm[0], 1)} \u2013 ${fmtVec(s.bounds_mm[1], 1)}`),
         s.spacing_mm ? h("span", { class: "mono" }, s.spacing_mm.map((v) => fmt(v, 3)).join(" \u00d7 ")) : "\u2014",
