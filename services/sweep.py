@@ -334,6 +334,18 @@ def _check(name: str, value: float, low: float, high: float) -> float:
     return float(value)
 
 
+def _check_extent(radius_mm: float, cone_deg: float, n_candidates: int) -> tuple[float, float]:
+    radius_mm = _check("radius_mm", radius_mm, 0.0, MAX_RADIUS_MM)
+    cone_deg = _check("cone_deg", cone_deg, 0.0, MAX_CONE_DEG)
+    if isinstance(n_candidates, bool) or not isinstance(n_candidates, int | np.integer):
+        raise InvalidParameters(f"n_candidates must be an integer, got {n_candidates!r}")
+    if not 1 <= n_candidates <= MAX_CANDIDATES:
+        raise InvalidParameters(
+            f"n_candidates must lie in [1, {MAX_CANDIDATES}], got {n_candidates!r}"
+        )
+    return radius_mm, cone_deg
+
+
 def candidate_paths(
     path: ScrewPath,
     *,
@@ -366,14 +378,7 @@ def candidate_paths(
     tilts_deg : ndarray, shape (n, 2)
         Tilt angle and its azimuth (deg).
     """
-    radius_mm = _check("radius_mm", radius_mm, 0.0, MAX_RADIUS_MM)
-    cone_deg = _check("cone_deg", cone_deg, 0.0, MAX_CONE_DEG)
-    if isinstance(n_candidates, bool) or not isinstance(n_candidates, int | np.integer):
-        raise InvalidParameters(f"n_candidates must be an integer, got {n_candidates!r}")
-    if not 1 <= n_candidates <= MAX_CANDIDATES:
-        raise InvalidParameters(
-            f"n_candidates must lie in [1, {MAX_CANDIDATES}], got {n_candidates!r}"
-        )
+    radius_mm, cone_deg = _check_extent(radius_mm, cone_deg, n_candidates)
     if not math.isfinite(surface_depth_mm):
         raise InvalidParameters(f"surface_depth_mm must be finite, got {surface_depth_mm!r}")
     h = qmc.Halton(d=4, scramble=False).random(int(n_candidates))
@@ -563,6 +568,22 @@ def rank_candidates(
     return tuple(c.number for c in sorted((c for c in candidates if c.stop_feasible), key=key))
 
 
+def _plan_surface(
+    source: IndexSource, path: ScrewPath, options: SimulationOptions
+) -> tuple[float, list[str]]:
+    """Depth of the plan's surface point ``S0`` along its path, and what to warn about."""
+    result, _ = evaluate_path(_index_of(source), path, options)
+    if result.boundaries.B1 is not None:
+        return float(result.boundaries.B1), []
+    if result.layers:
+        msg = (
+            "The plan's path meets no cortex: the candidates are placed around where it "
+            "first meets bone."
+        )
+        return float(result.layers[0].start_mm), [msg]
+    return 0.0, ["The plan's path does not meet bone: the candidates are placed around its entry."]
+
+
 def sweep(
     source: IndexSource,
     path: ScrewPath,
@@ -609,24 +630,11 @@ def sweep(
     options = options or SimulationOptions()
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise InvalidParameters(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
-    index = _index_of(source)
-    warnings: list[str] = []
-    plan_result, _ = evaluate_path(index, path, options)
-    b1 = plan_result.boundaries.B1
-    if b1 is None:
-        if plan_result.layers:
-            surface = float(plan_result.layers[0].start_mm)
-            warnings.append(
-                "The plan's path meets no cortex: the candidates are placed around where it "
-                "first meets bone."
-            )
-        else:
-            surface = 0.0
-            warnings.append(
-                "The plan's path does not meet bone: the candidates are placed around its entry."
-            )
-    else:
-        surface = float(b1)
+    _check_extent(radius_mm, cone_deg, n_candidates)
+    if executor is None:
+        surface, warnings = _plan_surface(_index_of(source), path, options)
+    else:  # the plan's own simulation runs there too: the caller's process only waits
+        surface, warnings = executor.submit(_plan_surface, source, path, options).result()
     entries, targets, offsets, tilts = candidate_paths(
         path,
         surface_depth_mm=surface,
@@ -640,7 +648,7 @@ def sweep(
     if executor is None:
         for c in chunks:
             candidates.extend(
-                _evaluate_chunk(index, c, entries[c], targets[c], offsets[c], tilts[c], options)
+                _evaluate_chunk(source, c, entries[c], targets[c], offsets[c], tilts[c], options)
             )
     else:
         futures = [
