@@ -304,3 +304,42 @@ def test_dask_local_cluster_gives_the_same_sweep(tmp_path, plate, plate_index):
         on_dask = _small_sweep(files, plate, executor=client.get_executor())
         assert len(client.scheduler_info()["workers"]) == 2
     assert on_dask == local
+
+
+# -- on the shared clinical CT (skipped without the shared data folder) ---------------------
+
+
+@pytest.fixture(scope="module")
+def ct_index() -> CloudIndex:
+    from services.scan import load_scan
+    from tests.conftest import shared_data
+
+    return CloudIndex(volume_to_cloud(load_scan(shared_data("bonelab_clinicalCT_lowerleg"))))
+
+
+def test_clinical_ct_sweep_best_candidate_works_as_a_plan(ct_index):
+    """A medio-lateral plan across the left tibia (0.84 x 0.84 x 3 mm voxels): the best
+    feasible candidate, simulated again as a plan of its own, is feasible with the same
+    numbers, and its stop lands in its second cortex."""
+    plan = ScrewPath((-150.0, 74.0, -1381.9), (-100.0, 74.0, -1381.9))
+    res = sweep(ct_index, plan, options=OPTIONS, radius_mm=3.0, cone_deg=10.0, n_candidates=40)
+    assert res.candidates[0].stop_feasible, res.candidates[0].reasons
+    assert res.n_feasible >= 20  # the shaft is wide: most paths within 3 mm / 10 deg work
+    for c in res.candidates:
+        assert c.stop_feasible == (c.reasons == ())
+    best = res.best
+    assert best is not None
+    assert best.cortical_purchase_mm >= res.candidates[0].cortical_purchase_mm
+    again = sweep(
+        ct_index,
+        ScrewPath(best.entry_mm, best.target_mm),
+        options=OPTIONS,
+        radius_mm=0.0,
+        cone_deg=0.0,
+        n_candidates=1,
+    ).candidates[0]
+    assert again.stop_feasible
+    assert again.cortical_purchase_mm == pytest.approx(best.cortical_purchase_mm, abs=1e-9)
+    assert again.stop_depth_mm == pytest.approx(best.stop_depth_mm, abs=1e-9)
+    r = simulate(ct_index, ScrewPath(best.entry_mm, best.target_mm), drill=OPTIONS.drill)
+    assert r.boundaries.B3 < best.stop_depth_mm < r.boundaries.B4
