@@ -1,0 +1,197 @@
+"""A whole ``POST /api/plans/{id}/simulate`` on a cache miss, predictions included (issue 18).
+
+Target: p50 <= 5 ms, p99 <= 15 ms, memory per request <= 50 MB, on 1-30 M points, vertical
+and diagonal paths of 5-120 mm. The request goes through the app in this process
+(``TestClient``: routing, validation, the application layer, the simulation, the predicted
+switches, the safety verdict, the JSON answer with the curves), each with a distinct
+``overrun_mm`` (2 mm + i nm) so the simulation cache never answers.
+
+Clouds:
+
+- ``phantom``: the default phantom (0.05 mm voxels, Micro-CT density) tiled side by side to
+  1, 10 and 30 M points; a 9.5 mm path through the plate, vertical and tilted 45 deg (13 mm).
+- ``rod``: a bone rod 130 mm long along x and z, 4 mm across, at 0.25 mm voxels (16 points
+  per mm^3, a clinical-CT density; the rest of the cloud is the same rod repeated), so paths
+  of 5, 30, 60 and 120 mm run inside bone the whole way; vertical (along z) and diagonal
+  (along x+z).
+
+Memory: the peak of Python allocations during one request (tracemalloc, numpy's included),
+measured on separate requests (tracemalloc slows them). ``--profile`` prints where the time
+of the slowest case goes.
+
+Run: ``PYTHONPATH=. python bench/bench_simulate.py [--n 40] [--sizes 1,10,30] [--profile]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fastapi.testclient import TestClient  # noqa: E402
+
+from app.config import Settings  # noqa: E402
+from app.main import create_app  # noqa: E402
+from services.phantom import PhantomSpec, make_phantom  # noqa: E402
+from services.scan import PointCloud, volume_to_cloud  # noqa: E402
+
+TOKEN = "bench-token"
+
+
+def tiled_phantom(m_points: float) -> tuple[PointCloud, list[tuple[str, list[float], list[float]]]]:
+    ph = make_phantom(PhantomSpec(lateral_mm=6.0))
+    base = volume_to_cloud(ph.volume)
+    k = max(1, round(np.sqrt(m_points * 1e6 / base.n_points)))
+    offs = np.array([[i * 6.0, j * 6.0, 0.0] for i in range(k) for j in range(k)], np.float32)
+    pts = (base.points_mm[None, :, :] + offs[:, None, :]).reshape(-1, 3)
+    w = None if base.weights is None else np.tile(base.weights, len(offs))
+    cloud = PointCloud(
+        pts, weights=w, point_volume_mm3=base.point_volume_mm3, spacing_mm=base.spacing_mm
+    )
+    p = ph.default_path()
+    c = (p.entry + p.target) / 2 + np.array([6.0 * (k // 2), 6.0 * (k // 2), 0.0])
+    half = p.length_mm / 2
+    d45 = np.array([1.0, 0.0, 1.0]) / np.sqrt(2)
+    paths = [
+        ("vertical", c - half * p.axis, c + half * p.axis),
+        ("45 deg", c - 1.4 * half * d45, c + 1.4 * half * d45),
+    ]
+    return cloud, [(n, list(map(float, e)), list(map(float, t))) for n, e, t in paths]
+
+
+def rods(m_points: float) -> tuple[PointCloud, list[tuple[str, list[float], list[float]]]]:
+    """An L of two bone rods (along z and along x+z) at 0.25 mm voxels, repeated to size."""
+    vox = 0.25
+    r = np.arange(-2.0, 2.0 + 1e-9, vox)
+    s = np.arange(0.0, 130.0 + 1e-9, vox)
+    a, b, t = np.meshgrid(r, r, s, indexing="ij")
+    a, b, t = a.ravel(), b.ravel(), t.ravel()
+    keep = a * a + b * b <= 4.0
+    a, b, t = a[keep], b[keep], t[keep]
+    vertical = np.column_stack([a, b, t])
+    u = np.array([1.0, 0.0, 1.0]) / np.sqrt(2)
+    e1 = np.array([1.0, 0.0, -1.0]) / np.sqrt(2)
+    e2 = np.array([0.0, 1.0, 0.0])
+    diagonal = np.outer(t, u) + np.outer(a, e1) + np.outer(b, e2) + np.array([20.0, 0.0, 0.0])
+    one = np.concatenate([vertical, diagonal]).astype(np.float32)
+    copies = max(1, round(m_points * 1e6 / one.shape[0]))
+    offs = np.array([[0.0, 10.0 * (i + 1), 0.0] for i in range(copies - 1)], np.float32)
+    pts = np.concatenate([one] + [one + o for o in offs]) if copies > 1 else one
+    rng = np.random.default_rng(0)
+    w = rng.uniform(0.3, 1.0, pts.shape[0]).astype(np.float32)
+    cloud = PointCloud(pts, weights=w, point_volume_mm3=vox**3, spacing_mm=(vox, vox, vox))
+    paths = []
+    for length in (5.0, 30.0, 60.0, 120.0):
+        paths.append(("vertical", [0.0, 0.0, 2.0], [0.0, 0.0, 2.0 + length]))
+        e = np.array([20.0, 0.0, 0.0]) + 2.0 * u
+        paths.append(("diagonal", list(map(float, e)), list(map(float, e + length * u))))
+    return cloud, paths
+
+
+def add_scan(app, cloud: PointCloud, name: str) -> str:  # type: ignore[no-untyped-def]
+    store = app.state.store
+    row = store._commit_scan(  # a bench shortcut past the upload
+        store.staging_dir(),
+        cloud,
+        None,
+        name=name,
+        kind="cloud",
+        original_filename=None,
+        sha256=name,
+        extra={},
+    )
+    return str(row.id)
+
+
+def pct(v: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(v), q))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=40, help="requests per case")
+    ap.add_argument("--sizes", default="1,10,30", help="cloud sizes in M points")
+    ap.add_argument("--profile", action="store_true")
+    args = ap.parse_args()
+    sizes = [float(x) for x in args.sizes.split(",")]
+    print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
+    print(
+        f"{'cloud':<16} {'path':<9} {'L mm':>5} {'p50 ms':>7} {'p99 ms':>7} {'max':>7} "
+        f"{'MB':>6} {'samples':>8}"
+    )
+    worst: tuple[float, str, dict] | None = None  # type: ignore[type-arg]
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = Settings(data_dir=Path(tmp), demo=False, viser_port=0, token=TOKEN)
+        with TestClient(create_app(settings)) as client:
+            client.headers["Authorization"] = f"Bearer {TOKEN}"
+            for size in sizes:
+                for kind, make in (("phantom", tiled_phantom), ("rod", rods)):
+                    cloud, paths = make(size)
+                    label = f"{kind} {cloud.n_points / 1e6:.1f} M"
+                    scan_id = add_scan(client.app, cloud, label)
+                    del cloud
+                    for pname, e, t in paths:
+                        plan = client.post(
+                            "/api/plans", json={"scan_id": scan_id, "entry_mm": e, "target_mm": t}
+                        )
+                        plan.raise_for_status()
+                        pid = plan.json()["id"]
+                        length = float(np.linalg.norm(np.subtract(t, e)))
+                        counter = iter(range(10**9))
+
+                        def request(pid: str = pid, counter=counter) -> dict:  # type: ignore[no-untyped-def,type-arg]
+                            body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * next(counter)}}
+                            r = client.post(f"/api/plans/{pid}/simulate", json=body)
+                            r.raise_for_status()
+                            return r.json()  # type: ignore[no-any-return]
+
+                        request()
+                        times = []
+                        for _ in range(args.n):
+                            t0 = time.perf_counter()
+                            out = request()
+                            times.append(1e3 * (time.perf_counter() - t0))
+                        peaks = []
+                        for _ in range(3):
+                            tracemalloc.start()
+                            request()
+                            peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
+                            tracemalloc.stop()
+                        samples = int(round((length + 3.0) / 0.5 * 1000))
+                        print(
+                            f"{label:<16} {pname:<9} {length:5.0f} {pct(times, 50):7.2f} "
+                            f"{pct(times, 99):7.2f} {max(times):7.2f} {max(peaks):6.1f} "
+                            f"{samples:8d}",
+                            flush=True,
+                        )
+                        if worst is None or pct(times, 50) > worst[0]:
+                            worst = (
+                                pct(times, 50),
+                                f"{label} {pname} {length:.0f} mm",
+                                {"f": request},
+                            )
+                        del out
+            if args.profile and worst is not None:
+                print(f"\nprofile of the slowest case ({worst[1]}, p50 {worst[0]:.1f} ms):")
+                fn = worst[2]["f"]
+                prof = cProfile.Profile()
+                prof.enable()
+                for _ in range(10):
+                    fn()
+                prof.disable()
+                pstats.Stats(prof).sort_stats("tottime").print_stats(14)
+    print(f"load average after {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
