@@ -276,7 +276,7 @@ def test_imported_transforms_are_validated(client, plan):
 
     def attempt(mutate):
         d = json.loads(json.dumps(doc))
-        d["plan"]["id"] = f"imported-{rng.integers(1 << 30)}"
+        d["plan"]["id"] = f"{int(rng.integers(1 << 62)):032x}"  # a new id, of the exported form
         mutate(d)
         return client.post("/api/plans/import", json=d)
 
@@ -303,18 +303,17 @@ def test_imported_transforms_are_validated(client, plan):
     assert "disagrees with its own fiducials by 1" in r.json()["detail"]
 
 
-def test_a_new_registration_drops_the_openigtlink_frame_of_the_plan(client, plan, monkeypatch):
-    """The publisher caches each plan's frame; storing a registration must invalidate it."""
-    forgotten: list[str] = []
-
-    class Publisher:
-        def forget_plan(self, plan_id: str) -> None:
-            forgotten.append(plan_id)
-
-    monkeypatch.setattr(client.app.state, "igtl", Publisher(), raising=False)
+def test_a_stored_registration_is_told_to_the_live_subscribers(client, plan, monkeypatch):
+    """The OpenIGTLink publisher keeps each plan's frame; storing a registration must tell it
+    (a RegistrationChanged event) with the new bone_T_image, and judging alone must not."""
+    told: list[tuple[str, object]] = []
+    manager = client.app.state.manager
+    monkeypatch.setattr(manager, "registration_changed", lambda pid, m: told.append((pid, m)))
     rng = np.random.default_rng(9)
     fid = _fiducials(plan, rng)
     assert _post(client, fid, _apply(BONE_T_IMAGE, fid)).status_code == 200
-    assert forgotten == []  # nothing stored, nothing to drop
-    assert _post(client, fid, _apply(BONE_T_IMAGE, fid), plan_id=plan["id"]).status_code == 200
-    assert forgotten == [plan["id"]]
+    assert told == []  # nothing stored, nothing to tell
+    r = _post(client, fid, _apply(BONE_T_IMAGE, fid), plan_id=plan["id"])
+    assert r.status_code == 200
+    assert [pid for pid, _ in told] == [plan["id"]]
+    np.testing.assert_allclose(told[0][1], r.json()["bone_T_image"])
