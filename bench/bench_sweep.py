@@ -68,7 +68,8 @@ def main() -> None:
     # one candidate's cost, split
     sims, preds = [], []
     from services import force
-    from services.sweep import SimulationOptions, predict_switch_positions
+    from services.prediction import predict_switch_positions
+    from services.sweep import SimulationOptions
 
     opts = SimulationOptions()
     for _ in range(15):

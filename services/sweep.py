@@ -40,7 +40,6 @@ Where it runs
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import tempfile
@@ -58,13 +57,9 @@ from services.errors import DomainError, InvalidParameters
 from services.force import Material, SimulationResult, simulate
 from services.geometry import Drill, ScrewPath, orthonormal_frame
 from services.path import CloudIndex, SegmentationLevels
+from services.prediction import predict_switch_positions
 from services.recognizer import RecognizerSettings
 from services.safety import safety_verdict
-
-try:  # issue 18.1 moves the (array-form) prediction to services.prediction
-    from services.prediction import predict_switch_positions
-except ImportError:  # pragma: no cover - until services.prediction lands
-    from services.recognizer import predict_switch_positions  # type: ignore[no-redef,unused-ignore]
 
 __all__ = [
     "MAX_CANDIDATES",
@@ -88,18 +83,6 @@ MAX_RADIUS_MM = 20.0
 """Largest entry radius (mm)."""
 MAX_CONE_DEG = 45.0
 """Largest cone half-angle (deg)."""
-
-_INDEX_FILE_NAMES = (
-    "points_mm",
-    "lo_mm",
-    "dims",
-    "cell_keys",
-    "cell_starts",
-    "cell_mm",
-    "point_volume_mm3",
-    "threshold",
-    "weights",
-)
 
 
 # --- options and results ------------------------------------------------------------------
@@ -276,11 +259,7 @@ def write_index_files(index: CloudIndex, directory: str | os.PathLike[str]) -> I
         return IndexFiles(str(target))
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=target.name + ".", dir=target.parent))
-    arrays = index.to_arrays()
-    spacing = getattr(index.cloud, "spacing_mm", None)
-    if spacing is not None:  # to_arrays drops it; the step defaults need it (spec 11)
-        arrays["spacing_mm"] = np.asarray(spacing, dtype=np.float64)
-    for name, array in arrays.items():
+    for name, array in index.to_arrays().items():
         np.save(tmp / f"{name}.npy", np.asarray(array), allow_pickle=False)
     try:
         tmp.rename(target)
@@ -305,17 +284,11 @@ def load_index_files(files: IndexFiles) -> CloudIndex:
 @lru_cache(maxsize=4)
 def _load_index(directory: str, mtime_ns: int) -> CloudIndex:
     del mtime_ns  # part of the cache key only: a rewritten directory is opened again
-    arrays: dict[str, np.ndarray] = {}
-    for name in _INDEX_FILE_NAMES:
-        f = Path(directory) / f"{name}.npy"
-        if f.is_file():
-            arrays[name] = np.load(f, mmap_mode="r", allow_pickle=False)
-    index = CloudIndex.from_arrays(arrays)
-    spacing = Path(directory) / "spacing_mm.npy"
-    if spacing.is_file():
-        sx, sy, sz = (float(v) for v in np.load(spacing, allow_pickle=False))
-        index.cloud = dataclasses.replace(index.cloud, spacing_mm=(sx, sy, sz))
-    return index
+    arrays = {
+        f.stem: np.load(f, mmap_mode="r", allow_pickle=False)
+        for f in sorted(Path(directory).glob("*.npy"))
+    }
+    return CloudIndex.from_arrays(arrays)
 
 
 IndexSource = CloudIndex | IndexFiles
