@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from pydantic import Field
@@ -63,6 +64,16 @@ class Settings(BaseSettings):
         le=256,
         description="Worker threads of sync routes (simulations): each competes with the live "
         "event loop for the GIL.",
+    )
+    dask_scheduler: str | None = Field(
+        default=None,
+        description="Dask scheduler of trajectory sweeps (tcp://host:8786); unset: a local pool.",
+    )
+    sweep_workers: int = Field(
+        default_factory=lambda: os.cpu_count() or 1,
+        ge=1,
+        le=256,
+        description="Processes of the local trajectory-sweep pool (default: the CPU cores).",
     )
     gil_switch_interval_s: float = Field(
         default=0.0005,

@@ -19,12 +19,14 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__, errors, schemas
 from app.api import interop, live, plans, registration, runs, scans, slices
+from app.api import sweep as sweep_api
 from app.config import Settings
 from app.deps import require_token
 from app.live import LiveLimits, RunManager, RunWriter
 from app.openapi import add_body_schemas
 from app.plans import Plans, SimulationCache
 from app.store import Store
+from app.sweeps import SweepRunner
 from services import labels
 from services.phantom import PhantomSpec
 
@@ -281,6 +283,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if viewer is not None:
                 await run_in_threadpool(viewer.stop)
             await manager.stop()
+            app.state.sweeps.close()
             writer.close()
             store.close()
 
@@ -295,6 +298,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings = settings
+    app.state.sweeps = SweepRunner(
+        workers=settings.sweep_workers, dask_scheduler=settings.dask_scheduler
+    )
     app.state.token = token
     app.state.token_generated = settings.token is None
     app.state.live_timing = settings.live_timing
@@ -313,6 +319,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (scans.router, plans.router, registration.router, runs.router, interop.router):
         app.include_router(r, dependencies=secured)
     app.include_router(slices.router, dependencies=secured)  # issue 16: slice views
+    app.include_router(sweep_api.router, dependencies=secured)  # issue 18.4: trajectory sweep
     app.include_router(live.router)  # websockets check ?token= themselves
     from app.api import frontend_assets  # plot library and API docs assets, from wheels
 

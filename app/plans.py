@@ -23,7 +23,9 @@ import numpy as np
 from app import schemas
 from app.db import PlanRow, ScanRow, utcnow
 from app.store import Conflict, Store, new_id
+from app.sweeps import SweepRunner
 from services import force, identify, labels, recognizer, registration, safety
+from services import sweep as services_sweep
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
 from services.prediction import with_predictions
@@ -250,6 +252,13 @@ class SimulationCache:
         self._lock = threading.Lock()
         self._spacing_of = spacing_of
 
+    def spacing_mm(self, scan_id: str) -> tuple[float, float, float] | None:
+        """The scan's voxel spacing (x, y, z) in mm, None for a cloud without voxels."""
+        spacing = None if self._spacing_of is None else self._spacing_of(scan_id)
+        return (
+            None if spacing is None else (float(spacing[0]), float(spacing[1]), float(spacing[2]))
+        )
+
     def get(self, index: CloudIndex, scan_id: str, p: schemas.PlanParams) -> force.SimulationResult:
         key = scan_id + p.model_dump_json()
         with self._lock:
@@ -437,6 +446,35 @@ class Plans:
         except StopNotFeasible as exc:
             return str(exc)
         return None
+
+    def sweep(
+        self, plan: Plan, body: schemas.SweepIn, runner: SweepRunner
+    ) -> services_sweep.SweepResult:
+        """Candidate paths around the plan, each simulated as the plan is (issue 18.4); blocks."""
+        p, s, m = plan.params, plan.params.simulation, plan.params.material
+        options = services_sweep.SimulationOptions(
+            drill=drill_of(p),
+            material=force.Material(K_p1=m.K_p1, K_s=m.K_s, K_p2=m.K_p2, E_p1=m.E_p1, E_p2=m.E_p2),
+            step_mm=s.step_mm,
+            w_seg_mm=s.w_seg_mm,
+            a=s.a,
+            layer_rule=s.layer_rule,
+            k1=p.recognition.k1,
+            k2=p.recognition.k2,
+            x_start_mm=s.x_start_mm,
+            overrun_mm=s.overrun_mm,
+            spacing_mm=self.sims.spacing_mm(plan.scan_id),
+            recognizer=recognizer_settings_of(p),
+        )
+        return runner.run(
+            self.store.scans_dir / plan.scan_id / "sweep-index",
+            self.store.index(plan.scan_id),
+            plan.path,
+            options=options,
+            radius_mm=body.radius_mm,
+            cone_deg=body.cone_deg,
+            n_candidates=body.n_candidates,
+        )
 
     def recognizer_for(self, plan: Plan) -> recognizer.Recognizer:
         """A fresh recognizer armed with the plan's thresholds (Conflict when it has none)."""

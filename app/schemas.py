@@ -638,3 +638,74 @@ class MetaOut(BaseModel):
     layer_kinds: list[LabelOut]
     stop_colour: str
     units: dict[str, str]
+
+
+# --- trajectory sweep (issue 18.4) ---------------------------------------------------------
+
+MAX_SWEEP_CANDIDATES = 5000
+"""Most candidates one sweep request may ask for (bounded work)."""
+
+
+class SweepIn(Strict):
+    """Where to look around the plan: entry radius, direction cone, how many candidates."""
+
+    radius_mm: Finite = Field(
+        default=2.0, ge=0, le=20, description="largest offset of a candidate's entry (mm)"
+    )
+    cone_deg: Finite = Field(
+        default=10.0, ge=0, le=45, description="largest angle to the plan's axis (deg)"
+    )
+    n_candidates: int = Field(
+        default=1000,
+        ge=1,
+        le=MAX_SWEEP_CANDIDATES,
+        description=f"candidates, the plan itself first (at most {MAX_SWEEP_CANDIDATES})",
+    )
+
+
+class SweepCandidateOut(BaseModel):
+    """One candidate path and how its automatic stop would work."""
+
+    number: int = Field(description="0 is the plan itself")
+    rank: int | None = Field(description="1 = best feasible; None when not feasible")
+    entry_mm: list[float]
+    target_mm: list[float]
+    offset_mm: list[float] = Field(description="offset from the plan's surface point along e1, e2")
+    tilt_deg: float
+    tilt_azimuth_deg: float = Field(description="direction of the tilt, from e1 towards e2")
+    surface_entry_mm: list[float] | None = Field(description="where it meets the bone (B1)")
+    stop_feasible: bool
+    reasons: list[str]
+    h_p1_mm: float | None
+    h_p2_mm: float | None
+    cortical_purchase_mm: float | None = Field(description="h_p1 + h_p2 along the path")
+    margin_th1_n: float | None = Field(description="f_th1's distance to 0 N and to f_peak1")
+    margin_th2_n: float | None = Field(description="f_th2's distance to f_peak1 and to f_s")
+    margin_th3_n: float | None = Field(description="f_th3's distance to f_peak2 and to f_s")
+    margin_th4_n: float | None = Field(description="f_th4's distance to 0 N and to f_peak2")
+    predicted_switch_mm: SwitchPositions
+    stop_depth_mm: float | None
+    margin_to_far_surface_mm: float | None
+
+
+class SweepFrame(BaseModel):
+    e1: list[float]
+    e2: list[float]
+    axis: list[float]
+
+
+class SweepOut(BaseModel):
+    """Every candidate around the plan, the feasible ones ranked (see services/sweep.py)."""
+
+    plan_id: str
+    radius_mm: float
+    cone_deg: float
+    n_feasible: int
+    ranking: list[int] = Field(description="candidate numbers of the feasible ones, best first")
+    best: SweepCandidateOut | None
+    surface_point_mm: list[float] = Field(description="the plan's surface point S0 (image, mm)")
+    frame: SweepFrame = Field(description="axes of the map (image frame)")
+    candidates: list[SweepCandidateOut]
+    warnings: list[str]
+    executor: Literal["process-pool", "dask"]
+    elapsed_ms: float

@@ -8,24 +8,27 @@ server could inherit a held lock). Either way the server's event loop and the li
 threads only wait: the simulations run in other processes, the GIL stays free.
 
 The scan's index goes to the workers as ``services.sweep.IndexFiles`` under the data
-directory (``scans/<id>/sweep-index/``), memory-mapped by each worker once.
+directory (``scans/<id>/sweep-index/``, written by the scan's first sweep), memory-mapped by
+each worker once. The sweep's own thread only submits chunks and waits.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import multiprocessing
-import os
 import threading
-from concurrent.futures import Executor, ProcessPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from services import sweep as sweep_core
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 
 log = logging.getLogger("bonedrill")
+T = TypeVar("T")
 
 
 class SweepBusy(Exception):
@@ -37,8 +40,6 @@ class SweepRunner:
 
     Parameters
     ----------
-    data_dir : Path
-        The server's data directory (the index files go under ``scans/<id>/sweep-index``).
     workers : int
         Processes of the local pool.
     dask_scheduler : str, optional
@@ -49,19 +50,19 @@ class SweepRunner:
 
     def __init__(
         self,
-        data_dir: Path,
         *,
         workers: int,
         dask_scheduler: str | None = None,
         max_running: int = 1,
     ) -> None:
-        self.data_dir = Path(data_dir)
         self.workers = max(1, int(workers))
         self.dask_scheduler = dask_scheduler or None
         self._slots = threading.BoundedSemaphore(max_running)
         self._lock = threading.Lock()
         self._executor: Executor | None = None
         self._client: Any = None
+        self._max_running = max_running
+        self._thread: ThreadPoolExecutor | None = None
 
     @property
     def kind(self) -> str:
@@ -82,15 +83,9 @@ class SweepRunner:
                     self._executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
             return self._executor
 
-    def index_files(self, scan_id: str, index: CloudIndex) -> sweep_core.IndexFiles:
-        """The scan's index as memory-mappable files (written once per scan)."""
-        return sweep_core.write_index_files(
-            index, self.data_dir / "scans" / scan_id / "sweep-index"
-        )
-
     def run(
         self,
-        scan_id: str,
+        index_dir: Path,
         index: CloudIndex,
         path: ScrewPath,
         *,
@@ -99,11 +94,14 @@ class SweepRunner:
         cone_deg: float,
         n_candidates: int,
     ) -> sweep_core.SweepResult:
-        """One sweep on the executor (blocking: call it from a worker thread)."""
+        """One sweep on the executor (blocking: see :meth:`submit` for the event loop).
+
+        ``index_dir`` receives the index as memory-mappable files on the scan's first sweep.
+        """
         if not self._slots.acquire(blocking=False):
             raise SweepBusy("another trajectory sweep is running; try again when it has finished")
         try:
-            files = self.index_files(scan_id, index)
+            files = sweep_core.write_index_files(index, index_dir)
             return sweep_core.sweep(
                 files,
                 path,
@@ -117,14 +115,23 @@ class SweepRunner:
         finally:
             self._slots.release()
 
-    def close(self) -> None:
+    async def submit(self, fn: Callable[[], T]) -> T:
+        """Run ``fn`` (which calls :meth:`run`) on the runner's own thread and await it, so
+        neither the event loop nor the route worker threads wait for a sweep."""
         with self._lock:
-            if self._executor is not None:
-                self._executor.shutdown(wait=False, cancel_futures=True)
-            if self._client is not None:
+            if self._thread is None:
+                self._thread = ThreadPoolExecutor(self._max_running, thread_name_prefix="sweep")
+            thread = self._thread
+        return await asyncio.wrap_future(thread.submit(fn))
+
+    def close(self) -> None:
+        """Stop the pool (or leave the cluster); the next sweep starts them again."""
+        with self._lock:
+            if self._thread is not None:
+                self._thread.shutdown(wait=False, cancel_futures=True)
+            self._thread = None
+            if self._client is not None:  # its executor has nothing of its own to stop
                 self._client.close()
+            elif self._executor is not None:
+                self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor, self._client = None, None
-
-
-def default_workers() -> int:
-    return os.cpu_count() or 1

@@ -46,8 +46,9 @@ from tests.app.conftest import make_settings
 from tests.app.uvicorn_server import AUTH, LiveServer
 
 MAX_EXAMPLES = {GenerationMode.POSITIVE: 15, GenerationMode.NEGATIVE: 10}
-FEWER = {"POST /api/scans/phantom": 6}
-"""Examples per mode for operations that cost seconds each (a phantom: ~1.5 s)."""
+FEWER = {"POST /api/scans/phantom": 6, "POST /api/plans/{plan_id}/sweep": 6}
+"""Examples per mode for operations that cost seconds each (a phantom: ~1.5 s; a sweep without
+a body: 1000 candidates)."""
 CHECKS = [
     not_a_server_error,
     status_code_conformance,
@@ -68,6 +69,8 @@ BOUNDS: dict[str, dict[str, tuple[float, float]]] = {
     "POST /api/plans/{plan_id}/demo-run": {"rate_hz": (50.0, 1000.0), "speed": (1.0, 20.0)},
     # 5e6 points are a 100 MB answer: that measures the loopback, not the app
     "GET /api/scans/{scan_id}/points": {"max_points": (1, 20_000)},
+    # a sweep of 5000 candidates is tens of seconds of simulation; its bound has its own test
+    "POST /api/plans/{plan_id}/sweep": {"n_candidates": (1, 4)},
 }
 SEEN: Counter[tuple[str, str, int]] = Counter()
 """(operation, mode, status) of every fuzzed request, for the summary and the reach check."""
