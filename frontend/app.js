@@ -6,6 +6,7 @@ import { forceFigure, layerKind, plotlyReady, rgba } from "./js/plots.js";
 import { liveView } from "./js/live.js";
 import { registrationSummary, registrationView } from "./js/registration.js";
 import { slicesView } from "./js/slices.js";
+import { sweepCard } from "./js/sweep.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
@@ -707,6 +708,7 @@ async function planView(root, ctx, planId) {
         h("section", { class: "card", "aria-labelledby": "kp-h" }, h("h2", { id: "kp-h" }, "Key parameters"), keyBox),
         pathCard(plan, summary)),
       settingsCard(plan, summary)),
+    sweepCard(plan, ctx),
   );
   await simulate();
 }
