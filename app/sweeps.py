@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import multiprocessing
+import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -79,8 +80,7 @@ class SweepRunner:
                     self._executor = self._client.get_executor()
                     log.info("sweeps run on the Dask scheduler at %s", self.dask_scheduler)
                 else:
-                    ctx = multiprocessing.get_context("forkserver")
-                    self._executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+                    self._executor = start_pool(self.workers)
             return self._executor
 
     def run(
@@ -135,3 +135,38 @@ class SweepRunner:
             elif self._executor is not None:
                 self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor, self._client = None, None
+
+
+_ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+"""BLAS/OpenMP thread counts pinned to 1 in the pool's workers (as Dask's nanny does): the
+sweep is parallel across processes, and each worker's BLAS threads would only oversubscribe
+the cores."""
+
+
+def _pid() -> int:
+    return os.getpid()
+
+
+def start_pool(workers: int) -> ProcessPoolExecutor:
+    """A forkserver pool with every worker started and one BLAS thread each.
+
+    The forkserver takes the environment it starts with, and its workers take it from it; the
+    server's own environment is restored once they run.
+    """
+    saved = {k: os.environ.get(k) for k in _ONE_THREAD}
+    os.environ.update(dict.fromkeys(_ONE_THREAD, "1"))
+    try:
+        ctx = multiprocessing.get_context("forkserver")
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        pids: set[int] = set()
+        for _ in range(20):
+            pids |= {f.result() for f in [pool.submit(_pid) for _ in range(2 * workers)]}
+            if len(pids) >= workers:
+                break
+        return pool
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

@@ -42,6 +42,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 from app.config import Settings  # noqa: E402
 from app.main import create_app  # noqa: E402
+from app.schemas import SimulateIn  # noqa: E402
 from services.phantom import PhantomSpec, make_phantom  # noqa: E402
 from services.scan import PointCloud, volume_to_cloud  # noqa: E402
 
@@ -178,18 +179,21 @@ def main() -> None:
                             worst = (
                                 pct(times, 50),
                                 f"{label} {pname} {length:.0f} mm",
-                                {"f": request},
+                                {"id": pid},
                             )
                         del out
             if args.profile and worst is not None:
                 print(f"\nprofile of the slowest case ({worst[1]}, p50 {worst[0]:.1f} ms):")
-                fn = worst[2]["f"]
+                # the server's side of the request, in this thread (cProfile sees one thread)
+                plans = client.app.state.plans  # type: ignore[attr-defined]
+                plan_obj = plans.get(worst[2]["id"])
                 prof = cProfile.Profile()
                 prof.enable()
-                for _ in range(10):
-                    fn()
+                for i in range(10):
+                    over = SimulateIn.model_validate({"simulation": {"overrun_mm": 2.5 + 1e-6 * i}})
+                    plans.simulation_out(plan_obj, over).model_dump_json()
                 prof.disable()
-                pstats.Stats(prof).sort_stats("tottime").print_stats(14)
+                pstats.Stats(prof).sort_stats("tottime").print_stats(16)
     print(f"load average after {os.getloadavg()}")
 
 

@@ -12,14 +12,14 @@ Run: ``python bench/bench_sweep.py [--n 1000] [--workers 2] [--no-dask] [--no-se
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import statistics
 import tempfile
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import Executor
 from pathlib import Path
 
+from app.sweeps import start_pool
 from services.path import CloudIndex
 from services.phantom import PhantomSpec, make_phantom
 from services.scan import volume_to_cloud
@@ -92,9 +92,8 @@ def main() -> None:
         if not args.no_serial:
             ref = _timed("in one process", lambda: sweep(index, path, **kw), args.n)  # type: ignore[arg-type]
 
-        ctx = multiprocessing.get_context("forkserver")
         t = time.perf_counter()
-        with ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx) as pool:
+        with start_pool(args.workers) as pool:  # the server's pool: forkserver, 1 BLAS thread
             _warm_pool(pool, files.directory, args.workers)
             print(
                 f"process pool cold start ({args.workers} workers): {time.perf_counter() - t:.2f} s"
