@@ -35,11 +35,12 @@ def _warm(directory: str) -> int:
 
 
 def _timed(label: str, run, n: int) -> SweepResult:  # type: ignore[no-untyped-def]
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     res = run()
-    dt = time.perf_counter() - t
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
     print(
         f"{label:<34} {dt:7.2f} s  {1e3 * dt / n:6.2f} ms/candidate  "
+        f"(this process's CPU {1e3 * cpu / n:6.2f} ms/candidate)  "
         f"feasible {res.n_feasible}/{len(res.candidates)}"
     )
     return res
