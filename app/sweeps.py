@@ -36,6 +36,26 @@ class SweepBusy(Exception):
     """As many sweeps as the runner allows are already running."""
 
 
+class SweepUnavailable(Exception):
+    """The configured Dask cluster cannot be used (not installed, not reachable)."""
+
+
+def _dask_client(address: str) -> Any:
+    try:
+        import distributed  # the optional extra "cluster"
+    except ImportError as exc:
+        raise SweepUnavailable(
+            "BONEDRILL_DASK_SCHEDULER is set but dask[distributed] is not installed on the "
+            "server (install the 'cluster' extra: pip install -e '.[cluster]')"
+        ) from exc
+    try:
+        return distributed.Client(address, timeout=10)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise SweepUnavailable(
+            f"the Dask scheduler at {address!r} (BONEDRILL_DASK_SCHEDULER) cannot be reached: {exc}"
+        ) from exc
+
+
 class SweepRunner:
     """The executor sweeps run on, and a bound on how many run at once.
 
@@ -74,9 +94,7 @@ class SweepRunner:
         with self._lock:
             if self._executor is None:
                 if self.dask_scheduler:
-                    import distributed  # the optional extra "cluster"
-
-                    self._client = distributed.Client(self.dask_scheduler)
+                    self._client = _dask_client(self.dask_scheduler)
                     self._executor = self._client.get_executor()
                     log.info("sweeps run on the Dask scheduler at %s", self.dask_scheduler)
                 else:

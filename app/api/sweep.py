@@ -10,13 +10,14 @@ from fastapi import APIRouter, HTTPException, Request, status
 from app import schemas
 from app.deps import PlansDep
 from app.plans import Plans
-from app.sweeps import SweepBusy, SweepRunner
+from app.sweeps import SweepBusy, SweepRunner, SweepUnavailable
 from services.sweep import SweepCandidate, SweepResult
 
 router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
 
 _BUSY: dict[int | str, dict[str, Any]] = {
-    429: {"model": schemas.ErrorOut, "description": "another sweep is running"}
+    429: {"model": schemas.ErrorOut, "description": "another sweep is running"},
+    503: {"model": schemas.ErrorOut, "description": "the configured Dask cluster is unusable"},
 }
 
 
@@ -34,6 +35,8 @@ async def sweep_plan(
         raise HTTPException(
             status.HTTP_429_TOO_MANY_REQUESTS, str(exc), headers={"Retry-After": "5"}
         ) from exc
+    except SweepUnavailable as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
 
 
 def _sweep(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -154,3 +155,14 @@ def test_dask_scheduler_setting_runs_the_same_sweep_on_a_cluster(
     assert on_dask["executor"] == "dask"
     assert on_dask["candidates"] == swept["candidates"]
     assert on_dask["ranking"] == swept["ranking"]
+
+
+def test_a_dask_scheduler_without_dask_installed_is_a_503_saying_so(plan, data_dir, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with TestClient(
+        create_app(make_settings(data_dir, dask_scheduler="tcp://127.0.0.1:8786"))
+    ) as c:
+        c.headers.update(AUTH)
+        r = c.post(f"/api/plans/{plan['id']}/sweep", json=SWEEP)
+    assert r.status_code == 503
+    assert "dask[distributed] is not installed" in r.json()["detail"]
