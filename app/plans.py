@@ -23,7 +23,9 @@ import numpy as np
 from app import schemas
 from app.db import PlanRow, ScanRow, utcnow
 from app.store import Conflict, Store, new_id
+from app.sweeps import SweepRunner
 from services import force, identify, labels, recognizer, registration, safety
+from services import sweep as services_sweep
 from services.errors import DomainError
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
@@ -251,6 +253,13 @@ class SimulationCache:
         self._lock = threading.Lock()
         self._spacing_of = spacing_of
 
+    def spacing_mm(self, scan_id: str) -> tuple[float, float, float] | None:
+        """The scan's voxel spacing (x, y, z) in mm, None for a cloud without voxels."""
+        spacing = None if self._spacing_of is None else self._spacing_of(scan_id)
+        return (
+            None if spacing is None else (float(spacing[0]), float(spacing[1]), float(spacing[2]))
+        )
+
     def get(self, index: CloudIndex, scan_id: str, p: schemas.PlanParams) -> force.SimulationResult:
         key = scan_id + p.model_dump_json()
         with self._lock:
@@ -293,9 +302,15 @@ def layers_of(r: force.SimulationResult) -> list[dict[str, Any]]:
     ]
 
 
-def safety_of(r: force.SimulationResult, stop_at: int | None) -> dict[str, Any]:
-    """The safety verdict of a simulation for the plan's ``stop_at`` (services.safety)."""
-    v = safety.safety_verdict(r, r.predicted_switch_mm or {}, stop_at=stop_at)
+def safety_of(r: force.SimulationResult, recognition: schemas.RecognitionIn) -> dict[str, Any]:
+    """The safety verdict of a simulation for the plan's recognizer (services.safety): its
+    ``stop_at``, and its debounce, which sets how far past the switch the STOP comes."""
+    v = safety.safety_verdict(
+        r,
+        r.predicted_switch_mm or {},
+        stop_at=recognition.stop_at,
+        debounce_s=recognition.debounce_s,
+    )
     return {
         "stop_feasible": bool(v.stop_feasible),
         "reasons": list(v.reasons),
@@ -304,7 +319,7 @@ def safety_of(r: force.SimulationResult, stop_at: int | None) -> dict[str, Any]:
     }
 
 
-def summary_of(r: force.SimulationResult, *, stop_at: int | None) -> dict[str, Any]:
+def summary_of(r: force.SimulationResult, *, recognition: schemas.RecognitionIn) -> dict[str, Any]:
     """The simulation's key numbers (stored on the plan and exported with it)."""
     k, th = r.key, r.thresholds
     return {
@@ -323,13 +338,15 @@ def summary_of(r: force.SimulationResult, *, stop_at: int | None) -> dict[str, A
         "step_mm": r.step_mm,
         "w_seg_mm": r.w_seg_mm,
         "layers": layers_of(r),
-        "safety": safety_of(r, stop_at),
+        "safety": safety_of(r, recognition),
         "warnings": list(r.warnings),
     }
 
 
-def simulation_out(r: force.SimulationResult, *, stop_at: int | None) -> schemas.SimulationOut:
-    summ = summary_of(r, stop_at=stop_at)
+def simulation_out(
+    r: force.SimulationResult, *, recognition: schemas.RecognitionIn
+) -> schemas.SimulationOut:
+    summ = summary_of(r, recognition=recognition)
     return schemas.SimulationOut(
         depth_mm=r.depth_mm.tolist(),
         force_N=r.force_n.tolist(),
@@ -426,10 +443,10 @@ class Plans:
     ) -> schemas.SimulationOut:
         params = merge(plan.params, overrides)
         result = self.simulate_params(plan.scan_id, params)
-        return simulation_out(result, stop_at=params.recognition.stop_at)
+        return simulation_out(result, recognition=params.recognition)
 
     def safety(self, plan: Plan) -> dict[str, Any]:
-        return safety_of(self.simulate(plan), plan.stop_at)
+        return safety_of(self.simulate(plan), plan.params.recognition)
 
     def require_stop_feasible(self, plan: Plan) -> None:
         """Raise :class:`StopNotFeasible` when the plan arms a stop that cannot work."""
@@ -446,6 +463,35 @@ class Plans:
         except StopNotFeasible as exc:
             return str(exc)
         return None
+
+    def sweep(
+        self, plan: Plan, body: schemas.SweepIn, runner: SweepRunner
+    ) -> services_sweep.SweepResult:
+        """Candidate paths around the plan, each simulated as the plan is (issue 18.4); blocks."""
+        p, s, m = plan.params, plan.params.simulation, plan.params.material
+        options = services_sweep.SimulationOptions(
+            drill=drill_of(p),
+            material=force.Material(K_p1=m.K_p1, K_s=m.K_s, K_p2=m.K_p2, E_p1=m.E_p1, E_p2=m.E_p2),
+            step_mm=s.step_mm,
+            w_seg_mm=s.w_seg_mm,
+            a=s.a,
+            layer_rule=s.layer_rule,
+            k1=p.recognition.k1,
+            k2=p.recognition.k2,
+            x_start_mm=s.x_start_mm,
+            overrun_mm=s.overrun_mm,
+            spacing_mm=self.sims.spacing_mm(plan.scan_id),
+            recognizer=recognizer_settings_of(p),
+        )
+        return runner.run(
+            self.store.scans_dir / plan.scan_id / "sweep-index",
+            self.store.index(plan.scan_id),
+            plan.path,
+            options=options,
+            radius_mm=body.radius_mm,
+            cone_deg=body.cone_deg,
+            n_candidates=body.n_candidates,
+        )
 
     def recognizer_for(self, plan: Plan) -> recognizer.Recognizer:
         """A fresh recognizer armed with the plan's thresholds (Conflict when it has none)."""
@@ -498,7 +544,7 @@ class Plans:
             params=stored_params(params),
             bone_T_image=bone_T_image,
             registration=registration,
-            simulation=summary_of(result, stop_at=params.recognition.stop_at),
+            simulation=summary_of(result, recognition=params.recognition),
         )
         return self.of_row(self.store.add_plan(row))
 

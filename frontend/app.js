@@ -10,6 +10,7 @@ import { slicesView } from "./js/slices.js";
 import {
   identifyCard, planActions, replayCard, resolvePlanPrefix, scanActions, slicerExportButton, slicerImportControl, studyText,
 } from "./js/manage.js";
+import { sweepCard } from "./js/sweep.js";
 import { clear, fmt, fmtDate, fmtVec, h, kvTable, onJsonFile, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
@@ -755,6 +756,7 @@ async function planView(root, ctx, planId) {
         pathCard(plan, summary)),
       settingsCard(plan, summary)),
     identifyCard(plan, ctx),
+    sweepCard(plan, ctx),
   );
   await simulate();
 }

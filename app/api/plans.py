@@ -60,7 +60,7 @@ def _plot(plan_id: str, plans: Plans, fmt: Literal["png", "svg"]) -> Response:
         result,
         fmt=fmt,
         title=plan.name or f"plan {plan_id[:8]}",
-        safety=safety_of(result, plan.stop_at),
+        safety=safety_of(result, plan.params.recognition),
     )
     return Response(data, media_type="image/png" if fmt == "png" else "image/svg+xml")
 

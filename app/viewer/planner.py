@@ -918,7 +918,7 @@ class Session:
             switches=path_markers(path, result.predicted_switch_mm or {}),
             side=self._label_side(path),
         )
-        summ = summary_of(result, stop_at=params.recognition.stop_at)
+        summ = summary_of(result, recognition=params.recognition)
         k, b, th, ps = (
             summ["key_parameters"],
             summ["boundaries_mm"],

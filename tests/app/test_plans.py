@@ -190,6 +190,22 @@ def test_the_default_plan_has_a_feasible_stop_with_its_depth_and_margin(client, 
     assert all(0 <= x <= 1 for x in sim["bvtv"])
 
 
+def test_the_stop_depth_follows_the_plans_own_debounce(client, phantom_scan):
+    """A longer debounce stops later: the verdict must use the plan's, not the default's
+    (with 0.1 s it overstated the far-surface margin of a 0.5 s plan by 0.2 mm)."""
+    slow = _create(client, phantom_scan, recognition={"debounce_s": 0.5})
+    sim = _sim(client, slow["id"])
+    v, feed = sim["safety"], slow["drill"]["feed_mm_s"]
+    assert v["stop_depth_mm"] == pytest.approx(sim["predicted_switch_mm"]["P_s4"] + 0.5 * feed)
+    quick = _sim(client, slow["id"], {"recognition": {"debounce_s": 0.1}})
+    assert v["stop_depth_mm"] - quick["safety"]["stop_depth_mm"] == pytest.approx(
+        (0.5 - 0.1) * feed
+        + (sim["predicted_switch_mm"]["P_s4"] - quick["predicted_switch_mm"]["P_s4"])
+    )
+    stored = client.get(f"/api/plans/{slow['id']}").json()["simulation_summary"]["safety"]
+    assert stored["stop_depth_mm"] == pytest.approx(v["stop_depth_mm"])
+
+
 def test_a_path_that_misses_the_bone_is_not_feasible_and_cannot_be_armed(client, phantom_scan):
     hi = phantom_scan["bounds_mm"][1]
     beside = [hi[0] + 10.0, hi[1] + 10.0]
