@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 import json
 import logging
 import math
@@ -65,11 +66,44 @@ def test_every_websocket_refuses_missing_and_wrong_tokens(client, plan):
                 ws.receive_text()
 
 
-def test_token_comparison_is_constant_time_and_exact():
+def test_token_comparison_is_exact():
     assert token_matches("abc", "abc")
     assert not token_matches("abc", "abd")
     assert not token_matches("abc", "ab")
     assert not token_matches("abc", None)
+
+
+def test_every_token_check_is_decided_by_hmac_compare_digest(client, plan, monkeypatch):
+    """Constant time: the HTTP and websocket checks go through ``hmac.compare_digest`` (whose
+    time does not depend on where the strings differ) and through nothing else: forcing its
+    answer forces theirs, whatever the token."""
+    calls: list[tuple[bytes, bytes]] = []
+    verdict = {"value": True}
+
+    def spy(a: bytes, b: bytes) -> bool:
+        calls.append((a, b))
+        return verdict["value"]
+
+    monkeypatch.setattr(hmac, "compare_digest", spy)
+    live = f"/api/plans/{plan['id']}/live"
+    # compare_digest says "equal": a wrong token of another length is let in
+    assert client.get("/api/scans", headers={"Authorization": "Bearer nope"}).status_code == 200
+    assert calls == [(TOKEN.encode(), b"nope")]
+    with client.websocket_connect(live + "?token=nope") as ws:
+        ws.send_json({"t": 0.0, "depth_mm": -1.0, "wrench": [0.0, 0.0, 0.05, 0.0, 0.0, 0.0]})
+        assert "run_id" in ws.receive_json()
+    assert calls[-1] == (TOKEN.encode(), b"nope")
+    # compare_digest says "different": the right token is refused
+    verdict["value"] = False
+    calls.clear()
+    assert client.get("/api/scans").status_code == 403
+    assert calls == [(TOKEN.encode(), TOKEN.encode())]
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect(live + f"?token={TOKEN}") as ws,
+    ):
+        ws.receive_text()
+    assert calls[-1] == (TOKEN.encode(), TOKEN.encode())
 
 
 def test_token_is_never_logged(client, caplog):

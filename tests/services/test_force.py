@@ -62,33 +62,58 @@ def test_force_has_the_shape_of_fig5(default_phantom, default_index):
 
 
 def test_eq1_to_eq3_by_hand():
-    """One point at (s, r) is removed at x* = s + r / tan(beta/2); eqs. 1-3 then give F_t."""
-    # a thick slab from z = 1 to z = 3 of points on a fine lattice, drilled straight down
+    """Eqs. 1-3 (spec 11, K_area units) computed here from the geometry alone, not from the
+    simulation's own intermediate arrays: a point at axial s and radius r is removed when the
+    tip reaches x* = s + r / tan(beta/2), in the step (x_i - dx, x_i] holding x*."""
+    # a slab of 0.1 mm voxels (centres z = 1.0 .. 3.0, faces 0.95 .. 3.05), drilled along z
     g = np.arange(-2.0, 2.0 + 1e-9, 0.1)
     z = np.arange(1.0, 3.0 + 1e-9, 0.1)
     pts = np.stack(np.meshgrid(g, g, z, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
-    index = CloudIndex(PointCloud(pts, point_volume_mm3=1e-3))
+    v_point, dx, k_area, e_mod, a = 1e-3, 0.1, 2.0, 0.2, 0.4
+    index = CloudIndex(PointCloud(pts, point_volume_mm3=v_point))
     path = ScrewPath((0.0, 0.0, 0.0), (0.0, 0.0, 4.0))
     drill = Drill(diameter_mm=2.95)  # no lattice point exactly on the cylinder's wall
-    mat = Material(K_p1=2.0, K_s=2.0, K_p2=2.0, E_p1=0.2, E_p2=0.2)
-    r = simulate(index, path, drill=drill, material=mat, step_mm=0.1, a=0.4)
-    half = math.radians(59)
-    # total removed weight equals the points inside the cylinder
-    d = pts.astype(float)
-    inside = np.hypot(d[:, 0], d[:, 1]) <= 2.95 / 2
-    assert r.n_removed.sum() == pytest.approx(inside.sum())
-    # A_removed = v_point N / dx (mm^2), F_c = 0.5 A K_area D sin(beta/2)
-    area = r.n_removed.sum(axis=1) * 1e-3 / 0.1
-    np.testing.assert_allclose(r.area_removed_mm2.sum(axis=1), area, rtol=1e-9)
-    cut = 0.5 * area * 2.0 * 2.95 * math.sin(half)
-    np.testing.assert_allclose(r.cutting_n, cut, rtol=1e-9)
-    e_sel = r.tip_layer == LAYER_CORTICAL1
-    d_ind = np.minimum(r.depth_mm[e_sel] - r.boundaries.B1, drill.tip_height_mm)
-    np.testing.assert_allclose(r.elastic_n[e_sel], math.pi / 2 * 0.2 * d_ind**2 * math.tan(half))
-    np.testing.assert_allclose(r.force_n, 0.4 * r.cutting_n + 0.6 * r.elastic_n)
-    # single-layer slab: no cancellous, so no key forces for thresholds
-    assert r.boundaries.found == ("B1", "B4")
-    assert r.thresholds is None
+    mat = Material(K_p1=k_area, K_s=k_area, K_p2=k_area, E_p1=e_mod, E_p2=e_mod)
+    r = simulate(index, path, drill=drill, material=mat, step_mm=dx, a=a)
+
+    # by hand: depths -1 .. length 4 + overrun 2, the slab's faces, the drill's cone
+    half = math.radians(118.0 / 2)
+    tip_h = (2.95 / 2) / math.tan(half)
+    x = -1.0 + dx * np.arange(71)
+    np.testing.assert_allclose(r.depth_mm, x, atol=1e-12)
+    assert (r.boundaries.B1, r.boundaries.B4) == pytest.approx((0.95, 3.05), abs=1e-9)
+    assert r.boundaries.found == ("B1", "B4")  # single layer: no cancellous
+    d = pts.astype(np.float64)
+    radius = np.hypot(d[:, 0], d[:, 1])
+    inside = radius <= 2.95 / 2
+    x_star = d[inside, 2] + radius[inside] / math.tan(half)
+    eps = 1e-6  # a point exactly on a step boundary belongs to that step
+    n_hand = np.array(
+        [np.count_nonzero((x_star > xi - dx + eps) & (x_star <= xi + eps)) for xi in x]
+    )
+    assert n_hand.sum() == inside.sum()  # every point of the cylinder, once
+    np.testing.assert_array_equal(r.n_removed.sum(axis=1), n_hand)
+    # eq. 2 in K_area units: A_removed = v_point n / dx, F_c = 0.5 D sin(beta/2) K_area A
+    area_hand = v_point * n_hand / dx
+    cut_hand = 0.5 * 2.95 * math.sin(half) * k_area * area_hand
+    # eqs. 3, 5: F_e = pi/2 E d^2 tan(beta/2), d = min(x - B1, tip height) inside the cortex
+    in_cortex = (x >= 0.95) & (x < 3.05)
+    d_ind = np.where(in_cortex, np.minimum(x - 0.95, tip_h), 0.0)
+    elastic_hand = math.pi / 2 * e_mod * d_ind**2 * math.tan(half)
+    np.testing.assert_allclose(r.area_removed_mm2.sum(axis=1), area_hand, rtol=1e-9)
+    np.testing.assert_allclose(r.cutting_n, cut_hand, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(r.elastic_n, elastic_hand, rtol=1e-9, atol=1e-12)
+    # eq. 1
+    np.testing.assert_allclose(r.force_n, a * cut_hand + (1 - a) * elastic_hand, rtol=1e-9)
+    # once the whole cone is in the slab, the removed area is the drill's cross-section
+    full = (x > 0.95 + tip_h + dx) & (x < 3.05)
+    assert full.sum() >= 10
+    # (to 2 %: a 0.1 mm lattice's columns inside a 2.95 mm circle)
+    section = math.pi * 2.95**2 / 4
+    np.testing.assert_allclose(area_hand[full], section, rtol=0.02)
+    plateau = 0.5 * 2.95 * math.sin(half) * k_area * section  # 17.3 N
+    np.testing.assert_allclose(r.cutting_n[full], plateau, rtol=0.02)
+    assert r.thresholds is None  # no cancellous layer, so no key forces for thresholds
 
 
 def test_tip_rule_uses_the_tips_layer(default_phantom, default_index):

@@ -109,7 +109,7 @@ def test_recognizer_states_only_advance_and_stop_is_sticky(steps, stop_at):
                 assert rec.to_state() == before, "a refused sample leaves the state unchanged"
         state = int(rec.state)
         assert last_state <= state <= 5
-        assert state - last_state <= 1 or state == last_state, "no state is skipped"
+        assert state - last_state <= 1, "no state is skipped"
         if stopped:
             assert rec.stopped, "a STOP is never cleared"
         if ev is not None and ev.stop:
