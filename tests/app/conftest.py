@@ -1,16 +1,22 @@
-"""API fixtures: an app on a temporary data directory with a known token."""
+"""API fixtures: an app on a temporary data directory with a known token, in process
+(``client``, a TestClient) or as a real uvicorn (``live_server_factory``, ``server``, ``http``,
+``make_live_plan``: the fixtures every real-server test module shares)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
 from app.config import Settings
 from app.main import create_app
+
+if TYPE_CHECKING:
+    from tests.app.uvicorn_server import LiveServer
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -61,3 +67,101 @@ def plan(client: TestClient, phantom_scan: dict[str, Any]) -> dict[str, Any]:
     )
     assert r.status_code == 201, r.text
     return r.json()
+
+
+# --- a real uvicorn (tests.app.uvicorn_server.LiveServer) -------------------------------------
+
+
+class _Served(Protocol):
+    """What ``http`` needs of a server: :class:`LiveServer` or a module's own (test_bridges)."""
+
+    def url(self, path: str) -> str: ...
+
+
+@pytest.fixture(scope="module")
+def live_server_factory(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[Callable[..., LiveServer]]:
+    """``start(data_dir=None, *, settings=None, timing=False)``: a started :class:`LiveServer`
+    (a fresh data directory unless given; ``settings`` are ``make_settings`` keywords,
+    ``timing`` adds ``server_ms`` to live answers). Every server started is closed at the
+    module's end."""
+    from tests.app.uvicorn_server import LiveServer
+
+    started: list[LiveServer] = []
+
+    def start(
+        data_dir: Path | None = None,
+        *,
+        settings: dict[str, Any] | None = None,
+        timing: bool = False,
+    ) -> LiveServer:
+        server = LiveServer(
+            data_dir if data_dir is not None else tmp_path_factory.mktemp("live"),
+            settings=settings,
+            timing=timing,
+        )
+        started.append(server)
+        return server.start()
+
+    yield start
+    for server in reversed(started):
+        server.close()
+
+
+@pytest.fixture(scope="module")
+def server(live_server_factory: Callable[..., LiveServer]) -> LiveServer:
+    """The module's real uvicorn with the test settings. A module needing other settings
+    overrides this fixture with its own ``live_server_factory(...)`` call."""
+    return live_server_factory()
+
+
+@pytest.fixture(scope="module")
+def http(server: _Served) -> Iterator[httpx.Client]:
+    """An authorised client of ``server`` (relative paths or ``server.url(...)`` alike)."""
+    with httpx.Client(base_url=server.url(""), headers=AUTH, timeout=60) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def make_live_plan(http: httpx.Client) -> Callable[..., dict[str, Any]]:
+    """``make(phantom, *, stall_timeout_s=None, recognition=None, **body)``: a plan stored on
+    ``server`` along the default path of the phantom scan made from ``phantom`` (the
+    ``POST /api/scans/phantom`` body; one scan per body and module, so plans made from the same
+    body share their scan and path). ``stall_timeout_s`` (None: the plan's default) and
+    ``recognition`` go into the plan's recognition settings, ``body`` into the plan's body
+    (``drill``, ...). Returns the plan as the server answered it."""
+    import json
+
+    scans: dict[str, dict[str, Any]] = {}
+
+    def make(
+        phantom: dict[str, Any],
+        *,
+        stall_timeout_s: float | None = None,
+        recognition: dict[str, Any] | None = None,
+        **body: Any,
+    ) -> dict[str, Any]:
+        key = json.dumps(phantom, sort_keys=True)
+        if key not in scans:
+            r = http.post("/api/scans/phantom", json=phantom)
+            assert r.status_code == 201, r.text
+            scans[key] = r.json()
+        scan = scans[key]
+        path = scan["ground_truth"]["default_path"]
+        rec = dict(recognition or {})
+        if stall_timeout_s is not None:
+            rec["stall_timeout_s"] = stall_timeout_s
+        payload = {
+            "scan_id": scan["id"],
+            "entry_mm": path["entry_mm"],
+            "target_mm": path["target_mm"],
+            **body,
+        }
+        if rec:
+            payload["recognition"] = rec
+        r = http.post("/api/plans", json=payload)
+        assert r.status_code == 201, r.text
+        return r.json()
+
+    return make

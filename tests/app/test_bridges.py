@@ -10,7 +10,7 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +52,9 @@ class ThreadServer:
     def base(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
+    def url(self, path: str) -> str:
+        return f"{self.base}{path}"
+
     def __enter__(self) -> ThreadServer:
         self.thread.start()
         deadline = time.monotonic() + 30
@@ -73,29 +76,18 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadServer]:
         yield s
 
 
-@pytest.fixture(scope="module")
-def http(server: ThreadServer) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=server.base, headers=AUTH, timeout=60) as c:
-        yield c
+# http, make_live_plan: tests/app/conftest.py (on this module's in-process server)
 
 
 @pytest.fixture(scope="module")
-def fast_plan(http: httpx.Client) -> dict[str, Any]:
-    scan = http.post("/api/scans/phantom", json={"seed": 2, "lateral_mm": 6.0}).json()
-    path = scan["ground_truth"]["default_path"]
-    r = http.post(
-        "/api/plans",
-        json={
-            "scan_id": scan["id"],
-            "entry_mm": path["entry_mm"],
-            "target_mm": path["target_mm"],
-            "drill": {"feed_mm_s": FEED_MM_S},
-            # a stall stop needs 100 ms without samples; a loaded CI machine must not fake one
-            "recognition": {"stop_at": 4, "stall_timeout_s": 2.0},
-        },
+def fast_plan(make_live_plan: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    return make_live_plan(
+        {"seed": 2, "lateral_mm": 6.0},
+        # a stall stop needs 100 ms without samples; a loaded CI machine must not fake one
+        stall_timeout_s=2.0,
+        recognition={"stop_at": 4},
+        drill={"feed_mm_s": FEED_MM_S},
     )
-    assert r.status_code == 201, r.text
-    return r.json()
 
 
 def _truth(server: ThreadServer, plan: dict[str, Any]) -> SimulationResult:

@@ -17,7 +17,7 @@ import asyncio
 import json
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,6 @@ from websockets.exceptions import ConnectionClosed
 
 from services.recognizer import Sample
 from tests.app.uvicorn_server import (
-    AUTH,
     LiveServer,
     batch_text,
     plan_simulation,
@@ -50,29 +49,13 @@ async def _send_fast(ws: ClientConnection, samples: Sequence[Sample]) -> list[di
     return await send_windowed(ws, samples, batch=BATCH, window=8, timeout_s=120)
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    with LiveServer(tmp_path_factory.mktemp("durability")) as s:
-        yield s
+# server, http, make_live_plan: tests/app/conftest.py
 
 
 @pytest.fixture(scope="module")
-def http() -> Iterator[httpx.Client]:
-    with httpx.Client(headers=AUTH, timeout=60) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
-def plan(server: LiveServer, http: httpx.Client) -> dict[str, Any]:
-    r = http.post(server.url("/api/scans/phantom"), json=PHANTOM)
-    assert r.status_code == 201, r.text
-    scan = r.json()
-    path = scan["ground_truth"]["default_path"]
+def plan(make_live_plan: Callable[..., dict[str, Any]]) -> dict[str, Any]:
     # 1 s: the restart is a gap the run must survive; a loaded machine must not stall it later
-    body = {"scan_id": scan["id"], **path, "recognition": {"stall_timeout_s": 1.0}}
-    r = http.post(server.url("/api/plans"), json=body)
-    assert r.status_code == 201, r.text
-    return r.json()
+    return make_live_plan(PHANTOM, stall_timeout_s=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +77,7 @@ def _assert_prefix(run: dict[str, Any], samples: Sequence[Sample]) -> None:
     assert stored["wrench"] == [list(s.wrench) for s in samples[:n]]
 
 
+@pytest.mark.timing  # a 1 kHz real-time stream killed in cortex 1 (1 s stall timeout)
 def test_kill_9_mid_run_keeps_every_acknowledged_sample_and_the_run_resumes(
     server: LiveServer, http: httpx.Client, plan: dict[str, Any], samples: list[Sample]
 ) -> None:

@@ -461,6 +461,7 @@ def _rss_bytes() -> int:
         return int(fh.read().split()[1]) * resource.getpagesize()
 
 
+@pytest.mark.timing  # refused in < 5 s: a bomb that is unpacked takes minutes, not seconds
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_hostile_upload_is_refused_and_leaves_nothing(
     client: TestClient, data_dir: Path, case: Hostile
@@ -591,6 +592,7 @@ def ros_plan(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[TestCli
         yield c, data, r.json()["id"]
 
 
+@pytest.mark.timing  # refused in < 5 s: a bomb that is unpacked takes minutes, not seconds
 @pytest.mark.parametrize("case", ROS_CASES, ids=[c.id for c in ROS_CASES])
 def test_hostile_bag_zip_is_refused_before_it_fills_the_disk(
     ros_plan: tuple[TestClient, Path, str], case: Hostile

@@ -432,6 +432,7 @@ def test_stop_at_cancellous(client, phantom_scan, samples):
     assert all(a["stop"] for a in answers[first:])
 
 
+@pytest.mark.timing  # the real clock: the watchdog must fire within 5 s of a 0.5 s silence
 def test_the_stall_watchdog_stops_a_silent_drilling_run(client, stall_plan, samples, into_cortex):
     with live(client, stall_plan["id"]) as ws:
         answers = stream(ws, samples[:into_cortex], batch=100)
@@ -451,6 +452,7 @@ def test_the_stall_watchdog_stops_a_silent_drilling_run(client, stall_plan, samp
     assert [t["reason"] for t in run["transitions"] if t["kind"] == "stop"] == [stop["reason"]]
 
 
+@pytest.mark.timing  # silent 0.75 s on the real clock: no STOP, since the tip is in air
 def test_no_stall_stop_in_air(client, stall_plan, samples):
     with live(client, stall_plan["id"]) as ws:
         stream(ws, samples[:500], batch=100)
@@ -464,6 +466,7 @@ def test_no_stall_stop_in_air(client, stall_plan, samples):
 # --- watchers --------------------------------------------------------------------------------
 
 
+@pytest.mark.timing  # the watch rate over 1 s of real time, within a factor 0.5-1.3
 def test_watchers_get_a_hello_then_the_state_at_the_watch_rate(client, phantom_scan, samples):
     watched = make_plan(client, phantom_scan)
     watch_hz = client.app.state.settings.watch_hz

@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import Iterator, Sequence
-from pathlib import Path
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import httpx
@@ -23,7 +22,6 @@ from websockets.exceptions import ConnectionClosedError, InvalidStatus
 
 from services.recognizer import Sample
 from tests.app.uvicorn_server import (
-    AUTH,
     LiveServer,
     batch_text,
     plan_simulation,
@@ -73,34 +71,13 @@ def states_seen(answers: list[dict[str, Any]]) -> list[int]:
 # --- fixtures ----------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def server(data_dir: Path) -> Iterator[LiveServer]:
-    with LiveServer(data_dir) as s:
-        yield s
+# server, http, make_live_plan: tests/app/conftest.py
 
 
 @pytest.fixture(scope="module")
-def http(server: LiveServer) -> Iterator[httpx.Client]:
-    with httpx.Client(headers=AUTH, timeout=60) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
-def plan(server: LiveServer, http: httpx.Client) -> dict[str, Any]:
-    r = http.post(server.url("/api/scans/phantom"), json=PHANTOM)
-    assert r.status_code == 201, r.text
-    scan = r.json()
-    path = scan["ground_truth"]["default_path"]
-    body = {
-        "scan_id": scan["id"],
-        "entry_mm": path["entry_mm"],
-        "target_mm": path["target_mm"],
-        # a loaded test machine must not stall a run that is compared sample by sample
-        "recognition": {"stall_timeout_s": 5.0},
-    }
-    r = http.post(server.url("/api/plans"), json=body)
-    assert r.status_code == 201, r.text
-    return r.json()
+def plan(make_live_plan: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    # a loaded test machine must not stall a run that is compared sample by sample
+    return make_live_plan(PHANTOM, stall_timeout_s=5.0)
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,25 +71,15 @@ def _send_gap_s(sent_at: list[float]) -> float:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    with LiveServer(tmp_path_factory.mktemp("load"), timing=True) as s:
-        yield s
+def server(live_server_factory: Callable[..., LiveServer]) -> LiveServer:
+    """With ``server_ms`` in every answer (tests/app/conftest.py's, timed)."""
+    return live_server_factory(timing=True)
 
 
 @pytest.fixture(scope="module")
-def plans(server: LiveServer) -> list[dict[str, Any]]:
+def plans(make_live_plan: Callable[..., dict[str, Any]]) -> list[dict[str, Any]]:
     """One plan per session, all on the same scan and path."""
-    with httpx.Client(headers=AUTH, timeout=60) as http:
-        r = http.post(server.url("/api/scans/phantom"), json=PHANTOM)
-        assert r.status_code == 201, r.text
-        scan = r.json()
-        path = scan["ground_truth"]["default_path"]
-        out = []
-        for _ in range(N_SESSIONS):
-            r = http.post(server.url("/api/plans"), json={"scan_id": scan["id"], **path})
-            assert r.status_code == 201, r.text
-            out.append(r.json())
-        return out
+    return [make_live_plan(PHANTOM) for _ in range(N_SESSIONS)]
 
 
 async def _one_run(
@@ -167,6 +157,7 @@ async def _watcher(server: LiveServer, plan_id: str, t_end: float) -> list[float
 
 
 @pytest.mark.slow
+@pytest.mark.timing  # p99 latency at 1 kHz; stall STOPs the robot's own pauses explain told apart
 def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
     server: LiveServer, plans: list[dict[str, Any]]
 ) -> None:

@@ -115,6 +115,7 @@ def _attack(base: str) -> tuple[int | None, list[socket.socket]]:
 
 
 @pytest.mark.slow
+@pytest.mark.timing  # header deadlines on the real clock, with seconds of margin
 def test_half_sent_requests_do_not_starve_the_health_check(tmp_path: Path) -> None:
     with _server(tmp_path, LIMITS) as base:
         status, socks = _attack(base)
@@ -134,6 +135,7 @@ def test_half_sent_requests_do_not_starve_the_health_check(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
+@pytest.mark.timing  # header deadlines on the real clock, with seconds of margin
 def test_control_plain_uvicorn_is_starved_by_the_same_attack(tmp_path: Path) -> None:
     with _server(tmp_path, None) as base:
         status, socks = _attack(base)

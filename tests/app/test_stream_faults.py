@@ -17,7 +17,7 @@ import asyncio
 import json
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +30,8 @@ from websockets.exceptions import ConnectionClosed
 from app.live import MAX_BATCH
 from app.live.messages import MAX_MESSAGE_BYTES
 from services.recognizer import Sample
+from tests.app.timing import LatenessProbe
 from tests.app.uvicorn_server import (
-    AUTH,
     LiveServer,
     batch_text,
     plan_simulation,
@@ -47,6 +47,8 @@ STALL_S = 0.1
 """The strict plan's stall timeout (the spec's default)."""
 STALL_SLACK_S = 0.1
 """The STOP must arrive at most this long after the stall deadline."""
+CLIENT_PAUSE_S = 0.08
+"""A pause of this client's own sends at least this long explains a stall STOP (timeout 0.1 s)."""
 
 
 # --- client helpers ----------------------------------------------------------------------------
@@ -86,41 +88,17 @@ def _rss_mb(server: LiveServer) -> float:
 # --- fixtures ----------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    with LiveServer(tmp_path_factory.mktemp("faults")) as s:
-        yield s
+# server, http, make_live_plan: tests/app/conftest.py (plans made from PHANTOM share its scan)
 
 
 @pytest.fixture(scope="module")
-def http(server: LiveServer) -> Iterator[httpx.Client]:
-    with httpx.Client(headers=AUTH, timeout=60) as c:
-        yield c
-
-
-def _plan(server: LiveServer, http: httpx.Client, scan: dict[str, Any], **rec: Any) -> Any:
-    path = scan["ground_truth"]["default_path"]
-    body = {"scan_id": scan["id"], **path, "recognition": rec}
-    r = http.post(server.url("/api/plans"), json=body)
-    assert r.status_code == 201, r.text
-    return r.json()
+def tolerant(make_live_plan: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    return make_live_plan(PHANTOM, stall_timeout_s=5.0)
 
 
 @pytest.fixture(scope="module")
-def scan(server: LiveServer, http: httpx.Client) -> dict[str, Any]:
-    r = http.post(server.url("/api/scans/phantom"), json=PHANTOM)
-    assert r.status_code == 201, r.text
-    return r.json()
-
-
-@pytest.fixture(scope="module")
-def tolerant(server: LiveServer, http: httpx.Client, scan: dict[str, Any]) -> dict[str, Any]:
-    return _plan(server, http, scan, stall_timeout_s=5.0)
-
-
-@pytest.fixture(scope="module")
-def strict(server: LiveServer, http: httpx.Client, scan: dict[str, Any]) -> dict[str, Any]:
-    plan = _plan(server, http, scan)
+def strict(make_live_plan: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    plan = make_live_plan(PHANTOM)
     assert plan["recognition"]["stall_timeout_s"] == STALL_S
     return plan
 
@@ -411,22 +389,29 @@ def _drilling_forever(samples: Sequence[Sample], drilling: int) -> Iterator[str]
         k += BATCH
 
 
-@pytest.mark.slow  # wall-clock bounds (p99, stall STOP delay): not for a loaded machine
+@pytest.mark.slow
+@pytest.mark.timing
 def test_a_client_that_stops_reading_blocks_no_other_session(
     server: LiveServer,
     http: httpx.Client,
-    scan: dict[str, Any],
+    make_live_plan: Callable[..., dict[str, Any]],
     strict: dict[str, Any],
     samples: list[Sample],
 ) -> None:
     """A drills and streams on without ever reading its answers, until the server stops taking
     its messages (its answers back up to the socket); then A's stream has stalled, and the
     watchdog must stop A's run although it cannot tell A. Meanwhile B drills at 1 kHz and then
-    stalls: B's answers stay quick, B's stall STOP comes on time, memory stays bounded."""
-    drilling = next(i for i, s in enumerate(samples) if (s.depth_mm or 0) > 2.0)
-    other = _plan(server, http, scan)  # B drills another plan: one connected run per plan
+    stalls: B's answers stay quick, B's stall STOP comes on time, memory stays bounded.
 
-    async def run() -> tuple[int, list[float], float, float, dict[str, Any], float, str]:
+    Timing on a loaded machine: B's median answer within 100 ms (a blocked session is slow on
+    every answer); its p99 and its stall STOP within their bounds widened by this client's own
+    lateness over the same window (scheduling noise, tests/app/timing.py)."""
+    drilling = next(i for i, s in enumerate(samples) if (s.depth_mm or 0) > 2.0)
+    other = make_live_plan(PHANTOM)  # B drills another plan: one connected run per plan
+
+    async def run() -> tuple[
+        int, list[float], float, float, dict[str, Any], float, str, float, float
+    ]:
         rss0 = _rss_mb(server)
         runs_before = {
             r["id"] for r in http.get(server.url(f"/api/plans/{strict['id']}/runs")).json()
@@ -443,49 +428,71 @@ def test_a_client_that_stops_reading_blocks_no_other_session(
                 await hog.send(text)
                 sent += 1
 
-        flooding = asyncio.create_task(flood())
-        before = -1
-        while sent != before:  # until its sends block
-            before = sent
-            await asyncio.sleep(1.0)
-        runs = http.get(server.url(f"/api/plans/{strict['id']}/runs")).json()
-        hog_run = next(r for r in runs if r["id"] not in runs_before)
-        async with _ws(server.ws_url(f"/api/plans/{other['id']}/live")) as ws:
-            await _send_all(ws, samples[:drilling])
-            lat = []
-            t_start = time.perf_counter()
-            for i in range(drilling, drilling + 2000, BATCH):
-                due = t_start + (i - drilling) / 1000
-                await asyncio.sleep(max(0.0, due - time.perf_counter()))
-                t0 = time.perf_counter()
-                await ws.send(batch_text(samples[i : i + BATCH]))
-                a = await _recv(ws)
-                lat.append(time.perf_counter() - t0)
-                assert "error" not in a, a
-                assert not a["stop"], (i - drilling, a["reason"], a.get("watchdog"))
-            t_last = time.perf_counter()
-            try:
-                stop = await _recv(ws, timeout_s=3)
-            except TimeoutError:
-                stop = {"stop": False, "reason": "no STOP within 3 s"}
-            t_stop = time.perf_counter() - t_last
-        rss1 = _rss_mb(server)
-        flooding.cancel()
-        hog.transport.abort()
-        return sent, lat, rss0, rss1, stop, t_stop, hog_run["id"]
+        async def drill_b() -> tuple[list[float], dict[str, Any], float, float, float] | None:
+            """B's run: 2 s at 1 kHz, then silence. None when B's own sends paused long
+            enough to explain a stall STOP (this process starved: the watchdog did its job)."""
+            async with _ws(server.ws_url(f"/api/plans/{other['id']}/live")) as ws:
+                await _send_all(ws, samples[:drilling])
+                lat = []
+                async with LatenessProbe() as drilling_noise:
+                    t_start = t_prev = time.perf_counter()
+                    for i in range(drilling, drilling + 2000, BATCH):
+                        due = t_start + (i - drilling) / 1000
+                        await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                        t0 = time.perf_counter()
+                        gap_s, t_prev = t0 - t_prev, t0
+                        await ws.send(batch_text(samples[i : i + BATCH]))
+                        a = await _recv(ws)
+                        lat.append(time.perf_counter() - t0)
+                        assert "error" not in a, a
+                        if a["stop"] and a.get("watchdog") and gap_s >= CLIENT_PAUSE_S:
+                            print(f"B paused {gap_s * 1e3:.0f} ms itself: stalled, run again")
+                            return None
+                        assert not a["stop"], (i - drilling, a["reason"], gap_s)
+                async with LatenessProbe() as stop_noise:
+                    t_last = time.perf_counter()
+                    try:
+                        stop = await _recv(ws, timeout_s=3)
+                    except TimeoutError:
+                        stop = {"stop": False, "reason": "no STOP within 3 s"}
+                    t_stop = time.perf_counter() - t_last
+            return lat, stop, t_stop, drilling_noise.max_late_s, stop_noise.max_late_s
 
-    sent, lat, rss0, rss1, stop, t_stop, hog_id = asyncio.run(run())
+        flooding = asyncio.create_task(flood())
+        try:
+            before = -1
+            while sent != before:  # until its sends block
+                before = sent
+                await asyncio.sleep(1.0)
+            runs = http.get(server.url(f"/api/plans/{strict['id']}/runs")).json()
+            hog_run = next(r for r in runs if r["id"] not in runs_before)
+            for _ in range(3):
+                b = await drill_b()
+                if b is not None:
+                    break
+            else:
+                raise AssertionError("B itself paused >= 80 ms in each of 3 runs: too loaded")
+            rss1 = _rss_mb(server)
+        finally:
+            flooding.cancel()
+            hog.transport.abort()
+        lat, stop, t_stop, drill_late_s, stop_late_s = b
+        return (sent, lat, rss0, rss1, stop, t_stop, hog_run["id"], drill_late_s, stop_late_s)
+
+    sent, lat, rss0, rss1, stop, t_stop, hog_id, drill_late_s, stop_late_s = asyncio.run(run())
     p50, p99 = np.percentile(np.asarray(lat) * 1e3, [50, 99])
     print(
         f"A's sends blocked after {sent} messages; B p50 {p50:.1f} ms, p99 {p99:.1f} ms, max "
         f"{max(lat) * 1e3:.1f} ms; B's stall STOP {t_stop * 1e3:.0f} ms after its last answer; "
-        f"server RSS {rss0:.0f} -> {rss1:.0f} MB"
+        f"this client's own lateness {drill_late_s * 1e3:.0f} ms drilling, "
+        f"{stop_late_s * 1e3:.0f} ms awaiting the STOP; server RSS {rss0:.0f} -> {rss1:.0f} MB"
     )
     assert stop["stop"], stop
     assert stop.get("watchdog")
     assert "stalled" in stop["reason"]
-    assert t_stop < STALL_S + STALL_SLACK_S
-    assert p99 < 100
+    assert t_stop < STALL_S + STALL_SLACK_S + stop_late_s
+    assert p50 < 100
+    assert p99 < 100 + drill_late_s * 1e3
     assert rss1 - rss0 < 150
     hog = _stored(server, http, hog_id)
     assert hog["stop"]
@@ -552,47 +559,70 @@ def test_an_abrupt_disconnect_mid_run_and_a_reconnect_lose_nothing(
 # --- a stalled stream --------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # wall-clock bounds (STOP <= timeout + 100 ms): not for a loaded machine
+@pytest.mark.slow
+@pytest.mark.timing
 def test_a_stalled_stream_stops_within_100_ms_of_the_deadline(
     server: LiveServer, http: httpx.Client, strict: dict[str, Any], samples: list[Sample]
 ) -> None:
     """Drill into cortex 1, go silent: STOP (reason: stalled) <= timeout + 100 ms after the last
-    sample; it is stored, sticky, and the run answers on (with STOP) when samples come again."""
+    sample; it is stored, sticky, and the run answers on (with STOP) when samples come again.
+
+    Timing on a loaded machine: the median of 5 trials must meet the 100 ms bound (a watchdog
+    that fires late fires late every time); each trial must meet it widened by the lateness of
+    this client's own event loop over the same wait (scheduling noise, tests/app/timing.py)."""
     drilling = next(i for i, s in enumerate(samples) if (s.depth_mm or 0) > 2.0)
     trials = 5
 
-    async def trial() -> tuple[float, float, dict[str, Any], dict[str, Any]]:
+    async def trial() -> tuple[float, float, dict[str, Any], dict[str, Any], float] | None:
         async with _ws(server.ws_url(f"/api/plans/{strict['id']}/live")) as ws:
-            answers = await _send_all(ws, samples[:drilling])
+            async with LatenessProbe() as drilling_noise:
+                answers = await _send_all(ws, samples[:drilling])
+            stalled = any(a.get("watchdog") for a in answers)
+            if stalled and drilling_noise.max_late_s >= CLIENT_PAUSE_S:
+                print(f"this client paused {drilling_noise.max_late_s * 1e3:.0f} ms: run again")
+                return None  # its own pause stalled the stream before the test's silence
             assert answers[-1]["state"] == 2
             assert not answers[-1]["stop"]
-            t_sent = time.perf_counter()
-            await ws.send(batch_text(samples[drilling : drilling + 1]))
-            last = await _recv(ws)
-            t_answered = time.perf_counter()
-            stop = await _recv(ws, timeout_s=5)
-            t_stop = time.perf_counter()
+            async with LatenessProbe() as probe:
+                t_sent = time.perf_counter()
+                await ws.send(batch_text(samples[drilling : drilling + 1]))
+                last = await _recv(ws)
+                t_answered = time.perf_counter()
+                stop = await _recv(ws, timeout_s=5)
+                t_stop = time.perf_counter()
             await ws.send(batch_text(samples[drilling + 1 : drilling + 11]))
             after = await _recv(ws)
         assert not last["stop"]
-        return t_stop - t_sent, t_stop - t_answered, stop, after
+        return t_stop - t_sent, t_stop - t_answered, stop, after, probe.max_late_s
 
-    results = [asyncio.run(trial()) for _ in range(trials)]
+    def one_trial() -> tuple[float, float, dict[str, Any], dict[str, Any], float]:
+        for _ in range(3):
+            result = asyncio.run(trial())
+            if result is not None:
+                return result
+        raise AssertionError("this client paused >= 80 ms in each of 3 runs: too loaded")
+
+    results = [one_trial() for _ in range(trials)]
     since_sent = np.array([r[0] for r in results]) * 1e3
     since_answer = np.array([r[1] for r in results]) * 1e3
+    client_late = np.array([r[4] for r in results]) * 1e3
     print(
         f"stall STOP after the last sample was sent: {np.round(since_sent, 1).tolist()} ms "
         f"(deadline {STALL_S * 1e3:.0f} ms; late by at most {since_sent.max() - STALL_S * 1e3:.1f}"
-        f" ms); after its answer: max {since_answer.max():.1f} ms"
+        f" ms); after its answer: max {since_answer.max():.1f} ms; this client's own lateness "
+        f"{np.round(client_late, 1).tolist()} ms"
     )
-    for _, _, stop, after in results:
+    for _, _, stop, after, _ in results:
         assert stop["stop"]
         assert stop["watchdog"]
         assert stop["reason"].startswith("stream stalled")
         assert after["stop"]
         assert after["reason"] == stop["reason"]
         assert after["n_accepted"] == 10
-    assert since_sent.max() <= (STALL_S + STALL_SLACK_S) * 1e3
+    assert np.median(since_sent) <= (STALL_S + STALL_SLACK_S) * 1e3
+    assert np.all(since_sent <= (STALL_S + STALL_SLACK_S) * 1e3 + client_late), (
+        "a STOP later than the deadline + 100 ms + this client's own lateness"
+    )
     run = _stored(server, http, results[-1][2]["run_id"])
     stops = [t for t in run["transitions"] if t["kind"] == "stop"]
     assert len(stops) == 1
