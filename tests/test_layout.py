@@ -22,7 +22,9 @@ FORBIDDEN_MODULES = {
 FORBIDDEN_NAMES = {"environ", "getenv", "putenv"}
 
 
-@pytest.mark.parametrize("path", sorted(SERVICES.glob("*.py")), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", sorted(SERVICES.rglob("*.py")), ids=lambda p: str(p.relative_to(SERVICES))
+)
 def test_services_import_no_web_framework_environment_or_clock(path):
     tree = ast.parse(path.read_text())
     for node in ast.walk(tree):
@@ -33,11 +35,11 @@ def test_services_import_no_web_framework_environment_or_clock(path):
         else:
             roots = set()
         assert not roots & FORBIDDEN_MODULES, (
-            f"{path.name}:{node.lineno} imports {roots & FORBIDDEN_MODULES}"
+            f"{path.relative_to(SERVICES)}:{node.lineno} imports {roots & FORBIDDEN_MODULES}"
         )
         if isinstance(node, ast.Attribute):
             assert node.attr not in FORBIDDEN_NAMES, (
-                f"{path.name}:{node.lineno} reads the environment"
+                f"{path.relative_to(SERVICES)}:{node.lineno} reads the environment"
             )
 
 

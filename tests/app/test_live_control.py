@@ -21,8 +21,8 @@ from app.live import SamplesRecognized
 from app.main import create_app
 from app.store import Store
 from services.recognizer import Sample
+from tests.app.api.test_live import closed_with, live, receive, stream
 from tests.app.conftest import AUTH, TOKEN, make_settings
-from tests.app.test_live import closed_with, live, receive, stream
 from tests.app.uvicorn_server import batch_text, plan_stream
 
 

@@ -10,7 +10,9 @@ Also the client's side of a live run: :func:`plan_simulation` rebuilds a phantom
 simulation in the calling process, :func:`plan_stream` dresses it as a sensor stream
 (:func:`services.wrench_sim.simulate_wrench`), :func:`batch_text` makes the messages.
 
-Used by ``tests/app/test_live*.py`` and ``bench/bench_live.py``::
+Used by the real-server fixtures of ``tests/app/conftest.py`` (``test_live_uvicorn.py``,
+``test_durability.py``, ``test_stream_faults.py``, ``test_load.py``, ``test_fuzz.py``) and
+``bench/bench_live.py``::
 
     with LiveServer(tmp_path) as server:
         httpx.get(server.url("/api/health"))

@@ -21,7 +21,7 @@ from starlette.testclient import WebSocketTestSession
 from starlette.websockets import WebSocketDisconnect
 
 from app import schemas
-from app.live import MAX_BATCH
+from app.live import MAX_BATCH, MAX_IDLE_RUNS
 from app.main import create_app
 from services.recognizer import SWITCH_NAMES, Sample
 from tests.app.conftest import AUTH, TOKEN, make_settings
@@ -122,7 +122,7 @@ def plan(client: TestClient, phantom_scan: dict[str, Any]) -> dict[str, Any]:
 STALL_S = 0.5
 """The watchdog tests' stall timeout: 5x the default 0.1 s, so that a loaded 2-core machine
 pausing the test client while it streams does not fake a stall (the timing itself is measured
-on a real uvicorn in test_stream_faults.py, marked slow)."""
+on a real uvicorn in tests/app/test_stream_faults.py, marked slow and timing)."""
 
 
 @pytest.fixture(scope="module")
@@ -625,3 +625,33 @@ def test_the_sqlite_and_the_core_writers_store_the_same_rows(
     assert runs[fast][:4] == runs[core][:4] == (len(part), 1, 0, None)
     # the same text form of the time, as SQLAlchemy writes it
     assert len(runs[fast][4]) == len(runs[core][4]) == len("2024-01-01 00:00:00.000000")
+
+
+# --- memory (moved from tests/app/test_live_memory.py) ---------------------------------------
+
+
+def _air_sample(t):
+    return {"t": t, "depth_mm": -1.0, "wrench": [0.0, 0.0, 0.05, 0.0, 0.0, 0.0]}
+
+
+def test_released_runs_are_forgotten_and_resume_by_replay(client, phantom_scan):
+    """A long-lived server keeps a bounded number of finished runs in memory (on a plan of its
+    own: the module's ``plan`` keeps its runs)."""
+    plan = make_plan(client, phantom_scan)
+    url = f"/api/plans/{plan['id']}/live?token={TOKEN}"
+    run_ids = []
+    for _ in range(MAX_IDLE_RUNS + 6):
+        with client.websocket_connect(url) as ws:
+            ws.send_json({"samples": [_air_sample(0.0), _air_sample(0.001)]})
+            run_ids.append(ws.receive_json()["run_id"])
+    manager = client.app.state.manager
+    assert len([r for r in manager.runs.values() if r.plan_id == plan["id"]]) <= MAX_IDLE_RUNS + 1
+    first = run_ids[0]
+    assert first not in manager.runs
+    # the forgotten run resumes from the database, where it was left
+    with client.websocket_connect(url + f"&run_id={first}") as ws:
+        ws.send_json(_air_sample(0.002))
+        answer = ws.receive_json()
+    assert answer["run_id"] == first
+    assert answer["n_samples"] == 3
+    assert client.get(f"/api/runs/{first}").json()["n_samples"] == 3

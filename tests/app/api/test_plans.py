@@ -1,5 +1,6 @@
 """The application layer of plans (app/plans.py): field-by-field overrides, stored rows of the
-first format migrated on read, the safety verdict and the refusals it drives, GET /api/meta."""
+first format migrated on read, the safety verdict and the refusals it drives (GET /api/meta:
+test_meta.py)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,6 @@ from starlette.websockets import WebSocketDisconnect
 from app import plans, schemas
 from app.db import PlanRow, utcnow
 from app.store import new_id
-from app.viewer import scene
-from services import labels
-from services.recognizer import DrillState
 from tests.app.conftest import TOKEN
 from tests.conftest import TEST_DATA
 
@@ -306,31 +304,3 @@ def test_qim3d_crop_with_one_cortex_cannot_arm_a_stop_at_the_second(client):
     r = client.post(f"/api/plans/{plan.json()['id']}/demo-run", json={"speed": 50})
     assert r.status_code == 409
     assert "second cortex" in r.json()["detail"]
-
-
-# --- one table of names and colours --------------------------------------------------------
-
-
-def test_meta_serves_the_names_and_colours_the_recognizer_and_viewer_use(client):
-    r = client.get("/api/meta")
-    assert r.status_code == 200
-    m = r.json()
-    states = {s["code"]: s for s in m["states"]}
-    assert sorted(states) == [1, 2, 3, 4, 5]
-    for code, s in states.items():
-        assert s["name"] == DrillState(code).label  # the live messages' state_name
-        assert labels.rgb(s["colour"]) == scene.STATE_COLOURS[code]
-    layers = {la["code"]: la for la in m["layers"]}
-    for code, la in layers.items():
-        assert la["name"] == scene.LAYER_NAMES[code]
-        assert labels.rgb(la["colour"]) == scene.LAYER_COLOURS[code]
-    assert {k["key"] for k in m["layer_kinds"]} == {"cortical", "cancellous", "marrow"}
-    assert labels.rgb(m["stop_colour"]) == scene.STOP_COLOUR
-    assert "K_area" in m["units"]
-    assert client.get("/api/meta", headers={"Authorization": ""}).status_code == 401
-
-
-def test_rgb_refuses_a_malformed_colour():
-    assert labels.rgb("#0a0B10") == (10, 11, 16)
-    with pytest.raises(ValueError, match="rrggbb"):
-        labels.rgb("#fff")
