@@ -71,6 +71,9 @@ class Settings(BaseSettings):
         description="Python's GIL switch interval: the live loop's longest wait behind a "
         "CPU-bound thread.",
     )
+    show_patient_name: bool = Field(
+        default=False, description="Show a DICOM scan's patient name in answers and on the page."
+    )
 
     @property
     def sqlalchemy_url(self) -> str:
