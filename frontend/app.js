@@ -9,10 +9,9 @@ import { slicesView } from "./js/slices.js";
 import {
   identifyCard, planActions, replayCard, resolvePlanPrefix, scanActions, slicerExportButton, slicerImportControl, studyText,
 } from "./js/manage.js";
-import { clear, fmt, fmtDate, fmtVec, h, kvTable, planName, say, table, toast, xyzInputs } from "./js/ui.js";
+import { clear, fmt, fmtDate, fmtVec, h, kvTable, onJsonFile, planName, say, table, toast, xyzInputs } from "./js/ui.js";
 
 const main = document.getElementById("main");
-const VIEWER_PORT = 8080;
 
 // --- router ------------------------------------------------------------------------------
 
@@ -258,17 +257,7 @@ function importControl(msgEl) {
   const input = h("input", { type: "file", accept: ".json,application/json", id: "import-file", class: "visually-hidden", hidden: true });
   const btn = h("button", { type: "button", id: "import-btn" }, "Import plan JSON\u2026");
   btn.addEventListener("click", () => input.click());
-  input.addEventListener("change", async () => {
-    const f = input.files[0];
-    input.value = "";
-    if (!f) return;
-    let doc;
-    try {
-      doc = JSON.parse(await f.text());
-    } catch (exc) {
-      say(msgEl, "error", `${f.name} is not a JSON document (${exc.message}).`);
-      return;
-    }
+  onJsonFile(input, msgEl, async (doc) => {
     try {
       const plan = await api("/api/plans/import", { method: "POST", json: doc });
       toast(`Imported ${planName(plan)}`);
@@ -599,6 +588,28 @@ function overridesForm(plan, onRun) {
   return h("details", { class: "section-gap" }, h("summary", {}, "What if: simulate with other material or model values"), form);
 }
 
+/**
+ * The "Open in 3D viewer" link. The viewer is served by this server (its address comes from
+ * the server) behind the token: the authenticated call sets the viewer's session cookie
+ * (HttpOnly, so this page never holds it), then the link opens the plan there.
+ */
+function viewerLink(planId) {
+  const q = `?plan=${encodeURIComponent(planId)}`;
+  const a = h("a", { class: "button", href: `/viewer/${q}`, target: "_blank", rel: "noopener", id: "open-viewer" }, "Open in 3D viewer \u2197");
+  api("/api/viewer/session", { method: "POST" })
+    .then((s) => {
+      a.href = `${s.url}${q}`;
+      if (!s.running) {
+        a.setAttribute("aria-disabled", "true");
+        a.title = "The 3D viewer is off on this server (BONEDRILL_VISER_PORT=0) or could not start.";
+      }
+    })
+    .catch((exc) => {
+      a.title = `The 3D viewer could not be signed in: ${exc.detail || exc.message}`;
+    });
+  return a;
+}
+
 /** The safety verdict: a red banner with the reasons when the automatic stop cannot work. */
 function verdictBanner(sim, plan) {
   const v = sim.safety;
@@ -661,7 +672,6 @@ async function planView(root, ctx, planId) {
   const warnBox = h("div", { id: "sim-warnings" });
   const verdictBox = h("div", { id: "safety-box" });
   const stopBox = h("div", { id: "stop-box" });
-  const viewerUrl = `http://${location.hostname}:${VIEWER_PORT}/?plan=${encodeURIComponent(planId)}`;
 
   const simulate = async (overrides) => {
     const t0 = performance.now();
@@ -710,7 +720,7 @@ async function planView(root, ctx, planId) {
       h("div", { class: "toolbar" },
         h("a", { class: "button primary", href: `#/plans/${planId}/live`, id: "open-live" }, "Live monitor"),
         h("a", { class: "button", href: `#/plans/${planId}/slices`, id: "open-slices" }, "Slices"),
-        h("a", { class: "button", href: viewerUrl, target: "_blank", rel: "noopener", id: "open-viewer" }, "Open in 3D viewer \u2197"),
+        viewerLink(planId),
         again, dl, slicerExportButton(planId, msg), importControl(msg),
         planActions(plan, msg, {
           renamed: (p) => {

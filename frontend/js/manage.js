@@ -5,7 +5,7 @@
 
 import { api, download, upload } from "./api.js";
 import { plotlyReady } from "./plots.js";
-import { clear, fmt, h, planName, say, table, toast } from "./ui.js";
+import { clear, fmt, h, onJsonFile, planName, say, table, toast } from "./ui.js";
 
 const errText = (exc) => exc.detail || exc.message || String(exc);
 
@@ -200,17 +200,7 @@ export function slicerImportControl(scanId, msgEl) {
     }
     input.click();
   });
-  input.addEventListener("change", async () => {
-    const f = input.files[0];
-    input.value = "";
-    if (!f) return;
-    let doc;
-    try {
-      doc = JSON.parse(await f.text());
-    } catch (exc) {
-      say(msgEl, "error", `${f.name} is not a JSON document (${exc.message}).`);
-      return;
-    }
+  onJsonFile(input, msgEl, async (doc, f) => {
     try {
       const plan = await api("/api/plans/import-slicer", { method: "POST", json: { scan_id: scanId(), document: doc } });
       toast(`Plan ${planName(plan)} made from ${f.name}`);

@@ -139,3 +139,22 @@ export function kvTable(rows, { label } = {}) {
     ),
   );
 }
+
+/** When the user picks a file in `input`, parse it as JSON and call `use(doc, file)`; a file
+ *  that is not JSON is reported in `msgEl` instead. (The input is cleared so the same file can
+ *  be chosen again.) */
+export function onJsonFile(input, msgEl, use) {
+  input.addEventListener("change", async () => {
+    const f = input.files[0];
+    input.value = "";
+    if (!f) return;
+    let doc;
+    try {
+      doc = JSON.parse(await f.text());
+    } catch (exc) {
+      say(msgEl, "error", `${f.name} is not a JSON document (${exc.message}).`);
+      return;
+    }
+    await use(doc, f);
+  });
+}
