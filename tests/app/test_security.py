@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hmac
+import io
 import json
 import logging
 import math
@@ -12,10 +13,12 @@ import uuid
 import numpy as np
 import pytest
 from fastapi.routing import APIWebSocketRoute
+from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from app.deps import token_matches
-from tests.app.conftest import TOKEN
+from app.main import create_app
+from tests.app.conftest import AUTH, TOKEN, make_settings
 
 OPEN = {("get", "/api/health")}
 
@@ -116,12 +119,8 @@ def test_token_is_never_logged(client, caplog):
 
 def test_uvicorn_logs_of_websocket_paths_do_not_show_the_token(tmp_path):
     """uvicorn logs '"WebSocket /path?token=..." [accepted]' at INFO: the token is masked."""
-    import io
 
     import uvicorn
-
-    from app.main import create_app
-    from tests.app.conftest import make_settings
 
     app = create_app(make_settings(tmp_path))
     uvicorn.Config(app, log_level="info")  # installs uvicorn's logging configuration
@@ -229,10 +228,6 @@ def test_the_api_docs_keep_a_policy_that_lets_them_load(client):
 
 
 def test_a_413_refusal_carries_the_headers_too(tmp_path):
-    from fastapi.testclient import TestClient
-
-    from app.main import create_app
-    from tests.app.conftest import AUTH, make_settings
 
     with TestClient(create_app(make_settings(tmp_path, max_upload_mb=1))) as c:
         r = c.post("/api/scans", content=b"\0" * (2 * 1024 * 1024), headers=AUTH)
@@ -395,3 +390,39 @@ def test_the_path_cap_is_exactly_300_mm():
     assert math.dist(ok.entry_mm, ok.target_mm) == pytest.approx(300.0)
     with pytest.raises(ValueError, match="300.0 mm long"):
         schemas.PlanParams(entry_mm=[1, 2, 3], target_mm=[1, 2, 303.01])
+
+
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [
+        ("get", "/api/scans"),
+        ("post", "/api/scans/phantom"),
+        ("get", "/api/plans"),
+        ("post", "/api/registration"),
+        ("get", "/api/runs/x"),
+    ],
+)
+def test_token_missing_401_wrong_403(client, method, path):
+    r = getattr(client, method)(path, headers={"Authorization": ""})
+    assert r.status_code == 401
+    assert "bearer" in r.json()["detail"].lower()
+    r = getattr(client, method)(path, headers={"Authorization": "Bearer wrong"})
+    assert r.status_code == 403
+
+
+def test_websocket_token_checked(client, plan):
+    from starlette.websockets import WebSocketDisconnect
+
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect(f"/api/plans/{plan['id']}/live"),
+    ):
+        pass
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect(f"/api/plans/{plan['id']}/live?token=wrong"),
+    ):
+        pass
+    with client.websocket_connect(f"/api/plans/{plan['id']}/live?token={TOKEN}") as ws:
+        ws.send_json({"t": 0.0, "depth_mm": -1.0, "wrench": [0, 0, 0, 0, 0, 0]})
+        assert ws.receive_json()["state"] == 1

@@ -34,3 +34,9 @@ def test_rgb_refuses_a_malformed_colour():
     assert labels.rgb("#0a0B10") == (10, 11, 16)
     with pytest.raises(ValueError, match="rrggbb"):
         labels.rgb("#fff")
+
+
+def test_health_needs_no_token(client):
+    r = client.get("/api/health", headers={"Authorization": ""})
+    assert r.status_code == 200
+    assert r.json()["status"] == "ok"

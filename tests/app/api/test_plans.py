@@ -5,6 +5,7 @@ test_meta.py)."""
 from __future__ import annotations
 
 import io
+import json
 import zipfile
 from typing import Any
 
@@ -15,8 +16,9 @@ from starlette.websockets import WebSocketDisconnect
 
 from app import plans, schemas
 from app.db import PlanRow, utcnow
+from app.main import create_app
 from app.store import new_id
-from tests.app.conftest import TOKEN
+from tests.app.conftest import AUTH, TOKEN, make_settings
 from tests.conftest import TEST_DATA
 
 PHANTOM_VOXEL_MM = 0.05  # PhantomSpec's default voxel: the point volume is its cube
@@ -304,3 +306,135 @@ def test_qim3d_crop_with_one_cortex_cannot_arm_a_stop_at_the_second(client):
     r = client.post(f"/api/plans/{plan.json()['id']}/demo-run", json={"speed": 50})
     assert r.status_code == 409
     assert "second cortex" in r.json()["detail"]
+
+
+def test_plan_simulate_and_key_parameters(client, plan):
+    assert plan["drill"]["diameter_mm"] == 3.0
+    assert plan["recognition"]["stop_at"] == 4
+    summ = plan["simulation_summary"]
+    np.testing.assert_allclose(
+        [summ["boundaries_mm"][b] for b in ("B1", "B2", "B3", "B4")],
+        [1.0, 2.5, 6.5, 8.0],
+        atol=0.15,
+    )
+    r = client.post(f"/api/plans/{plan['id']}/simulate")
+    assert r.status_code == 200
+    sim = r.json()
+    assert len(sim["depth_mm"]) == len(sim["force_N"]) == len(sim["density"])
+    assert sim["key_parameters"]["f_peak1"] > sim["key_parameters"]["f_s"] > 0
+    assert all(sim["predicted_switch_mm"][k] is not None for k in ("P_s2", "P_s3", "P_s4", "P_s5"))
+    assert sim["thresholds"]["f_th1"] == pytest.approx(sim["key_parameters"]["f_s"])
+    assert sim["K_area_N_mm2"]["K_p1"] == pytest.approx(0.0049 * 0.05 / 0.05**3)
+    # overrides apply to the call only
+    r = client.post(f"/api/plans/{plan['id']}/simulate", json={"drill": {"diameter_mm": 2.0}})
+    assert r.json()["key_parameters"]["f_peak1"] < sim["key_parameters"]["f_peak1"]
+    assert client.get(f"/api/plans/{plan['id']}").json()["drill"]["diameter_mm"] == 3.0
+
+
+def test_force_plot_png_and_svg(client, plan):
+    r = client.get(f"/api/plans/{plan['id']}/force.png")
+    assert r.status_code == 200
+    assert r.headers["content-type"] == "image/png"
+    assert r.content[:8] == b"\x89PNG\r\n\x1a\n"
+    r = client.get(f"/api/plans/{plan['id']}/force.svg")
+    assert r.headers["content-type"].startswith("image/svg+xml")
+    assert b"thrust force (N)" in r.content
+
+
+@pytest.mark.parametrize(
+    ("body", "word"),
+    [
+        ({"entry_mm": [0, 0], "target_mm": [0, 0, 1]}, "entry_mm"),
+        (
+            {"entry_mm": [0, 0, 0], "target_mm": [0, 0, 1], "drill": {"diameter_mm": -1}},
+            "diameter_mm",
+        ),
+        ({"entry_mm": [0, 0, 0], "target_mm": [0, 0, 1], "recognition": {"stop_at": 2}}, "stop_at"),
+        ({"entry_mm": [0, 0, 0], "target_mm": [0, 0, 1], "bogus": 1}, "bogus"),
+        ({"entry_mm": [1, 1, 1], "target_mm": [1, 1, 1]}, "coincide"),
+    ],
+)
+def test_bad_plan_bodies_are_422(client, phantom_scan, body, word):
+    r = client.post("/api/plans", json={"scan_id": phantom_scan["id"], **body})
+    assert r.status_code == 422, r.text
+    assert word in r.json()["detail"]
+
+
+def test_nan_in_json_is_refused(client, phantom_scan):
+    sid = phantom_scan["id"]
+    text = f'{{"scan_id": "{sid}", "entry_mm": [NaN, 0, 0], "target_mm": [0, 0, 1]}}'
+    r = client.post("/api/plans", content=text, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+
+
+def test_export_import_round_trip(client, plan, data_dir):
+    doc = client.get(f"/api/plans/{plan['id']}/export")
+    assert doc.status_code == 200
+    assert "attachment" in doc.headers["content-disposition"]
+    d = doc.json()
+    assert d["format"] == "bonedrill-plan"
+    assert d["version"] == 2  # material in K_area
+    assert d["scan"]["sha256"] == client.get(f"/api/scans/{plan['scan_id']}").json()["sha256"]
+    # importing where the same plan exists answers it, storing nothing
+    n_plans = len(client.get("/api/plans").json())
+    r = client.post("/api/plans/import", json=d)
+    assert r.status_code == 200, r.text
+    assert r.json()["id"] == plan["id"]
+    assert len(client.get("/api/plans").json()) == n_plans
+    # into a fresh server holding the same scan: identical once exported again
+    other = data_dir.parent / (data_dir.name + "-import")
+    with TestClient(create_app(make_settings(other))) as c2:
+        c2.headers.update(AUTH)
+        s2 = c2.post("/api/scans/phantom", json={"seed": 1, "lateral_mm": 6.0}).json()
+        d2 = json.loads(json.dumps(d))
+        d2["plan"]["scan_id"] = s2["id"]
+        d2["scan"]["id"] = s2["id"]
+        r = c2.post("/api/plans/import", json=d2)
+        assert r.status_code == 201, r.text
+        again = c2.get(f"/api/plans/{d['plan']['id']}/export").json()
+        assert again == d2
+        # a scan whose checksum no scan here has is refused, naming it
+        c2.post("/api/scans/phantom", json={"seed": 2, "lateral_mm": 4.0})
+        d3 = json.loads(json.dumps(d2))
+        d3["scan"]["sha256"] = "ab" * 32
+        d3["plan"]["id"] = "0123456789abcdef" * 2  # a valid new id (import checks its form)
+        r = c2.post("/api/plans/import", json=d3)
+        assert r.status_code == 409
+        assert "abababababab" in r.json()["detail"]
+        assert d3["scan"]["name"] in r.json()["detail"]
+
+
+def test_identify_json_and_csv(client, plan):
+    sim = client.post(f"/api/plans/{plan['id']}/simulate").json()
+    # a "measured" curve from a known material, simulated on the same path
+    true = {"K_p1": 0.0045, "K_s": 0.004, "K_p2": 0.005, "E_p1": 0.1, "E_p2": 0.4}
+    truth = client.post(f"/api/plans/{plan['id']}/simulate", json={"material": true}).json()
+    r = client.post(
+        f"/api/plans/{plan['id']}/identify",
+        json={"depth_mm": truth["depth_mm"], "force_N": truth["force_N"]},
+    )
+    assert r.status_code == 200, r.text
+    fit = r.json()
+    assert fit["converged"]
+    for k, v in true.items():
+        assert fit["material"][k] == pytest.approx(v, rel=0.01), k
+    assert fit["layers"]["cancellous"]["n"] > 20
+    csv = "depth_mm,force_n\n" + "\n".join(
+        f"{d},{f}" for d, f in zip(truth["depth_mm"], truth["force_N"], strict=True)
+    )
+    r = client.post(
+        f"/api/plans/{plan['id']}/identify",
+        files={"file": ("curve.csv", csv.encode(), "text/csv")},
+    )
+    assert r.status_code == 200, r.text
+    assert r.json()["material"]["K_s"] == pytest.approx(true["K_s"], rel=0.01)
+    bad = client.post(
+        f"/api/plans/{plan['id']}/identify", files={"file": ("c.csv", b"a,b\n1,2\n", "text/csv")}
+    )
+    assert bad.status_code == 422
+    mismatch = client.post(
+        f"/api/plans/{plan['id']}/identify", json={"depth_mm": [0, 1, 2], "force_N": [0, 1]}
+    )
+    assert mismatch.status_code == 422
+    assert "force_N" in mismatch.json()["detail"]
+    assert len(sim["depth_mm"]) > 100
