@@ -8,7 +8,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-import httpx
 import pytest
 from fastapi.testclient import TestClient
 
@@ -16,6 +15,8 @@ from app.config import Settings
 from app.main import create_app
 
 if TYPE_CHECKING:
+    import httpx
+
     from tests.app.uvicorn_server import LiveServer
 
 TOKEN = "test-token-0123456789"
@@ -119,6 +120,8 @@ def server(live_server_factory: Callable[..., LiveServer]) -> LiveServer:
 @pytest.fixture(scope="module")
 def http(server: _Served) -> Iterator[httpx.Client]:
     """An authorised client of ``server`` (relative paths or ``server.url(...)`` alike)."""
+    import httpx
+
     with httpx.Client(base_url=server.url(""), headers=AUTH, timeout=60) as c:
         yield c
 

@@ -23,7 +23,7 @@ import math
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -91,9 +91,9 @@ CASES = [
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    with LiveServer(tmp_path_factory.mktemp("fuzz"), settings={"max_upload_mb": 2}) as s:
-        yield s
+def server(live_server_factory: Callable[..., LiveServer]) -> LiveServer:
+    """tests/app/conftest.py's real uvicorn, with a 2 MB upload limit."""
+    return live_server_factory(settings={"max_upload_mb": 2})
 
 
 @pytest.fixture(scope="module")
@@ -225,6 +225,7 @@ def _edges(schema: dict[str, Any]) -> list[float]:
     return out
 
 
+@pytest.mark.timing  # the slowest edge request < 10 s: a runaway simulation takes minutes
 def test_simulation_overrides_at_the_edges_of_their_ranges(
     server: LiveServer, known_ids: dict[str, str]
 ) -> None:

@@ -17,6 +17,7 @@ from app.bridges import ros
 from app.plans import Plans
 from services import wrench_sim
 from services.force import SimulationResult
+from tests.conftest import TEST_DATA
 
 RATE_HZ = 500.0
 SCALE = 1.2  # the "true" material of the recordings: 1.2 x the plan's
@@ -438,7 +439,7 @@ _LPS_RAS = np.array([-1.0, -1.0, 1.0])
 def test_scan_answers_carry_their_frame(client: TestClient, phantom_scan: dict[str, Any]) -> None:
     assert phantom_scan["frame_source"] == "assumed"
     np.testing.assert_array_equal(phantom_scan["patient_T_image"], np.eye(4))
-    data = (Path(__file__).parents[1] / "data" / "test25a.nii").read_bytes()
+    data = (TEST_DATA / "test25a.nii").read_bytes()
     r = client.post("/api/scans", files={"file": ("test25a.nii", data)})
     assert r.status_code == 201, r.text
     body = r.json()
@@ -454,7 +455,7 @@ def test_slicer_export_and_import_are_in_the_patient_frame(client: TestClient) -
     nibabel's affine; a plan there must be exported at that place, not mirrored."""
     import nibabel as nib
 
-    path = Path(__file__).parents[1] / "data" / "test25a.nii"
+    path = TEST_DATA / "test25a.nii"
     img: Any = nib.load(path)
     affine = np.asarray(img.affine)
     scan = client.post("/api/scans", files={"file": ("test25a.nii", path.read_bytes())}).json()
