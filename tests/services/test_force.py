@@ -85,6 +85,7 @@ def test_eq1_to_eq3_by_hand():
     assert r.boundaries.found == ("B1", "B4")  # single layer: no cancellous
     d = pts.astype(np.float64)
     radius = np.hypot(d[:, 0], d[:, 1])
+    assert np.abs(radius - 2.95 / 2).min() > 1e-3  # no point on the wall: float32 cannot tip one
     inside = radius <= 2.95 / 2
     x_star = d[inside, 2] + radius[inside] / math.tan(half)
     eps = 1e-6  # a point exactly on a step boundary belongs to that step
