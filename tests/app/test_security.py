@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hmac
+import io
 import json
 import logging
 import math
@@ -11,10 +13,12 @@ import uuid
 import numpy as np
 import pytest
 from fastapi.routing import APIWebSocketRoute
+from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from app.deps import token_matches
-from tests.app.conftest import TOKEN
+from app.main import create_app
+from tests.app.conftest import AUTH, TOKEN, make_settings
 
 OPEN = {("get", "/api/health")}
 
@@ -65,11 +69,44 @@ def test_every_websocket_refuses_missing_and_wrong_tokens(client, plan):
                 ws.receive_text()
 
 
-def test_token_comparison_is_constant_time_and_exact():
+def test_token_comparison_is_exact():
     assert token_matches("abc", "abc")
     assert not token_matches("abc", "abd")
     assert not token_matches("abc", "ab")
     assert not token_matches("abc", None)
+
+
+def test_every_token_check_is_decided_by_hmac_compare_digest(client, plan, monkeypatch):
+    """Constant time: the HTTP and websocket checks go through ``hmac.compare_digest`` (whose
+    time does not depend on where the strings differ) and through nothing else: forcing its
+    answer forces theirs, whatever the token."""
+    calls: list[tuple[bytes, bytes]] = []
+    verdict = {"value": True}
+
+    def spy(a: bytes, b: bytes) -> bool:
+        calls.append((a, b))
+        return verdict["value"]
+
+    monkeypatch.setattr(hmac, "compare_digest", spy)
+    live = f"/api/plans/{plan['id']}/live"
+    # compare_digest says "equal": a wrong token of another length is let in
+    assert client.get("/api/scans", headers={"Authorization": "Bearer nope"}).status_code == 200
+    assert calls == [(TOKEN.encode(), b"nope")]
+    with client.websocket_connect(live + "?token=nope") as ws:
+        ws.send_json({"t": 0.0, "depth_mm": -1.0, "wrench": [0.0, 0.0, 0.05, 0.0, 0.0, 0.0]})
+        assert "run_id" in ws.receive_json()
+    assert calls[-1] == (TOKEN.encode(), b"nope")
+    # compare_digest says "different": the right token is refused
+    verdict["value"] = False
+    calls.clear()
+    assert client.get("/api/scans").status_code == 403
+    assert calls == [(TOKEN.encode(), TOKEN.encode())]
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect(live + f"?token={TOKEN}") as ws,
+    ):
+        ws.receive_text()
+    assert calls[-1] == (TOKEN.encode(), TOKEN.encode())
 
 
 def test_token_is_never_logged(client, caplog):
@@ -82,12 +119,8 @@ def test_token_is_never_logged(client, caplog):
 
 def test_uvicorn_logs_of_websocket_paths_do_not_show_the_token(tmp_path):
     """uvicorn logs '"WebSocket /path?token=..." [accepted]' at INFO: the token is masked."""
-    import io
 
     import uvicorn
-
-    from app.main import create_app
-    from tests.app.conftest import make_settings
 
     app = create_app(make_settings(tmp_path))
     uvicorn.Config(app, log_level="info")  # installs uvicorn's logging configuration
@@ -195,10 +228,6 @@ def test_the_api_docs_keep_a_policy_that_lets_them_load(client):
 
 
 def test_a_413_refusal_carries_the_headers_too(tmp_path):
-    from fastapi.testclient import TestClient
-
-    from app.main import create_app
-    from tests.app.conftest import AUTH, make_settings
 
     with TestClient(create_app(make_settings(tmp_path, max_upload_mb=1))) as c:
         r = c.post("/api/scans", content=b"\0" * (2 * 1024 * 1024), headers=AUTH)
@@ -361,3 +390,39 @@ def test_the_path_cap_is_exactly_300_mm():
     assert math.dist(ok.entry_mm, ok.target_mm) == pytest.approx(300.0)
     with pytest.raises(ValueError, match="300.0 mm long"):
         schemas.PlanParams(entry_mm=[1, 2, 3], target_mm=[1, 2, 303.01])
+
+
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [
+        ("get", "/api/scans"),
+        ("post", "/api/scans/phantom"),
+        ("get", "/api/plans"),
+        ("post", "/api/registration"),
+        ("get", "/api/runs/x"),
+    ],
+)
+def test_token_missing_401_wrong_403(client, method, path):
+    r = getattr(client, method)(path, headers={"Authorization": ""})
+    assert r.status_code == 401
+    assert "bearer" in r.json()["detail"].lower()
+    r = getattr(client, method)(path, headers={"Authorization": "Bearer wrong"})
+    assert r.status_code == 403
+
+
+def test_websocket_token_checked(client, plan):
+    from starlette.websockets import WebSocketDisconnect
+
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect(f"/api/plans/{plan['id']}/live"),
+    ):
+        pass
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect(f"/api/plans/{plan['id']}/live?token=wrong"),
+    ):
+        pass
+    with client.websocket_connect(f"/api/plans/{plan['id']}/live?token={TOKEN}") as ws:
+        ws.send_json({"t": 0.0, "depth_mm": -1.0, "wrench": [0, 0, 0, 0, 0, 0]})
+        assert ws.receive_json()["state"] == 1
