@@ -160,7 +160,7 @@ class Planner:
         """Run id -> (plan id, current, newest state message), from the manager's events: what
         every session shows of the runs of its plan."""
         self._unsubscribe = manager.events.subscribe(self._on_run_event)
-        server.gui.configure_theme(control_width="large", show_share_button=False)
+        server.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
         self._poller: threading.Thread | None = None
@@ -329,6 +329,7 @@ class Session:
         self.loop = hub.loop
         self.max_points = hub.max_points
         self.scene = PlannerScene(ui.scene)
+        self.scene.show_background()  # issue 16: dark, so the cloud's colours stand out
         self._lock = threading.RLock()
 
         self.scan_id: str | None = None
@@ -377,7 +378,7 @@ class Session:
 
     def _build_gui(self, max_points: int) -> None:
         gui = self.ui.gui
-        gui.configure_theme(control_width="large", show_share_button=False)
+        gui.configure_theme(control_width="large", show_share_button=False, dark_mode=True)
         gui.main_panel.dock_right()  # the canvas keeps the rest: the scene is not behind the panel
         d, rec, mat = schemas.DrillIn(), schemas.RecognitionIn(), schemas.MaterialIn()
         self.g_status = gui.add_markdown("")
@@ -574,7 +575,7 @@ class Session:
         lo, hi = np.round(self.lo_mm, 2).tolist(), np.round(self.hi_mm, 2).tolist()
         self.g_scan_info.content = (
             f"{self.cloud.n_total:,} points, {self.cloud.n_points:,} shown "
-            f"(colour: local density, dark red porous to ivory dense). "
+            f"(colour: local density, red porous to ivory dense). "
             f"Bounds {lo} to {hi} mm."
         )
 
@@ -776,7 +777,7 @@ class Session:
             ("target", self.target),
         )
         for which, p in points:
-            self.scene.show_point(which, p, radius_mm=r * 0.35)
+            self.scene.show_point(which, p, radius_mm=self.scene.scale(r).marker_radius_mm)
             field = self.g_entry if which == "entry" else self.g_target
             if p is not None:
                 _assign(field, tuple(float(v) for v in np.round(p, 4)))

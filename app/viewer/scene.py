@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import viser
@@ -30,9 +30,116 @@ UNSIMULATED_COLOUR: RGB = (235, 235, 240)
 STATE_COLOURS: dict[int, RGB] = {code: labels.rgb(la.colour) for code, la in labels.STATES.items()}
 STOP_COLOUR: RGB = labels.rgb(labels.STOP_COLOUR)
 
-# Cloud colours by local density: porous (cancellous) dark red -> dense (cortical) ivory.
+# Cloud colours by local density: porous (cancellous) red -> dense (cortical) ivory. Every colour
+# of the map keeps a contrast ratio of at least 3.5 against the dark background (issue 16: the
+# ivory cloud on white had little contrast, and a dark red on the dark background would have none).
 _DENSITY_STOPS = np.array([0.0, 0.4, 0.8])
-_DENSITY_RGB = np.array([[120, 30, 30], [225, 120, 50], [245, 238, 220]], dtype=np.float64)
+_DENSITY_RGB = np.array([[225, 90, 70], [235, 140, 60], [245, 238, 220]], dtype=np.float64)
+
+BACKGROUND_TOP: RGB = (38, 42, 52)
+"""The scene's background at the top of the canvas (a dark blue-grey)..."""
+BACKGROUND_BOTTOM: RGB = (14, 15, 20)
+"""...running to near black at the bottom."""
+RING_COLOUR: RGB = (80, 210, 255)
+"""The B1..B4 rings: cyan, apart from the cloud's red-ivory map and the dark background."""
+SWITCH_COLOUR: RGB = (255, 150, 0)
+
+
+def relative_luminance(rgb: np.ndarray) -> np.ndarray:
+    """WCAG 2 relative luminance of sRGB colours (uint8 ..., 3), in [0, 1]."""
+    c = np.asarray(rgb, dtype=np.float64) / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return np.asarray(lin @ np.array([0.2126, 0.7152, 0.0722]), dtype=np.float64)
+
+
+def contrast_ratio(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """WCAG 2 contrast ratio (1 .. 21) between colours ``a`` and ``b`` (broadcast, ..., 3)."""
+    la, lb = relative_luminance(a), relative_luminance(b)
+    return np.asarray((np.maximum(la, lb) + 0.05) / (np.minimum(la, lb) + 0.05))
+
+
+def background_image(height_px: int = 64) -> np.ndarray:
+    """The dark vertical gradient set behind the scene, shape (height_px, 2, 3), uint8."""
+    t = np.linspace(0.0, 1.0, height_px)[:, None]
+    col = (1 - t) * np.asarray(BACKGROUND_TOP, float) + t * np.asarray(BACKGROUND_BOTTOM, float)
+    return np.ascontiguousarray(np.repeat(np.round(col)[:, None, :], 2, axis=1), dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class SceneScale:
+    """Sizes of the markers and labels for a scene (issue 16: one 0.5 mm marker is lost in a
+    300 mm CT and a 2 mm one hides an 8 mm phantom).
+
+    Everything follows the scan's bounding-box diagonal; the markers never get thinner than
+    the drill, so they show around its cylinder.
+
+    Attributes
+    ----------
+    diagonal_mm : float
+        The scan's bounding-box diagonal.
+    marker_radius_mm : float
+        Entry and target spheres: 0.8 % of the diagonal, at least the drill radius.
+    ring_radius_mm : float
+        The B1..B4 rings around the path: outside both the drill and the markers.
+    label_height_mm : float
+        Text height of the path's labels (drawn in scene units, so this is their true size).
+    label_gap_mm : float
+        Distance from the path's axis to the nearest label (beyond the ring).
+    tip_radius_mm : float
+        The drill tip's sphere during a run.
+    """
+
+    diagonal_mm: float
+    marker_radius_mm: float
+    ring_radius_mm: float
+    label_height_mm: float
+    label_gap_mm: float
+    tip_radius_mm: float
+
+    #: characters' mean width relative to their height (the viewer's sans-serif font)
+    CHAR_WIDTH = 0.62
+
+    def label_width_mm(self, text: str) -> float:
+        """About how wide ``text`` is drawn (mm), with a little padding."""
+        return (len(text) * self.CHAR_WIDTH + 1.0) * self.label_height_mm
+
+
+def scene_scale(lo_mm: np.ndarray, hi_mm: np.ndarray, *, drill_radius_mm: float) -> SceneScale:
+    """The :class:`SceneScale` of a scan with bounds ``[lo, hi]`` and a drill of that radius."""
+    diag = float(np.linalg.norm(np.asarray(hi_mm, float) - np.asarray(lo_mm, float)))
+    diag = max(diag, 1e-3)
+    r = max(float(drill_radius_mm), 0.0)
+    marker = max(0.008 * diag, r)
+    ring = max(1.25 * r, 1.05 * marker)
+    height = 0.025 * diag
+    return SceneScale(
+        diagonal_mm=diag,
+        marker_radius_mm=marker,
+        ring_radius_mm=ring,
+        label_height_mm=height,
+        label_gap_mm=ring + 0.4 * height,
+        tip_radius_mm=max(0.6 * r, 0.7 * marker),
+    )
+
+
+def label_lanes(depths_mm: list[float] | np.ndarray, min_gap_mm: float) -> list[int]:
+    """A sideways lane (0, 1, 2, ...) for each label at these depths along the path.
+
+    Labels closer than ``min_gap_mm`` (a label height) along the path would overlap on the
+    side view: each label takes the lowest lane no nearer label already holds, so close pairs
+    alternate 0, 1, 0, 1 and a tight cluster fans out. Lane 0 sits next to the path.
+    """
+    d = np.asarray(depths_mm, dtype=np.float64)
+    lanes = [0] * d.size
+    placed: list[int] = []
+    for i in np.argsort(d, kind="stable"):
+        taken = {lanes[j] for j in placed if abs(d[j] - d[i]) < min_gap_mm}
+        lane = 0
+        while lane in taken:
+            lane += 1
+        lanes[int(i)] = lane
+        placed.append(int(i))
+    return lanes
 
 
 @dataclass(frozen=True)
@@ -380,6 +487,20 @@ class PlannerScene:
     def __init__(self, scene: viser.SceneApi) -> None:
         self.scene = scene
         self.nodes: dict[str, Any] = {}
+        self.lo_mm = np.zeros(3)
+        self.hi_mm = np.ones(3)
+        """The scan's bounds (set by ``show_frame``): what the markers are sized to."""
+        self.background: np.ndarray | None = None
+        """The background image set by ``show_background`` (None: viser's default white)."""
+
+    def scale(self, drill_radius_mm: float) -> SceneScale:
+        """Marker and label sizes for the current scan and a drill of this radius."""
+        return scene_scale(self.lo_mm, self.hi_mm, drill_radius_mm=drill_radius_mm)
+
+    def show_background(self) -> None:
+        """A dark gradient behind the scene, so the red-to-ivory cloud stands out."""
+        self.background = background_image()
+        self.scene.set_background_image(self.background, format="png")
 
     def _put(self, name: str, handle: Any) -> Any:
         self.nodes[name] = handle
@@ -419,6 +540,8 @@ class PlannerScene:
     def show_frame(self, lo_mm: np.ndarray, hi_mm: np.ndarray) -> None:
         """Axes at the origin with their length in mm, a grid under the box ``[lo, hi]``."""
         self._drop(f"{self.ROOT}/frame")
+        self.lo_mm = np.asarray(lo_mm, dtype=np.float64).copy()
+        self.hi_mm = np.asarray(hi_mm, dtype=np.float64).copy()
         extent = float(np.max(hi_mm - lo_mm))
         axes_mm = float(10 ** math.floor(math.log10(max(extent, 1e-3))))
         self._put(
@@ -557,59 +680,86 @@ class PlannerScene:
         switches: list[Marker],
         side: np.ndarray | None = None,
     ) -> None:
-        """Rings at ``B1..B4`` and dots at the predicted switch positions, labelled in mm.
+        """Rings at ``B1..B4`` and ticks at the predicted switch positions, labelled in mm.
 
         Boundary labels sit on one side of the path (``side``, a unit vector), switch labels
         on the other, each text running away from the path when ``side`` points to the
-        screen's left (as in the planner's side view, where ``side = axis x view``).
+        screen's left (as in the planner's side view, where ``side = axis x view``). Sizes
+        follow the scene (:meth:`scale`); two labels of a side closer than a label height
+        along the path go to different lanes, one a label's width further out (with a leader
+        line back to its mark), so they do not overlap.
         """
         self._drop(f"{self.ROOT}/markers")
         if path is None:
             return
         side = side_direction(path.axis) if side is None else np.asarray(side, dtype=np.float64)
-        r = diameter_mm / 2
+        sc = self.scale(diameter_mm / 2)
         for m in boundaries:
             name = f"{self.ROOT}/markers/{m.name}"
             self._put(
                 name,
                 self.scene.add_line_segments(
                     name,
-                    ring_segments(m.position_mm, path.axis, r * 1.25),
-                    colors=(20, 20, 20),
+                    ring_segments(m.position_mm, path.axis, sc.ring_radius_mm),
+                    colors=RING_COLOUR,
                     thickness=2.5,
                     thickness_units="screen",
                 ),
             )
-            label = f"{name}_label"
-            self._put(
-                label,
-                self.scene.add_label(
-                    label,
-                    m.text,
-                    position=_v(np.asarray(m.position_mm) + side * r * 1.35),
-                    anchor="center-right",
-                ),
-            )
         for m in switches:
             name = f"{self.ROOT}/markers/{m.name}"
-            at = np.asarray(m.position_mm) - side * r * 1.25
+            p = np.asarray(m.position_mm, dtype=np.float64)
             self._put(
                 name,
                 self.scene.add_line_segments(
                     name,
-                    np.stack([np.asarray(m.position_mm) - side * r, at])[None],
-                    colors=(250, 130, 0),
+                    np.stack([p - side * diameter_mm / 2, p - side * sc.ring_radius_mm])[None],
+                    colors=SWITCH_COLOUR,
                     thickness=3.0,
                     thickness_units="screen",
                 ),
             )
-            label = f"{name}_label"
+        self._label_column(boundaries, side, sc, anchor="center-right")
+        self._label_column(switches, -side, sc, anchor="center-left")
+
+    def _label_column(
+        self,
+        markers: list[Marker],
+        out: np.ndarray,
+        sc: SceneScale,
+        *,
+        anchor: Literal["center-right", "center-left"],
+    ) -> None:
+        """The markers' labels beside the path towards ``out``, in non-overlapping lanes."""
+        lanes = label_lanes([m.depth_mm for m in markers], sc.label_height_mm)
+        lane_mm = max((sc.label_width_mm(m.text) for m in markers), default=0.0)
+        for m, lane in zip(markers, lanes, strict=True):
+            name = f"{self.ROOT}/markers/{m.name}_label"
+            p = np.asarray(m.position_mm, dtype=np.float64)
+            at = p + out * (sc.label_gap_mm + lane * lane_mm)
             self._put(
-                label,
+                name,
                 self.scene.add_label(
-                    label, m.text, position=_v(at - side * r * 0.1), anchor="center-left"
+                    name,
+                    m.text,
+                    position=_v(at),
+                    anchor=anchor,
+                    font_size_mode="scene",
+                    font_scene_height=sc.label_height_mm,
                 ),
             )
+            if lane:
+                lead = f"{self.ROOT}/markers/{m.name}_leader"
+                self._put(
+                    lead,
+                    self.scene.add_line_segments(
+                        lead,
+                        np.stack([p + out * sc.ring_radius_mm, at])[None],
+                        colors=(200, 200, 210),
+                        thickness=1.0,
+                        thickness_units="screen",
+                    ),
+                )
 
     # --- the drill during a run --------------------------------------------------------------
 
@@ -636,11 +786,12 @@ class PlannerScene:
         colour = STOP_COLOUR if stopped else STATE_COLOURS.get(state, STATE_COLOURS[1])
         tip = self.nodes.get(name)
         if tip is None:
+            sc = self.scale(diameter_mm / 2)
             tip = self._put(
                 name,
                 self.scene.add_icosphere(
                     name,
-                    radius=diameter_mm * 0.3,
+                    radius=sc.tip_radius_mm,
                     color=colour,
                     position=_v(pos),
                     cast_shadow=False,
@@ -653,7 +804,8 @@ class PlannerScene:
                     f"{name}/label",
                     text,
                     position=_v(
-                        (side_direction(path.axis) if side is None else side) * -diameter_mm * 0.4
+                        (side_direction(path.axis) if side is None else side)
+                        * -(sc.tip_radius_mm + 0.4 * sc.label_height_mm)
                     ),
                     anchor="center-left",
                 ),

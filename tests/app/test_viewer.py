@@ -20,16 +20,22 @@ from app.viewer import ViewerHandle
 from app.viewer.planner import PRESET_CUSTOM, Session, png_to_array
 from app.viewer.scene import (
     LAYER_COLOURS,
+    RING_COLOUR,
     STOP_COLOUR,
+    SWITCH_COLOUR,
     UNSIMULATED_COLOUR,
     PathPiece,
+    PlannerScene,
     camera_view,
+    contrast_ratio,
     density_colours,
     display_subsample,
+    label_lanes,
     layer_pieces,
     path_markers,
     ring_segments,
     rotate,
+    scene_scale,
     segment_pose,
     side_view,
 )
@@ -37,6 +43,7 @@ from services.force import LAYER_AIR, LAYER_CANCELLOUS, LAYER_CORTICAL1, LAYER_C
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 from tests.app.conftest import AUTH, TOKEN
+from tests.conftest import shared_data
 
 Z = np.array([0.0, 0.0, 1.0])
 
@@ -139,8 +146,8 @@ def test_display_subsample_keeps_the_budget_and_tells_cortical_from_cancellous(d
 def test_density_colours_run_from_red_to_ivory():
     c = density_colours(np.array([0.0, 0.4, 0.8, 1.0, 2.0]))
     assert c.dtype == np.uint8
-    np.testing.assert_array_equal(c[0], (120, 30, 30))
-    np.testing.assert_array_equal(c[2], (245, 238, 220))
+    assert c[0, 0] > 1.5 * max(c[0, 1], c[0, 2])  # red
+    np.testing.assert_array_equal(c[2], (245, 238, 220))  # ivory
     np.testing.assert_array_equal(c[3], c[4])  # clipped
     assert c[0].sum() < c[1].sum() < c[2].sum()
 
@@ -167,6 +174,151 @@ def test_cameras_look_at_the_box_and_the_path():
     view = (look - pos) / np.linalg.norm(look - pos)
     assert abs(view @ path.axis) < 1e-9
     assert up @ path.axis < -0.99  # the entry on top
+
+
+# --- issue 16: sizes, labels and colours that read at any scale -------------------------------
+
+PHANTOM_LO, PHANTOM_HI = np.zeros(3), np.array([8.0, 8.0, 7.0])  # the demo phantom's size
+
+
+def _clinical_ct_box() -> tuple[np.ndarray, np.ndarray]:
+    """The image extent of the shared clinical CT (from its DICOM headers), mm."""
+    import pydicom
+
+    files = sorted(shared_data("bonelab_clinicalCT_lowerleg").iterdir())
+    ds = [pydicom.dcmread(f, force=True, stop_before_pixels=True) for f in files]
+    z = [float(d.ImagePositionPatient[2]) for d in ds]
+    dy, dx = (float(v) for v in ds[0].PixelSpacing)
+    ext = np.array([dx * int(ds[0].Columns), dy * int(ds[0].Rows), max(z) - min(z)])
+    return np.zeros(3), ext
+
+
+class _Handle:
+    def __init__(self, kind: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+        self.kind, self.args, self.kw = kind, args, kwargs
+
+    def remove(self) -> None:
+        pass
+
+
+class _RecordingScene:
+    """Stands in for ``viser.SceneApi``: keeps every call's arguments."""
+
+    def __init__(self) -> None:
+        self.background: np.ndarray | None = None
+
+    def set_background_image(self, image: np.ndarray, **_: Any) -> None:
+        self.background = image
+
+    def __getattr__(self, kind: str) -> Callable[..., _Handle]:
+        return lambda *args, **kwargs: _Handle(kind, args, kwargs)
+
+
+def _scene_on(lo: np.ndarray, hi: np.ndarray) -> PlannerScene:
+    sc = PlannerScene(_RecordingScene())  # type: ignore[arg-type]
+    sc.show_frame(lo, hi)
+    return sc
+
+
+def test_markers_and_labels_scale_with_the_scene():
+    ct_lo, ct_hi = _clinical_ct_box()
+    ct_diag = float(np.linalg.norm(ct_hi - ct_lo))
+    assert ct_diag > 400  # 430 x 430 x 135 mm: the scene the issue found a 0.5 mm marker in
+    ph_diag = float(np.linalg.norm(PHANTOM_HI - PHANTOM_LO))
+    drill_r = 1.5  # the default 3 mm drill
+    ct = _scene_on(ct_lo, ct_hi).scale(drill_r)
+    ph = _scene_on(PHANTOM_LO, PHANTOM_HI).scale(drill_r)
+    # the CT's markers follow its size, and stay visible: about 1/125 of the scene
+    assert ct.marker_radius_mm == pytest.approx(0.008 * ct_diag, rel=1e-9)
+    assert ct.marker_radius_mm > 3.0
+    # the phantom's are no smaller than the drill, and no larger either (not "huge")
+    assert ph.marker_radius_mm == pytest.approx(drill_r)
+    assert ph.marker_radius_mm / ph_diag < 0.15
+    # a thin drill on the phantom: the markers shrink with it, to the drill's radius
+    thin = scene_scale(PHANTOM_LO, PHANTOM_HI, drill_radius_mm=0.4)
+    assert thin.marker_radius_mm == pytest.approx(0.4)
+    # labels are the same fraction of each scene, so they read alike on both
+    assert ct.label_height_mm / ph.label_height_mm == pytest.approx(ct_diag / ph_diag, rel=1e-9)
+    for s in (ct, ph, thin):
+        assert s.ring_radius_mm >= max(s.marker_radius_mm, 1.25 * 0.4) - 1e-12
+        assert s.label_gap_mm > s.ring_radius_mm
+
+
+def _drawn(scene: PlannerScene, path: ScrewPath, d_mm: float, boundaries, switches):
+    side = np.array([1.0, 0.0, 0.0])
+    scene.show_markers(path, diameter_mm=d_mm, boundaries=boundaries, switches=switches, side=side)
+    return {n.rsplit("/", 1)[1]: h for n, h in scene.nodes.items()}
+
+
+def test_label_lanes_alternate_only_where_labels_would_overlap():
+    assert label_lanes([1.0, 1.1, 3.0, 3.05, 3.1, 5.0], 0.3) == [0, 1, 0, 1, 2, 0]
+    assert label_lanes([3.1, 1.0, 3.0], 0.3) == [1, 0, 0]  # by depth, not by order given
+    assert label_lanes([1.0, 1.3, 1.6], 0.3) == [0, 0, 0]  # exactly a label height apart
+    assert label_lanes([], 1.0) == []
+
+
+@pytest.mark.parametrize("box", ["phantom", "clinical_ct"])
+def test_path_labels_do_not_overlap_and_are_sized_to_the_scene(box):
+    lo, hi = (PHANTOM_LO, PHANTOM_HI) if box == "phantom" else _clinical_ct_box()
+    scene = _scene_on(lo, hi)
+    sc = scene.scale(1.5)
+    h = sc.label_height_mm
+    length = float(np.linalg.norm(hi - lo)) / 3
+    path = ScrewPath((1.0, 2.0, 0.0), (1.0, 2.0, length))
+    # B1/B2 and B3/B4 closer than a label height (thin cortices); P_s2..P_s5 bunched too
+    bd = {"B1": 0.2 * length, "B2": 0.2 * length + 0.4 * h, "B3": 0.7 * length}
+    bd["B4"] = bd["B3"] + 0.1 * h
+    sw = {"P_s2": bd["B1"] + 0.2 * h, "P_s3": bd["B2"] + 0.5 * h, "P_s4": 0.5 * length}
+    sw["P_s5"] = bd["B4"]
+    nodes = _drawn(scene, path, 3.0, path_markers(path, bd), path_markers(path, sw))
+    for group, sign in ((bd, 1.0), (sw, -1.0)):
+        boxes = []
+        for name in group:
+            lab = nodes[f"{name}_label"]
+            assert lab.kw["font_size_mode"] == "scene"
+            assert lab.kw["font_scene_height"] == pytest.approx(h)
+            pos = np.asarray(lab.kw["position"])
+            out = sign * (pos[0] - 1.0)  # sideways distance from the path's axis
+            assert out >= sc.label_gap_mm - 1e-9  # beyond the rings
+            w = sc.label_width_mm(lab.args[1])
+            boxes.append((pos[2] - h / 2, pos[2] + h / 2, out, out + w))
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1 :]:
+                along = min(a[1], b[1]) - max(a[0], b[0])
+                across = min(a[3], b[3]) - max(a[2], b[2])
+                assert along <= 1e-9 or across <= 1e-9, (a, b)
+    # labels far apart stay next to the path; a pushed-out one gets a leader line
+    assert nodes["B3_label"].kw["position"][0] == pytest.approx(1.0 + sc.label_gap_mm)
+    assert (
+        nodes["B4_label"].kw["position"][0]
+        > 1.0 + sc.label_gap_mm + sc.label_width_mm("B4 0.00 mm") * 0.9
+    )
+    assert "B4_leader" in nodes
+    assert "B3_leader" not in nodes
+    ring = np.asarray(nodes["B1"].args[1]).reshape(-1, 3)
+    radii = np.linalg.norm(ring[:, :2] - (1.0, 2.0), axis=1)
+    np.testing.assert_allclose(radii, sc.ring_radius_mm, rtol=1e-9)
+    assert nodes["B1"].kw["colors"] == RING_COLOUR
+    assert nodes["P_s4"].kw["colors"] == SWITCH_COLOUR
+
+
+def test_background_is_dark_and_the_cloud_colours_stand_out_on_it():
+    fake = _RecordingScene()
+    PlannerScene(fake).show_background()  # type: ignore[arg-type]
+    bg = fake.background
+    assert bg is not None
+    assert bg.dtype == np.uint8
+    assert bg.ndim == 3
+    assert bg.shape[2] == 3
+    assert bg.max() < 70  # dark
+    colours = density_colours(np.linspace(0.0, 1.0, 101))
+    pixels = bg.reshape(-1, 3)
+    # WCAG's 3:1 for graphics, with a margin, against every background pixel
+    assert contrast_ratio(colours[:, None, :], pixels[None, :, :]).min() > 3.5
+    assert contrast_ratio(np.asarray(RING_COLOUR), pixels).min() > 3.5
+    assert contrast_ratio(np.asarray(SWITCH_COLOUR), pixels).min() > 3.5
+    # on white the ivory of dense bone had none to speak of (issue 16)
+    assert contrast_ratio(colours[-1], np.array([255, 255, 255])) < 1.3
 
 
 def test_png_to_array():
@@ -290,6 +442,10 @@ def test_clicks_pick_entry_then_target_on_the_near_surfaces(planner, scan):
     assert entry[2] == pytest.approx(z0, abs=0.06)
     assert target[2] == pytest.approx(z1, abs=0.06)
     np.testing.assert_allclose(planner.scene.nodes["/planner/entry"].position, entry)
+    lo, hi = (np.asarray(b) for b in scan["bounds_mm"])
+    want_r = max(0.008 * float(np.linalg.norm(hi - lo)), 1.5)  # the 3 mm drill's radius
+    assert planner.scene.nodes["/planner/entry"].radius == pytest.approx(want_r)
+    assert planner.scene.background is not None  # the dark background is set on the session
     np.testing.assert_allclose(planner.scene.nodes["/planner/target"].position, target)
     np.testing.assert_allclose(planner.g_entry.value, entry, atol=1e-4)
     assert set(planner._gizmos) == {"entry", "target"}
