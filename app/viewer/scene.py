@@ -43,6 +43,8 @@ BACKGROUND_BOTTOM: RGB = (14, 15, 20)
 RING_COLOUR: RGB = (80, 210, 255)
 """The B1..B4 rings: cyan, apart from the cloud's red-ivory map and the dark background."""
 SWITCH_COLOUR: RGB = (255, 150, 0)
+MARKER_OPACITY = 0.5
+"""Entry and target spheres: the path and rings inside them stay visible."""
 
 
 def relative_luminance(rgb: np.ndarray) -> np.ndarray:
@@ -111,7 +113,7 @@ def scene_scale(lo_mm: np.ndarray, hi_mm: np.ndarray, *, drill_radius_mm: float)
     r = max(float(drill_radius_mm), 0.0)
     marker = max(0.008 * diag, r)
     ring = max(1.25 * r, 1.05 * marker)
-    height = 0.025 * diag
+    height = 0.03 * diag
     return SceneScale(
         diagonal_mm=diag,
         marker_radius_mm=marker,
@@ -608,7 +610,11 @@ class PlannerScene:
     # --- the planned path --------------------------------------------------------------------
 
     def show_point(self, which: str, position_mm: np.ndarray | None, *, radius_mm: float) -> None:
-        """The entry or target sphere (``which`` is "entry" or "target"); None removes it."""
+        """The entry or target sphere (``which`` is "entry" or "target"); None removes it.
+
+        Half transparent: at the drill's radius or more (``SceneScale.marker_radius_mm``) an
+        opaque sphere would hide the path's end and the B1/B4 rings there.
+        """
         name = f"{self.ROOT}/{which}"
         self._drop(name)
         if position_mm is None:
@@ -620,6 +626,7 @@ class PlannerScene:
                 name,
                 radius=radius_mm,
                 color=colour,
+                opacity=MARKER_OPACITY,
                 position=_v(position_mm),
                 cast_shadow=False,
                 receive_shadow=False,

@@ -24,6 +24,7 @@ from app.viewer.scene import (
     STOP_COLOUR,
     SWITCH_COLOUR,
     UNSIMULATED_COLOUR,
+    Marker,
     PathPiece,
     PlannerScene,
     camera_view,
@@ -244,7 +245,13 @@ def test_markers_and_labels_scale_with_the_scene():
         assert s.label_gap_mm > s.ring_radius_mm
 
 
-def _drawn(scene: PlannerScene, path: ScrewPath, d_mm: float, boundaries, switches):
+def _drawn(
+    scene: PlannerScene,
+    path: ScrewPath,
+    d_mm: float,
+    boundaries: list[Marker],
+    switches: list[Marker],
+) -> dict[str, Any]:
     side = np.array([1.0, 0.0, 0.0])
     scene.show_markers(path, diameter_mm=d_mm, boundaries=boundaries, switches=switches, side=side)
     return {n.rsplit("/", 1)[1]: h for n, h in scene.nodes.items()}
@@ -445,6 +452,7 @@ def test_clicks_pick_entry_then_target_on_the_near_surfaces(planner, scan):
     lo, hi = (np.asarray(b) for b in scan["bounds_mm"])
     want_r = max(0.008 * float(np.linalg.norm(hi - lo)), 1.5)  # the 3 mm drill's radius
     assert planner.scene.nodes["/planner/entry"].radius == pytest.approx(want_r)
+    assert planner.scene.nodes["/planner/entry"].opacity == pytest.approx(0.5)  # path shows
     assert planner.scene.background is not None  # the dark background is set on the session
     np.testing.assert_allclose(planner.scene.nodes["/planner/target"].position, target)
     np.testing.assert_allclose(planner.g_entry.value, entry, atol=1e-4)
