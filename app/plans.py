@@ -10,6 +10,7 @@ step (drilling-model.md section 11), so an old plan simulates the same forces as
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections import OrderedDict
@@ -29,7 +30,6 @@ from services import sweep as services_sweep
 from services.errors import DomainError
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
-from services.prediction import with_predictions
 
 PARAMS_VERSION = schemas.STORED_PARAMS_VERSION
 """Format of ``PlanRow.params``: 2 = material in K_area; absent = 1, per-point K."""
@@ -210,10 +210,17 @@ def run_simulation(
     Step and window left null are chosen by the core from the voxel ``spacing_mm`` (x, y, z)
     along the path; without it, from the cloud's point volume (an isotropic voxel).
     """
+    options = simulation_options(p, spacing_mm=spacing_mm)
+    result, predicted = services_sweep.evaluate_path(index, path_of(p), options)
+    return dataclasses.replace(result, predicted_switch_mm=predicted)
+
+
+def simulation_options(
+    p: schemas.PlanParams, *, spacing_mm: tuple[float, float, float] | None = None
+) -> services_sweep.SimulationOptions:
+    """The plan's simulation and recognizer options in the core's terms (one path or a sweep)."""
     s, m = p.simulation, p.material
-    result = force.simulate(
-        index,
-        path_of(p),
+    return services_sweep.SimulationOptions(
         drill=drill_of(p),
         material=force.Material(K_p1=m.K_p1, K_s=m.K_s, K_p2=m.K_p2, E_p1=m.E_p1, E_p2=m.E_p2),
         step_mm=s.step_mm,
@@ -225,8 +232,8 @@ def run_simulation(
         x_start_mm=s.x_start_mm,
         overrun_mm=s.overrun_mm,
         spacing_mm=spacing_mm,
+        recognizer=recognizer_settings_of(p),
     )
-    return with_predictions(result, settings=recognizer_settings_of(p))
 
 
 def material_in(material: force.Material) -> schemas.MaterialIn:
@@ -468,21 +475,7 @@ class Plans:
         self, plan: Plan, body: schemas.SweepIn, runner: SweepRunner
     ) -> services_sweep.SweepResult:
         """Candidate paths around the plan, each simulated as the plan is (issue 18.4); blocks."""
-        p, s, m = plan.params, plan.params.simulation, plan.params.material
-        options = services_sweep.SimulationOptions(
-            drill=drill_of(p),
-            material=force.Material(K_p1=m.K_p1, K_s=m.K_s, K_p2=m.K_p2, E_p1=m.E_p1, E_p2=m.E_p2),
-            step_mm=s.step_mm,
-            w_seg_mm=s.w_seg_mm,
-            a=s.a,
-            layer_rule=s.layer_rule,
-            k1=p.recognition.k1,
-            k2=p.recognition.k2,
-            x_start_mm=s.x_start_mm,
-            overrun_mm=s.overrun_mm,
-            spacing_mm=self.sims.spacing_mm(plan.scan_id),
-            recognizer=recognizer_settings_of(p),
-        )
+        options = simulation_options(plan.params, spacing_mm=self.sims.spacing_mm(plan.scan_id))
         return runner.run(
             self.store.scans_dir / plan.scan_id / "sweep-index",
             self.store.index(plan.scan_id),
