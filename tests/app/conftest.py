@@ -4,6 +4,8 @@
 
 from __future__ import annotations
 
+import socket
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -21,6 +23,28 @@ if TYPE_CHECKING:
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def free_socket() -> socket.socket:
+    """A TCP socket bound to a free 127.0.0.1 port (for a server started by the test)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def wait_until(
+    cond: Callable[[], Any], timeout_s: float = 30.0, what: str = "condition", poll_s: float = 0.02
+) -> Any:
+    """``cond()``'s first true value, polled every ``poll_s``; AssertionError naming ``what``
+    after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(poll_s)
+    raise AssertionError(f"{what}: not met within {timeout_s} s")
 
 
 def make_settings(data_dir: Path, **kw: Any) -> Settings:

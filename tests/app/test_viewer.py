@@ -43,7 +43,7 @@ from app.viewer.scene import (
 from services.force import LAYER_AIR, LAYER_CANCELLOUS, LAYER_CORTICAL1, LAYER_CORTICAL2
 from services.geometry import ScrewPath
 from services.path import CloudIndex
-from tests.app.conftest import AUTH, TOKEN
+from tests.app.conftest import AUTH, TOKEN, wait_until
 from tests.conftest import shared_data
 
 Z = np.array([0.0, 0.0, 1.0])
@@ -352,16 +352,6 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _wait(cond: Callable[[], Any], timeout_s: float = 20.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError("condition not met in time")
-
-
 @pytest.fixture(scope="module")
 def app_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     settings = Settings(
@@ -403,7 +393,7 @@ def scan(app_client: TestClient, session: Session) -> dict[str, Any]:
 def planner(session: Session, scan: dict[str, Any]) -> Session:
     """The session on the phantom, nothing picked, nothing cut away."""
     pl = session
-    _wait(lambda: scan["id"] in pl._scan_labels.values())  # the poller lists new scans
+    wait_until(lambda: scan["id"] in pl._scan_labels.values(), 20.0)  # the poller lists new scans
     if pl.scan_id != scan["id"]:
         pl.select_scan(scan["id"])
     pl.set_cut(None)
@@ -619,7 +609,7 @@ def test_demo_run_moves_the_tip_along_the_path(planner, scan):
             depths.append(float(np.linalg.norm(p)))
         return bool(lr.rec.stopped) and planner._live_key is not None and planner._live_key[2]
 
-    _wait(stopped, timeout_s=30)
+    wait_until(stopped, timeout_s=30)
     time.sleep(0.2)
     tip = planner.scene.nodes["/planner/tip"]
     sp = ScrewPath(tuple(path["entry_mm"]), tuple(path["target_mm"]))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import httpx
@@ -30,26 +30,9 @@ from app.serving import uvicorn_options
 from app.viewer import ViewerHandle
 from app.viewer.planner import CUT_AXES, NEW_PLAN, Session
 from app.viewer.proxy import COOKIE, SESSION_S, cookie_valid, session_cookie
-from tests.app.conftest import AUTH, TOKEN
+from tests.app.conftest import AUTH, TOKEN, free_socket, wait_until
 
 PROTOCOL = f"viser-v{viser.__version__}"
-
-
-def _free_socket() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    s.bind(("127.0.0.1", 0))
-    return s
-
-
-def _wait(cond: Callable[[], Any], timeout_s: float = 30.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError(f"{what}: not met within {timeout_s} s")
 
 
 class FakeBrowser:
@@ -99,7 +82,7 @@ class FakeBrowser:
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
     """The app (viser on) on a real uvicorn; a small phantom and one plan through it."""
-    api_sock, viser_sock = _free_socket(), _free_socket()
+    api_sock, viser_sock = free_socket(), free_socket()
     viser_port = viser_sock.getsockname()[1]
     viser_sock.close()
     settings = Settings(
@@ -117,7 +100,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]
     srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, kwargs={"sockets": [api_sock]}, daemon=True)
     thread.start()
-    _wait(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
+    wait_until(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
     if not srv.started:
         pytest.fail("uvicorn did not start")
     yield f"http://127.0.0.1:{settings.port}", app
@@ -179,7 +162,9 @@ def _browser(
     """A browser through the proxy at ``path``, and the session the viewer opened for it."""
     before = set(viewer.planner.sessions)
     b = FakeBrowser(_ws_url(base, path), cookie=cookie, origin=base)
-    new = _wait(lambda: set(viewer.planner.sessions) - before, what="a session for the browser")
+    new = wait_until(
+        lambda: set(viewer.planner.sessions) - before, what="a session for the browser"
+    )
     (client_id,) = new
     return b, viewer.planner.session(client_id)
 
@@ -330,7 +315,7 @@ def test_a_client_around_the_proxy_gets_no_session(
     refused_before = set(viewer.planner.refused)
     b = FakeBrowser(f"ws://127.0.0.1:{viewer.server.get_port()}/")
     try:
-        new = _wait(lambda: viewer.planner.refused - refused_before, what="the client refused")
+        new = wait_until(lambda: viewer.planner.refused - refused_before, what="the client refused")
         (client_id,) = new
         path = viewer.planner.client_path(viewer.server.get_clients()[client_id])
         assert path == "/"  # viser's connection is read: a viser upgrade that hides it fails here
@@ -340,7 +325,7 @@ def test_a_client_around_the_proxy_gets_no_session(
         assert b.n_bytes < 50_000  # a notice, not a cloud of 20 000 points (240 kB of float32)
     finally:
         b.close()
-    _wait(lambda: client_id not in viewer.planner.refused, what="the refused client forgotten")
+    wait_until(lambda: client_id not in viewer.planner.refused, what="the refused client forgotten")
 
 
 # --- one session per browser -----------------------------------------------------------------
@@ -392,8 +377,8 @@ def test_each_browser_has_its_own_session(
     finally:
         b1.close()
         b2.close()
-    _wait(lambda: s1 not in viewer.planner.sessions.values(), what="session 1 closed")
-    _wait(lambda: s2 not in viewer.planner.sessions.values(), what="session 2 closed")
+    wait_until(lambda: s1 not in viewer.planner.sessions.values(), what="session 1 closed")
+    wait_until(lambda: s2 not in viewer.planner.sessions.values(), what="session 2 closed")
 
 
 def test_the_plan_in_the_address_is_opened(
@@ -455,7 +440,7 @@ def test_a_live_run_moves_the_tip_in_every_session_watching_its_plan(
             key = s._live_key
             return key is not None and key[0] == run_id and bool(key[2])
 
-        _wait(lambda: stopped_in(s1) and stopped_in(s2), what="both sessions show the stop")
+        wait_until(lambda: stopped_in(s1) and stopped_in(s2), what="both sessions show the stop")
         for s in (s1, s2):
             assert "STOP" in s.scene.nodes["/planner/tip/label"].text
             assert run_id[:8] in s.g_live.content

@@ -15,43 +15,19 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tests.conftest import TEST_DATA
+from tests.e2e.slice_view import geometry, pixel_of, screen_xy, wait_drawn
 
 ORTHO_AXIS = {"axial": 2, "coronal": 1, "sagittal": 0}
 FIDUCIAL_RGB = (0x22, 0xD3, 0xEE)  # slices.js COLOUR.fiducial
 FLAGGED_RGB = (0xFF, 0x00, 0xFF)  # slices.js COLOUR.flagged
 
 
-def _geometry(page: Any, kind: str) -> dict[str, Any]:
-    return json.loads(page.get_attribute(f"#slice-{kind}", "data-geometry"))
-
-
-def _wait_drawn(page: Any, kind: str, after: int = 0) -> None:
-    page.wait_for_function(
-        f"Number(document.getElementById('slice-{kind}')?.dataset.seq || 0) > {after}"
-    )
-
-
-def _pixel_of(page: Any, kind: str, p_mm: np.ndarray) -> tuple[float, float]:
-    g = _geometry(page, kind)
-    d = np.asarray(p_mm) - np.asarray(g["origin_mm"])
-    s2 = g["pixel_mm"] ** 2
-    return float(d @ np.asarray(g["u_mm"]) / s2), float(d @ np.asarray(g["v_mm"]) / s2)
-
-
 def _click_at(page: Any, kind: str, p_mm: np.ndarray) -> None:
-    col, row = _pixel_of(page, kind, p_mm)
-    g = _geometry(page, kind)
-    canvas = page.locator(f"#slice-{kind}")
-    canvas.scroll_into_view_if_needed()
-    box = canvas.bounding_box()
-    page.mouse.click(
-        box["x"] + (col + 0.5) * box["width"] / g["width_px"],
-        box["y"] + (row + 0.5) * box["height"] / g["height_px"],
-    )
+    page.mouse.click(*screen_xy(page, kind, p_mm))
 
 
 def _rgb_at(page: Any, kind: str, p_mm: np.ndarray) -> tuple[int, int, int]:
-    col, row = _pixel_of(page, kind, p_mm)
+    col, row = pixel_of(page, kind, p_mm)
     rgba = page.evaluate(
         "([id, c, r]) => Array.from(document.getElementById(id).getContext('2d')"
         ".getImageData(c, r, 1, 1).data)",
@@ -115,9 +91,9 @@ def test_fiducials_picked_on_the_slices_register_and_the_outlier_is_highlighted(
 
     page.goto(f"/#/plans/{plan_id}/slices")
     for kind in ORTHO_AXIS:
-        _wait_drawn(page, kind)
+        wait_drawn(page, kind)
     # the planes start at the plan's entry: axial z, coronal y, sagittal x
-    planes = {k: _geometry(page, k)["position_mm"] for k in ORTHO_AXIS}
+    planes = {k: geometry(page, k)["position_mm"] for k in ORTHO_AXIS}
     assert planes["coronal"] == pytest.approx(entry[1])
     assert planes["sagittal"] == pytest.approx(entry[0])
 
@@ -146,7 +122,7 @@ def test_fiducials_picked_on_the_slices_register_and_the_outlier_is_highlighted(
         )
     picked, flagged = _fiducials(page)
     assert flagged == []
-    pixel_mm = _geometry(page, "axial")["pixel_mm"]
+    pixel_mm = geometry(page, "axial")["pixel_mm"]
     # each pick is the clicked image-frame point (within a screen pixel), on its plane exactly
     for (kind, p), q in zip(wanted, picked, strict=True):
         assert np.max(np.abs(q - p)) <= 1.5 * pixel_mm, (kind, p, q)
@@ -157,7 +133,7 @@ def test_fiducials_picked_on_the_slices_register_and_the_outlier_is_highlighted(
     )
     # numbered markers, drawn on their own slice in the fiducial colour
     for kind, _ in wanted:
-        _wait_drawn(page, kind)
+        wait_drawn(page, kind)
     for (kind, _), q in zip(wanted, picked, strict=True):
         assert _rgb_at(page, kind, q) == FIDUCIAL_RGB, kind
     page.screenshot(path=artifacts / "fiducials-picked.png", full_page=True)
@@ -217,7 +193,7 @@ def test_fiducials_picked_on_the_slices_register_and_the_outlier_is_highlighted(
     page.click("#reg-picked-back")
     page.wait_for_selector("#slices-fiducial-list li.outlier")
     for kind in ORTHO_AXIS:
-        _wait_drawn(page, kind)
+        wait_drawn(page, kind)
     again, flagged = _fiducials(page)
     np.testing.assert_allclose(again, picked, atol=1e-12)
     assert flagged == [moved]

@@ -15,37 +15,13 @@ import numpy as np
 import pytest
 
 from tests.conftest import shared_data
+from tests.e2e.slice_view import geometry, screen_xy, wait_drawn
 
 PLOT_READY = "document.querySelector('#slices-force .main-svg')"
 
 
-def _geometry(page: Any, kind: str) -> dict[str, Any]:
-    return json.loads(page.get_attribute(f"#slice-{kind}", "data-geometry"))
-
-
 def _seq(page: Any, kind: str) -> int:
     return int(page.get_attribute(f"#slice-{kind}", "data-seq") or 0)
-
-
-def _wait_drawn(page: Any, kind: str, after: int = 0) -> None:
-    page.wait_for_function(
-        f"Number(document.getElementById('slice-{kind}')?.dataset.seq || 0) > {after}"
-    )
-
-
-def _screen_xy(page: Any, kind: str, p_mm: list[float]) -> tuple[float, float]:
-    """Where on the screen the image-frame point lies in the panel's slice (float pixels)."""
-    g = _geometry(page, kind)
-    d = np.asarray(p_mm) - np.asarray(g["origin_mm"])
-    s2 = g["pixel_mm"] ** 2
-    col, row = d @ np.asarray(g["u_mm"]) / s2, d @ np.asarray(g["v_mm"]) / s2
-    canvas = page.locator(f"#slice-{kind}")
-    canvas.scroll_into_view_if_needed()
-    box = canvas.bounding_box()
-    return (
-        box["x"] + (col + 0.5) * box["width"] / g["width_px"],
-        box["y"] + (row + 0.5) * box["height"] / g["height_px"],
-    )
 
 
 def _scroll_to(page: Any, kind: str, value_mm: float, step_mm: float) -> None:
@@ -76,13 +52,13 @@ def _pixels(page: Any, kind: str) -> np.ndarray:
 def _pick_and_simulate(
     page: Any, api: httpx.Client, kind: str, entry: list[float], target: list[float]
 ) -> tuple[dict[str, Any], float]:
-    x, y = _screen_xy(page, kind, entry)
+    x, y = screen_xy(page, kind, entry)
     seq = _seq(page, kind)
     page.mouse.click(x, y)
-    _wait_drawn(page, kind, seq)
-    x, y = _screen_xy(page, kind, target)
+    wait_drawn(page, kind, seq)
+    x, y = screen_xy(page, kind, target)
     page.mouse.click(x, y)
-    _wait_drawn(page, "inline")
+    wait_drawn(page, "inline")
     page.click("#slices-simulate")
     page.wait_for_selector("#slices-msg[data-plan-id]", timeout=60_000)
     page.wait_for_function(PLOT_READY, timeout=30_000)
@@ -101,9 +77,9 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     entry, target = truth["entry_mm"], truth["target_mm"]
     page.goto(f"/#/scans/{phantom['id']}/slices")
     for kind in ("axial", "coronal", "sagittal"):
-        _wait_drawn(page, kind)
+        wait_drawn(page, kind)
     # the default coronal plane is the volume's middle y, where the phantom's default path runs
-    assert _geometry(page, "coronal")["position_mm"] == pytest.approx(entry[1], abs=1e-9)
+    assert geometry(page, "coronal")["position_mm"] == pytest.approx(entry[1], abs=1e-9)
     plan, ms = _pick_and_simulate(page, api, "coronal", entry, target)
     half_voxel = spacing / 2
     assert np.all(np.abs(np.asarray(plan["entry_mm"]) - entry) <= half_voxel), plan["entry_mm"]
@@ -111,7 +87,7 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     # the picks moved the axial plane to the last picked point (kept inside the volume: the
     # phantom's default target lies half a voxel past its last slice)
     z = min(max(plan["target_mm"][2], info["bounds_mm"][0][2]), info["bounds_mm"][1][2])
-    assert _geometry(page, "axial")["position_mm"] == pytest.approx(z)
+    assert geometry(page, "axial")["position_mm"] == pytest.approx(z)
     assert "B1, B2, B3, B4" in page.inner_text("#slices-msg.ok")
     print(f"phantom: click to drawn simulation {ms:.0f} ms")
     page.screenshot(path=artifacts / "slices-phantom.png", full_page=True)
@@ -121,20 +97,20 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     d = np.asarray(plan["target_mm"]) - plan["entry_mm"]
     depth = 4.0
     page.mouse.move(
-        *_screen_xy(page, "inline", list(plan["entry_mm"] + depth * d / np.linalg.norm(d)))
+        *screen_xy(page, "inline", list(plan["entry_mm"] + depth * d / np.linalg.norm(d)))
     )
     page.wait_for_function("document.getElementById('slices-force').layout.shapes.length > 0")
     hover_x = page.evaluate(
         "(() => { const s = document.getElementById('slices-force').layout.shapes;"
         " return s[s.length - 1].x0; })()"
     )
-    assert hover_x == pytest.approx(depth, abs=_geometry(page, "inline")["pixel_mm"])
+    assert hover_x == pytest.approx(depth, abs=geometry(page, "inline")["pixel_mm"])
     assert "depth 4.0" in page.inner_text("#slices-cursor")
 
     # drag the target marker 1 mm along +x and 1 mm up (-z) on the coronal slice
     moved = [target[0] + 1.0, target[1], target[2] - 1.0]
-    x0, y0 = _screen_xy(page, "coronal", plan["target_mm"])
-    x1, y1 = _screen_xy(page, "coronal", moved)
+    x0, y0 = screen_xy(page, "coronal", plan["target_mm"])
+    x1, y1 = screen_xy(page, "coronal", moved)
     page.mouse.move(x0, y0)
     page.mouse.down()
     page.mouse.move(x1, y1, steps=5)
@@ -154,7 +130,7 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     before = _pixels(page, "axial")
     seq = _seq(page, "axial")
     page.click("#slices-preset-full")
-    _wait_drawn(page, "axial", seq)
+    wait_drawn(page, "axial", seq)
     full = _pixels(page, "axial")
     assert np.abs(full.astype(int) - before.astype(int)).mean() > 2
     box = page.locator("#slice-sagittal").bounding_box()
@@ -167,7 +143,7 @@ def test_pick_on_the_phantom_slices_simulate_and_store_the_picked_path(
     page.wait_for_function(
         "!document.getElementById('slices-preset-full').matches('[aria-pressed=true]')"
     )
-    _wait_drawn(page, "axial", seq)
+    wait_drawn(page, "axial", seq)
     page.wait_for_timeout(300)  # the last of the drag's requests
     dragged = _pixels(page, "axial")
     assert np.abs(dragged.astype(int) - full.astype(int)).mean() > 2
@@ -203,13 +179,13 @@ def test_pick_a_tibia_path_on_the_clinical_ct_axial_slice(
     # medio-lateral across the left tibia's shaft (as tests/services/test_real_scans.py)
     entry, target = [-150.0, 75.0, -1381.9], [-100.0, 75.0, -1381.9]
     page.goto(f"/#/scans/{scan['id']}/slices")
-    _wait_drawn(page, "axial")
+    wait_drawn(page, "axial")
     _scroll_to(page, "axial", entry[2], spacing[2])
     plan, ms = _pick_and_simulate(page, api, "axial", entry, target)
     half_voxel = spacing / 2
     assert np.all(np.abs(np.asarray(plan["entry_mm"]) - entry) <= half_voxel), plan["entry_mm"]
     assert np.all(np.abs(np.asarray(plan["target_mm"]) - target) <= half_voxel), plan["target_mm"]
-    letters = _geometry(page, "axial")["letters"]
+    letters = geometry(page, "axial")["letters"]
     assert set(letters.values()) <= {"R", "L", "A", "P", "S", "I", "+x", "-x", "+y", "-y"}
     message = page.inner_text("#slices-msg")
     print(f"clinical CT: click to drawn simulation {ms:.0f} ms; {message}")

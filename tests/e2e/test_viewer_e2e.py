@@ -8,10 +8,9 @@ SwiftShader), so they do not clash with the frontend tests' session fixtures.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,7 @@ import uvicorn
 
 from app.config import Settings
 from app.main import create_app
-from tests.app.conftest import AUTH, TOKEN
+from tests.app.conftest import AUTH, TOKEN, free_socket, wait_until
 from tests.e2e.conftest import CHROMIUM_ARGS as PAGE_CHROMIUM_ARGS
 
 sync_api = pytest.importorskip("playwright.sync_api")
@@ -34,28 +33,11 @@ VIEWPORT = {"width": 1000, "height": 700}
 pytestmark = pytest.mark.slow
 
 
-def _free_socket() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    s.bind(("127.0.0.1", 0))
-    return s
-
-
-def _wait(cond: Callable[[], Any], timeout_s: float = 30.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"{what}: not met within {timeout_s} s")
-
-
 @pytest.fixture(scope="module")
 def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
     """The app (demo phantom and plan seeded) on a real uvicorn, viser on its own free port."""
-    api_sock = _free_socket()
-    viser_sock = _free_socket()
+    api_sock = free_socket()
+    viser_sock = free_socket()
     viser_port = viser_sock.getsockname()[1]
     viser_sock.close()  # viser binds it itself
     settings = Settings(
@@ -72,7 +54,7 @@ def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str,
     )
     thread = threading.Thread(target=srv.run, kwargs={"sockets": [api_sock]}, daemon=True)
     thread.start()
-    _wait(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
+    wait_until(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
     if not srv.started:
         pytest.fail("uvicorn did not start")
     yield f"http://127.0.0.1:{settings.port}", app
@@ -100,7 +82,7 @@ def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_
         assert page.url == f"{base}/viewer/"  # the token left the address
         canvas = page.locator("canvas").first
         canvas.wait_for()
-        _wait(lambda: viewer.planner.sessions, what="the browser connects to viser")
+        wait_until(lambda: viewer.planner.sessions, what="the browser connects to viser")
         (planner,) = viewer.planner.sessions.values()
         page.get_by_text("Click the bone").first.wait_for()
         box = canvas.bounding_box()
@@ -110,13 +92,13 @@ def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_
 
         # the camera was aimed at the cloud on connect: its centre pixel is bone
         page.mouse.click(cx, cy)
-        _wait(lambda: planner.entry is not None, what="the first click sets the entry")
+        wait_until(lambda: planner.entry is not None, what="the first click sets the entry")
         page.get_by_text("Entry picked at").first.wait_for()
 
         client = next(iter(viewer.server.get_clients().values()))
         before = np.array(client.camera.position)
         page.get_by_role("button", name="Flip view").click()
-        _wait(
+        wait_until(
             lambda: np.linalg.norm(np.array(client.camera.position) - before) > 1.0,
             what="the camera moves to the other side",
         )
@@ -130,7 +112,7 @@ def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_
             if np.linalg.norm(now - last) > 1e-3:
                 still_since, last = time.monotonic(), now
         page.mouse.click(cx + 40, cy + 25)
-        _wait(lambda: planner.target is not None, what="the second click sets the target")
+        wait_until(lambda: planner.target is not None, what="the second click sets the target")
         page.get_by_text("Target picked at").first.wait_for()
 
         page.get_by_role("button", name="Simulate").click()
