@@ -19,11 +19,10 @@ import numpy as np
 import pytest
 
 from app.viewer.planner import Session
-from tests.app.conftest import AUTH, TOKEN
+from tests.app.conftest import AUTH, TOKEN, wait_until
 from tests.e2e.test_viewer_e2e import (  # noqa: F401  (fixtures)
     ARTIFACTS,
     VIEWPORT,
-    _wait,
     planner_app,
     swiftshader_browser,
 )
@@ -35,7 +34,7 @@ OFFSETS_PX = [(0, 0), (-30, 10), (30, -10), (-15, -25), (20, 30), (-45, 0), (45,
 
 
 def _new_session(viewer: Any, before: set[int]) -> Session:
-    new = _wait(lambda: set(viewer.planner.sessions) - before, 60, "a viewer session opens")
+    new = wait_until(lambda: set(viewer.planner.sessions) - before, 60, "a viewer session opens")
     (client_id,) = new
     session: Session = viewer.planner.session(client_id)
     return session
@@ -83,7 +82,7 @@ def test_two_browsers_plan_different_paths_on_the_same_scan_at_once(
         page.set_default_timeout(30_000)
         page.goto(f"/#/plans/{demo['id']}")
         page.locator("#open-viewer").wait_for()
-        _wait(  # the page's session call set the viewer's cookie
+        wait_until(  # the page's session call set the viewer's cookie
             lambda: any(c["name"] == "bonedrill_viewer" for c in ctx_a.cookies()),
             what="the viewer cookie",
         )
@@ -114,7 +113,7 @@ def test_two_browsers_plan_different_paths_on_the_same_scan_at_once(
             v.locator("canvas").first.wait_for()
             _close_notices(v)
         va.get_by_role("button", name="Reset picks").click()
-        _wait(lambda: sa.entry is None, what="A's picks are reset")
+        wait_until(lambda: sa.entry is None, what="A's picks are reset")
         assert sa.plan_id is None
         time.sleep(1.0)  # a frame of both scenes
 
