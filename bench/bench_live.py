@@ -16,6 +16,10 @@ needs more than its 25 s.
 - (c) ``--sessions`` concurrent 1 kHz sessions of single-sample messages for ``--duration-s``
   (default 60 s), each on a plan of its own (one connected run per plan): every sample
   counted in the database at the end, errors counted.
+- (e) the reference: a bare uvicorn JSON echo (a websocket endpoint that json-loads each
+  message and json-dumps it back, on the same uvicorn settings as the server), fed the same
+  1 kHz single-sample stream as (b): its server CPU per message is the floor that (b)'s is
+  held against (issue 18.5: live CPU per message <= 2x the echo).
 - (d) a hostile hospital, ``--hostile-runs`` times: a 1 kHz robot (single-sample messages)
   drills its plan to the STOP while, from another process, ``--sims`` concurrent simulate
   requests, ``--watchers`` watchers of the robot's plan, a client pipelining 2000-sample
@@ -25,7 +29,7 @@ needs more than its 25 s.
   STOPs, the storage lag. Goal (issue 14): STOP <= 20 ms, p99 <= 10 ms, no false stall STOP.
 
 Usage: ``.venv/bin/python bench/bench_live.py [--duration-s 60] [--latency-s 20] [--quick]
-[--only d]``.
+[--only d] [--only e]``.
 The machine's other load shares the cores; the table says how many there are.
 """
 
@@ -50,6 +54,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import httpx  # noqa: E402
+from fastapi import FastAPI, WebSocket, WebSocketDisconnect  # noqa: E402
 from websockets.asyncio.client import ClientConnection, connect  # noqa: E402
 
 from services.recognizer import Sample  # noqa: E402
@@ -84,7 +89,7 @@ def _cpu_s(pid: int) -> float:
 class _Cpu:
     """CPU used by the server process and by this client during a ``with`` block."""
 
-    def __init__(self, server: LiveServer) -> None:
+    def __init__(self, server: LiveServer | EchoServer) -> None:
         if server.proc is None:
             raise RuntimeError("the server is not running")
         self.pid = server.proc.pid
@@ -266,6 +271,116 @@ async def sessions(
             for k in range(n)
         )
     )
+
+
+# --- (e) the reference: a bare JSON echo on the same uvicorn ---------------------------------
+
+
+def _echo_app() -> Any:
+    """A FastAPI app whose websocket json-loads each message and json-dumps it back."""
+    app = FastAPI()
+
+    @app.get("/api/health")
+    def health() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.websocket("/echo")
+    async def echo(ws: WebSocket) -> None:
+        await ws.accept()
+        with contextlib.suppress(WebSocketDisconnect):
+            while True:
+                await ws.send_text(json.dumps(json.loads(await ws.receive_text())))
+
+    return app
+
+
+def _serve_echo(fd: int) -> None:
+    """The echo's process: uvicorn with the settings of ``tests.app.uvicorn_server``."""
+    import socket
+
+    import uvicorn
+
+    config = uvicorn.Config(
+        _echo_app(), log_level="warning", lifespan="on", timeout_graceful_shutdown=10
+    )
+    uvicorn.Server(config).run(sockets=[socket.socket(fileno=fd)])
+
+
+class EchoServer:
+    """The echo in a uvicorn subprocess on a free loopback port (a context manager)."""
+
+    def __init__(self) -> None:
+        self.port = 0
+        self.proc: Any = None
+
+    def url(self, path: str) -> str:
+        return f"http://127.0.0.1:{self.port}{path}"
+
+    def ws_url(self, path: str) -> str:
+        return f"ws://127.0.0.1:{self.port}{path}"
+
+    def __enter__(self) -> EchoServer:
+        import socket
+        import subprocess
+
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.listen(64)
+        self.port = sock.getsockname()[1]
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, __file__, "--serve-echo", str(sock.fileno())],
+                pass_fds=(sock.fileno(),),
+            )
+        finally:
+            sock.close()
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(self.url("/api/health"), timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.__exit__()
+                raise RuntimeError("the echo server did not come up")
+            time.sleep(0.05)
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            self.proc.wait(20)
+
+
+async def echo_paced(
+    server: EchoServer, samples: Sequence[Sample], *, rate_hz: float
+) -> dict[str, Any]:
+    """(b)'s client against the echo: single-sample messages at ``rate_hz``, timed."""
+    texts = [batch_text(samples[i : i + 1]) for i in range(len(samples))]
+    ws = await connect(server.ws_url("/echo"), compression=None, max_queue=None)
+    sent_at = [0.0] * len(texts)
+    rtt_ms: list[float] = []
+
+    async def reader() -> None:
+        for k in range(len(texts)):
+            await ws.recv()
+            rtt_ms.append((time.perf_counter() - sent_at[k]) * 1e3)
+
+    task = asyncio.create_task(reader())
+    await asyncio.sleep(0.5)
+    t0 = time.perf_counter()
+    for i, text in enumerate(texts):
+        delay = t0 + i / rate_hz - time.perf_counter()
+        if delay > 0.0005:
+            await asyncio.sleep(delay)
+        sent_at[i] = time.perf_counter()
+        await ws.send(text)
+    send_s = time.perf_counter() - t0
+    await task
+    await ws.close()
+    return {"rtt_ms": rtt_ms, "send_rate_hz": len(texts) / send_s}
 
 
 # --- the run ---------------------------------------------------------------------------------
@@ -512,6 +627,13 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
     return res
 
 
+def _echo_stream(n: int) -> list[Sample]:
+    """``n`` samples shaped like a robot's (the echo does not look at them)."""
+    return [
+        Sample(i * 1e-3, i * 5e-4, (0.1, -0.2, 12.0 + i % 7, 0.01, 0.0, -0.01)) for i in range(n)
+    ]
+
+
 def _run(coro: Any) -> Any:
     """Run the client on uvloop when it is there (it is with uvicorn[standard])."""
     try:
@@ -537,7 +659,9 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--window", type=int, default=256, help="(a) messages in flight")
     ap.add_argument("--quick", action="store_true", help="short runs: (b) 5 s, (c) 10 s")
-    ap.add_argument("--only", choices=["a", "b", "c", "d"], action="append", help="run only these")
+    ap.add_argument(
+        "--only", choices=["a", "b", "c", "d", "e"], action="append", help="run only these"
+    )
     ap.add_argument("--hostile-runs", type=int, default=10, help="(d) robot runs to the STOP")
     ap.add_argument("--sims", type=int, default=40, help="(d) concurrent simulate requests")
     ap.add_argument("--watchers", type=int, default=100, help="(d) watchers of the robot's plan")
@@ -546,12 +670,30 @@ def main() -> None:
     ap.add_argument(
         "--worker-threads", type=int, default=None, help="(d) the server's worker threads"
     )
+    ap.add_argument("--serve-echo", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.serve_echo is not None:  # (e)'s server process
+        _serve_echo(args.serve_echo)
+        return
     if args.quick:
         args.duration_s = min(args.duration_s, 10.0)
         args.latency_s = min(args.latency_s, 5.0)
-    parts = set(args.only or ["a", "b", "c", "d"])
+    parts = set(args.only or ["a", "b", "c", "d", "e"])
     results: list[Result] = []
+    echo_us: float | None = None
+    if "e" in parts:
+        n = int(args.latency_s * args.rate_hz)
+        with EchoServer() as echo, _Cpu(echo) as cpu:
+            r = _run(echo_paced(echo, _echo_stream(n), rate_hz=args.rate_hz))
+        echo_us = cpu.server_s / n * 1e6
+        results.append(
+            Result(
+                f"(e) bare uvicorn JSON echo, {args.rate_hz:.0f} Hz single samples, "
+                f"{args.latency_s:g} s",
+                {"sent Hz": f"{r['send_rate_hz']:.0f}", "rtt p50/p99/max ms": _pcts(r["rtt_ms"])}
+                | cpu.figures(n, n),
+            )
+        )
     if parts & {"a", "b", "c"}:
         with (
             tempfile.TemporaryDirectory(prefix="bench-live-") as tmp,
@@ -606,6 +748,10 @@ def main() -> None:
                     | cpu.figures(n, n),
                 )
                 res.ok = bool(srv) and _q(srv, 0.99) <= 2.0 and not r["errors"]
+                if echo_us is not None:
+                    ratio = cpu.server_s / n * 1e6 / echo_us
+                    res.figures["CPU / the echo's"] = f"{ratio:.2f} (goal <= 2)"
+                    res.ok = res.ok and ratio <= 2.0
                 results.append(res)
             if "c" in parts:
                 with _Cpu(server) as cpu:
