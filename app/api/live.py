@@ -29,9 +29,6 @@ from services.errors import DomainError
 router = APIRouter(tags=["live"])
 log = logging.getLogger("bonedrill.live")
 
-_Pending = tuple[float, dict[str, Any]]
-"""A message's arrival (perf_counter, s) and its answer."""
-
 
 def _close_code(exc: Exception) -> int:
     if isinstance(exc, NotFound):
@@ -72,11 +69,7 @@ async def live(
             await ws.send_text(dumps(msg))
 
     lr.notify = send
-    # Each message is recognized as it is read and its answer queued at once; a sender task
-    # writes them in order, so a client that reads slowly never holds up the reading.
-    answers: asyncio.Queue[_Pending | None] = asyncio.Queue(maxsize=1024)
     timing = bool(getattr(ws.app.state, "live_timing", False))
-    sender = asyncio.create_task(_send_answers(answers, send, lr, timing=timing))
     limit = RateLimit(manager.limits.rate_hz, burst=max(MAX_BATCH, manager.limits.rate_hz / 2))
     try:
         while True:
@@ -84,28 +77,29 @@ async def live(
             if message["type"] == "websocket.disconnect":
                 break
             if lr.evicted is not None:  # another run of the plan took over
-                with contextlib.suppress(Exception):
-                    await asyncio.wait_for(answers.put(None), timeout=5)
-                    await asyncio.wait_for(sender, timeout=5)
                 await ws.close(code=4409, reason=lr.evicted[:120])
                 break
             arrived = time.perf_counter()
             data = message.get("text")
             if data is None:
                 data = message.get("bytes") or b""
-            await answers.put((arrived, await _handle(manager, lr, data, limit)))
+            answer = await _handle(manager, lr, data, limit)
+            if timing:  # arrival of the message to its answer (a benchmark's setting)
+                answer["server_ms"] = (time.perf_counter() - arrived) * 1e3
+            # Answered in the same step as the read (no queue, no task hop): nothing, not
+            # the watchers' fan-out, gets in front. The send awaits only when the client's
+            # socket is full (it stopped reading); then this session alone stops reading.
+            try:
+                await send(answer)
+            except (OSError, RuntimeError):  # gone mid-answer (its next receive says how)
+                break
     except WebSocketDisconnect:
         pass
     except Exception:
         log.exception("live connection of run %s failed", lr.id)
     finally:
-        # Free the run first, so that the client may resume it at once; the answers still
-        # pending are sent (or, the socket being closed, dropped) below.
+        # Free the run first, so that the client may resume it at once.
         manager.release(lr)
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(answers.put(None), timeout=5)
-            await asyncio.wait_for(sender, timeout=5)
-        sender.cancel()
 
 
 async def _refuse(ws: WebSocket, code: int, reason: str) -> None:
@@ -145,23 +139,6 @@ async def _handle(
         return await manager.submit_message(lr, samples)
     except DomainError as exc:
         return lr.error_answer(str(exc))
-
-
-async def _send_answers(
-    answers: asyncio.Queue[_Pending | None], send: Any, lr: LiveRun, *, timing: bool
-) -> None:
-    while True:
-        item = await answers.get()
-        if item is None:
-            return
-        arrived, msg = item
-        # storage goes on alongside: say how far it got when the answer leaves
-        if lr.stored_through > msg.get("stored_through", -1):
-            msg["stored_through"] = lr.stored_through
-        if timing:  # arrival of the message to its answer (a benchmark's setting)
-            msg["server_ms"] = (time.perf_counter() - arrived) * 1e3
-        with contextlib.suppress(Exception):
-            await send(msg)
 
 
 def _watcher(

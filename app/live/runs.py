@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import gc
 import logging
 import sys
@@ -99,6 +100,8 @@ class RateLimit:
 
     def empty(self) -> bool:
         """No sample may pass now (a message may be refused before it is parsed)."""
+        if self._tokens >= 1:  # tokens only grow until taken: no clock needed
+            return False
         self._refill()
         return self._tokens < 1
 
@@ -150,8 +153,6 @@ class LiveRun:
         self.notify: Callable[[dict[str, Any]], Awaitable[None]] | None = None
         """Set by the connection: how a stop outside an answer reaches the client."""
         self.task: asyncio.Task[None] | None = None
-        self.last_commit: asyncio.Future[None] | None = None
-        """The newest job's commit (what a reader of the stored run waits for)."""
 
     @property
     def stopped(self) -> bool:
@@ -273,6 +274,11 @@ def replay(row: RunRow, samples: Sequence[Any], watchdog_stops: Sequence[Any]) -
     for st in stops[k:]:
         rec.check_stall(st.t_s)
     return rec
+
+
+def _stop_stored(run_id: str, exc: BaseException | None) -> None:
+    if exc is not None:  # the run stays stopped; only its record of the stop is missing
+        log.error("run %s: storing its watchdog stop failed: %r", run_id, exc)
 
 
 Refusal = Callable[[PlanRow], str | None]
@@ -571,16 +577,17 @@ class RunManager:
         for i in range(0, n, RECOGNIZE_CHUNK):
             if i:
                 await asyncio.sleep(0)
-            _done, answer = self.submit_samples(lr, samples[i : i + RECOGNIZE_CHUNK], checked=True)
+            _, answer = self.submit_samples(lr, samples[i : i + RECOGNIZE_CHUNK], checked=True)
         answer["n_accepted"] = n
         return answer
 
     def submit_samples(
-        self, lr: LiveRun, samples: list[Sample], *, checked: bool = False
-    ) -> tuple[asyncio.Future[None], dict[str, Any]]:
+        self, lr: LiveRun, samples: list[Sample], *, checked: bool = False, wait: bool = False
+    ) -> tuple[asyncio.Future[None] | None, dict[str, Any]]:
         """Feed a message's samples to the run and queue them for storage.
 
-        Returns the commit's future and the answer to send now (it carries the state, any
+        Returns the commit's future (``wait``: committed at once; else None, the samples go
+        in the next group commit) and the answer to send now (it carries the state, any
         stop, and ``stored_through``). The whole message is checked before the recognizer
         sees any of it, so a refused message changes nothing. There is no ``await`` in here:
         on the event loop this runs whole, so the samples of concurrent messages (and the
@@ -631,15 +638,18 @@ class RunManager:
             {"n_samples": seq, "state": state_before, "stop": lr.stopped, "reason": lr.reason},
             epoch=lr.epoch,
         )
-        done = lr.last_commit = self.writer.submit(job)
-        done.add_done_callback(lambda f: self._committed(lr, first, seq, f))
+        committed = functools.partial(self._committed, lr, first, seq)
+        done: asyncio.Future[None] | None = None
+        if wait:
+            job.on_done = committed
+            done = self.writer.submit(job)
+        else:
+            self.writer.submit_nowait(job, committed)
         return done, lr.answer(ev, len(samples))
 
-    def _committed(self, lr: LiveRun, first: int, end: int, fut: asyncio.Future[None]) -> None:
-        """A job's commit settled: advance ``stored_through``, or stop the run."""
-        if fut.cancelled():
-            return
-        exc = fut.exception()
+    def _committed(self, lr: LiveRun, first: int, end: int, exc: BaseException | None) -> None:
+        """A job's commit settled (``exc`` None: committed): advance ``stored_through``, or
+        stop the run."""
         if exc is None:
             if end - 1 > lr.stored_through:
                 lr.stored_through = end - 1
@@ -662,16 +672,16 @@ class RunManager:
 
     async def flushed(self, run_id: str, *, timeout_s: float = 10.0) -> None:
         """Wait until what the run has recognized so far is committed (or failed)."""
-        lr = self.runs.get(run_id)
-        fut = None if lr is None else lr.last_commit
-        if fut is not None and not fut.done():
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+        if run_id not in self.runs:
+            return
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self.writer.barrier(), timeout_s)
 
     async def ingest(self, lr: LiveRun, samples: list[Sample]) -> dict[str, Any]:
         """Feed a message's samples to the run; the answer, once they are committed."""
-        done, answer = self.submit_samples(lr, samples)
-        await done
+        done, answer = self.submit_samples(lr, samples, wait=True)
+        if done is not None:
+            await done
         answer["stored_through"] = lr.stored_through
         return answer
 
@@ -712,8 +722,7 @@ class RunManager:
         }
         # always tried, even after a failed commit of the run (epoch None)
         job = WriteJob(lr.id, [], [row], {"stop": True, "reason": lr.reason}, epoch=None)
-        done = lr.last_commit = self.writer.submit(job)
-        return done
+        return self.writer.submit(job)
 
     def _tell(self, lr: LiveRun, msg: dict[str, Any]) -> None:
         notify = lr.notify
@@ -794,7 +803,7 @@ class RunManager:
             {"stop": True, "reason": ev.reason},
             epoch=lr.epoch,
         )
-        lr.last_commit = self.writer.submit(job)
+        self.writer.submit_nowait(job, functools.partial(_stop_stored, lr.id))
         msg = lr.answer(ev, 0)
         msg["watchdog"] = True
         self._tell(lr, msg)

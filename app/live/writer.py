@@ -1,8 +1,12 @@
 """The live runs' writer: one thread, group commit, into a sink (SQLite by hand, or Core).
 
-Jobs are queued from the event loop and committed many to a transaction; each job's future
-resolves (on its own loop) once its rows are committed, or carries the failure. Answers to
-the robot never wait for it: the run manager learns what is stored from these futures
+Jobs are queued from the event loop and committed many to a transaction, at most one commit
+every :data:`COMMIT_INTERVAL_S` (a 1 kHz robot's messages go ten to a transaction: a commit
+costs the same for one sample as for ten); a job someone waits for (a stop, a replay, a
+reader's barrier) is committed at once. Each job is settled on its own loop once its rows are
+committed, or with the failure: a future (:meth:`RunWriter.submit`) or a plain callback
+(:meth:`RunWriter.submit_nowait`, the answer path: no future per message). Answers to the
+robot never wait for it: the run manager learns what is stored from these outcomes
 (``stored_through``) and stops a run whose commit failed.
 
 SQLite is written through the writer's own DBAPI connection, with WAL checkpoints on a thread
@@ -17,6 +21,8 @@ import contextlib
 import logging
 import queue
 import threading
+import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from sqlalchemy import Boolean, Float, insert, update
@@ -29,6 +35,13 @@ log = logging.getLogger("bonedrill.live")
 
 MAX_GROUP = 2000
 """Most jobs committed in one transaction."""
+MAX_GROUP_SAMPLES = 20_000
+"""Most sample rows committed in one transaction (the rest go in the next one)."""
+COMMIT_INTERVAL_S = 0.01
+"""Least time from the end of one commit to the start of the next, unless a job is waited
+for. A commit of a few samples costs ~0.1 ms of CPU whatever their number: one a message made
+the writer a third of a 1 kHz session's CPU (issue 18.5). The price: ``stored_through`` lags
+the answers by up to this (10 samples at 1 kHz); what is acknowledged is committed still."""
 
 
 class Sink(Protocol):
@@ -72,7 +85,17 @@ class WriteJob:
     without writing), so the stored samples stay a prefix; None = always tried (a stop).
     """
 
-    __slots__ = ("done", "epoch", "run_id", "run_update", "samples", "transitions")
+    __slots__ = (
+        "done",
+        "epoch",
+        "loop",
+        "on_done",
+        "run_id",
+        "run_update",
+        "samples",
+        "transitions",
+        "urgent",
+    )
 
     def __init__(
         self,
@@ -89,15 +112,27 @@ class WriteJob:
         self.run_update = run_update
         self.epoch = epoch
         self.done: asyncio.Future[None] | None = None
+        self.on_done: Callable[[BaseException | None], None] | None = None
+        """Called on ``loop`` with the outcome (None: committed), instead of a future."""
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.urgent = False
+        """Someone waits for it: commit without waiting out the interval."""
 
 
 class StorageFailed(RuntimeError):
     """A job dropped because an earlier commit of its run failed."""
 
 
-def _settle(outcomes: list[tuple[asyncio.Future[None], BaseException | None]]) -> None:
-    for f, exc in outcomes:
-        if f.done():  # its connection went away
+def _settle(outcomes: list[tuple[WriteJob, BaseException | None]]) -> None:
+    """On the jobs' loop, in commit order: their callbacks run, their futures resolve."""
+    for job, exc in outcomes:
+        if job.on_done is not None:
+            try:
+                job.on_done(exc)
+            except Exception:  # one broken callback never keeps the others from their outcome
+                log.exception("a write job's callback failed")
+        f = job.done
+        if f is None or f.done():  # no future, or its connection went away
             continue
         if exc is None:
             f.set_result(None)
@@ -247,18 +282,29 @@ class _SqliteSink:
 class RunWriter:
     """A single writer thread with group commit (SQLite allows one writer at a time anyway).
 
-    :meth:`submit` is called on the event loop and returns a future of that loop, resolved once
-    the job is committed. The thread commits whatever has queued up in one transaction and
-    settles all of its jobs with a single ``call_soon_threadsafe``, so a message costs the loop
-    a plain future, not a thread-safe future chained to one.
+    :meth:`submit` and :meth:`submit_nowait` are called on the event loop. The thread waits
+    out :data:`COMMIT_INTERVAL_S` after each commit (cut short by a job someone waits for),
+    commits whatever has queued up in one transaction and settles all of its jobs with a
+    single ``call_soon_threadsafe``. Between commits a queued job wakes nobody: a message
+    costs the loop a queue append, not a thread switch.
     """
 
-    def __init__(self, store: Store, *, sink: Sink | None = None) -> None:
+    def __init__(
+        self,
+        store: Store,
+        *,
+        sink: Sink | None = None,
+        commit_interval_s: float = COMMIT_INTERVAL_S,
+    ) -> None:
         engine = store.engine
         if sink is None:
             sink = _SqliteSink(engine) if _SqliteSink.fits(engine) else _CoreSink(engine)
         self.sink: Sink = sink
+        self.commit_interval_s = commit_interval_s
+        self.n_commits = 0
+        """Transactions tried so far (a test's and a benchmark's figure)."""
         self._q: queue.SimpleQueue[WriteJob | None] = queue.SimpleQueue()
+        self._urgent = threading.Event()
         self._failed: dict[str, int] = {}
         """Run id -> the newest epoch of it whose commit failed."""
         self._failed_lock = threading.Lock()
@@ -266,10 +312,27 @@ class RunWriter:
         self._thread.start()
 
     def submit(self, job: WriteJob) -> asyncio.Future[None]:
-        """Queue ``job`` (call from the event loop); the future resolves once it is committed."""
-        job.done = asyncio.get_running_loop().create_future()
+        """Queue ``job`` to be committed at once (call from the event loop); the future
+        resolves once it is committed (with every job queued before it)."""
+        job.loop = asyncio.get_running_loop()
+        job.done = job.loop.create_future()
+        job.urgent = True
         self._q.put(job)
+        self._urgent.set()
         return job.done
+
+    def submit_nowait(
+        self, job: WriteJob, on_done: Callable[[BaseException | None], None] | None = None
+    ) -> None:
+        """Queue ``job`` for the next group commit (call from the event loop); ``on_done(exc)``
+        is called on this loop once it is committed (``exc`` None) or failed."""
+        job.loop = asyncio.get_running_loop()
+        job.on_done = on_done
+        self._q.put(job)
+
+    def barrier(self) -> asyncio.Future[None]:
+        """A future resolved once every job queued so far is committed (or failed)."""
+        return self.submit(WriteJob("", [], [], {}, epoch=None))
 
     def next_epoch(self, run_id: str) -> int:
         """The epoch a resumed run writes in: past any that failed (call on resume)."""
@@ -278,16 +341,24 @@ class RunWriter:
 
     def close(self) -> None:
         self._q.put(None)
+        self._urgent.set()
         self._thread.join(timeout=10)
         self.sink.close()
 
     def _loop(self) -> None:
+        last = 0.0
         while True:
-            job = self._q.get()
+            job = self._q.get()  # idle: the first job after a commit wakes the thread
             if job is None:
                 return
+            if not job.urgent:
+                wait = last + self.commit_interval_s - time.monotonic()
+                if wait > 0:
+                    self._urgent.wait(wait)
+            self._urgent.clear()  # whatever urgent job set it is queued: taken below
             jobs = [job]
-            while len(jobs) < MAX_GROUP:
+            n = len(job.samples)
+            while len(jobs) < MAX_GROUP and n < MAX_GROUP_SAMPLES:
                 try:
                     nxt = self._q.get_nowait()
                 except queue.Empty:
@@ -296,29 +367,30 @@ class RunWriter:
                     self._commit(jobs)
                     return
                 jobs.append(nxt)
+                n += len(nxt.samples)
             self._commit(jobs)
+            last = time.monotonic()
 
     def _commit(self, jobs: list[WriteJob]) -> None:
         with self._failed_lock:
             failed = dict(self._failed)
-        dropped: list[WriteJob] = []
-        todo: list[WriteJob] = []
-        for j in jobs:
-            late = j.epoch is not None and j.epoch <= failed.get(j.run_id, -1)
-            (dropped if late else todo).append(j)
+        late = [j.epoch is not None and j.epoch <= failed.get(j.run_id, -1) for j in jobs]
+        todo = [j for j, d in zip(jobs, late, strict=True) if not d]
         samples = [r for j in todo for r in j.samples]
         transitions = [r for j in todo for r in j.transitions]
         updates: dict[str, dict[str, Any]] = {}
         for j in todo:
-            updates.setdefault(j.run_id, {}).update(j.run_update)
+            if j.run_update:
+                updates.setdefault(j.run_id, {}).update(j.run_update)
         now = utcnow()
         for values in updates.values():
             values["updated_at"] = now
         error: Exception | None = None
-        if todo:
+        if samples or transitions or updates:
+            self.n_commits += 1
             try:
                 self.sink.write(samples, transitions, updates)
-            except Exception as exc:  # the futures carry it to the runs
+            except Exception as exc:  # the outcomes carry it to the runs
                 log.exception("writing %d samples failed", len(samples))
                 error = exc
                 with self._failed_lock:
@@ -326,14 +398,10 @@ class RunWriter:
                         if j.epoch is not None:
                             self._failed[j.run_id] = max(j.epoch, self._failed.get(j.run_id, -1))
         skipped = StorageFailed("an earlier commit of this run failed; resume the run")
-        by_loop: dict[
-            asyncio.AbstractEventLoop, list[tuple[asyncio.Future[None], BaseException | None]]
-        ] = {}
-        outcome: list[tuple[WriteJob, BaseException | None]] = [(j, error) for j in todo]
-        outcome += [(j, skipped) for j in dropped]
-        for j, failure in outcome:
-            if j.done is not None:
-                by_loop.setdefault(j.done.get_loop(), []).append((j.done, failure))
+        by_loop: dict[asyncio.AbstractEventLoop, list[tuple[WriteJob, BaseException | None]]] = {}
+        for j, d in zip(jobs, late, strict=True):  # in queue order: stored_through only grows
+            if j.loop is not None:
+                by_loop.setdefault(j.loop, []).append((j, skipped if d else error))
         for loop, outcomes in by_loop.items():
             with contextlib.suppress(RuntimeError):  # that loop has closed meanwhile
                 loop.call_soon_threadsafe(_settle, outcomes)
