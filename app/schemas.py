@@ -569,6 +569,12 @@ class RunOut(BaseModel):
     updated_at: UtcDatetime
     active: bool
     n_samples: int
+    """Samples recognized (those of a live run that may still wait for storage included)."""
+    stored_through: int
+    """The last sample number stored, every earlier one stored too; -1 for none."""
+    gaps: list[tuple[int, int]] = []
+    """Sample numbers recognized but not stored while storage failed (first, last); a resume
+    continues from ``stored_through + 1``, so the robot sends them again."""
     state: int
     state_name: str
     stop: bool

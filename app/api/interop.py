@@ -265,6 +265,6 @@ async def replay_recording(
         await manager.ingest(lr, samples[i : i + REPLAY_BATCH])
     run_row = await run_in_threadpool(store.run, lr.id)
     out = await run_in_threadpool(
-        runs_api.run_out, store, manager.runs, run_row, samples=False, wrench=False
+        runs_api.run_out, store, manager, run_row, samples=False, wrench=False
     )
     return ReplayOut(run=out, recording=_recording_out(rec))

@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from app import schemas
 from app.db import RunRow
 from app.deps import ManagerDep, StoreDep
-from app.live import Busy
+from app.live import Busy, RunManager
 from app.store import Store
 from services import prediction, recognizer
 from services.force import KeyParameters
@@ -21,9 +21,9 @@ router = APIRouter(tags=["runs"], responses=schemas.ERROR_RESPONSES)
 
 
 def run_out(
-    store: Store, manager_runs: dict, row: RunRow, *, samples: bool, wrench: bool
+    store: Store, manager: RunManager, row: RunRow, *, samples: bool, wrench: bool
 ) -> schemas.RunOut:
-    live = manager_runs.get(row.id)
+    live = manager.runs.get(row.id)
     transitions = store.transitions(row.id)
     switch: dict[str, float | None] = dict.fromkeys(recognizer.SWITCH_NAMES)
     if live is not None:
@@ -40,7 +40,8 @@ def run_out(
         accuracy = prediction.accuracy_report(
             switch, summ.get("predicted_switch_mm") or {}, KeyParameters(**kp)
         )
-    n = live.n_samples if live is not None else row.n_samples
+    gaps = list(live.gaps) if live is not None else manager.unstored.get(row.id, [])
+    n = live.n_samples if live is not None else max([row.n_samples] + [g[1] + 1 for g in gaps])
     state = int(live.rec.state) if live is not None else row.state
     out = schemas.RunOut(
         id=row.id,
@@ -50,6 +51,8 @@ def run_out(
         updated_at=row.updated_at,
         active=live is not None and live.connected,
         n_samples=n,
+        stored_through=live.stored_through if live is not None else row.n_samples - 1,
+        gaps=gaps,
         state=state,
         state_name=DrillState(state).label,
         stop=live.stopped if live is not None else row.stop,
@@ -127,9 +130,7 @@ async def stop_run(run_id: str, manager: ManagerDep, body: StopIn | None = None)
 def plan_runs(plan_id: str, store: StoreDep, manager: ManagerDep) -> list[schemas.RunOut]:
     """The plan's recorded runs (without their samples), oldest first."""
     store.plan(plan_id)
-    return [
-        run_out(store, manager.runs, r, samples=False, wrench=False) for r in store.runs(plan_id)
-    ]
+    return [run_out(store, manager, r, samples=False, wrench=False) for r in store.runs(plan_id)]
 
 
 @router.get("/api/runs/{run_id}")
@@ -143,6 +144,4 @@ async def get_run(
     """One run: samples, states, switch positions, stop events and the accuracy report."""
     await manager.flushed(run_id)  # what was recognized before this request is in the store
     row = await run_in_threadpool(store.run, run_id)
-    return await run_in_threadpool(
-        run_out, store, manager.runs, row, samples=samples, wrench=wrench
-    )
+    return await run_in_threadpool(run_out, store, manager, row, samples=samples, wrench=wrench)

@@ -61,6 +61,9 @@ RECOGNIZE_CHUNK = 250
 STORAGE_FAILED = "storage failed"
 """The start of the reason of a STOP issued because a commit failed."""
 
+STOP_RETRY_S = 1.0
+"""How often a stop whose commit failed (a full disk) is tried again, until it is stored."""
+
 
 class Busy(RuntimeError):
     """A limit of the real-time path was reached (HTTP 429, websocket close 4429)."""
@@ -308,6 +311,12 @@ class RunManager:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._halted: dict[str, str] = {}
         """Stop reasons of runs dropped from memory after a storage failure (for the resume)."""
+        self.unstored: dict[str, list[tuple[int, int]]] = {}
+        """Gaps (first, last sample number recognized but not stored) of those runs."""
+        self._stops_unstored: dict[str, int] = {}
+        """Run id -> stops of it whose commit failed and is being tried again."""
+        self._retries: dict[str, list[tuple[asyncio.TimerHandle, Callable[[], None]]]] = {}
+        """Run id -> its stops waiting to be tried again (the timer, and the retry itself)."""
         self._tasks: list[asyncio.Task[None]] = []
         self._notices: set[asyncio.Task[None]] = set()
         """Stops being told outside an answer (kept referenced until done)."""
@@ -339,6 +348,10 @@ class RunManager:
                 lr.task.cancel()
         for t in self._tasks + list(self._notices):
             t.cancel()
+        for pending in self._retries.values():
+            for handle, _ in pending:
+                handle.cancel()
+        self._retries.clear()
         for t in self._tasks + [lr.task for lr in self.runs.values() if lr.task is not None]:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
@@ -482,6 +495,7 @@ class RunManager:
             rec = replay(row, samples, [t for t in transitions if t.watchdog])
             stop_reasons = [t.reason for t in transitions if t.kind == "stop" and t.reason]
             halted = self._halted.pop(run_id, None)
+            self.unstored.pop(run_id, None)  # the resume sends them again
             lr = LiveRun(
                 row,
                 rec,
@@ -491,9 +505,17 @@ class RunManager:
                 stop_reason=halted or (stop_reasons[0] if stop_reasons else None),
             )
             lr.epoch = self.writer.next_epoch(run_id)
-            if halted is not None and halted not in stop_reasons:
-                # the stop of a failed commit could not be stored then: store it now
+            if (
+                halted is not None
+                and halted not in stop_reasons
+                and not self._stops_unstored.get(run_id)
+            ):
+                # the stop of a failed commit could not be stored then (and is not being
+                # tried again): store it now
                 self._call_on_loop(self._store_stop, lr, halted)
+            elif self._stops_unstored.get(run_id):
+                # a resume says storage works again: the stops waiting go first, now
+                self._call_on_loop(self._retry_stops_now, run_id)
             self.runs[run_id] = lr
         elif lr.plan_id != plan_id:
             raise Conflict(f"run {run_id!r} belongs to plan {lr.plan_id!r}, not {plan_id!r}")
@@ -526,6 +548,7 @@ class RunManager:
             del self.runs[lr.id]
             if lr.reason is not None:
                 self._halted[lr.id] = lr.reason
+            self.unstored[lr.id] = list(lr.gaps)
             if self.plan_current.get(lr.plan_id) == lr.id:
                 del self.plan_current[lr.plan_id]
         self._forget_idle_runs()
@@ -713,7 +736,43 @@ class RunManager:
         # always tried, even after a failed commit of the run (epoch None)
         job = WriteJob(lr.id, [], [row], {"stop": True, "reason": lr.reason}, epoch=None)
         done = lr.last_commit = self.writer.submit(job)
+        done.add_done_callback(lambda f: self._stop_settled(job, f, retried=False))
         return done
+
+    def _stop_settled(self, job: WriteJob, fut: asyncio.Future[None], *, retried: bool) -> None:
+        """A stop's commit settled; a failed one is tried again every STOP_RETRY_S (on the
+        loop): the run's record must say that it was stopped, and why, once storage works."""
+        failed = not fut.cancelled() and fut.exception() is not None
+        n = self._stops_unstored.get(job.run_id, 0) + (int(failed) - int(retried))
+        if n > 0:
+            self._stops_unstored[job.run_id] = n
+        else:
+            self._stops_unstored.pop(job.run_id, None)
+        if not failed:
+            if retried:
+                log.info("run %s: its stop is stored now", job.run_id)
+            return
+        if not retried:
+            log.error(
+                "run %s: storing its stop failed; trying again every %g s", job.run_id, STOP_RETRY_S
+            )
+        pending = self._retries.setdefault(job.run_id, [])
+
+        def again() -> None:
+            pending[:] = [p for p in pending if p[1] is not again]
+            if not pending:
+                self._retries.pop(job.run_id, None)
+            retry = WriteJob(job.run_id, [], job.transitions, job.run_update, epoch=None)
+            done = self.writer.submit(retry)
+            done.add_done_callback(lambda f: self._stop_settled(retry, f, retried=True))
+
+        pending.append((asyncio.get_running_loop().call_later(STOP_RETRY_S, again), again))
+
+    def _retry_stops_now(self, run_id: str) -> None:
+        """Try the run's unstored stops again at once (on the loop)."""
+        for handle, again in list(self._retries.get(run_id, ())):
+            handle.cancel()
+            again()
 
     def _tell(self, lr: LiveRun, msg: dict[str, Any]) -> None:
         notify = lr.notify

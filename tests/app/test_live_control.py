@@ -230,7 +230,9 @@ def test_a_failed_commit_stops_the_run_and_a_resume_continues_from_the_stored_pr
             assert later["stored_through"] == 999
         sink.failing.clear()
         run = c.get(f"/api/runs/{run_id}").json()
-        assert run["n_samples"] == 1000  # exactly the acknowledged ones, no row half written
+        assert run["stored_through"] == 999  # exactly the acknowledged ones, no row half written
+        assert run["n_samples"] == 1200  # recognized, ...
+        assert run["gaps"] == [[1000, 1199]]  # ... of which these are not stored
         assert run["samples"]["t_s"] == [s.t_s for s in samples[:1000]]
         # the robot resumes from stored_through + 1: the highest stored sample number + 1
         with live(c, plan["id"], run_id=run_id) as ws:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -35,10 +36,11 @@ def _import_unset_where_used(package: Path) -> None:
     types (identify: JSON or CSV upload) annotates ``Unset`` without importing it."""
     for module in package.glob("api/*/*.py"):
         text = module.read_text()
-        if "| Unset" in text and "from ...types import UNSET, Response\n" in text:
+        imported = re.search(r"^from \.\.\.types import (.*)$", text, flags=re.MULTILINE)
+        if "| Unset" in text and imported and "Unset" not in imported.group(1).split(", "):
+            # the import's order depends on whether the generator's ruff hook ran
             text = text.replace(
-                "from ...types import UNSET, Response\n",
-                "from ...types import UNSET, Response, Unset\n",
+                imported.group(0), imported.group(0) + "\nfrom ...types import Unset"
             )
             module.write_text(text)
 
