@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -45,6 +46,44 @@ def wait_until(
             return v
         time.sleep(poll_s)
     raise AssertionError(f"{what}: not met within {timeout_s} s")
+
+
+@contextlib.contextmanager
+def app_in_thread(
+    data_dir: Path, *, demo: bool, viewer_max_points: int, **config: Any
+) -> Iterator[tuple[str, Any]]:
+    """The app (viser on its own free port) on a real uvicorn in a thread of this process:
+    ``(base_url, app)``. ``config``: more ``uvicorn.Config`` keywords."""
+    import threading
+
+    import uvicorn
+
+    api_sock, viser_sock = free_socket(), free_socket()
+    viser_port = viser_sock.getsockname()[1]
+    viser_sock.close()  # viser binds it itself
+    settings = Settings(
+        data_dir=data_dir,
+        token=TOKEN,
+        demo=demo,
+        viser_port=viser_port,
+        port=api_sock.getsockname()[1],
+    )
+    app = create_app(settings)
+    app.state.viewer_max_points = viewer_max_points
+    srv = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", log_level="warning", ws="websockets-sansio", **config)
+    )
+    thread = threading.Thread(target=srv.run, kwargs={"sockets": [api_sock]}, daemon=True)
+    thread.start()
+    wait_until(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
+    if not srv.started:
+        pytest.fail("uvicorn did not start")
+    try:
+        yield f"http://127.0.0.1:{settings.port}", app
+    finally:
+        srv.should_exit = True
+        thread.join(timeout=15)
+        api_sock.close()
 
 
 def make_settings(data_dir: Path, **kw: Any) -> Settings:

@@ -18,19 +18,17 @@ import httpx
 import msgspec
 import numpy as np
 import pytest
-import uvicorn
 import viser
 from viser import _messages as viser_messages
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
-from app.config import Settings
-from app.main import VIEWER_CSP, create_app
+from app.main import VIEWER_CSP
 from app.serving import uvicorn_options
 from app.viewer import ViewerHandle
 from app.viewer.planner import CUT_AXES, NEW_PLAN, Session
 from app.viewer.proxy import COOKIE, SESSION_S, cookie_valid, session_cookie
-from tests.app.conftest import AUTH, TOKEN, free_socket, wait_until
+from tests.app.conftest import AUTH, TOKEN, app_in_thread, wait_until
 
 PROTOCOL = f"viser-v{viser.__version__}"
 
@@ -82,31 +80,13 @@ class FakeBrowser:
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
     """The app (viser on) on a real uvicorn; a small phantom and one plan through it."""
-    api_sock, viser_sock = free_socket(), free_socket()
-    viser_port = viser_sock.getsockname()[1]
-    viser_sock.close()
-    settings = Settings(
-        data_dir=tmp_path_factory.mktemp("viewer-proxy"),
-        token=TOKEN,
+    with app_in_thread(  # as `bonedrill serve` runs it
+        tmp_path_factory.mktemp("viewer-proxy"),
         demo=False,
-        viser_port=viser_port,
-        port=api_sock.getsockname()[1],
-    )
-    app = create_app(settings)
-    app.state.viewer_max_points = 20_000
-    config = uvicorn.Config(  # as `bonedrill serve` runs it
-        app, host="127.0.0.1", log_level="warning", ws="websockets-sansio", **uvicorn_options()
-    )
-    srv = uvicorn.Server(config)
-    thread = threading.Thread(target=srv.run, kwargs={"sockets": [api_sock]}, daemon=True)
-    thread.start()
-    wait_until(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
-    if not srv.started:
-        pytest.fail("uvicorn did not start")
-    yield f"http://127.0.0.1:{settings.port}", app
-    srv.should_exit = True
-    thread.join(timeout=15)
-    api_sock.close()
+        viewer_max_points=20_000,
+        **uvicorn_options(),
+    ) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ SwiftShader), so they do not clash with the frontend tests' session fixtures.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,11 +16,8 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 
-from app.config import Settings
-from app.main import create_app
-from tests.app.conftest import AUTH, TOKEN, free_socket, wait_until
+from tests.app.conftest import AUTH, TOKEN, app_in_thread, wait_until
 from tests.e2e.conftest import CHROMIUM_ARGS as PAGE_CHROMIUM_ARGS
 
 sync_api = pytest.importorskip("playwright.sync_api")
@@ -36,31 +32,10 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
     """The app (demo phantom and plan seeded) on a real uvicorn, viser on its own free port."""
-    api_sock = free_socket()
-    viser_sock = free_socket()
-    viser_port = viser_sock.getsockname()[1]
-    viser_sock.close()  # viser binds it itself
-    settings = Settings(
-        data_dir=tmp_path_factory.mktemp("viewer-e2e"),
-        token=TOKEN,
-        demo=True,
-        viser_port=viser_port,
-        port=api_sock.getsockname()[1],
-    )
-    app = create_app(settings)
-    app.state.viewer_max_points = 60_000
-    srv = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", log_level="warning", ws="websockets-sansio")
-    )
-    thread = threading.Thread(target=srv.run, kwargs={"sockets": [api_sock]}, daemon=True)
-    thread.start()
-    wait_until(lambda: srv.started or not thread.is_alive(), 60, "uvicorn start")
-    if not srv.started:
-        pytest.fail("uvicorn did not start")
-    yield f"http://127.0.0.1:{settings.port}", app
-    srv.should_exit = True
-    thread.join(timeout=15)
-    api_sock.close()
+    with app_in_thread(
+        tmp_path_factory.mktemp("viewer-e2e"), demo=True, viewer_max_points=60_000
+    ) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")
