@@ -11,15 +11,16 @@ const errText = (exc) => exc.detail || exc.message || String(exc);
 
 // --- small dialogs -------------------------------------------------------------------------
 
-/** A modal question; resolves true when `okLabel` is pressed. */
-export function confirmAction(text, okLabel, { danger = true } = {}) {
+/**
+ * A small modal dialog of `content` with Cancel and `ok`: resolves with `accept()`'s value when
+ * `ok` is pressed (`undefined` keeps it open), with `cancelled` on Cancel or Escape.
+ */
+function modal({ id, labelledBy, content, ok, cancel, accept, cancelled, focus }) {
   return new Promise((resolve) => {
-    const ok = h("button", { type: "submit", class: danger ? "danger" : "primary", id: "confirm-ok" }, okLabel);
-    const cancel = h("button", { type: "button", id: "confirm-cancel" }, "Cancel");
     const dialog = h(
       "dialog",
-      { id: "confirm-dialog", class: "small-dialog", "aria-labelledby": "confirm-text" },
-      h("form", { method: "dialog" }, h("p", { id: "confirm-text" }, text), h("div", { class: "actions" }, cancel, ok)),
+      { id, class: "small-dialog", "aria-labelledby": labelledBy },
+      h("form", { method: "dialog" }, ...content, h("div", { class: "actions" }, cancel, ok)),
     );
     const done = (v) => {
       dialog.close();
@@ -28,56 +29,54 @@ export function confirmAction(text, okLabel, { danger = true } = {}) {
     };
     ok.addEventListener("click", (ev) => {
       ev.preventDefault();
-      done(true);
+      const v = accept();
+      if (v !== undefined) done(v);
     });
-    cancel.addEventListener("click", () => done(false));
+    cancel.addEventListener("click", () => done(cancelled));
     dialog.addEventListener("cancel", (ev) => {
       ev.preventDefault();
-      done(false);
+      done(cancelled);
     });
     document.body.append(dialog);
     dialog.showModal();
-    cancel.focus();
+    focus();
+  });
+}
+
+/** A modal question; resolves true when `okLabel` is pressed. */
+export function confirmAction(text, okLabel, { danger = true } = {}) {
+  const ok = h("button", { type: "submit", class: danger ? "danger" : "primary", id: "confirm-ok" }, okLabel);
+  const cancel = h("button", { type: "button", id: "confirm-cancel" }, "Cancel");
+  return modal({
+    id: "confirm-dialog",
+    labelledBy: "confirm-text",
+    content: [h("p", { id: "confirm-text" }, text)],
+    ok,
+    cancel,
+    accept: () => true,
+    cancelled: false,
+    focus: () => cancel.focus(),
   });
 }
 
 /** Ask for a new name; resolves with it (trimmed, not empty) or null when cancelled. */
 export function askName(title, current) {
-  return new Promise((resolve) => {
-    const input = h("input", { type: "text", id: "rename-input", maxlength: 255, value: current || "", required: true, size: 40 });
-    const err = h("div", { class: "msg", id: "rename-msg" });
-    const ok = h("button", { type: "submit", class: "primary", id: "rename-ok" }, "Save name");
-    const cancel = h("button", { type: "button", id: "rename-cancel" }, "Cancel");
-    const dialog = h(
-      "dialog",
-      { id: "rename-dialog", class: "small-dialog", "aria-labelledby": "rename-title" },
-      h("form", { method: "dialog" },
-        h("h2", { id: "rename-title" }, title),
-        h("label", { for: "rename-input" }, "Name"), input, err,
-        h("div", { class: "actions" }, cancel, ok)),
-    );
-    const done = (v) => {
-      dialog.close();
-      dialog.remove();
-      resolve(v);
-    };
-    ok.addEventListener("click", (ev) => {
-      ev.preventDefault();
+  const input = h("input", { type: "text", id: "rename-input", maxlength: 255, value: current || "", required: true, size: 40 });
+  const err = h("div", { class: "msg", id: "rename-msg" });
+  return modal({
+    id: "rename-dialog",
+    labelledBy: "rename-title",
+    content: [h("h2", { id: "rename-title" }, title), h("label", { for: "rename-input" }, "Name"), input, err],
+    ok: h("button", { type: "submit", class: "primary", id: "rename-ok" }, "Save name"),
+    cancel: h("button", { type: "button", id: "rename-cancel" }, "Cancel"),
+    accept: () => {
       const v = input.value.trim();
-      if (!v) {
-        say(err, "error", "A name cannot be empty.");
-        return;
-      }
-      done(v);
-    });
-    cancel.addEventListener("click", () => done(null));
-    dialog.addEventListener("cancel", (ev) => {
-      ev.preventDefault();
-      done(null);
-    });
-    document.body.append(dialog);
-    dialog.showModal();
-    input.select();
+      if (v) return v;
+      say(err, "error", "A name cannot be empty.");
+      return undefined;
+    },
+    cancelled: null,
+    focus: () => input.select(),
   });
 }
 
