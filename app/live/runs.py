@@ -62,6 +62,10 @@ RECOGNIZE_CHUNK = 250
 STORAGE_FAILED = "storage failed"
 """The start of the reason of a STOP issued because a commit failed."""
 
+WATCHDOG_IDLE_S = 0.25
+"""The stall watchdog's longest sleep (it wakes at deadlines and when poked, see
+``RunManager._watchdog``; this is a safety net, not a tick)."""
+
 STOP_RETRY_S = 1.0
 """How often a stop whose commit failed (a full disk) is tried again, until it is stored."""
 
@@ -284,6 +288,11 @@ def _stop_stored(run_id: str, exc: BaseException | None) -> None:
         log.error("run %s: storing its watchdog stop failed: %r", run_id, exc)
 
 
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
 Refusal = Callable[[PlanRow], str | None]
 """A check before a run of the plan opens: a sentence (refused, HTTP 409) or None."""
 
@@ -326,6 +335,10 @@ class RunManager:
         self._tasks: list[asyncio.Task[None]] = []
         self._notices: set[asyncio.Task[None]] = set()
         """Stops being told outside an answer (kept referenced until done)."""
+        self._wake: asyncio.Future[None] | None = None
+        """What the watchdog sleeps on (resolved by its timer or a poke)."""
+        self.watchdog_late_s = 0.0
+        """The longest the watchdog's re-check overslept: how late the loop itself was."""
         self._open_lock = threading.Lock()
         """open_run runs in worker threads: two opens on one plan must not both succeed."""
 
@@ -534,6 +547,7 @@ class RunManager:
         lr.evicted = None
         lr.last_arrival = time.monotonic()
         lr.dirty = True
+        self._call_on_loop(self._poke_watchdog)  # a resumed run may be drilling already
         if claim or lr.plan_id not in self.plan_current:
             self.plan_current[lr.plan_id] = lr.id
         return lr
@@ -618,6 +632,7 @@ class RunManager:
         """
         if not checked:
             self.check_order(lr, samples)
+        self.writer.settle_ready(self._loop)  # commits done meanwhile: a fresh stored_through
         last = samples[-1].t_s if samples else lr.last_t
         rows: list[tuple[Any, ...]] = []
         transitions: list[dict[str, Any]] = []
@@ -628,6 +643,7 @@ class RunManager:
         stopped_before = lr.rec.stopped
         first = seq = lr.n_samples
         trace = lr.pending_trace
+        poke = False
         publish = self.events.publish
         for s in samples:
             ev = update_rec(s)
@@ -641,6 +657,7 @@ class RunManager:
                 transitions.append(t)
                 publish(StateChanged(run_id, plan_id, seq, state, ev.state_name, t["depth_mm"]))
                 state_before = state
+                poke = True
             if ev.stop and not stopped_before:
                 transitions.append(_transition(run_id, seq, ev, "stop"))
                 stopped_before = True
@@ -654,6 +671,8 @@ class RunManager:
         lr.last_event = ev
         lr.last_arrival = time.monotonic()
         lr.dirty = True
+        if poke:  # it may have started drilling: a stall deadline the watchdog must know
+            self._poke_watchdog()
         job = WriteJob(
             run_id,
             rows,
@@ -824,29 +843,64 @@ class RunManager:
     # --- background: watchdog and event fan-out ------------------------------------------
 
     async def _watchdog(self) -> None:
-        due = time.monotonic()
-        skipped = False
-        while True:
-            due += self.stall_check_s
-            await asyncio.sleep(max(0.0, due - time.monotonic()))
-            now = time.monotonic()
-            if now - due > self.stall_check_s and not skipped:
-                # The event loop itself was held up: samples may wait unread in the sockets.
-                # Judge one period later, once they have been read (never twice in a row, so
-                # a loop that is always late still gets its stalls stopped).
-                due, skipped = now, True
-                continue
-            skipped = False
-            for lr in list(self.runs.values()):
-                if not lr.connected or lr.stopped or lr.last_t is None or not lr.drilling:
-                    continue
-                self.check_stall(lr)
+        """Stop connected runs whose stream stalled while drilling, and never for the loop.
 
-    def check_stall(self, lr: LiveRun) -> None:
-        """Stop the run when its stream has stalled; tell its client at once, store it."""
+        It sleeps until the earliest stall deadline (a drilling run's last arrival + its
+        stall timeout), or until poked (a run starts drilling, or connects), or
+        WATCHDOG_IDLE_S at most: no periodic tick. Past a deadline it does not judge at
+        once: the event loop may itself have been held up (a collection, a thread holding
+        the GIL), with the robot's samples waiting unread in its socket. It notes the time
+        ``t0``, sleeps ``stall_check_s`` (the loop polls the sockets in between and the
+        connections read what waits; it measures its own oversleep) and only then judges
+        the silence up to ``t0``: everything sent before ``t0`` has been read by then. A
+        loop that was late costs a STOP no more than its lateness; a robot that stopped
+        sending is stopped ``stall_check_s`` after its deadline (plus the loop's lateness).
+        """
+        loop = asyncio.get_running_loop()
+        while True:
+            now = time.monotonic()
+            deadline = self._next_deadline()
+            delay = WATCHDOG_IDLE_S if deadline is None else min(WATCHDOG_IDLE_S, deadline - now)
+            if delay > 0:
+                wake = self._wake = loop.create_future()
+                timer = loop.call_later(delay, _resolve, wake)
+                await wake
+                timer.cancel()
+                self._wake = None
+                continue  # a poke or a deadline: look again
+            t0 = now
+            await asyncio.sleep(self.stall_check_s)
+            late_s = time.monotonic() - t0 - self.stall_check_s
+            if late_s > self.watchdog_late_s:
+                self.watchdog_late_s = late_s
+            for lr in list(self.runs.values()):
+                if lr.connected and lr.drilling and not lr.stopped and lr.last_t is not None:
+                    self.check_stall(lr, at=t0)
+
+    def _next_deadline(self) -> float | None:
+        """The earliest stall deadline (monotonic s) of a connected drilling run, if any."""
+        deadline: float | None = None
+        for lr in self.runs.values():
+            if lr.connected and lr.drilling and not lr.stopped and lr.last_t is not None:
+                d = lr.last_arrival + lr.rec.settings.stall_timeout_s
+                if deadline is None or d < deadline:
+                    deadline = d
+        return deadline
+
+    def _poke_watchdog(self) -> None:
+        """A deadline may have come nearer (a run started drilling or connected): the
+        watchdog looks again (on the loop)."""
+        wake = self._wake
+        if wake is not None and not wake.done():
+            wake.set_result(None)
+
+    def check_stall(self, lr: LiveRun, *, at: float | None = None) -> None:
+        """Stop the run when its stream has stalled by ``at`` (monotonic s; default now):
+        tell its client at once, store it."""
         if lr.last_t is None or lr.stopped:
             return
-        t_now = lr.last_t + (time.monotonic() - lr.last_arrival)
+        self.writer.settle_ready(self._loop)
+        t_now = lr.last_t + ((time.monotonic() if at is None else at) - lr.last_arrival)
         ev = lr.rec.check_stall(t_now)
         if ev is None:
             return
@@ -880,6 +934,7 @@ class RunManager:
 
     def fan_out(self) -> int:
         """Deliver the queued events and one SamplesRecognized per changed run."""
+        self.writer.settle_ready(self._loop)
         snapshots: list[RunEvent] = []
         for lr in list(self.runs.values()):
             if not lr.dirty:

@@ -17,6 +17,7 @@ any :class:`Sink`.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import queue
@@ -283,10 +284,12 @@ class RunWriter:
     """A single writer thread with group commit (SQLite allows one writer at a time anyway).
 
     :meth:`submit` and :meth:`submit_nowait` are called on the event loop. The thread waits
-    out :data:`COMMIT_INTERVAL_S` after each commit (cut short by a job someone waits for),
-    commits whatever has queued up in one transaction and settles all of its jobs with a
-    single ``call_soon_threadsafe``. Between commits a queued job wakes nobody: a message
-    costs the loop a queue append, not a thread switch.
+    out :data:`COMMIT_INTERVAL_S` after each commit (cut short by a job someone waits for)
+    and commits whatever has queued up in one transaction. Between commits a queued job
+    wakes nobody: a message costs the loop a queue append, not a thread switch. The
+    outcomes of a plain commit wait for the loop to take them (:meth:`settle_ready`, which
+    the run manager calls at each message and watch tick); a failure, or a job someone
+    waits for, wakes the loop at once (one ``call_soon_threadsafe`` a commit).
     """
 
     def __init__(
@@ -305,6 +308,11 @@ class RunWriter:
         """Transactions tried so far (a test's and a benchmark's figure)."""
         self._q: queue.SimpleQueue[WriteJob | None] = queue.SimpleQueue()
         self._urgent = threading.Event()
+        self._ready: dict[
+            asyncio.AbstractEventLoop,
+            collections.deque[list[tuple[WriteJob, BaseException | None]]],
+        ] = {}
+        """Per loop: outcomes of commits not yet settled (appended by the thread)."""
         self._failed: dict[str, int] = {}
         """Run id -> the newest epoch of it whose commit failed."""
         self._failed_lock = threading.Lock()
@@ -348,14 +356,18 @@ class RunWriter:
     def _loop(self) -> None:
         last = 0.0
         while True:
-            job = self._q.get()  # idle: the first job after a commit wakes the thread
+            # Streaming: one wake-up a commit (the end of the interval). Idle: blocked on the
+            # queue until the next job, which is then committed at once.
+            wait = last + self.commit_interval_s - time.monotonic()
+            if wait > 0:
+                self._urgent.wait(wait)
+            self._urgent.clear()  # whatever urgent job set it is queued: taken below
+            try:
+                job = self._q.get_nowait()
+            except queue.Empty:
+                job = self._q.get()
             if job is None:
                 return
-            if not job.urgent:
-                wait = last + self.commit_interval_s - time.monotonic()
-                if wait > 0:
-                    self._urgent.wait(wait)
-            self._urgent.clear()  # whatever urgent job set it is queued: taken below
             jobs = [job]
             n = len(job.samples)
             while len(jobs) < MAX_GROUP and n < MAX_GROUP_SAMPLES:
@@ -402,6 +414,21 @@ class RunWriter:
         for j, d in zip(jobs, late, strict=True):  # in queue order: stored_through only grows
             if j.loop is not None:
                 by_loop.setdefault(j.loop, []).append((j, skipped if d else error))
+        wake = error is not None or any(d or j.urgent for j, d in zip(jobs, late, strict=True))
         for loop, outcomes in by_loop.items():
-            with contextlib.suppress(RuntimeError):  # that loop has closed meanwhile
-                loop.call_soon_threadsafe(_settle, outcomes)
+            ready = self._ready.get(loop)
+            if ready is None:
+                ready = self._ready.setdefault(loop, collections.deque())
+            ready.append(outcomes)
+            if wake:  # someone waits, or a run must stop: now
+                with contextlib.suppress(RuntimeError):  # that loop has closed meanwhile
+                    loop.call_soon_threadsafe(self.settle_ready, loop)
+            # else the loop takes them at its next message or watch tick (settle_ready):
+            # waking it for a plain commit would cost a wake-up of the loop per commit
+
+    def settle_ready(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        """Settle the outcomes of the commits done so far, in order (on ``loop``, the
+        running one by default): advance what is stored, resolve futures."""
+        ready = self._ready.get(loop or asyncio.get_running_loop())
+        while ready:
+            _settle(ready.popleft())
