@@ -655,3 +655,57 @@ def test_released_runs_are_forgotten_and_resume_by_replay(client, phantom_scan):
     assert answer["run_id"] == first
     assert answer["n_samples"] == 3
     assert client.get(f"/api/runs/{first}").json()["n_samples"] == 3
+
+
+# --- group commit ------------------------------------------------------------------------------
+
+
+class _RecordingSink:
+    """The writer's sink, noting per transaction the highest sample number committed."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.committed = -1
+        self.n_writes = 0
+
+    def write(self, samples: Any, transitions: Any, updates: Any) -> None:
+        self.inner.write(samples, transitions, updates)
+        self.n_writes += 1
+        if samples:
+            self.committed = max(self.committed, max(r[1] for r in samples))
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def test_messages_are_committed_in_groups_and_stored_through_never_runs_ahead(
+    client, plan, samples
+):
+    """Single-sample messages, pipelined: far fewer transactions than messages; every answer's
+    ``stored_through`` is at most what was committed when it arrived, never goes back, and
+    reaches the last sample once storage caught up; the stored run is exactly the stream."""
+    writer = client.app.state.manager.writer
+    sink = _RecordingSink(writer.sink)
+    writer.sink = sink
+    part = samples[:3000]
+    try:
+        with live(client, plan["id"]) as ws:
+            answers = []
+            for i in range(0, len(part), 250):  # 250 messages in flight, then their answers
+                for s in part[i : i + 250]:
+                    ws.send_text(batch_text([s]))
+                for _ in part[i : i + 250]:
+                    a = receive(ws)
+                    assert a["stored_through"] <= sink.committed, a
+                    answers.append(a)
+        run_id = answers[-1]["run_id"]
+        stored = get_run(client, run_id)
+        final = client.app.state.manager.runs[run_id].stored_through
+    finally:
+        writer.sink = sink.inner
+    through = [a["stored_through"] for a in answers]
+    assert through == sorted(through)
+    assert sink.n_writes < len(part) / 5, f"{sink.n_writes} transactions for {len(part)} messages"
+    assert final == len(part) - 1
+    assert stored["stored_through"] == len(part) - 1
+    assert stored["samples"]["t_s"] == [s.t_s for s in part]
