@@ -433,7 +433,11 @@ def _adversaries(
     flood: list[str],
     stop: Any,
 ) -> None:
-    """The other process: simulations, watchers and a flooding client until ``stop`` is set."""
+    """The other process: simulations, watchers and a flooding client until ``stop`` is set.
+
+    At the lowest priority (nice 19): on a real network these clients are other machines; on
+    a 2-core box their CPU must not starve the server or the robot (which keep theirs)."""
+    os.nice(19)
 
     async def simulations() -> None:
         async with httpx.AsyncClient(headers=AUTH, timeout=120) as http:
@@ -508,11 +512,12 @@ async def hostile_run(
     stop_ms: float | None = None
     lag: list[int] = []
     late_ms = 0.0  # the robot's own lateness (this process starved): a stall it really made
+    gap_ms = 0.0  # the robot's longest pause between two sends: what the watchdog sees
     done = asyncio.Event()
+    k = 0  # answers read
 
     async def reader() -> None:
-        nonlocal stop_ms
-        k = 0
+        nonlocal stop_ms, k
         while k < len(texts):
             a = json.loads(await ws.recv())
             if a.get("watchdog"):
@@ -545,9 +550,13 @@ async def hostile_run(
             break
         sent_at[i] = time.perf_counter()
         late_ms = max(late_ms, (sent_at[i] - due) * 1e3)
+        if i:
+            gap_ms = max(gap_ms, (sent_at[i] - sent_at[i - 1]) * 1e3)
         await ws.send(text)
-    with contextlib.suppress(TimeoutError):
-        await asyncio.wait_for(task, 10)
+    n_sent = min(end, len(texts))
+    give_up = time.perf_counter() + 10
+    while k < n_sent and time.perf_counter() < give_up and not task.done():
+        await asyncio.sleep(0.01)
     task.cancel()
     await ws.close()
     if lock_s > 0:
@@ -559,6 +568,8 @@ async def hostile_run(
         "errors": errors,
         "max_lag": max(lag) if lag else 0,
         "late_ms": late_ms,
+        "gap_ms": gap_ms,
+        "load": os.getloadavg()[0],
     }
 
 
@@ -621,6 +632,8 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
             "errors": str(errors),
             "storage lag max": f"{max(r['max_lag'] for r in runs)} samples",
             "robot's own send late max ms": ", ".join(f"{r['late_ms']:.0f}" for r in runs),
+            "robot's longest send gap ms": ", ".join(f"{r['gap_ms']:.0f}" for r in runs),
+            "load average (1 min) at each run's end": ", ".join(f"{r['load']:.1f}" for r in runs),
         },
     )
     res.ok = len(known) == len(stops) and max(known) <= 20 and _q(rtt, 0.99) <= 10 and stalls == 0
