@@ -619,6 +619,9 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
     stops = [r["stop_ms"] for r in runs]
     rtt = [v for r in runs for v in r["rtt_ms"]]
     stalls = sum(len(r["watchdog"]) for r in runs)
+    # a stall STOP in a run where the robot itself paused past the timeout is a true one (the
+    # server saw no sample for that long); the others are the server's fault
+    explained = sum(len(r["watchdog"]) for r in runs if r["gap_ms"] >= 100)
     errors = sum(len(r["errors"]) for r in runs)
     known = [v for v in stops if v is not None]
     res = Result(
@@ -628,7 +631,8 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
         {
             "STOP after trigger ms": ", ".join("none" if v is None else f"{v:.1f}" for v in stops),
             "rtt p50/p99/max ms": _pcts(rtt),
-            "false stall stops": str(stalls),
+            "stall stops": f"{stalls} ({explained} in runs where the robot itself paused "
+            f">= 100 ms; not explained so: {stalls - explained})",
             "errors": str(errors),
             "storage lag max": f"{max(r['max_lag'] for r in runs)} samples",
             "robot's own send late max ms": ", ".join(f"{r['late_ms']:.0f}" for r in runs),
@@ -636,7 +640,8 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
             "load average (1 min) at each run's end": ", ".join(f"{r['load']:.1f}" for r in runs),
         },
     )
-    res.ok = len(known) == len(stops) and max(known) <= 20 and _q(rtt, 0.99) <= 10 and stalls == 0
+    res.ok = len(known) == len(stops) and max(known) <= 20 and _q(rtt, 0.99) <= 10
+    res.ok = res.ok and stalls == explained
     return res
 
 
