@@ -303,7 +303,8 @@ def _serve_echo(fd: int) -> None:
     config = uvicorn.Config(
         _echo_app(), log_level="warning", lifespan="on", timeout_graceful_shutdown=10
     )
-    uvicorn.Server(config).run(sockets=[socket.socket(fileno=fd)])
+    with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises the SIGINT it handled
+        uvicorn.Server(config).run(sockets=[socket.socket(fileno=fd)])
 
 
 class EchoServer:

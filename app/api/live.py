@@ -93,6 +93,7 @@ async def live(
                 await send(answer)
             except (OSError, RuntimeError):  # gone mid-answer (its next receive says how)
                 break
+            manager.fan_out_due()  # the watchers' tick, once the robot has its answer
     except WebSocketDisconnect:
         pass
     except Exception:

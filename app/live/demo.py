@@ -75,6 +75,7 @@ async def _feed(manager: RunManager, lr: LiveRun, stream: Any, opts: schemas.Dem
             if batch:
                 try:
                     manager.submit_samples(lr, batch)
+                    manager.fan_out_due()
                 except DomainError as exc:
                     log.error("demo run %s: samples refused: %s", lr.id, exc)
                     break

@@ -335,6 +335,8 @@ class RunManager:
         self._tasks: list[asyncio.Task[None]] = []
         self._notices: set[asyncio.Task[None]] = set()
         """Stops being told outside an answer (kept referenced until done)."""
+        self._watch_period = 1.0 / watch_hz
+        self._last_fan_out = 0.0
         self._wake: asyncio.Future[None] | None = None
         """What the watchdog sleeps on (resolved by its timer or a poke)."""
         self.watchdog_late_s = 0.0
@@ -562,6 +564,7 @@ class RunManager:
             self.events.publish(
                 RunEnded(lr.id, lr.plan_id, lr.n_samples, lr.stored_through, lr.stopped, lr.reason)
             )
+            self._fan_out_soon()
         if lr.storage_failed and self.runs.get(lr.id) is lr:
             # What is stored is a prefix of what was recognized: a resume replays it and
             # continues from the highest stored sample number + 1, still stopped.
@@ -746,6 +749,7 @@ class RunManager:
         msg = lr.answer(None, 0)
         msg[origin] = True
         self._tell(lr, msg)
+        self._fan_out_soon()
         return done
 
     def _store_stop(self, lr: LiveRun, reason: str) -> asyncio.Future[None]:
@@ -920,6 +924,7 @@ class RunManager:
         msg = lr.answer(ev, 0)
         msg["watchdog"] = True
         self._tell(lr, msg)
+        self._fan_out_soon()
 
     def hello(self, *, plan_id: str | None = None, run_id: str | None = None) -> dict[str, Any]:
         rid = run_id if run_id is not None else self.plan_current.get(plan_id or "")
@@ -934,6 +939,7 @@ class RunManager:
 
     def fan_out(self) -> int:
         """Deliver the queued events and one SamplesRecognized per changed run."""
+        self._last_fan_out = time.monotonic()
         self.writer.settle_ready(self._loop)
         snapshots: list[RunEvent] = []
         for lr in list(self.runs.values()):
@@ -954,11 +960,32 @@ class RunManager:
             )
         return self.events.deliver(snapshots)
 
-    async def _broadcast(self) -> None:
-        period = 1.0 / self.watch_hz
-        while True:
-            await asyncio.sleep(period)
+    def fan_out_due(self) -> None:
+        """The watchers' tick, if one is due (called after a robot's answer is sent): while
+        samples flow the tick rides on their wake-ups instead of waking the loop itself."""
+        if time.monotonic() - self._last_fan_out >= self._watch_period:
             self.fan_out()
+
+    def _fan_out_soon(self) -> None:
+        """A stop or an end the watchers should see now, after the current step (on the loop)."""
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon(self.fan_out)
+
+    async def _broadcast(self) -> None:
+        """The tick while no samples flow (a stalled, stopped or idle run, a demo between its
+        batches): at the watch rate; while they flow, it only checks every few periods that
+        :meth:`fan_out_due` keeps up (each wake-up of the loop costs CPU, ~10 us a message
+        at 1 kHz for a 30 Hz tick on this machine)."""
+        period = self._watch_period
+        sleep = period
+        while True:
+            await asyncio.sleep(sleep)
+            if time.monotonic() - self._last_fan_out >= period * 0.99:
+                self.fan_out()
+                sleep = period
+            else:
+                sleep = 4 * period
 
     # --- demo drilling (app.live.demo) ---------------------------------------------------
 

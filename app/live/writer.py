@@ -38,11 +38,13 @@ MAX_GROUP = 2000
 """Most jobs committed in one transaction."""
 MAX_GROUP_SAMPLES = 20_000
 """Most sample rows committed in one transaction (the rest go in the next one)."""
-COMMIT_INTERVAL_S = 0.01
+COMMIT_INTERVAL_S = 0.02
 """Least time from the end of one commit to the start of the next, unless a job is waited
-for. A commit of a few samples costs ~0.1 ms of CPU whatever their number: one a message made
-the writer a third of a 1 kHz session's CPU (issue 18.5). The price: ``stored_through`` lags
-the answers by up to this (10 samples at 1 kHz); what is acknowledged is committed still."""
+for. A commit cycle (the thread's wake-up, the transaction) costs ~0.2 ms of CPU here, more
+than its rows (~4 us a sample): one commit a message made the writer a third of a 1 kHz
+session's CPU (issue 18.5). The price: ``stored_through`` lags the answers by up to this (20
+samples at 1 kHz), and a crash loses up to this of samples not yet acknowledged as stored;
+what is acknowledged is committed."""
 
 
 class Sink(Protocol):
