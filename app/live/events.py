@@ -2,8 +2,9 @@
 
 The run manager publishes; the watch websockets, the viewer's live tip and the OpenIGTLink
 publisher subscribe. Publishing is an append to a list (on the event loop, or thread-safe
-through :meth:`EventBus.publish_threadsafe`); delivery happens on the bus's own tick, at the
-watch rate, never inside the answer path of a robot. Subscribers are called on the event
+through :meth:`EventBus.publish_threadsafe`); delivery happens on the watch tick, at the
+watch rate: after a robot's answer has been sent while samples flow, on the run manager's
+timer otherwise; never in front of a robot's answer. Subscribers are called on the event
 loop and must not block: put the event in a queue, keep the newest, or write to a socket
 without awaiting.
 """

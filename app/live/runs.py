@@ -3,8 +3,9 @@
 Answer first, store alongside: ``RunManager.submit_samples`` validates a whole message (a
 malformed sample changes nothing), recognizes it at once (no ``await`` in between: on the
 event loop nothing interleaves), queues it for the writer and returns the answer to send
-now. What is committed is learnt from the writer's futures: ``LiveRun.stored_through`` (the
-last sample number committed, every earlier one committed too) goes out with each answer. A
+now. What is committed is learnt from the writer's outcomes (group commits, at most one
+every 20 ms): ``LiveRun.stored_through`` (the last sample number committed, every earlier one
+committed too) goes out with each answer. A
 failed commit stops the run ("storage failed"), told to the robot at once; the writer then
 drops the run's later jobs, so what is stored is always a prefix, and a resume continues
 from the highest stored sample number + 1.
@@ -12,7 +13,10 @@ from the highest stored sample number + 1.
 One connected run per plan: a second one is refused (:class:`~app.store.Conflict`) unless it
 asks to take over, which stops the old one ("taken over by run ..."). The manager publishes
 typed events (:mod:`app.live.events`) that the watchers, the viewer and the OpenIGTLink
-publisher subscribe to; they are delivered on the watch tick, off the answer path.
+publisher subscribe to; they are delivered on the watch tick, once the robot's answer is out.
+
+Stall watchdog: see :meth:`RunManager._watchdog` (deadlines, not a tick; a loop that was late
+is never the robot's stall).
 """
 
 from __future__ import annotations
