@@ -508,9 +508,11 @@ async def hostile_run(
     texts = [batch_text(samples[i : i + 1]) for i in range(len(samples))]
     sent_at = [0.0] * len(texts)
     rtt_ms: list[float] = []
+    server_ms: list[float] = []  # the server's own time per answer (arrival to answer sent)
     watchdog: list[str] = []
     errors: list[str] = []
     stop_ms: float | None = None
+    stop_server_ms: float | None = None
     lag: list[int] = []
     late_ms = 0.0  # the robot's own lateness (this process starved): a stall it really made
     gap_ms = 0.0  # the robot's longest pause between two sends: what the watchdog sees
@@ -518,7 +520,7 @@ async def hostile_run(
     k = 0  # answers read
 
     async def reader() -> None:
-        nonlocal stop_ms, k
+        nonlocal stop_ms, stop_server_ms, k
         while k < len(texts):
             a = json.loads(await ws.recv())
             if a.get("watchdog"):
@@ -527,9 +529,12 @@ async def hostile_run(
             if "error" in a:
                 errors.append(a["error"])
             rtt_ms.append((time.perf_counter() - sent_at[k]) * 1e3)
+            if "server_ms" in a:
+                server_ms.append(a["server_ms"])
             lag.append(a.get("n_samples", 0) - a.get("stored_through", -1) - 1)
             if a.get("stop") and stop_ms is None:
                 stop_ms = rtt_ms[-1]  # the answer to the triggering sample carries the STOP
+                stop_server_ms = a.get("server_ms")
                 done.set()
             k += 1
 
@@ -564,7 +569,9 @@ async def hostile_run(
         await asyncio.to_thread(locker.join, 30)
     return {
         "stop_ms": stop_ms,
+        "stop_server_ms": stop_server_ms,
         "rtt_ms": rtt_ms,
+        "server_ms": server_ms,
         "watchdog": watchdog,
         "errors": errors,
         "max_lag": max(lag) if lag else 0,
@@ -632,6 +639,10 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
         {
             "STOP after trigger ms": ", ".join("none" if v is None else f"{v:.1f}" for v in stops),
             "rtt p50/p99/max ms": _pcts(rtt),
+            "STOP's server time ms": ", ".join(
+                "n/a" if r["stop_server_ms"] is None else f"{r['stop_server_ms']:.1f}" for r in runs
+            ),
+            "server time p50/p99/max ms": _pcts([v for r in runs for v in r["server_ms"]]),
             "stall stops": f"{stalls} ({explained} in runs where the robot itself paused "
             f">= 100 ms; not explained so: {stalls - explained})",
             "errors": str(errors),
@@ -813,6 +824,7 @@ def main() -> None:
             tempfile.TemporaryDirectory(prefix="bench-live-d-") as tmp,
             LiveServer(
                 Path(tmp),
+                timing=True,  # answers carry server_ms: the server's share of each round trip
                 settings={"live_rate_hz": 14_000.0}
                 | ({} if args.worker_threads is None else {"worker_threads": args.worker_threads}),
             ) as server,
