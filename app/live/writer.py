@@ -168,6 +168,11 @@ class _CoreSink:
         pass
 
 
+_INSERT_POWERS = 10
+"""Multi-row INSERTs of 1, 2, 4, ... 512 rows (512 x 14 = 7168 parameters, within SQLite's
+32766)."""
+
+
 class _SqliteSink:
     """A SQLite file through the writer's own DBAPI connection.
 
@@ -187,8 +192,11 @@ class _SqliteSink:
             for c in RunRow.__table__.columns
         }
         cols = ", ".join(SAMPLE_COLUMNS)
-        marks = ", ".join("?" * len(SAMPLE_COLUMNS))
-        self._insert_samples = f"INSERT INTO {SampleRow.__tablename__} ({cols}) VALUES ({marks})"
+        row = "(" + ", ".join("?" * len(SAMPLE_COLUMNS)) + ")"
+        self._insert_samples = {  # n rows in one statement, n a power of two
+            n: f"INSERT INTO {SampleRow.__tablename__} ({cols}) VALUES " + ", ".join([row] * n)
+            for n in (2**k for k in range(_INSERT_POWERS))
+        }
         self._transition_cols = tuple(
             c.name for c in TransitionRow.__table__.columns if c.name != "id"
         )
@@ -243,7 +251,7 @@ class _SqliteSink:
         db.execute("BEGIN IMMEDIATE")
         try:
             if samples:
-                db.executemany(self._insert_samples, samples)
+                self._insert(db, samples)
             if transitions:
                 cols = self._transition_cols
                 db.executemany(
@@ -264,6 +272,18 @@ class _SqliteSink:
             with contextlib.suppress(Exception):
                 db.execute("ROLLBACK")
             raise
+
+    def _insert(self, db: Any, samples: list[tuple[Any, ...]]) -> None:
+        """The rows in a few multi-row statements (power-of-two sizes, so a handful of cached
+        statements): ``executemany`` steps once a row and takes the GIL back each time, and a
+        group of a few hundred rows then made the event loop hand the GIL over hundreds of
+        times in a burst (8 sessions at 1 kHz: round trip p99 0.3-1.3 s instead of 0.1 s)."""
+        i, n = 0, len(samples)
+        while i < n:
+            k = min(n - i, 2 ** (_INSERT_POWERS - 1))
+            k = 1 << (k.bit_length() - 1)  # the largest power of two that fits
+            db.execute(self._insert_samples[k], [v for r in samples[i : i + k] for v in r])
+            i += k
 
     def _checkpoints(self) -> None:
         while not self._stop.wait(self.CHECKPOINT_S):
