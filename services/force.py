@@ -429,6 +429,45 @@ def _warnings(
     return out
 
 
+def _removed_per_step(
+    near: NearPoints,
+    boundaries: Boundaries,
+    *,
+    x_start_mm: float,
+    step_mm: float,
+    m: int,
+    half_angle_rad: float,
+) -> np.ndarray:
+    """Summed weights removed in each step, by the layer each point lies in, shape (m, 3).
+
+    Removed in step i: the cone's surface at radius r trails the tip by r / tan(beta/2).
+    A point's step index + 1 lies in [0, m + 1]: slot 0 holds points removed before the
+    first step and slot m + 1 those after the last; both are dropped. The slot arithmetic
+    stays in float32 (whole numbers below 2**24 are exact there) and is cast to an index
+    once.
+    """
+    inv = np.float32(1.0 / step_mm)
+    x_star = near.r_mm * np.float32(1.0 / math.tan(half_angle_rad))
+    x_star += near.s_mm
+    x_star -= np.float32(x_start_mm)
+    x_star *= inv
+    x_star -= np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
+    np.ceil(x_star, out=x_star)
+    np.clip(x_star, -1, m, out=x_star)
+    x_star += 1
+    x_star *= 3
+    if boundaries.B1 is None:
+        # no cortex: every removed point is cancellous bone (or marrow)
+        x_star += 1
+    else:
+        # 0 cortical 1, 1 cancellous, 2 cortical 2: how many of B2, B3 lie at or before s
+        for b in (boundaries.B2, boundaries.B3):
+            if b is not None:
+                x_star += near.s_mm >= b
+    flat = np.bincount(x_star.astype(np.intp), weights=near.weights, minlength=3 * (m + 2))
+    return flat[3 : 3 * (m + 1)].reshape(m, 3).astype(np.float64)
+
+
 def simulate(
     index: CloudIndex,
     path: ScrewPath,
@@ -525,6 +564,8 @@ def simulate(
     near = index.points_in_cylinder(
         path, radius_mm=radius, s_range_mm=(x_start_mm - h - step_mm, float(depth[-1]))
     )
+    if near.weights is not None:  # np.bincount sums in float64: convert once for both
+        near = NearPoints(near.s_mm, near.r_mm, near.weights.astype(np.float64))
     pv = point_volume_mm3 if point_volume_mm3 is not None else index.cloud.point_volume_mm3
     pv_estimated = pv is None
     if pv is None:
@@ -535,28 +576,9 @@ def simulate(
     layers = layers_along(depth, smooth, boundaries, w_seg_mm=w_seg_mm)
     tip_layer = _tip_layers(depth, boundaries, layers)
 
-    # Removed in step i: the cone's surface at radius r trails the tip by r / tan(beta/2).
-    # step index + 1 in [0, m + 1]: slot 0 holds points removed before the first step and
-    # slot m + 1 those after the last; both are dropped below.
-    inv = np.float32(1.0 / step_mm)
-    x_star = near.r_mm * np.float32(1.0 / math.tan(half))
-    x_star += near.s_mm
-    x_star -= np.float32(x_start_mm)
-    x_star *= inv
-    x_star -= np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
-    slot = np.clip(np.ceil(x_star), -1, m).astype(np.int64) + 1
-    if boundaries.B1 is None:
-        # no cortex: every removed point is cancellous bone (or marrow)
-        point_layer = np.ones(near.s_mm.shape, dtype=np.int8)
-    else:
-        b2 = boundaries.B2 if boundaries.B2 is not None else np.inf
-        b3 = boundaries.B3 if boundaries.B3 is not None else np.inf
-        # 0 cortical 1, 1 cancellous, 2 cortical 2: how many of B2, B3 lie at or before s
-        point_layer = (near.s_mm >= b2).view(np.int8) + (near.s_mm >= b3).view(np.int8)
-    slot *= 3
-    slot += point_layer
-    flat = np.bincount(slot, weights=near.weights, minlength=3 * (m + 2))[3 : 3 * (m + 1)]
-    n_removed = flat.reshape(m, 3).astype(np.float64)
+    n_removed = _removed_per_step(
+        near, boundaries, x_start_mm=x_start_mm, step_mm=step_mm, m=m, half_angle_rad=half
+    )
     area = n_removed * (pv / step_mm)
 
     cut_coef = 0.5 * drill.diameter_mm * math.sin(half)

@@ -22,6 +22,7 @@ the grid wins because a cylinder is a union of whole rows of cells here.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -199,36 +200,73 @@ class CloudIndex:
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
         e, u = path.entry, path.axis
+        parts = list(self._cylinder_blocks(e, u, s0, s1, radius_mm))
+        if not parts:
+            return _empty_near(self.weights is not None)
+        s = np.concatenate([p[0] for p in parts])
+        r2 = np.concatenate([p[1] for p in parts])
+        w = None if self.weights is None else np.concatenate([p[2] for p in parts])
+        return NearPoints(s_mm=s, r_mm=np.sqrt(r2, out=r2), weights=w)
+
+    def _cylinder_blocks(
+        self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
+    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        """``(s, r^2, weights)`` of the points inside the cylinder, block by block.
+
+        The rows of cells to read are gathered into blocks of at most ``_BLOCK`` points,
+        transposed to one contiguous row per coordinate, so every pass over a block (the
+        path-frame product, the distance, the masks) works on arrays that stay in the
+        core's cache and on buffers reused from block to block.
+        """
         begin, end = self._row_slices(e, u, s0, s1, radius_mm)
         if begin.size == 0:
-            return _empty_near(self.weights is not None)
+            return
         # Rows next to each other in memory (only when a row holds every cell up to the next
         # occupied one) are read as one slice.
         new_run = np.r_[True, begin[1:] != end[:-1]]
         run_begin = begin[new_run]
         run_end = end[np.r_[new_run[1:], True]]
-        pts = np.concatenate([self.points_mm[b:f] for b, f in zip(run_begin, run_end, strict=True)])
-        # Coordinates in the path's frame (u, v, w) in one BLAS call, rows contiguous.
-        frame = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
-        q = frame.astype(np.float32) @ pts.T
-        c = (frame @ e).astype(np.float32)
-        s = q[0]
-        s -= c[0]
-        r2 = q[1]
-        r2 -= c[1]
-        r2 *= r2
-        w2 = q[2]
-        w2 -= c[2]
-        w2 *= w2
-        r2 += w2
-        inside = r2 <= np.float32(radius_mm * radius_mm)
-        inside &= s >= s0
-        inside &= s <= s1
-        w = None
-        if self.weights is not None:
-            ws = self.weights
-            w = np.concatenate([ws[b:f] for b, f in zip(run_begin, run_end, strict=True)])[inside]
-        return NearPoints(s_mm=s[inside], r_mm=np.sqrt(r2[inside]), weights=w)
+        # Coordinates in the path's frame (u, e2, e1), one BLAS product per block. A
+        # (3, 3) x (3, _BLOCK) product stays under OpenBLAS's threading threshold (one
+        # thread, nothing to wait for on a busy machine) and gives the same bits as one
+        # product over all the points (tests/services/test_path.py).
+        frame64 = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
+        frame = frame64.astype(np.float32)
+        c = (frame64 @ e).astype(np.float32)
+        r_max2 = np.float32(radius_mm * radius_mm)
+        size = min(_BLOCK, int((run_end - run_begin).sum()))
+        xyz_buf = np.empty((3, size), dtype=np.float32)
+        q_buf = np.empty(3 * size, dtype=np.float32)
+        w_buf = np.empty(size, dtype=np.float32)
+        mask_buf = np.empty(size, dtype=bool)
+        test_buf = np.empty(size, dtype=bool)
+        points, weights = self.points_mm, self.weights
+        for pieces in _blocks(run_begin, run_end, size):
+            at = 0
+            for b, f in pieces:
+                xyz_buf[:, at : at + f - b] = points[b:f].T
+                at += f - b
+            n = at
+            if n == 1 < size:  # numpy multiplies a single column without BLAS: other bits
+                xyz_buf[:, 1] = xyz_buf[:, 0]
+                q = (frame @ xyz_buf[:, :2])[:, :1]
+            else:
+                q = np.matmul(frame, xyz_buf[:, :n], out=q_buf[: 3 * n].reshape(3, n))
+            s, r2, w2 = q[0], q[1], q[2]
+            s -= c[0]
+            r2 -= c[1]
+            r2 *= r2
+            w2 -= c[2]
+            w2 *= w2
+            r2 += w2
+            inside = np.less_equal(r2, r_max2, out=mask_buf[:n])
+            test = test_buf[:n]
+            inside &= np.greater_equal(s, s0, out=test)
+            inside &= np.less_equal(s, s1, out=test)
+            w = None
+            if weights is not None:
+                w = np.concatenate([weights[b:f] for b, f in pieces], out=w_buf[:n])[inside]
+            yield s[inside], r2[inside], w
 
     def _row_slices(
         self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
@@ -368,6 +406,30 @@ class CloudIndex:
 
 
 _NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+_BLOCK = 16384
+"""Points per block of the cylinder query: 16384 x 12 B of coordinates and their path-frame
+copy fit a core's L2 cache."""
+
+
+def _blocks(
+    run_begin: np.ndarray, run_end: np.ndarray, size: int
+) -> Iterator[list[tuple[int, int]]]:
+    """The slices ``[begin, end)`` of each block: at most ``size`` points, a longer run split."""
+    pieces: list[tuple[int, int]] = []
+    n = 0
+    for b, f in zip(run_begin.tolist(), run_end.tolist(), strict=True):
+        while b < f:
+            take = min(f - b, size - n)
+            pieces.append((b, b + take))
+            n += take
+            b += take
+            if n == size:
+                yield pieces
+                pieces, n = [], 0
+    if pieces:
+        yield pieces
+
+
 _CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
 
 
@@ -427,9 +489,9 @@ def density_profile(
     u *= np.float32(fine / step_mm)
     # fine bin + 1, with everything outside [0, m * fine) parked in the two end slots
     np.clip(u, -1, m * fine, out=u)
-    slot = np.floor(u).astype(np.int64)
-    slot += 1
-    hist = np.bincount(slot, weights=near.weights, minlength=m * fine + 2)[1:-1]
+    np.floor(u, out=u)
+    u += 1  # exact: whole numbers below 2**24 (m <= 200 000 steps)
+    hist = np.bincount(u.astype(np.intp), weights=near.weights, minlength=m * fine + 2)[1:-1]
     # fine bin k's centre lies at k / fine in units of coarse bins from x_0
     pos = np.arange(m * fine) / fine
     lo = np.floor(pos).astype(np.int64)

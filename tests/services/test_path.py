@@ -91,6 +91,44 @@ def test_row_enumeration_reads_the_same_points_as_the_bounding_box(direction):
             np.testing.assert_allclose(near.s_mm, s, atol=2e-5)
 
 
+@pytest.mark.parametrize("block", [2, 97, 4096, "tail of one"])
+def test_the_blocked_query_gives_the_arrays_of_one_block(monkeypatch, block):
+    # truth: the whole read as one block (a block larger than anything read). Small blocks
+    # split rows, and runs of rows, across blocks, and a last block may hold one point:
+    # no point may be lost, repeated or moved, and the path-frame product per block must
+    # give the same bits.
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 12, size=(50_000, 3)).astype(np.float32)
+    w = rng.uniform(0, 1, pts.shape[0]).astype(np.float32)
+    index = CloudIndex(PointCloud(pts, weights=w), cell_mm=0.4)
+    paths = [
+        ScrewPath(tuple(rng.uniform(1, 11, 3)), tuple(rng.uniform(1, 11, 3))) for _ in range(6)
+    ]
+    paths.append(ScrewPath((6.0, 6.0, 0.5), (6.0, 6.0, 11.5)))  # along z: many short rows
+    paths.append(ScrewPath((0.5, 6.0, 6.0), (11.5, 6.0, 6.0)))  # along x: few long runs
+    if block == "tail of one":  # every point read lies inside, so the lone last one counts
+        rod = pts[np.hypot(pts[:, 0] - 6, pts[:, 1] - 6) < 1.0]
+        index = CloudIndex(PointCloud(rod, weights=w[: rod.shape[0]]), cell_mm=0.4)
+        paths = [
+            ScrewPath((6.0, 6.0, -1.0), (6.0, 6.0, 13.0)),
+            ScrewPath((6.1, 5.9, -1), (6, 6, 13)),
+        ]
+    for p in paths:
+        monkeypatch.setattr("services.path._BLOCK", 10**9)
+        ref = index.points_in_cylinder(p, radius_mm=1.5)
+        if block == "tail of one":
+            begin, end = index._row_slices(p.entry, p.axis, 0.0, p.length_mm, 1.5)
+            assert ref.s_mm.size == int((end - begin).sum())
+            monkeypatch.setattr("services.path._BLOCK", ref.s_mm.size - 1)
+        else:
+            monkeypatch.setattr("services.path._BLOCK", block)
+        near = index.points_in_cylinder(p, radius_mm=1.5)
+        assert ref.s_mm.size > 100
+        np.testing.assert_array_equal(near.s_mm, ref.s_mm)
+        np.testing.assert_array_equal(near.r_mm, ref.r_mm)
+        np.testing.assert_array_equal(near.weights, ref.weights)
+
+
 def test_a_long_oblique_query_reads_cells_along_the_axis_only():
     # A sparse cloud spanning 200 mm: the bounding box of a corner-to-corner path has
     # ~1.2e8 cells; the rows the cylinder crosses hold a small multiple of its volume.
