@@ -49,6 +49,7 @@ __all__ = [
 
 _CHUNK = 1 << 16
 _INT64_SAFE = 2**62
+_BLOCK_SAMPLES = 64
 
 
 def predict_switch_positions(
@@ -177,7 +178,6 @@ class _Machine:
         # the state machine
         self.state = 1
         self.armed = False
-        self.cand: tuple[float, float] | None = None  # (t, depth) of the streak's first sample
         self.switch: dict[str, float | None] = dict.fromkeys(SWITCH_NAMES)
 
     # -- the sample schedule, as the recognizer receives it ----------------------------------
@@ -256,86 +256,219 @@ class _Machine:
         k = self._tare_end()
         if k >= self.n:
             return self.switch
-        bias = self._bias(k)
-        for a in range(k, self.n, _CHUNK):
-            t, depth, f = self._filtered(a, min(self.n, a + _CHUNK), bias)
-            self._advance(t, depth, f)
-            if self.state == 5:
-                break
+        self.bias = self._bias(k)
+        self._block_bounds(k)
+        pos = k
+        while self.state < 5 and pos < self.n:
+            pos = self._transition(pos)
         return self.switch
 
-    # -- transitions -------------------------------------------------------------------------
+    # -- bounds of the filtered thrust per block of samples ----------------------------------
 
-    def _advance(self, t: np.ndarray, depth: np.ndarray, f: np.ndarray) -> None:
-        """Feed one chunk to the state machine, carrying the streak and arming across chunks."""
-        pos = 0
-        m = f.size
+    def _block_bounds(self, k: int) -> None:
+        """``lo <= f <= hi`` for every filtered sample of each block of ``_BLOCK_SAMPLES``.
+
+        A filtered sample is a mean of quantized thrusts over the samples of its window, so
+        it lies within the extremes of the interpolated curve over the depths those samples
+        cover (the curve's values there and its grid values in between), widened by the
+        quantum, the rounding of the sums and the tare. The margin is generous: it only
+        makes a few more blocks be computed exactly.
+        """
+        L = _BLOCK_SAMPLES
+        self.block_lo_sample = np.arange(k, self.n, L)
+        self.block_hi_sample = np.minimum(self.block_lo_sample + L, self.n)
+        first = np.maximum(self.block_lo_sample - self.lookback, 0)
+        last = self.block_hi_sample - 1
+        d0 = self.depth_grid[0]
+        depth_a = d0 + self.feed * (first / self.rate)
+        depth_b = d0 + self.feed * (last / self.rate)
+        grid, force = self.depth_grid, self.force_grid
+        at_a = np.interp(depth_a, grid, force)
+        at_b = np.interp(depth_b, grid, force)
+        f_min = np.minimum(at_a, at_b)
+        f_max = np.maximum(at_a, at_b)
+        g0 = np.searchsorted(grid, depth_a, side="right")
+        g1 = np.searchsorted(grid, depth_b, side="left")
+        inner = np.flatnonzero(g1 > g0)
+        if inner.size:
+            lo_inner, hi_inner = _range_extremes(force, g0[inner], g1[inner])
+            f_min[inner] = np.minimum(f_min[inner], lo_inner)
+            f_max[inner] = np.maximum(f_max[inner], hi_inner)
+        s = sum(c * c for c in self.axis if c != 0.0)  # F . n of a force f along the axis: f s
+        peak = float(np.max(np.abs(force)))
+        raw_lo = np.clip(f_min * s, -THRUST_LIMIT_N, THRUST_LIMIT_N)
+        raw_hi = np.clip(f_max * s, -THRUST_LIMIT_N, THRUST_LIMIT_N)
+        margin = THRUST_QUANTUM_N + 1e-12 * (peak * max(s, 1.0) + abs(self.bias) + 1.0)
+        self.block_lo = raw_lo - self.bias - margin
+        self.block_hi = raw_hi - self.bias + margin
+        self.exact: dict[int, np.ndarray] = {}
+        self.labels: dict[tuple[float, bool], np.ndarray] = {}
+
+    def _labels(self, th: float, at_least: bool) -> np.ndarray:
+        """Per block: 1 if ``f >= th`` (or ``f < th``) holds on all its samples, 0 if on
+        none, 2 if it must be computed sample by sample."""
+        known = self.labels.get((th, at_least))
+        if known is not None:
+            return known
+        ge = self.block_lo >= th
+        lt = self.block_hi < th
+        lab = np.full(ge.shape, 2, dtype=np.int8)
+        lab[ge] = 1 if at_least else 0
+        lab[lt] = 0 if at_least else 1
+        self.labels[(th, at_least)] = lab
+        return lab
+
+    def _exact_blocks(self, blocks: np.ndarray) -> None:
+        """Compute the filtered thrust of ``blocks`` (sorted), contiguous ones in one pass."""
+        todo = [int(b) for b in blocks if int(b) not in self.exact]
+        i = 0
+        while i < len(todo):
+            j = i
+            while j + 1 < len(todo) and todo[j + 1] == todo[j] + 1:
+                j += 1
+            a, b = int(self.block_lo_sample[todo[i]]), int(self.block_hi_sample[todo[j]])
+            _, _, f = self._filtered(a, b, self.bias)
+            for blk in range(todo[i], todo[j] + 1):
+                lo = int(self.block_lo_sample[blk]) - a
+                self.exact[blk] = f[
+                    lo : lo + int(self.block_hi_sample[blk] - self.block_lo_sample[blk])
+                ]
+            i = j + 1
+
+    def _condition(
+        self, th: float, at_least: bool, pos: int, b_end: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``f >= th`` (or ``f < th``) from sample ``pos`` to the end of block ``b_end - 1``, as
+        runs: the sample where each element starts and its value (a block known whole is
+        one element, a block computed exactly one element per sample)."""
+        L = _BLOCK_SAMPLES
+        b0 = (pos - int(self.block_lo_sample[0])) // L
+        lab = self._labels(th, at_least)[b0:b_end]
+        blocks = np.arange(b0, b_end)
+        exact = blocks[lab == 2]
+        self._exact_blocks(exact)
+        sizes = self.block_hi_sample[b0:b_end] - self.block_lo_sample[b0:b_end]
+        counts = np.where(lab == 2, sizes, 1)
+        first = np.cumsum(counts) - counts
+        total = int(counts.sum())
+        offset = np.arange(total) - np.repeat(first, counts)
+        start = np.repeat(self.block_lo_sample[b0:b_end], counts) + offset
+        value = np.repeat(lab == 1, counts)
+        if exact.size:
+            f = np.concatenate([self.exact[int(b)] for b in exact])
+            value[np.repeat(lab == 2, counts)] = f >= th if at_least else f < th
+        keep = np.flatnonzero(start >= pos)
+        if start[0] < pos and lab[0] != 2:  # the block holding pos is known whole
+            keep = np.r_[0, keep]
+        start, value = start[keep], value[keep]
+        start[0] = pos
+        return start, value
+
+    def _transition(self, pos: int) -> int:
+        """Run the current state from sample ``pos``; return where the next state starts
+        (``n`` when this one never ends)."""
+        n_blocks = self.block_lo_sample.size
+        b0 = (pos - int(self.block_lo_sample[0])) // _BLOCK_SAMPLES
         f_th1, f_th2, f_th3, f_th4 = self.th
-        while pos < m and self.state < 5:
-            fs = f[pos:]
+        width = 1024  # blocks: a 10 mm path at 0.5 mm/s in one look, a longer one doubling
+        while True:
+            b_end = min(n_blocks, b0 + width)
+            horizon = int(self.block_hi_sample[b_end - 1])
+            final = b_end == n_blocks
+            width *= 2
             if self.state == 1:
-                cond = fs >= f_th1
+                th, at_least = f_th1, True
             elif self.state == 4:
-                cond = fs < f_th4
+                th, at_least = f_th4, False
             else:
-                if self.state == 2:
-                    arm, fire = fs >= f_th2, fs < f_th2
-                else:
-                    arm, fire = fs < f_th3, fs >= f_th3
-                cond = fire
-                if not self.armed:
-                    hits = np.flatnonzero(arm)
-                    if hits.size == 0:
-                        self.cand = None
-                        return
-                    self.armed = True
-                    cond = fire.copy()
-                    cond[: hits[0] + 1] = False  # the arming sample itself cannot fire
-            hit = self._first_fire(t[pos:], depth[pos:], cond)
-            if hit is None:
-                return
-            i, cand_depth = hit
+                th, at_least = (f_th2, False) if self.state == 2 else (f_th3, True)
+            start, value = self._condition(th, at_least, pos, b_end)
+            if self.state in (2, 3) and not self.armed:
+                # arming is the opposite test: f >= f_th2 before f < f_th2, f < f_th3 before
+                # f >= f_th3; the arming sample itself cannot fire
+                arm = np.flatnonzero(~value)
+                if arm.size == 0 or arm[0] + 1 == value.size:
+                    if final:
+                        return self.n
+                    continue
+                start, value = start[arm[0] + 1 :], value[arm[0] + 1 :]
+            fired = self._first_fire(start, value, horizon)
+            if fired is None:
+                if final:
+                    return self.n
+                continue
+            if fired[0] < 0:  # a streak still open at the horizon: look further
+                if final:  # it lasts to the last sample without firing
+                    return self.n
+                continue
+            i_start, i_fire = fired
             self.state += 1
-            self.switch[SWITCH_NAMES[self.state - 2]] = cand_depth
-            self.cand = None
+            self.switch[SWITCH_NAMES[self.state - 2]] = float(
+                self.depth_grid[0] + self.feed * (i_start / self.rate)
+            )
             self.armed = self.state == 4
-            pos += i + 1
+            done = (i_fire + 1 - int(self.block_lo_sample[0])) // _BLOCK_SAMPLES
+            for blk in [b for b in self.exact if b < done]:
+                del self.exact[blk]  # the samples before the next state are not read again
+            return i_fire + 1
 
     def _first_fire(
-        self, t: np.ndarray, depth: np.ndarray, cond: np.ndarray
-    ) -> tuple[int, float] | None:
-        """First sample where ``cond`` has held for ``debounce_s``; carries an open streak."""
-        m = cond.size
-        edges = np.flatnonzero(np.diff(cond.astype(np.int8)))
-        starts = edges[cond[edges + 1]] + 1
-        ends = edges[~cond[edges + 1]] + 1
-        if cond[0]:
-            starts = np.r_[0, starts]
-        else:
-            self.cand = None
-        if cond[-1]:
-            ends = np.r_[ends, m]
-        if starts.size == 0:
+        self, start: np.ndarray, value: np.ndarray, horizon: int
+    ) -> tuple[int, int] | None:
+        """The first streak of ``value`` that lasts ``debounce_s``: (its first sample, the
+        sample where the recognizer fires); ``(-1, -1)`` when the first streak that could
+        fire reaches the horizon undecided; None when no streak fires before it."""
+        if not value.any():
             return None
-        t_start = t[starts]
-        d_start = depth[starts]
-        if self.cand is not None and cond[0]:
-            t_start[0], d_start[0] = self.cand  # the streak began in an earlier chunk
+        v = value.astype(np.int8)
+        edges = np.flatnonzero(np.diff(v))
+        run_first = edges[value[edges + 1]] + 1
+        run_after = edges[~value[edges + 1]] + 1
+        if value[0]:
+            run_first = np.r_[0, run_first]
+        rs = start[run_first]
+        ends = np.full(rs.size, horizon, dtype=np.int64)
+        closed = start[run_after]
+        ends[: closed.size] = closed
         need = self.debounce_s - _TIME_EPS_S
-        # The recognizer fires at the first i of a streak with t_i - t_start >= need; that test
-        # is monotone in i, and searchsorted on t_start + need lands within a rounding of it.
-        guess = np.searchsorted(t, t_start + need, side="left") - 2
-        fire = np.full(starts.size, m, dtype=np.int64)
-        for off in range(6, -1, -1):
-            i = np.clip(guess + off, starts, m - 1)
-            ok = (t[i] - t_start >= need) & (i < ends)
-            fire = np.where(ok, np.minimum(fire, i), fire)
-        fired = np.flatnonzero(fire < ends)
-        if fired.size == 0:
-            self.cand = (float(t_start[-1]), float(d_start[-1])) if cond[-1] else None
-            return None
-        j = int(fired[0])
-        return int(fire[j]), float(d_start[j])
+        t_rs = rs / self.rate
+        # The recognizer fires at the first i of a streak with t_i - t_start >= need; that
+        # test is monotone in i: start a few samples early and step forward on it.
+        i = np.maximum(rs, rs + math.floor(need * self.rate) - 3)
+        while True:
+            late = i / self.rate - t_rs < need
+            if not late.any():
+                break
+            i = i + late
+        fires = np.flatnonzero(i < ends)
+        if fires.size == 0:
+            return (-1, -1) if value[-1] else None
+        j = int(fires[0])
+        return int(rs[j]), int(i[j])
+
+
+def _range_extremes(
+    values: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum and maximum of ``values[lo:hi]`` for each pair (``hi > lo``), a sparse table."""
+    span = int((hi - lo).max())
+    levels_min, levels_max = [values], [values]
+    width = 1
+    while 2 * width <= span:
+        a, b = levels_min[-1], levels_max[-1]
+        levels_min.append(np.minimum(a[:-width], a[width:]))
+        levels_max.append(np.maximum(b[:-width], b[width:]))
+        width *= 2
+    level = np.floor(np.log2(hi - lo)).astype(np.int64)
+    out_min = np.empty(lo.size)
+    out_max = np.empty(lo.size)
+    for j in np.unique(level):
+        sel = level == j
+        w = 1 << int(j)
+        a, b = lo[sel], hi[sel] - w
+        out_min[sel] = np.minimum(levels_min[j][a], levels_min[j][b])
+        out_max[sel] = np.maximum(levels_max[j][a], levels_max[j][b])
+    return out_min, out_max
 
 
 def _diff(a: float | None, b: float | None) -> float | None:
