@@ -241,12 +241,25 @@ class CloudIndex:
         mask_buf = np.empty(size, dtype=bool)
         test_buf = np.empty(size, dtype=bool)
         points, weights = self.points_mm, self.weights
-        for pieces in _blocks(run_begin, run_end, size):
-            at = 0
-            for b, f in pieces:
-                xyz_buf[:, at : at + f - b] = points[b:f].T
-                at += f - b
-            n = at
+        aos_buf: np.ndarray | None = None
+        for begin_a, end_a in _blocks(run_begin, run_end, size):
+            lengths = end_a - begin_a
+            n = int(lengths.sum())
+            rows = begin_a.size
+            take: np.ndarray | None = None
+            if n >= _LONG_ROW * rows:  # long rows: one transposing copy each
+                at = 0
+                for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True):
+                    xyz_buf[:, at : at + f - b] = points[b:f].T
+                    at += f - b
+            elif n >= _SHORT_ROW * rows:  # rows of a few cells: one copy, one transpose
+                if aos_buf is None:
+                    aos_buf = np.empty((size, 3), dtype=np.float32)
+                views = [points[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)]
+                xyz_buf[:, :n] = np.concatenate(views, out=aos_buf[:n]).T
+            else:  # a sparse cloud: rows of a point or two, gathered by one index
+                take = np.arange(n) + np.repeat(begin_a - (np.cumsum(lengths) - lengths), lengths)
+                xyz_buf[:, :n] = points[take].T
             if n == 1 < size:  # numpy multiplies a single column without BLAS: other bits
                 xyz_buf[:, 1] = xyz_buf[:, 0]
                 q = (frame @ xyz_buf[:, :2])[:, :1]
@@ -265,7 +278,13 @@ class CloudIndex:
             inside &= np.less_equal(s, s1, out=test)
             w = None
             if weights is not None:
-                w = np.concatenate([weights[b:f] for b, f in pieces], out=w_buf[:n])[inside]
+                if take is not None:
+                    w = weights[take][inside]
+                else:
+                    w_rows = [
+                        weights[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)
+                    ]
+                    w = np.concatenate(w_rows, out=w_buf[:n])[inside]
             yield s[inside], r2[inside], w
 
     def _row_slices(
@@ -342,8 +361,20 @@ class CloudIndex:
         ix_hi = np.minimum(ix_hi, nx - 1)
         keep = ix_lo <= ix_hi
         row_key = (row_z[keep] * ny + row_y[keep]) * nx
-        pos_lo = np.searchsorted(self.cell_keys, row_key + ix_lo[keep], side="left")
-        pos_hi = np.searchsorted(self.cell_keys, row_key + ix_hi[keep], side="right")
+        key_lo, key_hi = row_key + ix_lo[keep], row_key + ix_hi[keep]
+        keys = self.cell_keys
+        pos_lo = np.searchsorted(keys, key_lo, side="left")
+        # A row's occupied cells follow its first one in the sorted keys, at most one per
+        # cell of its x range: count them in that window instead of a second binary search
+        # (each search of millions of keys is a cache miss per level).
+        span = int((ix_hi[keep] - ix_lo[keep]).max(initial=0)) + 1
+        if key_lo.size * span <= _WINDOW_MAX:
+            at = pos_lo[:, None] + np.arange(span)
+            inside = at < keys.size
+            inside &= keys[np.minimum(at, keys.size - 1)] <= key_hi[:, None]
+            pos_hi = pos_lo + np.count_nonzero(inside, axis=1)
+        else:
+            pos_hi = np.searchsorted(keys, key_hi, side="right")
         occupied = pos_hi > pos_lo
         return self.cell_starts[pos_lo[occupied]], self.cell_starts[pos_hi[occupied]]
 
@@ -406,6 +437,12 @@ class CloudIndex:
 
 
 _NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+_WINDOW_MAX = 1 << 20
+"""Largest rows x cells window counted instead of searched (8 MB of keys)."""
+_LONG_ROW = 256
+"""Mean points per row from which a block's rows are transposed one by one."""
+_SHORT_ROW = 16
+"""Mean points per row below which a block is gathered by one index instead of slices."""
 _BLOCK = 16384
 """Points per block of the cylinder query: 16384 x 12 B of coordinates and their path-frame
 copy fit a core's L2 cache."""
@@ -413,21 +450,21 @@ copy fit a core's L2 cache."""
 
 def _blocks(
     run_begin: np.ndarray, run_end: np.ndarray, size: int
-) -> Iterator[list[tuple[int, int]]]:
-    """The slices ``[begin, end)`` of each block: at most ``size`` points, a longer run split."""
-    pieces: list[tuple[int, int]] = []
-    n = 0
-    for b, f in zip(run_begin.tolist(), run_end.tolist(), strict=True):
-        while b < f:
-            take = min(f - b, size - n)
-            pieces.append((b, b + take))
-            n += take
-            b += take
-            if n == size:
-                yield pieces
-                pieces, n = [], 0
-    if pieces:
-        yield pieces
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The slices ``[begin, end)`` of each block of at most ``size`` points (a run longer
+    than what is left of a block is split), as two arrays per block."""
+    stream_end = np.cumsum(run_end - run_begin)
+    total = int(stream_end[-1])
+    cuts = np.arange(size, total, size)
+    # the piece boundaries in the stream of points read: every run's end and every cut
+    bounds = np.union1d(stream_end, cuts)
+    first = np.r_[0, bounds[:-1]]
+    run = np.searchsorted(stream_end, first, side="right")  # the run each piece lies in
+    begin = run_begin[run] + (first - (stream_end[run] - (run_end[run] - run_begin[run])))
+    end = begin + (bounds - first)
+    edges = np.searchsorted(first // size, np.arange(0, (total - 1) // size + 2)).tolist()
+    for i0, i1 in zip(edges[:-1], edges[1:], strict=True):
+        yield begin[i0:i1], end[i0:i1]
 
 
 _CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
