@@ -8,8 +8,10 @@ Two kinds of cloud:
   cost of enumerating the cells along a long oblique path).
 
 For each: the cylinder query, the whole ``simulate`` and ``with_predictions`` (p50 / p99 in
-ms) and the peak memory of one request (tracemalloc). ``--alternatives`` also times scipy's
-cKDTree and open3d's batched fixed-radius search for the same points (balls along the axis).
+ms), the whole one's CPU time p50 (this thread: what a loaded machine does not inflate by
+waiting for a core) and the peak memory of one request (tracemalloc). ``--alternatives``
+also times scipy's cKDTree and open3d's batched fixed-radius search for the same points
+(balls along the axis).
 Run: ``python bench/bench_core.py [--quick] [--alternatives]``; print the load average beside.
 """
 
@@ -56,11 +58,16 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
 
+CPU_MS: list[float] = []  # CPU time of the calls timed last (this thread, ms)
+
+
 def timed(fn: object, n: int) -> list[float]:
     out = []
+    CPU_MS.clear()
     for _ in range(n):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         fn()  # type: ignore[operator]
+        CPU_MS.append((time.thread_time() - c) * 1e3)
         out.append((time.perf_counter() - t) * 1e3)
     return out
 
@@ -80,16 +87,19 @@ def row(label: str, index: CloudIndex, path: ScrewPath, n: int) -> None:
     begin, end = index._row_slices(path.entry, path.axis, 0.0, path.length_mm, RADIUS_MM)
     read = int((end - begin).sum())
     sim = timed(lambda: simulate(index, path), n)
+    sim_cpu = list(CPU_MS)
     result = simulate(index, path)
     pred = timed(lambda: with_predictions(result), n)
     whole = [a + b for a, b in zip(sim, pred, strict=True)]
+    whole_cpu = [a + b for a, b in zip(sim_cpu, CPU_MS, strict=True)]
     mem = peak_mb(lambda: with_predictions(simulate(index, path)))
     # bandwidth floor: the points read, 12 B each, at ~16 GB/s
     floor_ms = read * 12 / 16e9 * 1e3
     print(
         f"{label:<34} {path.length_mm:6.1f} {near.s_mm.size:9d} {read:9d} "
         f"{pct(q, 50):7.2f} {q_ratio(pct(q, 50), floor_ms):6.1f} {pct(sim, 50):7.2f} "
-        f"{pct(pred, 50):7.2f} {pct(whole, 50):7.2f} {pct(whole, 99):7.2f} {mem:7.1f}"
+        f"{pct(pred, 50):7.2f} {pct(whole, 50):7.2f} {pct(whole, 99):7.2f} "
+        f"{pct(whole_cpu, 50):7.2f} {mem:7.1f}"
     )
 
 
@@ -149,7 +159,7 @@ def main() -> None:
     p0 = ph.default_path()
     head = (
         f"{'path':<34} {'L mm':>6} {'inside':>9} {'read':>9} {'query':>7} {'x bw':>6} "
-        f"{'simul':>7} {'pred':>7} {'whole':>7} {'p99':>7} {'MB':>7}"
+        f"{'simul':>7} {'pred':>7} {'whole':>7} {'p99':>7} {'CPU':>7} {'MB':>7}"
     )
     for k in (1, 2) if args.quick else (1, 2, 5):
         cloud = tiled(base, k, 6.0)

@@ -10,13 +10,24 @@ by sample (``tests/services/test_prediction.py`` checks it on random curves and 
 - the moving average is a difference of an integer cumulative sum, the window's first sample
   found with ``searchsorted`` on the very expression the recognizer evaluates (and clipped
   to the recognizer's slot count), so the filtered thrust is the same float;
-- each transition is a mask (``f >= f_th1``; ``f < f_th2`` after the first ``f >= f_th2``;
-  ``f >= f_th3`` after the first ``f < f_th3``; ``f < f_th4``), the debounce the first run of
-  the mask that lasts ``debounce_s``.
+- each transition is a test on the filtered thrust (``f >= f_th1``; ``f < f_th2`` after the
+  first ``f >= f_th2``; ``f >= f_th3`` after the first ``f < f_th3``; ``f < f_th4``), the
+  debounce the first run of it that lasts ``debounce_s``, its fire sample found by stepping
+  on the recognizer's own time comparison.
 
-The samples are processed in chunks of ``_CHUNK`` (plus the filter's look-back), so memory
-is bounded whatever the path length and feed; the cost is linear in the number of samples
-the live run would have, with numpy's constant instead of the interpreter's.
+Most samples need no filtering at all. The samples are cut into blocks of
+``_BLOCK_SAMPLES``; a filtered sample is a mean of quantized thrusts over its window, so it
+lies between the extremes of the model curve over the depths the block's windows read (the
+curve at both ends and its grid values in between, a sparse-table range query), widened by
+the quantum, the rounding of the sums and the tare. A block whose bounds lie wholly on one
+side of the current state's threshold is decided whole; only the few blocks a threshold may
+cross are filtered sample by sample (the moving average above, in ranges of consecutive
+blocks). The state machine then walks runs: a decided block is one element, a filtered block
+one element per sample. The cost is about the number of blocks (samples / 64) plus the
+samples near the crossings, not the number of samples; the blocks are examined in a window
+that doubles until the state ends, and a filtered block is dropped once the next state starts
+after it. Only a curve that stays within a rounding of the current threshold over a long
+stretch has that whole stretch filtered and kept (8 B per sample of it) until its state ends.
 """
 
 from __future__ import annotations
@@ -50,6 +61,7 @@ __all__ = [
 _CHUNK = 1 << 16
 _INT64_SAFE = 2**62
 _BLOCK_SAMPLES = 64
+_GAP_BLOCKS = 8
 
 
 def predict_switch_positions(
@@ -319,20 +331,21 @@ class _Machine:
         return lab
 
     def _exact_blocks(self, blocks: np.ndarray) -> None:
-        """Compute the filtered thrust of ``blocks`` (sorted), contiguous ones in one pass."""
+        """Compute the filtered thrust of ``blocks`` (sorted). Blocks up to ``_GAP_BLOCKS``
+        apart are filtered in one pass with those between (a spiky curve has many short
+        crossings: a few more samples cost less than another pass)."""
         todo = [int(b) for b in blocks if int(b) not in self.exact]
         i = 0
         while i < len(todo):
             j = i
-            while j + 1 < len(todo) and todo[j + 1] == todo[j] + 1:
+            while j + 1 < len(todo) and todo[j + 1] - todo[j] <= _GAP_BLOCKS:
                 j += 1
             a, b = int(self.block_lo_sample[todo[i]]), int(self.block_hi_sample[todo[j]])
             _, _, f = self._filtered(a, b, self.bias)
             for blk in range(todo[i], todo[j] + 1):
                 lo = int(self.block_lo_sample[blk]) - a
-                self.exact[blk] = f[
-                    lo : lo + int(self.block_hi_sample[blk] - self.block_lo_sample[blk])
-                ]
+                hi = int(self.block_hi_sample[blk]) - a
+                self.exact[blk] = f[lo:hi]
             i = j + 1
 
     def _condition(

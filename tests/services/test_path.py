@@ -170,6 +170,24 @@ def test_index_round_trips_through_arrays(default_index):
     assert again.cloud.calibration == default_index.cloud.calibration
 
 
+def test_the_index_holds_one_copy_of_the_cloud():
+    # issue 18: the index kept the original cloud beside its sorted copy. The sorted points
+    # and weights are the index's only arrays of N rows; its cloud is a view of them, and
+    # nothing refers to the caller's arrays (the caller may drop them).
+    rng = np.random.default_rng(6)
+    pts = rng.uniform(0, 10, size=(20_000, 3)).astype(np.float32)
+    w = rng.uniform(0, 1, pts.shape[0]).astype(np.float32)
+    index = CloudIndex(PointCloud(pts, weights=w))
+    assert index.cloud.points_mm is index.points_mm
+    assert index.cloud.weights is index.weights
+    big = [v for v in vars(index).values() if isinstance(v, np.ndarray) and v.size >= pts.shape[0]]
+    assert sorted(a.nbytes for a in big) == [w.nbytes, pts.nbytes]
+    assert not any(np.shares_memory(a, pts) or np.shares_memory(a, w) for a in big)
+    again = CloudIndex.from_arrays(index.to_arrays())  # a cache read back: no copy either
+    assert np.shares_memory(again.points_mm, index.points_mm)
+    assert again.cloud.points_mm is again.points_mm
+
+
 def test_bad_paths_are_refused():
     with pytest.raises(InvalidPath, match="coincide"):
         ScrewPath((1, 2, 3), (1, 2, 3))
