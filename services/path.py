@@ -9,14 +9,18 @@ trabecular bone a BV/TV of about 0.05-0.4).
 The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
 a cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
 reads only the rows the cylinder crosses (O(length x radius / cell^2) rows, any orientation),
-so one path costs the same on a 1 M or a 29 M point cloud, and the whole index is two plain
-arrays besides the sorted points (cheap to cache on disk). Measured with
-``bench/bench_core.py --alternatives`` (9.5 mm path, 1.5 mm radius, 1.2 and 4.6 M points,
-2 cores at load average ~9, so absolute figures are inflated): the grid query 43-45 ms,
-scipy's ``cKDTree.query_ball_point`` over balls along the axis 655-826 ms, open3d's batched
-``core.nns.fixed_radius_search`` over the same balls 676-862 ms. Both alternatives return
-each point of overlapping balls several times and need a de-duplication the grid does not;
-the grid wins because a cylinder is a union of whole rows of cells here.
+in blocks of 16384 points with one (3, 3) x (3, n) BLAS product each for the path-frame
+coordinates, so one path costs the same on a 1 M or a 29 M point cloud, and the whole index
+is two plain arrays besides the sorted points (cheap to cache on disk). Measured with
+``bench/bench_core.py --quick --alternatives`` (9.5 mm path, 1.5 mm radius, 1.5 and 5.8 M
+points, 2 cores at load average 2.6-2.8): the grid query 4.5-4.7 ms, scipy's
+``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s),
+open3d's batched ``core.nns.fixed_radius_search`` over the same balls 217-220 ms (build
+0.5 / 2.1 s). Both alternatives return each point of overlapping balls several times and need
+a de-duplication the grid does not; the grid wins because a cylinder is a union of whole rows
+of cells here. The query is still about 10x the memory-bandwidth floor of the points it reads
+(~440 k points x 12 B at 16 GB/s = 0.33 ms against ~3.3 ms of CPU): some fifteen numpy passes
+per point read.
 """
 
 from __future__ import annotations
