@@ -277,9 +277,10 @@ class CloudIndex:
             w2 *= w2
             r2 += w2
             inside = np.less_equal(r2, r_max2, out=mask_buf[:n])
-            test = test_buf[:n]
-            inside &= np.greater_equal(s, s0, out=test)
-            inside &= np.less_equal(s, s1, out=test)
+            if not (s.min() >= s0 and s.max() <= s1):  # only blocks at the ends test s
+                test = test_buf[:n]
+                inside &= np.greater_equal(s, s0, out=test)
+                inside &= np.less_equal(s, s1, out=test)
             w = None
             if weights is not None:
                 if take is not None:
