@@ -9,19 +9,24 @@ trabecular bone a BV/TV of about 0.05-0.4).
 The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
 a cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
 reads only the rows the cylinder crosses (O(length x radius / cell^2) rows, any orientation),
-so one path costs the same on a 1 M or a 29 M point cloud, and the whole index is two plain
-arrays besides the sorted points (cheap to cache on disk). Measured with
-``bench/bench_core.py --alternatives`` (9.5 mm path, 1.5 mm radius, 1.2 and 4.6 M points,
-2 cores at load average ~9, so absolute figures are inflated): the grid query 43-45 ms,
-scipy's ``cKDTree.query_ball_point`` over balls along the axis 655-826 ms, open3d's batched
-``core.nns.fixed_radius_search`` over the same balls 676-862 ms. Both alternatives return
-each point of overlapping balls several times and need a de-duplication the grid does not;
-the grid wins because a cylinder is a union of whole rows of cells here.
+in blocks of 16384 points with one (3, 3) x (3, n) BLAS product each for the path-frame
+coordinates, so one path costs the same on a 1 M or a 29 M point cloud, and the whole index
+is two plain arrays besides the sorted points (cheap to cache on disk). Measured with
+``bench/bench_core.py --quick --alternatives`` (9.5 mm path, 1.5 mm radius, 1.5 and 5.8 M
+points, 2 cores at load average 2.6-2.8): the grid query 4.5-4.7 ms, scipy's
+``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s),
+open3d's batched ``core.nns.fixed_radius_search`` over the same balls 217-220 ms (build
+0.5 / 2.1 s). Both alternatives return each point of overlapping balls several times and need
+a de-duplication the grid does not; the grid wins because a cylinder is a union of whole rows
+of cells here. The query is still about 10x the memory-bandwidth floor of the points it reads
+(~440 k points x 12 B at 16 GB/s = 0.33 ms against ~3.3 ms of CPU): some fifteen numpy passes
+per point read.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -199,36 +204,93 @@ class CloudIndex:
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
         e, u = path.entry, path.axis
+        parts = list(self._cylinder_blocks(e, u, s0, s1, radius_mm))
+        if not parts:
+            return _empty_near(self.weights is not None)
+        s = np.concatenate([p[0] for p in parts])
+        r2 = np.concatenate([p[1] for p in parts])
+        w = None if self.weights is None else np.concatenate([p[2] for p in parts])
+        return NearPoints(s_mm=s, r_mm=np.sqrt(r2, out=r2), weights=w)
+
+    def _cylinder_blocks(
+        self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
+    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        """``(s, r^2, weights)`` of the points inside the cylinder, block by block.
+
+        The rows of cells to read are gathered into blocks of at most ``_BLOCK`` points,
+        transposed to one contiguous row per coordinate, so every pass over a block (the
+        path-frame product, the distance, the masks) works on arrays that stay in the
+        core's cache and on buffers reused from block to block.
+        """
         begin, end = self._row_slices(e, u, s0, s1, radius_mm)
         if begin.size == 0:
-            return _empty_near(self.weights is not None)
+            return
         # Rows next to each other in memory (only when a row holds every cell up to the next
         # occupied one) are read as one slice.
         new_run = np.r_[True, begin[1:] != end[:-1]]
         run_begin = begin[new_run]
         run_end = end[np.r_[new_run[1:], True]]
-        pts = np.concatenate([self.points_mm[b:f] for b, f in zip(run_begin, run_end, strict=True)])
-        # Coordinates in the path's frame (u, v, w) in one BLAS call, rows contiguous.
-        frame = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
-        q = frame.astype(np.float32) @ pts.T
-        c = (frame @ e).astype(np.float32)
-        s = q[0]
-        s -= c[0]
-        r2 = q[1]
-        r2 -= c[1]
-        r2 *= r2
-        w2 = q[2]
-        w2 -= c[2]
-        w2 *= w2
-        r2 += w2
-        inside = r2 <= np.float32(radius_mm * radius_mm)
-        inside &= s >= s0
-        inside &= s <= s1
-        w = None
-        if self.weights is not None:
-            ws = self.weights
-            w = np.concatenate([ws[b:f] for b, f in zip(run_begin, run_end, strict=True)])[inside]
-        return NearPoints(s_mm=s[inside], r_mm=np.sqrt(r2[inside]), weights=w)
+        # Coordinates in the path's frame (u, e2, e1), one BLAS product per block. A
+        # (3, 3) x (3, _BLOCK) product stays under OpenBLAS's threading threshold (one
+        # thread, nothing to wait for on a busy machine) and gives the same bits as one
+        # product over all the points (tests/services/test_path.py).
+        frame64 = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
+        frame = frame64.astype(np.float32)
+        c = (frame64 @ e).astype(np.float32)
+        r_max2 = np.float32(radius_mm * radius_mm)
+        size = min(_BLOCK, int((run_end - run_begin).sum()))
+        xyz_buf = np.empty((3, size), dtype=np.float32)
+        q_buf = np.empty(3 * size, dtype=np.float32)
+        w_buf = np.empty(size, dtype=np.float32)
+        mask_buf = np.empty(size, dtype=bool)
+        test_buf = np.empty(size, dtype=bool)
+        points, weights = self.points_mm, self.weights
+        aos_buf: np.ndarray | None = None
+        for begin_a, end_a in _blocks(run_begin, run_end, size):
+            lengths = end_a - begin_a
+            n = int(lengths.sum())
+            rows = begin_a.size
+            take: np.ndarray | None = None
+            if n >= _LONG_ROW * rows:  # long rows: one transposing copy each
+                at = 0
+                for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True):
+                    xyz_buf[:, at : at + f - b] = points[b:f].T
+                    at += f - b
+            elif n >= _SHORT_ROW * rows:  # rows of a few cells: one copy, one transpose
+                if aos_buf is None:
+                    aos_buf = np.empty((size, 3), dtype=np.float32)
+                views = [points[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)]
+                xyz_buf[:, :n] = np.concatenate(views, out=aos_buf[:n]).T
+            else:  # a sparse cloud: rows of a point or two, gathered by one index
+                take = np.arange(n) + np.repeat(begin_a - (np.cumsum(lengths) - lengths), lengths)
+                xyz_buf[:, :n] = points[take].T
+            if n == 1 < size:  # numpy multiplies a single column without BLAS: other bits
+                xyz_buf[:, 1] = xyz_buf[:, 0]
+                q = (frame @ xyz_buf[:, :2])[:, :1]
+            else:
+                q = np.matmul(frame, xyz_buf[:, :n], out=q_buf[: 3 * n].reshape(3, n))
+            s, r2, w2 = q[0], q[1], q[2]
+            s -= c[0]
+            r2 -= c[1]
+            r2 *= r2
+            w2 -= c[2]
+            w2 *= w2
+            r2 += w2
+            inside = np.less_equal(r2, r_max2, out=mask_buf[:n])
+            if not (s.min() >= s0 and s.max() <= s1):  # only blocks at the ends test s
+                test = test_buf[:n]
+                inside &= np.greater_equal(s, s0, out=test)
+                inside &= np.less_equal(s, s1, out=test)
+            w = None
+            if weights is not None:
+                if take is not None:
+                    w = weights[take][inside]
+                else:
+                    w_rows = [
+                        weights[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)
+                    ]
+                    w = np.concatenate(w_rows, out=w_buf[:n])[inside]
+            yield s[inside], r2[inside], w
 
     def _row_slices(
         self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
@@ -304,8 +366,20 @@ class CloudIndex:
         ix_hi = np.minimum(ix_hi, nx - 1)
         keep = ix_lo <= ix_hi
         row_key = (row_z[keep] * ny + row_y[keep]) * nx
-        pos_lo = np.searchsorted(self.cell_keys, row_key + ix_lo[keep], side="left")
-        pos_hi = np.searchsorted(self.cell_keys, row_key + ix_hi[keep], side="right")
+        key_lo, key_hi = row_key + ix_lo[keep], row_key + ix_hi[keep]
+        keys = self.cell_keys
+        pos_lo = np.searchsorted(keys, key_lo, side="left")
+        # A row's occupied cells follow its first one in the sorted keys, at most one per
+        # cell of its x range: count them in that window instead of a second binary search
+        # (each search of millions of keys is a cache miss per level).
+        span = int((ix_hi[keep] - ix_lo[keep]).max(initial=0)) + 1
+        if key_lo.size * span <= _WINDOW_MAX:
+            at = pos_lo[:, None] + np.arange(span)
+            inside = at < keys.size
+            inside &= keys[np.minimum(at, keys.size - 1)] <= key_hi[:, None]
+            pos_hi = pos_lo + np.count_nonzero(inside, axis=1)
+        else:
+            pos_hi = np.searchsorted(keys, key_hi, side="right")
         occupied = pos_hi > pos_lo
         return self.cell_starts[pos_lo[occupied]], self.cell_starts[pos_hi[occupied]]
 
@@ -368,6 +442,36 @@ class CloudIndex:
 
 
 _NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+_WINDOW_MAX = 1 << 20
+"""Largest rows x cells window counted instead of searched (8 MB of keys)."""
+_LONG_ROW = 256
+"""Mean points per row from which a block's rows are transposed one by one."""
+_SHORT_ROW = 16
+"""Mean points per row below which a block is gathered by one index instead of slices."""
+_BLOCK = 16384
+"""Points per block of the cylinder query: 16384 x 12 B of coordinates and their path-frame
+copy fit a core's L2 cache."""
+
+
+def _blocks(
+    run_begin: np.ndarray, run_end: np.ndarray, size: int
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The slices ``[begin, end)`` of each block of at most ``size`` points (a run longer
+    than what is left of a block is split), as two arrays per block."""
+    stream_end = np.cumsum(run_end - run_begin)
+    total = int(stream_end[-1])
+    cuts = np.arange(size, total, size)
+    # the piece boundaries in the stream of points read: every run's end and every cut
+    bounds = np.union1d(stream_end, cuts)
+    first = np.r_[0, bounds[:-1]]
+    run = np.searchsorted(stream_end, first, side="right")  # the run each piece lies in
+    begin = run_begin[run] + (first - (stream_end[run] - (run_end[run] - run_begin[run])))
+    end = begin + (bounds - first)
+    edges = np.searchsorted(first // size, np.arange(0, (total - 1) // size + 2)).tolist()
+    for i0, i1 in zip(edges[:-1], edges[1:], strict=True):
+        yield begin[i0:i1], end[i0:i1]
+
+
 _CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
 
 
@@ -427,9 +531,9 @@ def density_profile(
     u *= np.float32(fine / step_mm)
     # fine bin + 1, with everything outside [0, m * fine) parked in the two end slots
     np.clip(u, -1, m * fine, out=u)
-    slot = np.floor(u).astype(np.int64)
-    slot += 1
-    hist = np.bincount(slot, weights=near.weights, minlength=m * fine + 2)[1:-1]
+    np.floor(u, out=u)
+    u += 1  # exact: whole numbers below 2**24 (m <= 200 000 steps)
+    hist = np.bincount(u.astype(np.intp), weights=near.weights, minlength=m * fine + 2)[1:-1]
     # fine bin k's centre lies at k / fine in units of coarse bins from x_0
     pos = np.arange(m * fine) / fine
     lo = np.floor(pos).astype(np.int64)

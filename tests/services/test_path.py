@@ -91,6 +91,44 @@ def test_row_enumeration_reads_the_same_points_as_the_bounding_box(direction):
             np.testing.assert_allclose(near.s_mm, s, atol=2e-5)
 
 
+@pytest.mark.parametrize("block", [2, 97, 4096, "tail of one"])
+def test_the_blocked_query_gives_the_arrays_of_one_block(monkeypatch, block):
+    # truth: the whole read as one block (a block larger than anything read). Small blocks
+    # split rows, and runs of rows, across blocks, and a last block may hold one point:
+    # no point may be lost, repeated or moved, and the path-frame product per block must
+    # give the same bits.
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 12, size=(50_000, 3)).astype(np.float32)
+    w = rng.uniform(0, 1, pts.shape[0]).astype(np.float32)
+    index = CloudIndex(PointCloud(pts, weights=w), cell_mm=0.4)
+    paths = [
+        ScrewPath(tuple(rng.uniform(1, 11, 3)), tuple(rng.uniform(1, 11, 3))) for _ in range(6)
+    ]
+    paths.append(ScrewPath((6.0, 6.0, 0.5), (6.0, 6.0, 11.5)))  # along z: many short rows
+    paths.append(ScrewPath((0.5, 6.0, 6.0), (11.5, 6.0, 6.0)))  # along x: few long runs
+    if block == "tail of one":  # every point read lies inside, so the lone last one counts
+        rod = pts[np.hypot(pts[:, 0] - 6, pts[:, 1] - 6) < 1.0]
+        index = CloudIndex(PointCloud(rod, weights=w[: rod.shape[0]]), cell_mm=0.4)
+        paths = [
+            ScrewPath((6.0, 6.0, -1.0), (6.0, 6.0, 13.0)),
+            ScrewPath((6.1, 5.9, -1), (6, 6, 13)),
+        ]
+    for p in paths:
+        monkeypatch.setattr("services.path._BLOCK", 10**9)
+        ref = index.points_in_cylinder(p, radius_mm=1.5)
+        if block == "tail of one":
+            begin, end = index._row_slices(p.entry, p.axis, 0.0, p.length_mm, 1.5)
+            assert ref.s_mm.size == int((end - begin).sum())
+            monkeypatch.setattr("services.path._BLOCK", ref.s_mm.size - 1)
+        else:
+            monkeypatch.setattr("services.path._BLOCK", block)
+        near = index.points_in_cylinder(p, radius_mm=1.5)
+        assert ref.s_mm.size > 100
+        np.testing.assert_array_equal(near.s_mm, ref.s_mm)
+        np.testing.assert_array_equal(near.r_mm, ref.r_mm)
+        np.testing.assert_array_equal(near.weights, ref.weights)
+
+
 def test_a_long_oblique_query_reads_cells_along_the_axis_only():
     # A sparse cloud spanning 200 mm: the bounding box of a corner-to-corner path has
     # ~1.2e8 cells; the rows the cylinder crosses hold a small multiple of its volume.
@@ -130,6 +168,24 @@ def test_index_round_trips_through_arrays(default_index):
     assert again.cloud.spacing_mm == default_index.cloud.spacing_mm
     assert default_index.cloud.calibration is not None
     assert again.cloud.calibration == default_index.cloud.calibration
+
+
+def test_the_index_holds_one_copy_of_the_cloud():
+    # issue 18: the index kept the original cloud beside its sorted copy. The sorted points
+    # and weights are the index's only arrays of N rows; its cloud is a view of them, and
+    # nothing refers to the caller's arrays (the caller may drop them).
+    rng = np.random.default_rng(6)
+    pts = rng.uniform(0, 10, size=(20_000, 3)).astype(np.float32)
+    w = rng.uniform(0, 1, pts.shape[0]).astype(np.float32)
+    index = CloudIndex(PointCloud(pts, weights=w))
+    assert index.cloud.points_mm is index.points_mm
+    assert index.cloud.weights is index.weights
+    big = [v for v in vars(index).values() if isinstance(v, np.ndarray) and v.size >= pts.shape[0]]
+    assert sorted(a.nbytes for a in big) == [w.nbytes, pts.nbytes]
+    assert not any(np.shares_memory(a, pts) or np.shares_memory(a, w) for a in big)
+    again = CloudIndex.from_arrays(index.to_arrays())  # a cache read back: no copy either
+    assert np.shares_memory(again.points_mm, index.points_mm)
+    assert again.cloud.points_mm is again.points_mm
 
 
 def test_bad_paths_are_refused():
