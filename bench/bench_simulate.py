@@ -19,7 +19,19 @@ Memory: the peak of Python allocations during one request (tracemalloc, numpy's 
 measured on separate requests (tracemalloc slows them). ``--profile`` prints where the time
 of the slowest case goes.
 
-Run: ``PYTHONPATH=. python bench/bench_simulate.py [--n 40] [--sizes 1,10,30] [--profile]``.
+Over HTTP on a real uvicorn (``--http``, ``tests/app/uvicorn_server.py``: the server in its own
+process, as in production):
+
+- the whole simulate request on a cache miss (phantom scan of one 6 mm tile, 1.16 M points;
+  the default 9.5 mm vertical path and a 13 mm path at 45 deg), sequential, p50/p99;
+- a live 1 kHz session (single-sample messages, the phantom plan's wrench stream) while
+  another client (another process) sends simulate requests back to back, each with a new
+  material (no cache hits): the session's round trip p50/p99/max, the watchdog (stall)
+  STOPs it was sent, and the simulate requests' own latency; beside it the same session
+  with no other client (the baseline).
+
+Run: ``PYTHONPATH=. python bench/bench_simulate.py [--n 40] [--sizes 1,10,30] [--profile]``;
+``PYTHONPATH=. python bench/bench_simulate.py --http [--n 100] [--live-s 20] [--sim-clients 1]``.
 """
 
 from __future__ import annotations
@@ -118,12 +130,142 @@ def pct(v: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(v), q))
 
 
+# --- over HTTP on a real uvicorn ------------------------------------------------------------
+
+PHANTOM = {"seed": 1, "lateral_mm": 6.0}
+
+
+def _phantom_paths(scan: dict) -> list[tuple[str, list[float], list[float]]]:  # type: ignore[type-arg]
+    path = scan["ground_truth"]["default_path"]
+    e, t = np.asarray(path["entry_mm"]), np.asarray(path["target_mm"])
+    c, half = (e + t) / 2, float(np.linalg.norm(t - e)) / 2
+    d45 = np.array([1.0, 0.0, 1.0]) / np.sqrt(2)
+    return [
+        ("vertical", e.tolist(), t.tolist()),
+        ("45 deg", (c - 1.4 * half * d45).tolist(), (c + 1.4 * half * d45).tolist()),
+    ]
+
+
+def _simulate_back_to_back(base: str, plan: dict, stop: object, out: object) -> None:  # type: ignore[type-arg]
+    """The other client (another process): simulate requests one after another, each with a
+    new material, until ``stop`` is set; their latencies (ms) and status codes to ``out``."""
+    import httpx
+
+    from tests.app.uvicorn_server import AUTH
+
+    times, codes, k = [], [], 0
+    with httpx.Client(headers=AUTH, timeout=120) as http:
+        while not stop.is_set():  # type: ignore[attr-defined]
+            k += 1
+            mat = {n: v * (1 + 1e-7 * k) for n, v in plan["material"].items()}
+            t0 = time.perf_counter()
+            r = http.post(f"{base}/api/plans/{plan['id']}/simulate", json={"material": mat})
+            times.append(1e3 * (time.perf_counter() - t0))
+            codes.append(r.status_code)
+    out.put((times, codes))  # type: ignore[attr-defined]
+
+
+def http_bench(args: argparse.Namespace) -> None:
+    import multiprocessing
+
+    import httpx
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_live import _q, _run, paced
+
+    from tests.app.uvicorn_server import AUTH, LiveServer, plan_simulation, plan_stream
+
+    print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
+    with tempfile.TemporaryDirectory() as tmp, LiveServer(Path(tmp), timing=True) as server:
+        http = httpx.Client(headers=AUTH, timeout=120)
+        scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()
+        print(f"phantom scan: {scan['n_points'] / 1e6:.2f} M points")
+        for name, e, t in _phantom_paths(scan):
+            plan = http.post(
+                server.url("/api/plans"),
+                json={"scan_id": scan["id"], "entry_mm": e, "target_mm": t},
+            ).json()
+            times = []
+            for i in range(args.n + 1):
+                body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * i}}
+                t0 = time.perf_counter()
+                r = http.post(server.url(f"/api/plans/{plan['id']}/simulate"), json=body)
+                r.raise_for_status()
+                if i:  # the first one opens the worker's index
+                    times.append(1e3 * (time.perf_counter() - t0))
+            print(
+                f"simulate on a cache miss over HTTP, phantom {name}: p50 {pct(times, 50):.1f} "
+                f"ms, p99 {pct(times, 99):.1f} ms, max {max(times):.1f} ms ({args.n} requests)",
+                flush=True,
+            )
+        path = scan["ground_truth"]["default_path"]
+        robot = http.post(
+            server.url("/api/plans"),
+            json={
+                "scan_id": scan["id"],
+                "entry_mm": path["entry_mm"],
+                "target_mm": path["target_mm"],
+                "recognition": {"stop_at": None},
+            },
+        ).json()
+        samples = plan_stream(plan_simulation(PHANTOM, robot), robot)
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_live import _cycled
+
+        stream = _cycled(samples, int(args.live_s * 1000))
+        ctx = multiprocessing.get_context("spawn")
+        for label, n_clients in (("baseline", 0), ("simulate back to back", args.sim_clients)):
+            stop, out = ctx.Event(), ctx.Queue()
+            others = [
+                ctx.Process(
+                    target=_simulate_back_to_back,
+                    args=(server.url(""), robot, stop, out),
+                    daemon=True,
+                )
+                for _ in range(n_clients)
+            ]
+            for p in others:
+                p.start()
+            if others:
+                time.sleep(3.0)  # the other client at work
+            load = os.getloadavg()
+            res = _run(paced(server, robot["id"], stream, rate_hz=1000.0, start_at=0.0))
+            stop.set()
+            sims: list[float] = []
+            codes: list[int] = []
+            for _ in others:
+                t, c = out.get(timeout=120)
+                sims += t
+                codes += c
+            for p in others:
+                p.join(30)
+            rtt = res["rtt_ms"]
+            line = (
+                f"live 1 kHz, {label}: rtt p50 {_q(rtt, 0.5):.2f} p99 {_q(rtt, 0.99):.2f} "
+                f"max {max(rtt):.1f} ms over {len(rtt)} messages; watchdog STOPs "
+                f"{len(res['watchdog'])}; errors {len(res['errors'])}; load {load[0]:.2f}"
+            )
+            if sims:
+                line += (
+                    f"; {len(sims)} simulations (status {sorted(set(codes))}) p50 "
+                    f"{pct(sims, 50):.1f} p99 {pct(sims, 99):.1f} ms"
+                )
+            print(line, flush=True)
+    print(f"load average after {os.getloadavg()}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=40, help="requests per case")
     ap.add_argument("--sizes", default="1,10,30", help="cloud sizes in M points")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--http", action="store_true", help="over HTTP on a real uvicorn")
+    ap.add_argument("--live-s", type=float, default=20.0, help="(--http) live session length")
+    ap.add_argument("--sim-clients", type=int, default=1, help="(--http) simulating clients")
     args = ap.parse_args()
+    if args.http:
+        http_bench(args)
+        return
     sizes = [float(x) for x in args.sizes.split(",")]
     print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
     print(
