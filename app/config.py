@@ -67,18 +67,31 @@ class Settings(BaseSettings):
         default=2,
         ge=1,
         le=256,
-        description="Worker threads of sync routes (simulations): each competes with the live "
-        "event loop for the GIL.",
+        description="Worker threads of sync routes (database reads, uploads; simulations wait "
+        "there for the compute pool): each competes with the live event loop for the GIL.",
     )
     dask_scheduler: str | None = Field(
         default=None,
         description="Dask scheduler of trajectory sweeps (tcp://host:8786); unset: a local pool.",
     )
-    sweep_workers: int = Field(
-        default_factory=lambda: os.cpu_count() or 1,
-        ge=1,
+    compute_workers: int = Field(
+        default_factory=lambda: min(2, os.cpu_count() or 1),
+        ge=0,
         le=256,
-        description="Processes of the local trajectory-sweep pool (default: the CPU cores).",
+        description="Processes of the compute pool (simulations, fits, plots, local sweeps; "
+        "default min(2, CPU cores)); 0 computes in the server process (no pool).",
+    )
+    compute_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="Niceness the compute workers add to their own: the live path wins the CPU.",
+    )
+    compute_max_pending: int = Field(
+        default=64,
+        ge=1,
+        le=100_000,
+        description="Compute jobs waiting or running at most; one more is refused (429).",
     )
     gil_switch_interval_s: float = Field(
         default=0.0005,

@@ -17,9 +17,10 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app import __version__, errors, schemas
+from app import __version__, compute, errors, schemas
 from app.api import interop, live, plans, registration, runs, scans, slices
 from app.api import sweep as sweep_api
+from app.compute import ComputePool
 from app.config import Settings
 from app.deps import require_token
 from app.live import LiveLimits, RunManager, RunWriter
@@ -250,7 +251,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = await run_in_threadpool(Store, settings)
-        sims = SimulationCache(spacing_of=lambda sid: store.scan(sid).meta.get("spacing_mm"))
+        pool: ComputePool | None = app.state.compute
+        if pool is not None:  # the forkserver imports the core once (~1 s): not on the loop
+            await run_in_threadpool(pool.start)
+        sims = SimulationCache(
+            spacing_of=lambda sid: store.scan(sid).meta.get("spacing_mm"),
+            pool=pool,
+            scan_dir_of=lambda sid: store.scans_dir / sid,
+        )
         writer = RunWriter(store)
         manager = RunManager(
             store,
@@ -297,6 +305,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await run_in_threadpool(viewer.stop)
             await manager.stop()
             app.state.sweeps.close()
+            if pool is not None:
+                pool.close()
             writer.close()
             store.close()
 
@@ -311,13 +321,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings = settings
+    app.state.compute = (
+        ComputePool(
+            workers=settings.compute_workers,
+            nice=settings.compute_nice,
+            max_pending=settings.compute_max_pending,
+        )
+        if settings.compute_workers > 0
+        else None
+    )
     app.state.sweeps = SweepRunner(
-        workers=settings.sweep_workers, dask_scheduler=settings.dask_scheduler
+        # without a compute pool (compute_workers 0) sweeps still run in processes: their own
+        pool=app.state.compute or ComputePool(workers=1, nice=settings.compute_nice),
+        owns_pool=app.state.compute is None,
+        dask_scheduler=settings.dask_scheduler,
     )
     app.state.token = token
     app.state.token_generated = settings.token is None
     app.state.live_timing = settings.live_timing
     errors.install(app)
+    compute.install_handlers(app)
 
     health = APIRouter(tags=["health"])
 

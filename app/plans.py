@@ -10,18 +10,22 @@ step (drilling-model.md section 11), so an old plan simulates the same forces as
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any, Literal
+from pathlib import Path
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
 from app import schemas
+from app.compute import ComputePool, index_files_of, open_index
 from app.db import PlanRow, ScanRow, utcnow
 from app.store import Conflict, Store, new_id
 from app.sweeps import SweepRunner
@@ -30,6 +34,8 @@ from services import sweep as services_sweep
 from services.errors import DomainError
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex
+
+T = TypeVar("T")
 
 PARAMS_VERSION = schemas.STORED_PARAMS_VERSION
 """Format of ``PlanRow.params``: 2 = material in K_area; absent = 1, per-point K."""
@@ -200,19 +206,39 @@ def merge(p: schemas.PlanParams, overrides: schemas.SimulateIn | None) -> schema
 
 
 def run_simulation(
-    index: CloudIndex,
+    index: CloudIndex | services_sweep.IndexFiles,
     p: schemas.PlanParams,
     *,
     spacing_mm: tuple[float, float, float] | None = None,
 ) -> force.SimulationResult:
     """The plan's thrust simulation with its predicted switch positions (spec 5, 6 and 11).
 
-    Step and window left null are chosen by the core from the voxel ``spacing_mm`` (x, y, z)
-    along the path; without it, from the cloud's point volume (an isotropic voxel).
+    ``index`` is the scan's index, or its memory-mappable files (what a compute worker is
+    given: :mod:`app.compute`). Step and window left null are chosen by the core from the
+    voxel ``spacing_mm`` (x, y, z) along the path; without it, from the cloud's point volume
+    (an isotropic voxel).
     """
     options = simulation_options(p, spacing_mm=spacing_mm)
-    result, predicted = services_sweep.evaluate_path(index, path_of(p), options)
+    result, predicted = services_sweep.evaluate_path(open_index(index), path_of(p), options)
     return dataclasses.replace(result, predicted_switch_mm=predicted)
+
+
+def fit_fields(
+    result: force.SimulationResult,
+    curve: Any,
+    *,
+    layer_rule: Any = None,
+    csv_axis: Sequence[float] | None = None,
+) -> dict[str, Any]:
+    """The material fit (eq. 4) of a measured curve as the answer's fields (a compute job).
+
+    ``curve``: (depth_mm, force_n) arrays; with ``csv_axis`` the bytes of a force CSV, read
+    with that sensor axis.
+    """
+    if csv_axis is not None:
+        curve = identify.read_force_csv(bytes(curve), axis_sensor=tuple(csv_axis))
+    fit = identify.fit_material(result, curve, layer_rule=layer_rule)
+    return schemas.IdentifyOut.fields_of(fit)
 
 
 def simulation_options(
@@ -245,6 +271,10 @@ def material_in(material: force.Material) -> schemas.MaterialIn:
 
 SpacingLookup = Callable[[str], "Sequence[float] | None"]
 """A scan id to its voxel spacing (x, y, z) in mm, None for a cloud without voxels."""
+ScanDirLookup = Callable[[str], Path]
+"""A scan id to the folder it is stored in (``scans/<id>/``, with its ``index.npz``)."""
+IndexArg = CloudIndex | Callable[[], CloudIndex]
+"""The scan's index, or how to get it (only called when the simulation runs in-process)."""
 
 
 class SimulationCache:
@@ -252,13 +282,33 @@ class SimulationCache:
 
     ``spacing_of`` gives a scan's voxel spacing, from which the core picks the default step
     and window (drilling-model.md 11); every caller of ``get`` thus simulates the same way.
+
+    With a ``pool`` (and ``scan_dir_of``), a miss runs :func:`run_simulation` in a compute
+    worker on the scan's index files and the caller waits on its future (holding no GIL);
+    without one (tests of the core, the CLI), in the calling thread on the index it is given.
+    Either way a miss that is already being computed is not computed again: concurrent
+    callers of the same key wait on the same future. ``counts`` tells hits, misses, shared
+    waits and runs.
     """
 
-    def __init__(self, size: int = 32, *, spacing_of: SpacingLookup | None = None) -> None:
+    def __init__(
+        self,
+        size: int = 32,
+        *,
+        spacing_of: SpacingLookup | None = None,
+        pool: ComputePool | None = None,
+        scan_dir_of: ScanDirLookup | None = None,
+    ) -> None:
+        if pool is not None and scan_dir_of is None:
+            raise ValueError("a SimulationCache with a pool needs scan_dir_of")
         self._items: OrderedDict[str, force.SimulationResult] = OrderedDict()
+        self._running: dict[str, Future[force.SimulationResult]] = {}
         self._size = size
         self._lock = threading.Lock()
         self._spacing_of = spacing_of
+        self.pool = pool
+        self._scan_dir_of = scan_dir_of
+        self.counts = {"hits": 0, "misses": 0, "shared": 0, "runs": 0}
 
     def spacing_mm(self, scan_id: str) -> tuple[float, float, float] | None:
         """The scan's voxel spacing (x, y, z) in mm, None for a cloud without voxels."""
@@ -267,26 +317,85 @@ class SimulationCache:
             None if spacing is None else (float(spacing[0]), float(spacing[1]), float(spacing[2]))
         )
 
-    def get(self, index: CloudIndex, scan_id: str, p: schemas.PlanParams) -> force.SimulationResult:
+    def get(
+        self, index: IndexArg, scan_id: str, p: schemas.PlanParams, *, bounded: bool = True
+    ) -> force.SimulationResult:
+        """The simulation of ``p`` on the scan (blocking).
+
+        ``bounded=False`` admits the job to the pool past its bound (the live path's
+        simulations): it waits its turn instead of being refused with ComputeBusy.
+        """
+        fut, compute = self._future(scan_id, p, bounded)
+        if compute is not None:  # in-process: this thread computes for every waiter
+            self._compute(fut, compute, index, scan_id, p)
+        return fut.result()
+
+    async def get_async(
+        self, index: IndexArg, scan_id: str, p: schemas.PlanParams, *, bounded: bool = True
+    ) -> force.SimulationResult:
+        """:meth:`get` for the event loop: awaits the pool, or a thread without one."""
+        fut, compute = self._future(scan_id, p, bounded)
+        if compute is not None:
+            await asyncio.to_thread(self._compute, fut, compute, index, scan_id, p)
+        return await asyncio.wrap_future(fut)
+
+    def _future(
+        self, scan_id: str, p: schemas.PlanParams, bounded: bool
+    ) -> tuple[Future[force.SimulationResult], str | None]:
+        """The key's future: done (a hit), shared (running), or new; and the key to compute
+        in-process when the caller must compute it."""
         key = scan_id + p.model_dump_json()
         with self._lock:
             hit = self._items.get(key)
             if hit is not None:
                 self._items.move_to_end(key)
-                return hit
-        spacing = None if self._spacing_of is None else self._spacing_of(scan_id)
-        result = run_simulation(
-            index,
-            p,
-            spacing_mm=None
-            if spacing is None
-            else (float(spacing[0]), float(spacing[1]), float(spacing[2])),
-        )
+                self.counts["hits"] += 1
+                done: Future[force.SimulationResult] = Future()
+                done.set_result(hit)
+                return done, None
+            running = self._running.get(key)
+            if running is not None:
+                self.counts["shared"] += 1
+                return running, None
+            self.counts["misses"] += 1
+            if self.pool is None or self._scan_dir_of is None:
+                fut: Future[force.SimulationResult] = Future()
+                self._running[key] = fut
+                return fut, key
+            files = index_files_of(self._scan_dir_of(scan_id))
+            fut = self.pool.submit(
+                run_simulation, files, p, spacing_mm=self.spacing_mm(scan_id), bounded=bounded
+            )  # ComputeBusy propagates: nothing is registered
+            self.counts["runs"] += 1
+            self._running[key] = fut
+        fut.add_done_callback(lambda f: self._settle(key, f))
+        return fut, None
+
+    def _compute(
+        self,
+        fut: Future[force.SimulationResult],
+        key: str,
+        index: IndexArg,
+        scan_id: str,
+        p: schemas.PlanParams,
+    ) -> None:
         with self._lock:
-            self._items[key] = result
+            self.counts["runs"] += 1
+        try:
+            idx = index if isinstance(index, CloudIndex) else index()
+            fut.set_result(run_simulation(idx, p, spacing_mm=self.spacing_mm(scan_id)))
+        except BaseException as exc:  # every waiter gets it; the caller re-raises it
+            fut.set_exception(exc)
+        self._settle(key, fut)
+
+    def _settle(self, key: str, fut: Future[force.SimulationResult]) -> None:
+        with self._lock:
+            self._running.pop(key, None)
+            if fut.cancelled() or fut.exception() is not None:
+                return  # a failure is not cached: the next request tries again
+            self._items[key] = fut.result()
             while len(self._items) > self._size:
                 self._items.popitem(last=False)
-        return result
 
 
 # --- answers -------------------------------------------------------------------------------
@@ -436,14 +545,23 @@ class Plans:
     # simulating
 
     def simulate(
-        self, plan: Plan, overrides: schemas.SimulateIn | None = None
+        self, plan: Plan, overrides: schemas.SimulateIn | None = None, *, bounded: bool = True
     ) -> force.SimulationResult:
         """The plan's simulation, with ``overrides`` merged field by field (not stored)."""
-        return self.simulate_params(plan.scan_id, merge(plan.params, overrides))
+        return self.simulate_params(plan.scan_id, merge(plan.params, overrides), bounded=bounded)
 
-    def simulate_params(self, scan_id: str, params: schemas.PlanParams) -> force.SimulationResult:
-        """The simulation of parameters not (yet) stored as a plan, on a scan (cached)."""
-        return self.sims.get(self.store.index(scan_id), scan_id, params)
+    def simulate_params(
+        self, scan_id: str, params: schemas.PlanParams, *, bounded: bool = True
+    ) -> force.SimulationResult:
+        """The simulation of parameters not (yet) stored as a plan, on a scan (cached;
+        blocking: in a compute worker when the cache has a pool)."""
+        return self.sims.get(lambda: self.store.index(scan_id), scan_id, params, bounded=bounded)
+
+    async def simulate_params_async(
+        self, scan_id: str, params: schemas.PlanParams
+    ) -> force.SimulationResult:
+        """:meth:`simulate_params` for the event loop (it awaits the compute pool)."""
+        return await self.sims.get_async(lambda: self.store.index(scan_id), scan_id, params)
 
     def simulation_out(
         self, plan: Plan, overrides: schemas.SimulateIn | None = None
@@ -452,21 +570,37 @@ class Plans:
         result = self.simulate_params(plan.scan_id, params)
         return simulation_out(result, recognition=params.recognition)
 
-    def safety(self, plan: Plan) -> dict[str, Any]:
-        return safety_of(self.simulate(plan), plan.params.recognition)
+    def compute(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> T:
+        """``fn(*args, **kwargs)`` in a compute worker when there is a pool, else here
+        (blocking; ComputeBusy when the pool is full)."""
+        if self.sims.pool is None:
+            return fn(*args, **kwargs)
+        return self.sims.pool.run(fn, *args, **kwargs)
 
-    def require_stop_feasible(self, plan: Plan) -> None:
+    async def compute_async(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> T:
+        """:meth:`compute` for the event loop (a thread without a pool)."""
+        if self.sims.pool is None:
+            return await asyncio.to_thread(fn, *args, **kwargs)
+        return await self.sims.pool.run_async(fn, *args, **kwargs)
+
+    def safety(self, plan: Plan, *, bounded: bool = True) -> dict[str, Any]:
+        return safety_of(self.simulate(plan, bounded=bounded), plan.params.recognition)
+
+    def require_stop_feasible(self, plan: Plan, *, bounded: bool = True) -> None:
         """Raise :class:`StopNotFeasible` when the plan arms a stop that cannot work."""
         if plan.stop_at is None:
             return
-        verdict = self.safety(plan)
+        verdict = self.safety(plan, bounded=bounded)
         if not verdict["stop_feasible"]:
             raise StopNotFeasible(plan.id, verdict["reasons"])
 
     def stop_refusal(self, row: PlanRow) -> str | None:
-        """Why a run of the plan may not open (its armed stop cannot work), or None."""
+        """Why a run of the plan may not open (its armed stop cannot work), or None.
+
+        Blocking (a worker thread of the live path): its simulation is admitted to the
+        compute pool past the bound (a robot is not refused because others simulate)."""
         try:
-            self.require_stop_feasible(self.of_row(row))
+            self.require_stop_feasible(self.of_row(row), bounded=False)
         except StopNotFeasible as exc:
             return str(exc)
         return None
@@ -476,9 +610,9 @@ class Plans:
     ) -> services_sweep.SweepResult:
         """Candidate paths around the plan, each simulated as the plan is (issue 18.4); blocks."""
         options = simulation_options(plan.params, spacing_mm=self.sims.spacing_mm(plan.scan_id))
+        self.store.scan(plan.scan_id)
         return runner.run(
-            self.store.scans_dir / plan.scan_id / "sweep-index",
-            self.store.index(plan.scan_id),
+            self.store.scans_dir / plan.scan_id,
             plan.path,
             options=options,
             radius_mm=body.radius_mm,
@@ -487,8 +621,10 @@ class Plans:
         )
 
     def recognizer_for(self, plan: Plan) -> recognizer.Recognizer:
-        """A fresh recognizer armed with the plan's thresholds (Conflict when it has none)."""
-        result = self.simulate(plan)
+        """A fresh recognizer armed with the plan's thresholds (Conflict when it has none).
+
+        Blocking; its simulation is admitted to the compute pool past the bound."""
+        result = self.simulate(plan, bounded=False)
         th, key = result.thresholds, result.key
         if th is None or key.f_peak2 is None:
             missing = ", ".join(
@@ -505,11 +641,18 @@ class Plans:
             settings=plan.recognizer_settings,
         )
 
-    def identify(self, plan: Plan, curve: Any, *, layer_rule: Any = None) -> dict[str, Any]:
-        """Fit the material (eq. 4) to a measured curve; the answer's fields, K in K_area."""
+    def identify(
+        self, plan: Plan, curve: Any, *, layer_rule: Any = None, csv: bool = False
+    ) -> dict[str, Any]:
+        """Fit the material (eq. 4) to a measured curve; the answer's fields, K in K_area.
+
+        ``curve`` is (depth_mm, force_n) arrays, or with ``csv`` the bytes of a force CSV.
+        The simulation, the CSV parsing and the fit run in a compute worker (blocking)."""
         result = self.simulate(plan)
-        fit = identify.fit_material(result, curve, layer_rule=layer_rule)
-        return schemas.IdentifyOut.fields_of(fit)
+        axis = plan.params.recognition.axis_sensor
+        return self.compute(
+            fit_fields, result, curve, layer_rule=layer_rule, csv_axis=axis if csv else None
+        )
 
     # writing
 

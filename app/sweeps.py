@@ -1,32 +1,41 @@
-"""Where trajectory sweeps run: a local process pool, or a Dask cluster (issue 18.4).
+"""Where trajectory sweeps run: the application's compute pool, or a Dask cluster (issue 18.4).
 
-One :class:`SweepRunner` per application, opened lazily on the first sweep and closed by the
-lifespan. ``BONEDRILL_DASK_SCHEDULER`` set: the chunks go to that Dask scheduler
-(``distributed.Client(address).get_executor()``); otherwise to a ``ProcessPoolExecutor`` of
-``BONEDRILL_SWEEP_WORKERS`` processes started with ``forkserver`` (a fork of a threaded
-server could inherit a held lock). Either way the server's event loop and the live path's
-threads only wait: the simulations run in other processes, the GIL stays free.
+One :class:`SweepRunner` per application, closed by the lifespan. ``BONEDRILL_DASK_SCHEDULER``
+set: the chunks go to that Dask scheduler (``distributed.Client(address).get_executor()``);
+otherwise to the workers of the application's :class:`app.compute.ComputePool` (forkserver,
+niced, one BLAS thread each), the same processes that run simulations. Either way the
+server's event loop and the live path's threads only wait: the simulations run in other
+processes, the GIL stays free.
 
 The scan's index goes to the workers as ``services.sweep.IndexFiles`` under the data
-directory (``scans/<id>/sweep-index/``, written by the scan's first sweep), memory-mapped by
-each worker once. The sweep's own thread only submits chunks and waits.
+directory (``scans/<id>/sweep-index/``, written from the scan's ``index.npz`` by a worker the
+first time one needs it), memory-mapped by each worker once. The sweep's own thread only
+submits chunks and waits. A sweep's chunks do not count against the pool's bound on pending
+jobs (a sweep is one admitted job; at most ``max_running`` run at once); simulations queued
+behind a running sweep's chunks wait for them.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import multiprocessing
-import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, TypeVar
 
+from app.compute import (
+    ComputeFailed,
+    ComputePool,
+    ensure_index_files,
+    index_files_of,
+    new_executor,
+    warm_up,
+)
 from services import sweep as sweep_core
 from services.geometry import ScrewPath
-from services.path import CloudIndex
 
 log = logging.getLogger("bonedrill")
 T = TypeVar("T")
@@ -61,8 +70,10 @@ class SweepRunner:
 
     Parameters
     ----------
-    workers : int
-        Processes of the local pool.
+    pool : ComputePool
+        The application's compute pool (the local executor).
+    owns_pool : bool
+        Whether :meth:`close` closes ``pool`` (a pool of the sweeps' own).
     dask_scheduler : str, optional
         Address of a Dask scheduler (``tcp://host:8786``); None: the local pool.
     max_running : int
@@ -72,11 +83,13 @@ class SweepRunner:
     def __init__(
         self,
         *,
-        workers: int,
+        pool: ComputePool,
+        owns_pool: bool = False,
         dask_scheduler: str | None = None,
         max_running: int = 1,
     ) -> None:
-        self.workers = max(1, int(workers))
+        self.pool = pool
+        self._owns_pool = owns_pool
         self.dask_scheduler = dask_scheduler or None
         self._slots = threading.BoundedSemaphore(max_running)
         self._lock = threading.Lock()
@@ -89,22 +102,24 @@ class SweepRunner:
     def kind(self) -> str:
         return "dask" if self.dask_scheduler else "process-pool"
 
+    @property
+    def workers(self) -> int:
+        return self.pool.workers
+
     def executor(self) -> Executor:
-        """The executor, started on first use."""
+        """The executor: the Dask client's (connected on first use) or the compute pool's."""
+        if not self.dask_scheduler:
+            return self.pool.executor()
         with self._lock:
             if self._executor is None:
-                if self.dask_scheduler:
-                    self._client = _dask_client(self.dask_scheduler)
-                    self._executor = self._client.get_executor()
-                    log.info("sweeps run on the Dask scheduler at %s", self.dask_scheduler)
-                else:
-                    self._executor = start_pool(self.workers)
+                self._client = _dask_client(self.dask_scheduler)
+                self._executor = self._client.get_executor()
+                log.info("sweeps run on the Dask scheduler at %s", self.dask_scheduler)
             return self._executor
 
     def run(
         self,
-        index_dir: Path,
-        index: CloudIndex,
+        scan_dir: Path,
         path: ScrewPath,
         *,
         options: sweep_core.SimulationOptions,
@@ -112,14 +127,14 @@ class SweepRunner:
         cone_deg: float,
         n_candidates: int,
     ) -> sweep_core.SweepResult:
-        """One sweep on the executor (blocking: see :meth:`submit` for the event loop).
-
-        ``index_dir`` receives the index as memory-mappable files on the scan's first sweep.
-        """
+        """One sweep of the scan stored in ``scan_dir`` on the executor (blocking: see
+        :meth:`submit` for the event loop). A worker writes the scan's index files on its
+        first use. A worker that dies under a chunk fails the sweep with ComputeFailed."""
         if not self._slots.acquire(blocking=False):
             raise SweepBusy("another trajectory sweep is running; try again when it has finished")
         try:
-            files = sweep_core.write_index_files(index, index_dir)
+            executor = self.executor()
+            files = executor.submit(ensure_index_files, index_files_of(scan_dir)).result()
             return sweep_core.sweep(
                 files,
                 path,
@@ -127,9 +142,14 @@ class SweepRunner:
                 radius_mm=radius_mm,
                 cone_deg=cone_deg,
                 n_candidates=n_candidates,
-                executor=self.executor(),
+                executor=executor,
                 chunk_size=max(1, min(50, -(-n_candidates // (4 * self.workers)))),
             )
+        except BrokenProcessPool as exc:
+            raise ComputeFailed(
+                "a computation worker stopped unexpectedly (killed or out of memory) during "
+                "the sweep; the workers are restarted: try again"
+            ) from exc
         finally:
             self._slots.release()
 
@@ -143,48 +163,20 @@ class SweepRunner:
         return await asyncio.wrap_future(thread.submit(fn))
 
     def close(self) -> None:
-        """Stop the pool (or leave the cluster); the next sweep starts them again."""
+        """Stop the sweep thread and leave the cluster (the lifespan closes the pool)."""
         with self._lock:
             if self._thread is not None:
                 self._thread.shutdown(wait=False, cancel_futures=True)
             self._thread = None
             if self._client is not None:  # its executor has nothing of its own to stop
                 self._client.close()
-            elif self._executor is not None:
-                self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor, self._client = None, None
+        if self._owns_pool:
+            self.pool.close()
 
 
-_ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-"""BLAS/OpenMP thread counts pinned to 1 in the pool's workers (as Dask's nanny does): the
-sweep is parallel across processes, and each worker's BLAS threads would only oversubscribe
-the cores."""
-
-
-def _pid() -> int:
-    return os.getpid()
-
-
-def start_pool(workers: int) -> ProcessPoolExecutor:
-    """A forkserver pool with every worker started and one BLAS thread each.
-
-    The forkserver takes the environment it starts with, and its workers take it from it; the
-    server's own environment is restored once they run.
-    """
-    saved = {k: os.environ.get(k) for k in _ONE_THREAD}
-    os.environ.update(dict.fromkeys(_ONE_THREAD, "1"))
-    try:
-        ctx = multiprocessing.get_context("forkserver")
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-        pids: set[int] = set()
-        for _ in range(20):
-            pids |= {f.result() for f in [pool.submit(_pid) for _ in range(2 * workers)]}
-            if len(pids) >= workers:
-                break
-        return pool
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+def start_pool(workers: int, *, nice: int = 0) -> ProcessPoolExecutor:
+    """A forkserver pool as the server's (one BLAS thread each) with every worker started."""
+    pool = new_executor(workers, nice)
+    warm_up(pool, workers)
+    return pool

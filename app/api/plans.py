@@ -14,8 +14,8 @@ from app.api.scans import forget_runs, live_runs, runs_paused
 from app.deps import ManagerDep, PlansDep
 from app.errors import validation_detail
 from app.http import content_disposition
-from app.plans import Plans, safety_of
-from services import identify
+from app.plans import Plans, fit_fields, merge, safety_of, simulation_out
+from services.force import SimulationResult
 
 router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
 
@@ -45,18 +45,35 @@ def get_plan(plan_id: str, plans: PlansDep) -> schemas.PlanOut:
     return plans.get(plan_id).out()
 
 
-@router.post("/{plan_id}/simulate")
-def simulate(
+_BUSY: dict[int | str, dict[str, Any]] = {
+    429: {"model": schemas.ErrorOut, "description": "the compute pool is full: try again"},
+    503: {"model": schemas.ErrorOut, "description": "a compute worker died: try again"},
+}
+
+
+def _answer(result: SimulationResult, recognition: schemas.RecognitionIn) -> Response:
+    out = simulation_out(result, recognition=recognition)
+    return Response(out.model_dump_json(), media_type="application/json")
+
+
+@router.post("/{plan_id}/simulate", response_model=schemas.SimulationOut, responses=_BUSY)
+async def simulate(
     plan_id: str, plans: PlansDep, body: schemas.SimulateIn | None = None
-) -> schemas.SimulationOut:
+) -> Response:
     """Simulate the thrust force along the plan's path (overrides merged field by field)."""
-    return plans.simulation_out(plans.get(plan_id), body)
+    # the event loop only awaits: the plan is read, and the answer (curves as JSON) is
+    # built, in a thread; the simulation runs in a compute worker
+    plan = await run_in_threadpool(plans.get, plan_id)
+    params = merge(plan.params, body)
+    result = await plans.simulate_params_async(plan.scan_id, params)
+    return await run_in_threadpool(_answer, result, params.recognition)
 
 
-def _plot(plan_id: str, plans: Plans, fmt: Literal["png", "svg"]) -> Response:
-    plan = plans.get(plan_id)
-    result = plans.simulate(plan)
-    data = plots.force_plot(
+async def _plot(plan_id: str, plans: Plans, fmt: Literal["png", "svg"]) -> Response:
+    plan = await run_in_threadpool(plans.get, plan_id)
+    result = await plans.simulate_params_async(plan.scan_id, plan.params)
+    data = await plans.compute_async(
+        plots.force_plot,
         result,
         fmt=fmt,
         title=plan.name or f"plan {plan_id[:8]}",
@@ -65,23 +82,24 @@ def _plot(plan_id: str, plans: Plans, fmt: Literal["png", "svg"]) -> Response:
     return Response(data, media_type="image/png" if fmt == "png" else "image/svg+xml")
 
 
-_IMAGE = {"content": {"image/png": {}}, "description": "the force-depth plot"}
+_IMAGE: dict[str, Any] = {"content": {"image/png": {}}, "description": "the force-depth plot"}
+_SVG: dict[str, Any] = {"content": {"image/svg+xml": {}}, "description": "the force-depth plot"}
 
 
-@router.get("/{plan_id}/force.png", response_class=Response, responses={200: _IMAGE})
-def force_png(plan_id: str, plans: PlansDep) -> Response:
+@router.get("/{plan_id}/force.png", response_class=Response, responses={200: _IMAGE, **_BUSY})
+async def force_png(plan_id: str, plans: PlansDep) -> Response:
     """The force-depth plot with layers, boundaries, thresholds and key parameters (PNG)."""
-    return _plot(plan_id, plans, "png")
+    return await _plot(plan_id, plans, "png")
 
 
 @router.get(
     "/{plan_id}/force.svg",
     response_class=Response,
-    responses={200: {"content": {"image/svg+xml": {}}, "description": "the force-depth plot"}},
+    responses={200: _SVG, **_BUSY},
 )
-def force_svg(plan_id: str, plans: PlansDep) -> Response:
+async def force_svg(plan_id: str, plans: PlansDep) -> Response:
     """The force-depth plot (SVG)."""
-    return _plot(plan_id, plans, "svg")
+    return await _plot(plan_id, plans, "svg")
 
 
 _IDENTIFY_BODY = {
@@ -138,21 +156,20 @@ async def _identify_input(request: Request) -> tuple[Any, Literal["point", "tip"
     return (np.asarray(body.depth_mm), np.asarray(body.force_N)), body.layer_rule, False
 
 
-@router.post("/{plan_id}/identify", openapi_extra=_IDENTIFY_BODY)
+@router.post("/{plan_id}/identify", openapi_extra=_IDENTIFY_BODY, responses=_BUSY)
 async def identify_material(plan_id: str, request: Request, plans: PlansDep) -> schemas.IdentifyOut:
     """Fit the material parameters (eq. 4) to a measured force curve on this plan's path."""
     curve, rule, from_csv = await _identify_input(request)
-    plan = plans.get(plan_id)
-
-    def work() -> schemas.IdentifyOut:
-        c = (
-            identify.read_force_csv(bytes(curve), axis_sensor=plan.params.recognition.axis_sensor)
-            if from_csv
-            else curve
-        )
-        return schemas.IdentifyOut(**plans.identify(plan, c, layer_rule=rule))
-
-    return await run_in_threadpool(work)
+    plan = await run_in_threadpool(plans.get, plan_id)
+    result = await plans.simulate_params_async(plan.scan_id, plan.params)
+    fields = await plans.compute_async(
+        fit_fields,
+        result,
+        curve,
+        layer_rule=rule,
+        csv_axis=plan.params.recognition.axis_sensor if from_csv else None,
+    )
+    return schemas.IdentifyOut(**fields)
 
 
 @router.get("/{plan_id}/export")
