@@ -1,0 +1,223 @@
+"""The compute pool (app/compute.py): simulations in niced worker processes, bounded, restarted.
+
+One application (and so one pool of 2 workers) for the whole module. Jobs are held back with
+a gate (a job that waits for a file) so that what is queued when is decided by the test, not
+by the machine's speed: no wall-clock bound anywhere.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app import schemas
+from app.compute import ComputePool, worker_info
+from app.main import create_app
+from app.plans import SimulationCache, merge, run_simulation
+from tests.app.conftest import AUTH, make_settings
+
+MAX_PENDING = 4
+
+
+def _gate(directory: str) -> int:
+    """A job that says which worker runs it, then waits until ``directory/open`` exists."""
+    d = Path(directory)
+    (d / f"running-{os.getpid()}").touch()
+    deadline = time.monotonic() + 120
+    while not (d / "open").exists() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return os.getpid()
+
+
+def _wait_until(cond: Any, what: str, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+class Gates:
+    """``n`` gate jobs occupying the pool's workers until :meth:`open`."""
+
+    def __init__(self, pool: ComputePool, directory: Path, n: int) -> None:
+        self.dir = directory
+        self.dir.mkdir()
+        self.futures = [pool.submit(_gate, str(directory), bounded=False) for _ in range(n)]
+
+    def running_pids(self) -> list[int]:
+        return [int(p.name.split("-")[1]) for p in self.dir.glob("running-*")]
+
+    def open(self) -> None:
+        (self.dir / "open").touch()
+
+
+@pytest.fixture(scope="module")
+def client(data_dir: Path) -> Iterator[TestClient]:
+    settings = make_settings(data_dir, compute_workers=2, compute_max_pending=MAX_PENDING)
+    with TestClient(create_app(settings)) as c:
+        c.headers.update(AUTH)
+        yield c
+
+
+@pytest.fixture(scope="module")
+def pool(client: TestClient) -> ComputePool:
+    p = client.app.state.compute  # type: ignore[attr-defined]
+    assert isinstance(p, ComputePool)
+    return p
+
+
+@pytest.fixture(scope="module")
+def sims(client: TestClient) -> SimulationCache:
+    s = client.app.state.sims  # type: ignore[attr-defined]
+    assert s.pool is not None
+    return s  # type: ignore[no-any-return]
+
+
+def _material(plan: dict[str, Any], k: float) -> dict[str, Any]:
+    """A material no request has simulated yet (a cache miss)."""
+    return {"material": {n: v * (1 + 1e-6 * k) for n, v in plan["material"].items()}}
+
+
+def _params(client: TestClient, plan: dict[str, Any], k: float) -> schemas.PlanParams:
+    plans = client.app.state.plans  # type: ignore[attr-defined]
+    return merge(
+        plans.get(plan["id"]).params, schemas.SimulateIn.model_validate(_material(plan, k))
+    )
+
+
+def test_workers_are_other_processes_with_lower_priority_and_one_blas_thread(pool):
+    infos = [f.result() for f in [pool.submit(worker_info, bounded=False) for _ in range(8)]]
+    pids = {i["pid"] for i in infos}
+    assert os.getpid() not in pids
+    assert 1 <= len(pids) <= pool.workers == 2
+    expected = min(19, os.nice(0) + 10)
+    assert {i["nice"] for i in infos} == {expected}
+    assert all(set(i["threads"].values()) == {"1"} for i in infos)
+
+
+def test_simulate_through_the_pool_is_exactly_the_in_process_simulation(client, plan, sims):
+    store = client.app.state.store  # type: ignore[attr-defined]
+    p = _params(client, plan, 1)
+    runs = sims.counts["runs"]
+    pooled = sims.get(
+        lambda: pytest.fail("the pool path must not load the index here"), plan["scan_id"], p
+    )
+    assert sims.counts["runs"] == runs + 1
+    here = run_simulation(
+        store.index(plan["scan_id"]), p, spacing_mm=sims.spacing_mm(plan["scan_id"])
+    )
+    for name in ("depth_mm", "force_n", "cutting_n", "elastic_n", "area_removed_mm2", "bvtv"):
+        np.testing.assert_array_equal(getattr(pooled, name), getattr(here, name), err_msg=name)
+    np.testing.assert_array_equal(pooled.tip_layer, here.tip_layer)
+    assert pooled.predicted_switch_mm == here.predicted_switch_mm
+    assert pooled.key == here.key
+    assert pooled.thresholds == here.thresholds
+    assert pooled.boundaries == here.boundaries
+    assert float(pooled.force_n.max()) > 1.0  # a real curve through bone, not an empty one
+    # and the HTTP answer is that simulation
+    r = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 1))
+    assert r.status_code == 200, r.text
+    np.testing.assert_allclose(r.json()["force_N"], here.force_n, rtol=1e-12, atol=0)
+    assert sims.counts["runs"] == runs + 1  # the request was a hit
+
+
+def test_concurrent_identical_misses_run_one_simulation(client, plan, sims, pool, tmp_path):
+    p = _params(client, plan, 2)
+    gates = Gates(pool, tmp_path / "gates", pool.workers)  # the simulation stays queued
+    before = dict(sims.counts)
+
+    async def both() -> list[Any]:
+        first = asyncio.ensure_future(sims.get_async(None, plan["scan_id"], p))  # type: ignore[arg-type]
+        second = asyncio.ensure_future(sims.get_async(None, plan["scan_id"], p))  # type: ignore[arg-type]
+        await asyncio.sleep(0.05)
+        assert not first.done()  # behind the gates
+        assert not second.done()
+        gates.open()
+        return list(await asyncio.gather(first, second))
+
+    try:
+        a, b = asyncio.run(both())
+    finally:
+        gates.open()
+    assert a is b
+    assert sims.counts["runs"] - before["runs"] == 1
+    assert sims.counts["misses"] - before["misses"] == 1
+    assert sims.counts["shared"] - before["shared"] == 1
+    assert sims.get(None, plan["scan_id"], p) is a  # type: ignore[arg-type]  # and cached
+
+
+def test_a_full_pool_answers_429_with_the_limit(client, plan, pool, tmp_path):
+    gates = Gates(pool, tmp_path / "gates", MAX_PENDING)
+    try:
+        _wait_until(lambda: pool.pending >= MAX_PENDING, "the gates admitted")
+        r = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 3))
+        assert r.status_code == 429, r.text
+        assert f"the limit is {MAX_PENDING}" in r.json()["detail"]
+        assert r.headers["retry-after"] == "2"
+        png = client.get(f"/api/plans/{plan['id']}/force.png")  # a plot needs the pool too
+        # the plan's own simulation is cached; its plot is a job and is refused
+        assert png.status_code == 429, png.text
+    finally:
+        gates.open()
+    for f in gates.futures:
+        f.result(timeout=120)
+    _wait_until(lambda: pool.pending == 0, "the gates finished")
+    r = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 3))
+    assert r.status_code == 200, r.text
+
+
+def test_a_killed_worker_gives_503_then_the_next_request_works(client, plan, pool, tmp_path):
+    restarts = pool.restarts
+    gates = Gates(pool, tmp_path / "gates", pool.workers)
+    _wait_until(lambda: len(gates.running_pids()) == pool.workers, "both workers gated")
+    out: dict[str, Any] = {}
+
+    def request() -> None:
+        out["r"] = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 4))
+
+    t = threading.Thread(target=request)
+    t.start()
+    try:
+        _wait_until(lambda: pool.pending == pool.workers + 1, "the simulation queued")
+        os.kill(gates.running_pids()[0], signal.SIGKILL)
+        t.join(timeout=120)
+    finally:
+        gates.open()
+    assert out["r"].status_code == 503, out["r"].text
+    assert "worker stopped unexpectedly" in out["r"].json()["detail"]
+    r = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 4))
+    assert r.status_code == 200, r.text
+    assert pool.restarts == restarts + 1
+    assert pool.pending == 0
+
+
+def test_the_live_path_is_admitted_past_the_bound(client, plan, pool, tmp_path):
+    """A run's recognizer is armed even while the pool is full (it waits, it is not refused)."""
+    plans = client.app.state.plans  # type: ignore[attr-defined]
+    gates = Gates(pool, tmp_path / "gates", MAX_PENDING)
+    try:
+        _wait_until(lambda: pool.pending >= MAX_PENDING, "the gates admitted")
+        got: dict[str, Any] = {}
+        row = client.app.state.store.plan(plan["id"])  # type: ignore[attr-defined]
+        fresh = dataclasses.replace(plans.of_row(row), params=_params(client, plan, 5))
+        t = threading.Thread(target=lambda: got.setdefault("r", plans.recognizer_for(fresh)))
+        t.start()
+        _wait_until(lambda: pool.pending == MAX_PENDING + 1, "the live simulation queued")
+        assert "r" not in got
+        gates.open()
+        t.join(timeout=120)
+    finally:
+        gates.open()
+    assert got["r"].thresholds.f_th1 > 0
