@@ -9,10 +9,13 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Request, status
 
 from app import schemas
+from app.compute import ComputePool, index_files_of, open_index
 from app.db import PlanRow
 from app.deps import ManagerDep, StoreDep
 from app.store import Conflict, Store
 from services import registration
+from services.path import CloudIndex
+from services.sweep import IndexFiles
 
 router = APIRouter(
     prefix="/api/registration", tags=["registration"], responses=schemas.ERROR_RESPONSES
@@ -35,32 +38,55 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def _refine(
-    store: Store,
-    row: PlanRow,
+def refine_job(
+    index: CloudIndex | IndexFiles,
     paired: np.ndarray,
     surface_points: list[list[float]],
+    *,
+    spacing_mm: list[float] | None,
+    points_image: np.ndarray,
     max_shift_mm: float,
 ) -> registration.SurfaceRefinement:
-    index = store.index(row.scan_id)
-    spacing = store.scan(row.scan_id).meta.get("spacing_mm")
-    vol = index.cloud.point_volume_mm3
-    if spacing:  # a reconstructed scan: its voxel edges
-        sp = (float(spacing[0]), float(spacing[1]), float(spacing[2]))
+    """The surface ICP refinement against the scan's bone (a compute job: open3d's ICP and the
+    solid-point selection hold the GIL for their whole run)."""
+    idx = open_index(index)
+    vol = idx.cloud.point_volume_mm3
+    if spacing_mm:  # a reconstructed scan: its voxel edges
+        sp = (float(spacing_mm[0]), float(spacing_mm[1]), float(spacing_mm[2]))
     else:  # a ready cloud: a cube of its point volume, or nothing known
         edge = float(vol) ** (1 / 3) if vol else 0.0
         sp = (edge, edge, edge)
     return registration.refine_with_surface(
         paired,
         np.asarray(surface_points, dtype=np.float64),
-        registration.solid_points(index.points_mm, index.weights),
-        points_image=_plan_points(row),
+        registration.solid_points(idx.points_mm, idx.weights),
+        points_image=points_image,
         point_names=NAMES,
         voxel_mm=max(0.3, min(sp)),
         close_mm=max(1.0, 0.75 * max(sp)),
         point_spacing_mm=sp,
         max_shift_mm=max_shift_mm,
     )
+
+
+def _refine(
+    store: Store,
+    pool: ComputePool | None,
+    row: PlanRow,
+    paired: np.ndarray,
+    surface_points: list[list[float]],
+    max_shift_mm: float,
+) -> registration.SurfaceRefinement:
+    spacing = store.scan(row.scan_id).meta.get("spacing_mm")
+    kw: dict[str, Any] = {
+        "spacing_mm": spacing,
+        "points_image": _plan_points(row),
+        "max_shift_mm": max_shift_mm,
+    }
+    if pool is None:
+        return refine_job(store.index(row.scan_id), paired, surface_points, **kw)
+    files = index_files_of(store.scans_dir / row.scan_id)
+    return pool.run(refine_job, files, paired, surface_points, **kw)
 
 
 def _refinement_out(ref: registration.SurfaceRefinement) -> schemas.RefinementOut:
@@ -111,7 +137,8 @@ def register(
     refinement = None
     note = ""  # on the TRE sentence, when the surface refinement is accepted
     if row is not None and body.surface_points is not None:
-        ref = _refine(store, row, bone_t_image, body.surface_points, body.max_shift_mm)
+        pool = request.app.state.compute
+        ref = _refine(store, pool, row, bone_t_image, body.surface_points, body.max_shift_mm)
         refinement = _refinement_out(ref)
         if ref.accepted:
             bone_t_image = np.asarray(ref.bone_T_image)
