@@ -73,16 +73,16 @@ def client(data_dir: Path) -> Iterator[TestClient]:
 
 @pytest.fixture(scope="module")
 def pool(client: TestClient) -> ComputePool:
-    p = client.app.state.compute  # type: ignore[attr-defined]
+    p = client.app.state.compute
     assert isinstance(p, ComputePool)
     return p
 
 
 @pytest.fixture(scope="module")
 def sims(client: TestClient) -> SimulationCache:
-    s = client.app.state.sims  # type: ignore[attr-defined]
+    s = client.app.state.sims
     assert s.pool is not None
-    return s  # type: ignore[no-any-return]
+    return s
 
 
 def _material(plan: dict[str, Any], k: float) -> dict[str, Any]:
@@ -91,7 +91,7 @@ def _material(plan: dict[str, Any], k: float) -> dict[str, Any]:
 
 
 def _params(client: TestClient, plan: dict[str, Any], k: float) -> schemas.PlanParams:
-    plans = client.app.state.plans  # type: ignore[attr-defined]
+    plans = client.app.state.plans
     return merge(
         plans.get(plan["id"]).params, schemas.SimulateIn.model_validate(_material(plan, k))
     )
@@ -108,7 +108,7 @@ def test_workers_are_other_processes_with_lower_priority_and_one_blas_thread(poo
 
 
 def test_simulate_through_the_pool_is_exactly_the_in_process_simulation(client, plan, sims):
-    store = client.app.state.store  # type: ignore[attr-defined]
+    store = client.app.state.store
     p = _params(client, plan, 1)
     runs = sims.counts["runs"]
     pooled = sims.get(
@@ -139,8 +139,8 @@ def test_concurrent_identical_misses_run_one_simulation(client, plan, sims, pool
     before = dict(sims.counts)
 
     async def both() -> list[Any]:
-        first = asyncio.ensure_future(sims.get_async(None, plan["scan_id"], p))  # type: ignore[arg-type]
-        second = asyncio.ensure_future(sims.get_async(None, plan["scan_id"], p))  # type: ignore[arg-type]
+        first = asyncio.ensure_future(sims.get_async(None, plan["scan_id"], p))
+        second = asyncio.ensure_future(sims.get_async(None, plan["scan_id"], p))
         await asyncio.sleep(0.05)
         assert not first.done()  # behind the gates
         assert not second.done()
@@ -155,7 +155,7 @@ def test_concurrent_identical_misses_run_one_simulation(client, plan, sims, pool
     assert sims.counts["runs"] - before["runs"] == 1
     assert sims.counts["misses"] - before["misses"] == 1
     assert sims.counts["shared"] - before["shared"] == 1
-    assert sims.get(None, plan["scan_id"], p) is a  # type: ignore[arg-type]  # and cached
+    assert sims.get(None, plan["scan_id"], p) is a  # and cached
 
 
 def test_a_full_pool_answers_429_with_the_limit(client, plan, pool, tmp_path):
@@ -205,12 +205,12 @@ def test_a_killed_worker_gives_503_then_the_next_request_works(client, plan, poo
 
 def test_the_live_path_is_admitted_past_the_bound(client, plan, pool, tmp_path):
     """A run's recognizer is armed even while the pool is full (it waits, it is not refused)."""
-    plans = client.app.state.plans  # type: ignore[attr-defined]
+    plans = client.app.state.plans
     gates = Gates(pool, tmp_path / "gates", MAX_PENDING)
     try:
         _wait_until(lambda: pool.pending >= MAX_PENDING, "the gates admitted")
         got: dict[str, Any] = {}
-        row = client.app.state.store.plan(plan["id"])  # type: ignore[attr-defined]
+        row = client.app.state.store.plan(plan["id"])
         fresh = dataclasses.replace(plans.of_row(row), params=_params(client, plan, 5))
         t = threading.Thread(target=lambda: got.setdefault("r", plans.recognizer_for(fresh)))
         t.start()
