@@ -73,14 +73,14 @@ def client(data_dir: Path) -> Iterator[TestClient]:
 
 @pytest.fixture(scope="module")
 def pool(client: TestClient) -> ComputePool:
-    p = client.app.state.compute
+    p = client.app.state.compute  # type: ignore[attr-defined]
     assert isinstance(p, ComputePool)
     return p
 
 
 @pytest.fixture(scope="module")
 def sims(client: TestClient) -> SimulationCache:
-    s = client.app.state.sims
+    s = client.app.state.sims  # type: ignore[attr-defined]
     assert s.pool is not None
     return s
 
@@ -91,7 +91,7 @@ def _material(plan: dict[str, Any], k: float) -> dict[str, Any]:
 
 
 def _params(client: TestClient, plan: dict[str, Any], k: float) -> schemas.PlanParams:
-    plans = client.app.state.plans
+    plans = client.app.state.plans  # type: ignore[attr-defined]
     return merge(
         plans.get(plan["id"]).params, schemas.SimulateIn.model_validate(_material(plan, k))
     )
