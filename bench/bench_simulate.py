@@ -146,9 +146,10 @@ def _phantom_paths(scan: dict) -> list[tuple[str, list[float], list[float]]]:  #
     ]
 
 
-def _simulate_back_to_back(base: str, plan: dict, stop: object, out: object) -> None:  # type: ignore[type-arg]
+def _simulate_back_to_back(base: str, plan: dict, stop: object, out: object, what: str) -> None:  # type: ignore[type-arg]
     """The other client (another process): simulate requests one after another, each with a
-    new material, until ``stop`` is set; their latencies (ms) and status codes to ``out``."""
+    new material, until ``stop`` is set; their latencies (ms) and status codes to ``out``.
+    ``what="get"``: plain reads of the plan instead (the HTTP load without a simulation)."""
     import httpx
 
     from tests.app.uvicorn_server import AUTH
@@ -159,7 +160,10 @@ def _simulate_back_to_back(base: str, plan: dict, stop: object, out: object) -> 
             k += 1
             mat = {n: v * (1 + 1e-7 * k) for n, v in plan["material"].items()}
             t0 = time.perf_counter()
-            r = http.post(f"{base}/api/plans/{plan['id']}/simulate", json={"material": mat})
+            if what == "get":
+                r = http.get(f"{base}/api/plans/{plan['id']}")
+            else:
+                r = http.post(f"{base}/api/plans/{plan['id']}/simulate", json={"material": mat})
             times.append(1e3 * (time.perf_counter() - t0))
             codes.append(r.status_code)
     out.put((times, codes))  # type: ignore[attr-defined]
@@ -214,12 +218,14 @@ def http_bench(args: argparse.Namespace) -> None:
 
         stream = _cycled(samples, int(args.live_s * 1000))
         ctx = multiprocessing.get_context("spawn")
-        for label, n_clients in (("baseline", 0), ("simulate back to back", args.sim_clients)):
+        cases = [("baseline", 0, "")]
+        cases += [(f"{w} back to back", args.sim_clients, w) for w in args.other.split(",")]
+        for label, n_clients, what in cases:
             stop, out = ctx.Event(), ctx.Queue()
             others = [
                 ctx.Process(
                     target=_simulate_back_to_back,
-                    args=(server.url(""), robot, stop, out),
+                    args=(server.url(""), robot, stop, out, what),
                     daemon=True,
                 )
                 for _ in range(n_clients)
@@ -247,7 +253,7 @@ def http_bench(args: argparse.Namespace) -> None:
             )
             if sims:
                 line += (
-                    f"; {len(sims)} simulations (status {sorted(set(codes))}) p50 "
+                    f"; {len(sims)} requests (status {sorted(set(codes))}) p50 "
                     f"{pct(sims, 50):.1f} p99 {pct(sims, 99):.1f} ms"
                 )
             print(line, flush=True)
@@ -262,6 +268,11 @@ def main() -> None:
     ap.add_argument("--http", action="store_true", help="over HTTP on a real uvicorn")
     ap.add_argument("--live-s", type=float, default=20.0, help="(--http) live session length")
     ap.add_argument("--sim-clients", type=int, default=1, help="(--http) simulating clients")
+    ap.add_argument(
+        "--other",
+        default="simulate",
+        help="(--http) what the other client sends: simulate, get (plan reads), or both",
+    )
     args = ap.parse_args()
     if args.http:
         http_bench(args)
