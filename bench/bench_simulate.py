@@ -180,7 +180,11 @@ def http_bench(args: argparse.Namespace) -> None:
     from tests.app.uvicorn_server import AUTH, LiveServer, plan_simulation, plan_stream
 
     print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
-    with tempfile.TemporaryDirectory() as tmp, LiveServer(Path(tmp), timing=True) as server:
+    settings = {} if args.compute_nice is None else {"compute_nice": args.compute_nice}
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        LiveServer(Path(tmp), settings=settings, timing=True) as server,
+    ):
         http = httpx.Client(headers=AUTH, timeout=120)
         scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()
         print(f"phantom scan: {scan['n_points'] / 1e6:.2f} M points")
@@ -268,6 +272,9 @@ def main() -> None:
     ap.add_argument("--http", action="store_true", help="over HTTP on a real uvicorn")
     ap.add_argument("--live-s", type=float, default=20.0, help="(--http) live session length")
     ap.add_argument("--sim-clients", type=int, default=1, help="(--http) simulating clients")
+    ap.add_argument(
+        "--compute-nice", type=int, default=None, help="(--http) BONEDRILL_COMPUTE_NICE"
+    )
     ap.add_argument(
         "--other",
         default="simulate",
