@@ -181,6 +181,8 @@ def http_bench(args: argparse.Namespace) -> None:
 
     print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
     settings = {} if args.compute_nice is None else {"compute_nice": args.compute_nice}
+    if args.compute_workers is not None:
+        settings["compute_workers"] = args.compute_workers
     with (
         tempfile.TemporaryDirectory() as tmp,
         LiveServer(Path(tmp), settings=settings, timing=True) as server,
@@ -274,6 +276,9 @@ def main() -> None:
     ap.add_argument("--sim-clients", type=int, default=1, help="(--http) simulating clients")
     ap.add_argument(
         "--compute-nice", type=int, default=None, help="(--http) BONEDRILL_COMPUTE_NICE"
+    )
+    ap.add_argument(
+        "--compute-workers", type=int, default=None, help="(--http) BONEDRILL_COMPUTE_WORKERS"
     )
     ap.add_argument(
         "--other",
