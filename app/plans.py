@@ -309,13 +309,21 @@ class SimulationCache:
         self.pool = pool
         self._scan_dir_of = scan_dir_of
         self.counts = {"hits": 0, "misses": 0, "shared": 0, "runs": 0}
+        self._spacings: dict[str, tuple[float, float, float] | None] = {}
 
     def spacing_mm(self, scan_id: str) -> tuple[float, float, float] | None:
-        """The scan's voxel spacing (x, y, z) in mm, None for a cloud without voxels."""
+        """The scan's voxel spacing (x, y, z) in mm, None for a cloud without voxels.
+
+        Remembered per scan (a scan's voxels never change and its id is never reused): a
+        miss does not read the database for it again."""
+        with self._lock:
+            if scan_id in self._spacings:
+                return self._spacings[scan_id]
         spacing = None if self._spacing_of is None else self._spacing_of(scan_id)
-        return (
-            None if spacing is None else (float(spacing[0]), float(spacing[1]), float(spacing[2]))
-        )
+        out = None if spacing is None else (float(spacing[0]), float(spacing[1]), float(spacing[2]))
+        with self._lock:
+            self._spacings[scan_id] = out
+        return out
 
     def get(
         self, index: IndexArg, scan_id: str, p: schemas.PlanParams, *, bounded: bool = True
@@ -345,6 +353,7 @@ class SimulationCache:
         """The key's future: done (a hit), shared (running), or new; and the key to compute
         in-process when the caller must compute it."""
         key = scan_id + p.model_dump_json()
+        spacing = self.spacing_mm(scan_id) if self.pool is not None else None
         with self._lock:
             hit = self._items.get(key)
             if hit is not None:
@@ -364,7 +373,7 @@ class SimulationCache:
                 return fut, key
             files = index_files_of(self._scan_dir_of(scan_id))
             fut = self.pool.submit(
-                run_simulation, files, p, spacing_mm=self.spacing_mm(scan_id), bounded=bounded
+                run_simulation, files, p, spacing_mm=spacing, bounded=bounded
             )  # ComputeBusy propagates: nothing is registered
             self.counts["runs"] += 1
             self._running[key] = fut
