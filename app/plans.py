@@ -25,7 +25,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 
 from app import schemas
-from app.compute import ComputePool, index_files_of, open_index
+from app.compute import ComputeFailed, ComputePool, index_files_of, open_index
 from app.db import PlanRow, ScanRow, utcnow
 from app.store import Conflict, Store, new_id
 from app.sweeps import SweepRunner
@@ -612,6 +612,8 @@ class Plans:
             self.require_stop_feasible(self.of_row(row), bounded=False)
         except StopNotFeasible as exc:
             return str(exc)
+        except ComputeFailed as exc:  # refused with the reason, not a broken websocket
+            return f"the plan's simulation could not be checked: {exc}"
         return None
 
     def sweep(
@@ -632,8 +634,12 @@ class Plans:
     def recognizer_for(self, plan: Plan) -> recognizer.Recognizer:
         """A fresh recognizer armed with the plan's thresholds (Conflict when it has none).
 
-        Blocking; its simulation is admitted to the compute pool past the bound."""
-        result = self.simulate(plan, bounded=False)
+        Blocking; its simulation is admitted to the compute pool past the bound. A worker
+        that dies under it is a Conflict naming the cause (the run does not open)."""
+        try:
+            result = self.simulate(plan, bounded=False)
+        except ComputeFailed as exc:
+            raise Conflict(f"the plan's simulation failed: {exc}") from exc
         th, key = result.thresholds, result.key
         if th is None or key.f_peak2 is None:
             missing = ", ".join(

@@ -25,6 +25,7 @@ from app import schemas
 from app.compute import ComputePool, worker_info
 from app.main import create_app
 from app.plans import SimulationCache, merge, run_simulation
+from app.store import Conflict
 from tests.app.conftest import AUTH, make_settings
 
 MAX_PENDING = 4
@@ -221,3 +222,32 @@ def test_the_live_path_is_admitted_past_the_bound(client, plan, pool, tmp_path):
     finally:
         gates.open()
     assert got["r"].thresholds.f_th1 > 0
+
+
+def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_reason(
+    client, plan, pool, tmp_path
+):
+    plans = client.app.state.plans  # type: ignore[attr-defined]
+    row = client.app.state.store.plan(plan["id"])  # type: ignore[attr-defined]
+    fresh = dataclasses.replace(plans.of_row(row), params=_params(client, plan, 6))
+    gates = Gates(pool, tmp_path / "gates", pool.workers)
+    _wait_until(lambda: len(gates.running_pids()) == pool.workers, "both workers gated")
+    got: dict[str, Any] = {}
+
+    def arm() -> None:
+        try:
+            plans.recognizer_for(fresh)
+        except Conflict as exc:
+            got["refused"] = str(exc)
+
+    t = threading.Thread(target=arm)
+    t.start()
+    try:
+        _wait_until(lambda: pool.pending == pool.workers + 1, "the live simulation queued")
+        os.kill(gates.running_pids()[0], signal.SIGKILL)
+        t.join(timeout=120)
+    finally:
+        gates.open()
+    assert "the plan's simulation failed" in got["refused"]
+    assert "worker stopped unexpectedly" in got["refused"]
+    assert plans.recognizer_for(fresh).thresholds.f_th1 > 0  # and then it works
