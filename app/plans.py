@@ -223,6 +223,18 @@ def run_simulation(
     return dataclasses.replace(result, predicted_switch_mm=predicted)
 
 
+def simulate_job(
+    files: services_sweep.IndexFiles,
+    params_json: str,
+    spacing_mm: tuple[float, float, float] | None,
+) -> force.SimulationResult:
+    """:func:`run_simulation` as a compute job: the parameters travel as their JSON (a str
+    pickles in microseconds, a pydantic model in a third of a millisecond of the server's
+    CPU)."""
+    p = schemas.PlanParams.model_validate_json(params_json)
+    return run_simulation(files, p, spacing_mm=spacing_mm)
+
+
 def fit_fields(
     result: force.SimulationResult,
     curve: Any,
@@ -373,7 +385,7 @@ class SimulationCache:
                 return fut, key
             files = index_files_of(self._scan_dir_of(scan_id))
             fut = self.pool.submit(
-                run_simulation, files, p, spacing_mm=spacing, bounded=bounded
+                simulate_job, files, key[len(scan_id) :], spacing, bounded=bounded
             )  # ComputeBusy propagates: nothing is registered
             self.counts["runs"] += 1
             self._running[key] = fut
