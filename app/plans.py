@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import math
 import threading
 from collections import OrderedDict
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import numpy as np
+from anyio import to_thread
 
 from app import schemas
 from app.compute import ComputeFailed, ComputePool, index_files_of, open_index
@@ -354,9 +356,11 @@ class SimulationCache:
         self, index: IndexArg, scan_id: str, p: schemas.PlanParams, *, bounded: bool = True
     ) -> force.SimulationResult:
         """:meth:`get` for the event loop: awaits the pool, or a thread without one."""
+        if scan_id not in self._spacings:  # the database is read in a thread, once a scan
+            await to_thread.run_sync(self.spacing_mm, scan_id)
         fut, compute = self._future(scan_id, p, bounded)
         if compute is not None:
-            await asyncio.to_thread(self._compute, fut, compute, index, scan_id, p)
+            await to_thread.run_sync(self._compute, fut, compute, index, scan_id, p)
         return await asyncio.wrap_future(fut)
 
     def _future(
@@ -601,7 +605,7 @@ class Plans:
     async def compute_async(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> T:
         """:meth:`compute` for the event loop (a thread without a pool)."""
         if self.sims.pool is None:
-            return await asyncio.to_thread(fn, *args, **kwargs)
+            return await to_thread.run_sync(functools.partial(fn, *args, **kwargs))
         return await self.sims.pool.run_async(fn, *args, **kwargs)
 
     def safety(self, plan: Plan, *, bounded: bool = True) -> dict[str, Any]:
@@ -694,9 +698,11 @@ class Plans:
         bone_T_image: list[list[float]] | None = None,
         registration: dict[str, Any] | None = None,
         require_bone: bool = False,
+        result: force.SimulationResult | None = None,
     ) -> Plan:
         path_of(params)  # refuses a zero-length or non-finite path before storing
-        result = self.simulate_params(scan_id, params)
+        if result is None:
+            result = self.simulate_params(scan_id, params)
         if require_bone and not result.layers:
             raise PathMissesBone(self._miss_message(scan_id, params, result))
         row = PlanRow(
@@ -726,6 +732,26 @@ class Plans:
             created_at=utcnow(),
             params=params,
             require_bone=require_bone,
+        )
+
+    async def create_async(self, body: schemas.PlanIn, *, require_bone: bool = False) -> Plan:
+        """:meth:`create` for the event loop: it awaits the simulation (compute pool) and
+        stores in a thread."""
+        params = schemas.PlanParams.model_validate(body.model_dump(exclude={"scan_id", "name"}))
+        path_of(params)
+        await to_thread.run_sync(self.store.scan, body.scan_id)  # 404 before simulating
+        result = await self.simulate_params_async(body.scan_id, params)
+        return await to_thread.run_sync(
+            functools.partial(
+                self._store,
+                plan_id=new_id(),
+                scan_id=body.scan_id,
+                name=body.name,
+                created_at=utcnow(),
+                params=params,
+                require_bone=require_bone,
+                result=result,
+            )
         )
 
     def _miss_message(

@@ -19,9 +19,14 @@ from services.force import SimulationResult
 
 router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
 
+_BUSY: dict[int | str, dict[str, Any]] = {
+    429: {"model": schemas.ErrorOut, "description": "the compute pool is full: try again"},
+    503: {"model": schemas.ErrorOut, "description": "a compute worker died: try again"},
+}
 
-@router.post("", status_code=status.HTTP_201_CREATED)
-def create_plan(
+
+@router.post("", status_code=status.HTTP_201_CREATED, responses=_BUSY)
+async def create_plan(
     body: schemas.PlanIn,
     plans: PlansDep,
     require_bone: Annotated[
@@ -30,7 +35,7 @@ def create_plan(
     ] = False,
 ) -> schemas.PlanOut:
     """Store a screw path with its drill, material and recognition settings, and simulate it."""
-    return plans.create(body, require_bone=require_bone).out()
+    return (await plans.create_async(body, require_bone=require_bone)).out()
 
 
 @router.get("")
@@ -43,12 +48,6 @@ def list_plans(plans: PlansDep, scan_id: str | None = None) -> list[schemas.Plan
 def get_plan(plan_id: str, plans: PlansDep) -> schemas.PlanOut:
     """One plan."""
     return plans.get(plan_id).out()
-
-
-_BUSY: dict[int | str, dict[str, Any]] = {
-    429: {"model": schemas.ErrorOut, "description": "the compute pool is full: try again"},
-    503: {"model": schemas.ErrorOut, "description": "a compute worker died: try again"},
-}
 
 
 def _answer(result: SimulationResult, recognition: schemas.RecognitionIn) -> Response:
