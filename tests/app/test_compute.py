@@ -251,3 +251,34 @@ def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_r
     assert "the plan's simulation failed" in got["refused"]
     assert "worker stopped unexpectedly" in got["refused"]
     assert plans.recognizer_for(fresh).thresholds.f_th1 > 0  # and then it works
+
+
+def test_without_a_pool_the_same_routes_compute_in_process_with_the_same_answer(
+    client, plan, phantom_scan, tmp_path
+):
+    """compute_workers=0 (the CLI, tests of the core): one code path, the same numbers."""
+    body = _material(plan, 7)
+    pooled = client.post(f"/api/plans/{plan['id']}/simulate", json=body)
+    assert pooled.status_code == 200, pooled.text
+    with TestClient(create_app(make_settings(tmp_path, compute_workers=0))) as local:
+        local.headers.update(AUTH)
+        assert local.app.state.compute is None  # type: ignore[attr-defined]
+        scan = local.post("/api/scans/phantom", json={"seed": 1, "lateral_mm": 6.0}).json()
+        assert scan["sha256"] == phantom_scan["sha256"]  # the same phantom
+        mine = local.post(
+            "/api/plans",
+            json={
+                "scan_id": scan["id"],
+                "entry_mm": plan["entry_mm"],
+                "target_mm": plan["target_mm"],
+            },
+        ).json()
+        here = local.post(f"/api/plans/{mine['id']}/simulate", json=body)
+        assert here.status_code == 200, here.text
+        runs = local.app.state.sims.counts["runs"]  # type: ignore[attr-defined]
+        png = local.get(f"/api/plans/{mine['id']}/force.png")
+        assert png.status_code == 200
+        assert png.content[:4] == b"\x89PNG"
+        assert local.app.state.sims.counts["runs"] == runs  # type: ignore[attr-defined]
+    for key in ("depth_mm", "force_N", "predicted_switch_mm", "safety", "key_parameters"):
+        assert here.json()[key] == pooled.json()[key], key
