@@ -146,26 +146,49 @@ def _phantom_paths(scan: dict) -> list[tuple[str, list[float], list[float]]]:  #
     ]
 
 
-def _simulate_back_to_back(base: str, plan: dict, stop: object, out: object, what: str) -> None:  # type: ignore[type-arg]
+def _simulate_back_to_back(
+    base: str,
+    plan: dict,  # type: ignore[type-arg]
+    stop: object,
+    out: object,
+    what: str,
+    concurrent: int = 1,
+) -> None:
     """The other client (another process): simulate requests one after another, each with a
     new material, until ``stop`` is set; their latencies (ms) and status codes to ``out``.
-    ``what="get"``: plain reads of the plan instead (the HTTP load without a simulation)."""
+    ``what="get"``: plain reads of the plan instead (the HTTP load without a simulation).
+    ``concurrent``: that many requests in flight at once (asyncio), each loop back to back."""
+    import asyncio
+
     import httpx
 
     from tests.app.uvicorn_server import AUTH
 
-    times, codes, k = [], [], 0
-    with httpx.Client(headers=AUTH, timeout=120) as http:
+    times: list[float] = []
+    codes: list[int] = []
+    k = 0
+
+    async def loop(http: httpx.AsyncClient) -> None:
+        nonlocal k
         while not stop.is_set():  # type: ignore[attr-defined]
             k += 1
             mat = {n: v * (1 + 1e-7 * k) for n, v in plan["material"].items()}
             t0 = time.perf_counter()
             if what == "get":
-                r = http.get(f"{base}/api/plans/{plan['id']}")
+                r = await http.get(f"{base}/api/plans/{plan['id']}")
             else:
-                r = http.post(f"{base}/api/plans/{plan['id']}/simulate", json={"material": mat})
+                r = await http.post(
+                    f"{base}/api/plans/{plan['id']}/simulate", json={"material": mat}
+                )
             times.append(1e3 * (time.perf_counter() - t0))
             codes.append(r.status_code)
+
+    async def main() -> None:
+        limits = httpx.Limits(max_connections=concurrent + 4)
+        async with httpx.AsyncClient(headers=AUTH, timeout=120, limits=limits) as http:
+            await asyncio.gather(*(loop(http) for _ in range(concurrent)))
+
+    asyncio.run(main())
     out.put((times, codes))  # type: ignore[attr-defined]
 
 
@@ -225,13 +248,16 @@ def http_bench(args: argparse.Namespace) -> None:
         stream = _cycled(samples, int(args.live_s * 1000))
         ctx = multiprocessing.get_context("spawn")
         cases = [("baseline", 0, "")]
-        cases += [(f"{w} back to back", args.sim_clients, w) for w in args.other.split(",")]
+        n_at_once = f", {args.concurrent} at once" if args.concurrent > 1 else ""
+        cases += [
+            (f"{w} back to back{n_at_once}", args.sim_clients, w) for w in args.other.split(",")
+        ]
         for label, n_clients, what in cases:
             stop, out = ctx.Event(), ctx.Queue()
             others = [
                 ctx.Process(
                     target=_simulate_back_to_back,
-                    args=(server.url(""), robot, stop, out, what),
+                    args=(server.url(""), robot, stop, out, what, args.concurrent),
                     daemon=True,
                 )
                 for _ in range(n_clients)
@@ -274,6 +300,9 @@ def main() -> None:
     ap.add_argument("--http", action="store_true", help="over HTTP on a real uvicorn")
     ap.add_argument("--live-s", type=float, default=20.0, help="(--http) live session length")
     ap.add_argument("--sim-clients", type=int, default=1, help="(--http) simulating clients")
+    ap.add_argument(
+        "--concurrent", type=int, default=1, help="(--http) requests in flight per client"
+    )
     ap.add_argument(
         "--compute-nice", type=int, default=None, help="(--http) BONEDRILL_COMPUTE_NICE"
     )
