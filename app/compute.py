@@ -34,6 +34,7 @@ import logging
 import multiprocessing
 import os
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -86,13 +87,32 @@ def install_handlers(app: FastAPI) -> None:
 # --- in the workers ------------------------------------------------------------------------
 
 
-def _init_worker(nice: int) -> None:
+def _init_worker(nice: int, server_pid: int) -> None:
     os.environ.update(dict.fromkeys(ONE_THREAD, "1"))
     if nice > 0:
         try:
             os.nice(nice)
         except OSError:  # not permitted: the worker runs at the server's priority
             log.warning("a compute worker could not lower its priority by %d", nice)
+    threading.Thread(
+        target=_exit_with, args=(server_pid,), name="server-watch", daemon=True
+    ).start()
+
+
+def _exit_with(server_pid: int, period_s: float = 0.5) -> None:
+    """End this worker once the server process is gone (killed: no shutdown told it).
+
+    A worker holds the write ends of its own call queue and of the forkserver's liveness
+    pipe, so neither it nor the forkserver ever sees the server's death by EOF: without
+    this they would outlive a ``kill -9`` of the server, forever."""
+    while True:
+        time.sleep(period_s)
+        try:
+            os.kill(server_pid, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        except PermissionError:  # the pid was reused by another user's process
+            os._exit(1)
 
 
 def worker_info() -> dict[str, Any]:
@@ -277,7 +297,7 @@ def warm_up(executor: ProcessPoolExecutor, workers: int) -> set[int]:
 
 
 def new_executor(workers: int, nice: int) -> ProcessPoolExecutor:
-    """A forkserver executor whose workers run ``_init_worker(nice)``.
+    """A forkserver executor whose workers run ``_init_worker(nice, <this process>)``.
 
     The forkserver takes the environment it starts with (one BLAS thread) and the server's
     own environment is restored once it runs.
@@ -289,7 +309,10 @@ def new_executor(workers: int, nice: int) -> ProcessPoolExecutor:
         ctx.set_forkserver_preload(_PRELOAD)
         forkserver.ensure_running()  # now, with this environment (a no-op once it runs)
         return ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(nice,)
+            max_workers=workers,
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(nice, os.getpid()),
         )
     finally:
         for k, v in saved.items():
