@@ -282,3 +282,36 @@ def test_without_a_pool_the_same_routes_compute_in_process_with_the_same_answer(
         assert local.app.state.sims.counts["runs"] == runs  # type: ignore[attr-defined]
     for key in ("depth_mm", "force_N", "predicted_switch_mm", "safety", "key_parameters"):
         assert here.json()[key] == pooled.json()[key], key
+
+
+def _children(pid: int) -> set[int]:
+    """Pids whose parent is ``pid`` (Linux /proc)."""
+    out = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid == pid:
+                out.add(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_no_worker_outlives_a_killed_server(live_server_factory):
+    server = live_server_factory()
+    assert server.proc is not None
+    forkserver = _children(server.proc.pid)  # the forkserver and the resource tracker
+    workers = {w for f in forkserver for w in _children(f)}
+    assert len(workers) == 2, (forkserver, workers)  # started by the lifespan
+    server.stop(kill=True)
+    _wait_until(lambda: not any(_alive(p) for p in workers | forkserver), "the workers' exit")
