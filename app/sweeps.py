@@ -128,13 +128,19 @@ class SweepRunner:
         n_candidates: int,
     ) -> sweep_core.SweepResult:
         """One sweep of the scan stored in ``scan_dir`` on the executor (blocking: see
-        :meth:`submit` for the event loop). A worker writes the scan's index files on its
-        first use. A worker that dies under a chunk fails the sweep with ComputeFailed."""
+        :meth:`submit` for the event loop). A pool worker writes the scan's index files on
+        their first use (for Dask, this thread: the cluster's workers read them from the
+        shared data directory). A worker that dies under a chunk fails the sweep with
+        ComputeFailed."""
         if not self._slots.acquire(blocking=False):
             raise SweepBusy("another trajectory sweep is running; try again when it has finished")
         try:
             executor = self.executor()
-            files = executor.submit(ensure_index_files, index_files_of(scan_dir)).result()
+            files = index_files_of(scan_dir)
+            if self.dask_scheduler:  # here: a Dask worker needs nothing but ``services``
+                files = ensure_index_files(files)
+            else:  # in a worker: the server's process never loads the index for it
+                files = executor.submit(ensure_index_files, files).result()
             return sweep_core.sweep(
                 files,
                 path,
