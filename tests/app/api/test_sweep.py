@@ -20,7 +20,7 @@ SWEEP = {"radius_mm": 1.0, "cone_deg": 8.0, "n_candidates": 12}
 
 @pytest.fixture(scope="module")
 def client(data_dir: Path) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings(data_dir, sweep_workers=2))) as c:
+    with TestClient(create_app(make_settings(data_dir, compute_workers=2))) as c:
         c.headers.update(AUTH)
         yield c
 
