@@ -49,7 +49,13 @@ class Settings(BaseSettings):
         le=50,
         description="FRE above which a registration is not stored on a plan unless accepted.",
     )
-    stall_check_s: float = Field(default=0.01, gt=0, description="Watchdog period of live runs.")
+    stall_check_s: float = Field(
+        default=0.01,
+        gt=0,
+        description="How long the stall watchdog lets the loop read the sockets past a run's "
+        "deadline before it judges the silence (s): a robot gone quiet is stopped this much "
+        "after its stall timeout.",
+    )
     live_rate_hz: float = Field(
         default=14_000.0,
         gt=0,
