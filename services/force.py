@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from numba import njit
 
 from services.errors import InvalidParameters
 from services.geometry import Drill, ScrewPath
@@ -24,11 +25,10 @@ from services.path import (
     Layer,
     NearPoints,
     SegmentationLevels,
-    bvtv_profile,
-    density_profile,
     layers_along,
     segment_layers,
 )
+from services.path import warm_up as path_warm_up
 from services.scan import PointCloud
 
 __all__ = [
@@ -41,6 +41,7 @@ __all__ = [
     "key_parameters",
     "simulate",
     "thresholds_from_key",
+    "warm_up",
 ]
 
 
@@ -321,12 +322,9 @@ def _cloud_spacing(cloud: PointCloud) -> tuple[float, float, float] | None:
     return None
 
 
-def _estimated_point_volume(
-    near: NearPoints, depth_mm: np.ndarray, *, radius_mm: float, step_mm: float
-) -> float:
+def _estimated_point_volume(rho: np.ndarray) -> float:
     """For a cloud that does not state its point volume: take its densest stretch (99th
-    percentile of the point density along the path, per mm^3) as solid bone (mm^3)."""
-    rho = density_profile(near, depth_mm, radius_mm=radius_mm, step_mm=step_mm)
+    percentile of the point density ``rho`` along the path, per mm^3) as solid bone (mm^3)."""
     top = float(np.percentile(rho, 99)) if rho.size else 0.0
     return 1.0 / top if top > 0 else 1.0
 
@@ -429,6 +427,46 @@ def _warnings(
     return out
 
 
+@njit(cache=True, nogil=True, fastmath=False)
+def _removed_kernel(
+    s: np.ndarray,
+    r: np.ndarray,
+    weights: np.ndarray,
+    cot_half: np.float32,
+    x_start: np.float32,
+    inv_step: np.float32,
+    m: int,
+    first_layer: int,
+    b2: np.float32,
+    b3: np.float32,
+    flat: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba)
+    """``flat[3 (k + 1) + layer] += weight`` per point, k its step (float32 arithmetic)."""
+    weighted = weights.size > 0
+    top = np.float32(m)
+    for i in range(s.size):
+        x = r[i] * cot_half
+        x = x + s[i]
+        x = x - x_start
+        x = x * inv_step
+        x = x - np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
+        x = np.ceil(x)
+        if x < np.float32(-1.0):
+            x = np.float32(-1.0)
+        elif x > top:
+            x = top
+        layer = first_layer
+        if first_layer == 0:
+            if s[i] >= b2:
+                layer += 1
+            if s[i] >= b3:
+                layer += 1
+        flat[3 * (int(x) + 1) + layer] += weights[i] if weighted else 1.0
+
+
+_NO_WEIGHTS64 = np.zeros(0, dtype=np.float64)
+
+
 def _removed_per_step(
     near: NearPoints,
     boundaries: Boundaries,
@@ -442,30 +480,32 @@ def _removed_per_step(
 
     Removed in step i: the cone's surface at radius r trails the tip by r / tan(beta/2).
     A point's step index + 1 lies in [0, m + 1]: slot 0 holds points removed before the
-    first step and slot m + 1 those after the last; both are dropped. The slot arithmetic
-    stays in float32 (whole numbers below 2**24 are exact there) and is cast to an index
-    once.
+    first step and slot m + 1 those after the last; both are dropped. The step arithmetic
+    is float32, one compiled pass over the points (``_removed_kernel``).
     """
-    inv = np.float32(1.0 / step_mm)
-    x_star = near.r_mm * np.float32(1.0 / math.tan(half_angle_rad))
-    x_star += near.s_mm
-    x_star -= np.float32(x_start_mm)
-    x_star *= inv
-    x_star -= np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
-    np.ceil(x_star, out=x_star)
-    np.clip(x_star, -1, m, out=x_star)
-    x_star += 1
-    x_star *= 3
-    if boundaries.B1 is None:
-        # no cortex: every removed point is cancellous bone (or marrow)
-        x_star += 1
-    else:
-        # 0 cortical 1, 1 cancellous, 2 cortical 2: how many of B2, B3 lie at or before s
-        for b in (boundaries.B2, boundaries.B3):
-            if b is not None:
-                x_star += near.s_mm >= b
-    flat = np.bincount(x_star.astype(np.intp), weights=near.weights, minlength=3 * (m + 2))
-    return flat[3 : 3 * (m + 1)].reshape(m, 3).astype(np.float64)
+    flat = np.zeros(3 * (m + 2), dtype=np.float64)
+    inf = np.float32(np.inf)
+    if boundaries.B1 is None:  # no cortex: every removed point is cancellous bone (or marrow)
+        first, b2, b3 = 1, inf, inf
+    else:  # 0 cortical 1, 1 cancellous, 2 cortical 2: how many of B2, B3 lie at or before s
+        first = 0
+        b2 = inf if boundaries.B2 is None else np.float32(boundaries.B2)
+        b3 = inf if boundaries.B3 is None else np.float32(boundaries.B3)
+    w = _NO_WEIGHTS64 if near.weights is None else np.asarray(near.weights, dtype=np.float64)
+    _removed_kernel(
+        np.ascontiguousarray(near.s_mm, dtype=np.float32),
+        np.ascontiguousarray(near.r_mm, dtype=np.float32),
+        w,
+        np.float32(1.0 / math.tan(half_angle_rad)),
+        np.float32(x_start_mm),
+        np.float32(1.0 / step_mm),
+        m,
+        first,
+        b2,
+        b3,
+        flat,
+    )
+    return flat[3 : 3 * (m + 1)].reshape(m, 3)
 
 
 def simulate(
@@ -561,17 +601,21 @@ def simulate(
     radius = drill.radius_mm
     half = drill.half_angle_rad
     h = drill.tip_height_mm
-    near = index.points_in_cylinder(
-        path, radius_mm=radius, s_range_mm=(x_start_mm - h - step_mm, float(depth[-1]))
+    # one pass over the points read: the points inside and their density profile
+    near, rho = index.cylinder_profile(
+        path,
+        radius_mm=radius,
+        s_range_mm=(x_start_mm - h - step_mm, float(depth[-1])),
+        depth_mm=depth,
+        step_mm=step_mm,
     )
-    if near.weights is not None:  # np.bincount sums in float64: convert once for both
-        near = NearPoints(near.s_mm, near.r_mm, near.weights.astype(np.float64))
+    assert rho is not None
     pv = point_volume_mm3 if point_volume_mm3 is not None else index.cloud.point_volume_mm3
     pv_estimated = pv is None
     if pv is None:
-        pv = _estimated_point_volume(near, depth, radius_mm=radius, step_mm=step_mm)
+        pv = _estimated_point_volume(rho)
     pv = float(pv)
-    bvtv = bvtv_profile(near, depth, radius_mm=radius, step_mm=step_mm, point_volume_mm3=pv)
+    bvtv = rho * pv  # bvtv_profile: v_point * weight per mm^3
     boundaries, smooth, used = segment_layers(depth, bvtv, w_seg_mm=w_seg_mm, levels=levels)
     layers = layers_along(depth, smooth, boundaries, w_seg_mm=w_seg_mm)
     tip_layer = _tip_layers(depth, boundaries, layers)
@@ -645,3 +689,16 @@ def simulate(
         levels=used,
         warnings=tuple(warnings),
     )
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) every kernel a simulation runs: the
+    cylinder query's and the density profile's (:func:`services.path.warm_up`) and the
+    removal histogram's. Call once at start-up (and in each pool worker) so that no request
+    pays the compilation."""
+    path_warm_up()
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 4, size=(500, 3)).astype(np.float32)
+    for weights in (None, rng.uniform(0, 1, size=500).astype(np.float32)):
+        index = CloudIndex(PointCloud(pts, weights=weights, point_volume_mm3=0.001), cell_mm=0.4)
+        simulate(index, ScrewPath((2.0, 2.0, 0.0), (2.0, 2.0, 4.0)))

@@ -26,11 +26,15 @@ per point read.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import llvmlite.ir as llvm_ir
+import numba
 import numpy as np
+from numba import njit
+from numba.core import cgutils
+from numba.extending import intrinsic
 from scipy import ndimage
 
 from services.errors import InvalidParameters, InvalidScan
@@ -49,6 +53,7 @@ __all__ = [
     "density_profile",
     "layers_along",
     "segment_layers",
+    "warm_up",
 ]
 
 CORTICAL_BVTV = 0.6
@@ -198,99 +203,78 @@ class CloudIndex:
         point of the cylinder. They are enumerated row by row (a row: the cells along x at
         one (y, z)), each row's x-range solved from the distance to the axis, and a row is
         one contiguous slice of the sorted points, so the work is O(rows), about
-        ``length / cell * (2 radius / cell + 3)``, for any orientation.
+        ``length / cell * (2 radius / cell + 3)``, for any orientation. Each point read is
+        then transformed, tested and kept in one compiled pass (``_cylinder_kernel``).
+        """
+        return self.cylinder_profile(path, radius_mm=radius_mm, s_range_mm=s_range_mm)[0]
+
+    def cylinder_profile(
+        self,
+        path: ScrewPath,
+        *,
+        radius_mm: float,
+        s_range_mm: tuple[float, float] | None = None,
+        depth_mm: np.ndarray | None = None,
+        step_mm: float | None = None,
+    ) -> tuple[NearPoints, np.ndarray | None]:
+        """The points of :meth:`points_in_cylinder` and, in the same pass, their density
+        profile (what :func:`density_profile` gives for them) when ``depth_mm`` and
+        ``step_mm`` are given (else None).
+
+        The weights of the returned points are float64 (float32 in
+        :meth:`points_in_cylinder`'s answer, the index's own type, when no profile is asked
+        for); ``None`` when every point weighs 1.
         """
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
+        if (depth_mm is None) != (step_mm is None):
+            raise InvalidParameters("a profile needs both depth_mm and step_mm")
+        if depth_mm is not None and step_mm is not None:
+            m = int(depth_mm.size)
+            fine_lo, fine_scale = _fine_bins(depth_mm, step_mm)
+            hist = np.zeros(m * _FINE_BINS + 2, dtype=np.float64)
+        else:
+            m = 0
+            fine_lo = fine_scale = np.float32(0.0)
+            hist = np.zeros(0, dtype=np.float64)
         e, u = path.entry, path.axis
-        parts = list(self._cylinder_blocks(e, u, s0, s1, radius_mm))
-        if not parts:
-            return _empty_near(self.weights is not None)
-        s = np.concatenate([p[0] for p in parts])
-        r2 = np.concatenate([p[1] for p in parts])
-        w = None if self.weights is None else np.concatenate([p[2] for p in parts])
-        return NearPoints(s_mm=s, r_mm=np.sqrt(r2, out=r2), weights=w)
-
-    def _cylinder_blocks(
-        self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
-    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
-        """``(s, r^2, weights)`` of the points inside the cylinder, block by block.
-
-        The rows of cells to read are gathered into blocks of at most ``_BLOCK`` points,
-        transposed to one contiguous row per coordinate, so every pass over a block (the
-        path-frame product, the distance, the masks) works on arrays that stay in the
-        core's cache and on buffers reused from block to block.
-        """
         begin, end = self._row_slices(e, u, s0, s1, radius_mm)
-        if begin.size == 0:
-            return
-        # Rows next to each other in memory (only when a row holds every cell up to the next
-        # occupied one) are read as one slice.
-        new_run = np.r_[True, begin[1:] != end[:-1]]
-        run_begin = begin[new_run]
-        run_end = end[np.r_[new_run[1:], True]]
-        # Coordinates in the path's frame (u, e2, e1), one BLAS product per block. A
-        # (3, 3) x (3, _BLOCK) product stays under OpenBLAS's threading threshold (one
-        # thread, nothing to wait for on a busy machine) and gives the same bits as one
-        # product over all the points (tests/services/test_path.py).
+        n_read = int((end - begin).sum()) if begin.size else 0
+        weights = self.weights
+        w_type = np.float64 if m else np.float32
+        out_s = np.empty(n_read, dtype=np.float32)
+        out_r = np.empty(n_read, dtype=np.float32)
+        out_w = np.empty(0 if weights is None else n_read, dtype=w_type)
+        # Coordinates in the path's frame (u, e2, e1), in float32 as a BLAS sgemm of the
+        # frame and the points gives them (fused multiply-adds, same bits).
         frame64 = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
-        frame = frame64.astype(np.float32)
+        frame = np.ascontiguousarray(frame64.astype(np.float32))
         c = (frame64 @ e).astype(np.float32)
-        r_max2 = np.float32(radius_mm * radius_mm)
-        size = min(_BLOCK, int((run_end - run_begin).sum()))
-        xyz_buf = np.empty((3, size), dtype=np.float32)
-        q_buf = np.empty(3 * size, dtype=np.float32)
-        w_buf = np.empty(size, dtype=np.float32)
-        mask_buf = np.empty(size, dtype=bool)
-        test_buf = np.empty(size, dtype=bool)
-        points, weights = self.points_mm, self.weights
-        aos_buf: np.ndarray | None = None
-        for begin_a, end_a in _blocks(run_begin, run_end, size):
-            lengths = end_a - begin_a
-            n = int(lengths.sum())
-            rows = begin_a.size
-            take: np.ndarray | None = None
-            if n >= _LONG_ROW * rows:  # long rows: one transposing copy each
-                at = 0
-                for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True):
-                    xyz_buf[:, at : at + f - b] = points[b:f].T
-                    at += f - b
-            elif n >= _SHORT_ROW * rows:  # rows of a few cells: one copy, one transpose
-                if aos_buf is None:
-                    aos_buf = np.empty((size, 3), dtype=np.float32)
-                views = [points[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)]
-                xyz_buf[:, :n] = np.concatenate(views, out=aos_buf[:n]).T
-            else:  # a sparse cloud: rows of a point or two, gathered by one index
-                take = np.arange(n) + np.repeat(begin_a - (np.cumsum(lengths) - lengths), lengths)
-                xyz_buf[:, :n] = points[take].T
-            if n == 1 < size:  # numpy multiplies a single column without BLAS: other bits
-                xyz_buf[:, 1] = xyz_buf[:, 0]
-                q = (frame @ xyz_buf[:, :2])[:, :1]
-            else:
-                q = np.matmul(frame, xyz_buf[:, :n], out=q_buf[: 3 * n].reshape(3, n))
-            s, r2, w2 = q[0], q[1], q[2]
-            s -= c[0]
-            r2 -= c[1]
-            r2 *= r2
-            w2 -= c[2]
-            w2 *= w2
-            r2 += w2
-            inside = np.less_equal(r2, r_max2, out=mask_buf[:n])
-            if not (s.min() >= s0 and s.max() <= s1):  # only blocks at the ends test s
-                test = test_buf[:n]
-                inside &= np.greater_equal(s, s0, out=test)
-                inside &= np.less_equal(s, s1, out=test)
-            w = None
-            if weights is not None:
-                if take is not None:
-                    w = weights[take][inside]
-                else:
-                    w_rows = [
-                        weights[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)
-                    ]
-                    w = np.concatenate(w_rows, out=w_buf[:n])[inside]
-            yield s[inside], r2[inside], w
+        n = _cylinder_kernel(
+            self.points_mm,
+            _NO_WEIGHTS if weights is None else weights,
+            begin,
+            end,
+            frame,
+            c,
+            np.float32(radius_mm * radius_mm),
+            np.float32(s0),
+            np.float32(s1),
+            fine_lo,
+            fine_scale,
+            out_s,
+            out_r,
+            out_w,
+            hist,
+        )
+        # views of the buffers sized for the points read (~12-16 B each, no copy)
+        near = NearPoints(
+            s_mm=out_s[:n], r_mm=out_r[:n], weights=None if weights is None else out_w[:n]
+        )
+        if step_mm is None:
+            return near, None
+        return near, _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
 
     def _row_slices(
         self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
@@ -444,34 +428,6 @@ class CloudIndex:
 _NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
 _WINDOW_MAX = 1 << 20
 """Largest rows x cells window counted instead of searched (8 MB of keys)."""
-_LONG_ROW = 256
-"""Mean points per row from which a block's rows are transposed one by one."""
-_SHORT_ROW = 16
-"""Mean points per row below which a block is gathered by one index instead of slices."""
-_BLOCK = 16384
-"""Points per block of the cylinder query: 16384 x 12 B of coordinates and their path-frame
-copy fit a core's L2 cache."""
-
-
-def _blocks(
-    run_begin: np.ndarray, run_end: np.ndarray, size: int
-) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """The slices ``[begin, end)`` of each block of at most ``size`` points (a run longer
-    than what is left of a block is split), as two arrays per block."""
-    stream_end = np.cumsum(run_end - run_begin)
-    total = int(stream_end[-1])
-    cuts = np.arange(size, total, size)
-    # the piece boundaries in the stream of points read: every run's end and every cut
-    bounds = np.union1d(stream_end, cuts)
-    first = np.r_[0, bounds[:-1]]
-    run = np.searchsorted(stream_end, first, side="right")  # the run each piece lies in
-    begin = run_begin[run] + (first - (stream_end[run] - (run_end[run] - run_begin[run])))
-    end = begin + (bounds - first)
-    edges = np.searchsorted(first // size, np.arange(0, (total - 1) // size + 2)).tolist()
-    for i0, i1 in zip(edges[:-1], edges[1:], strict=True):
-        yield begin[i0:i1], end[i0:i1]
-
-
 _CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
 
 
@@ -487,12 +443,129 @@ def _last_cell(coord: Any, lo: float, cell: float) -> Any:
     return np.clip(f, -1, 2**40).astype(np.int64)
 
 
-def _empty_near(weighted: bool) -> NearPoints:
-    z = np.zeros(0, dtype=np.float32)
-    return NearPoints(s_mm=z, r_mm=z, weights=z if weighted else None)
+_NO_WEIGHTS = np.zeros(0, dtype=np.float32)
+
+
+def _fma32_typer(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """``a * b + c`` rounded once (float32), as the fused multiply-adds of a BLAS sgemm."""
+    sig = numba.float32(numba.float32, numba.float32, numba.float32)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        f32 = llvm_ir.FloatType()
+        fn = cgutils.get_or_insert_function(
+            builder.module, llvm_ir.FunctionType(f32, [f32, f32, f32]), "llvm.fma.f32"
+        )
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+_fma32: Any = intrinsic(_fma32_typer)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _cylinder_kernel(
+    points: np.ndarray,
+    weights: np.ndarray,
+    begin: np.ndarray,
+    end: np.ndarray,
+    frame: np.ndarray,
+    c: np.ndarray,
+    r_max2: np.float32,
+    s0: np.float32,
+    s1: np.float32,
+    fine_lo: np.float32,
+    fine_scale: np.float32,
+    out_s: np.ndarray,
+    out_r: np.ndarray,
+    out_w: np.ndarray,
+    hist: np.ndarray,
+) -> int:  # pragma: no cover - compiled (numba); run by every query
+    """One pass over the points ``points[begin[j]:end[j]]``: path-frame coordinates
+    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r``,
+    weight (into ``out_*`` from 0) and, when ``hist`` is not empty, their fine density bin
+    (``hist[k + 1] += weight``, everything outside the bins in the two end slots). Returns
+    the number of points kept."""
+    weighted = weights.size > 0
+    binned = hist.size > 0
+    top = np.float32(hist.size - 2)
+    f00, f01, f02 = frame[0, 0], frame[0, 1], frame[0, 2]
+    f10, f11, f12 = frame[1, 0], frame[1, 1], frame[1, 2]
+    f20, f21, f22 = frame[2, 0], frame[2, 1], frame[2, 2]
+    c0, c1, c2 = c[0], c[1], c[2]
+    n = 0
+    for j in range(begin.size):
+        for i in range(begin[j], end[j]):
+            x = points[i, 0]
+            y = points[i, 1]
+            z = points[i, 2]
+            a = _fma32(f12, z, _fma32(f11, y, f10 * x)) - c1
+            b = _fma32(f22, z, _fma32(f21, y, f20 * x)) - c2
+            r2 = a * a + b * b
+            if r2 > r_max2:
+                continue
+            s = _fma32(f02, z, _fma32(f01, y, f00 * x)) - c0
+            if s < s0 or s > s1:
+                continue
+            out_s[n] = s
+            out_r[n] = np.sqrt(r2)
+            w = weights[i] if weighted else np.float32(1.0)
+            if weighted:
+                out_w[n] = w
+            if binned:
+                t = (s - fine_lo) * fine_scale
+                if t < np.float32(-1.0):
+                    t = np.float32(-1.0)
+                elif t > top:
+                    t = top
+                hist[int(np.floor(t)) + 1] += w
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _fine_kernel(
+    s: np.ndarray,
+    weights: np.ndarray,
+    fine_lo: np.float32,
+    fine_scale: np.float32,
+    hist: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba)
+    """The fine density bins of ``_cylinder_kernel`` for points given by ``s`` (float32)."""
+    weighted = weights.size > 0
+    top = np.float32(hist.size - 2)
+    for i in range(s.size):
+        t = (s[i] - fine_lo) * fine_scale
+        if t < np.float32(-1.0):
+            t = np.float32(-1.0)
+        elif t > top:
+            t = top
+        hist[int(np.floor(t)) + 1] += weights[i] if weighted else 1.0
 
 
 _FINE_BINS = 8
+
+
+def _fine_bins(depth_mm: np.ndarray, step_mm: float) -> tuple[np.float32, np.float32]:
+    """Origin and scale (float32) of the fine bins of ``dx / 8`` for the bin centres."""
+    return (
+        np.float32(depth_mm[0] - 0.5 * step_mm / _FINE_BINS),
+        np.float32(_FINE_BINS / step_mm),
+    )
+
+
+def _coarse_density(hist: np.ndarray, m: int, *, radius_mm: float, step_mm: float) -> np.ndarray:
+    """The fine bins (with their two end slots) shared out linearly to the ``m`` centres,
+    per mm^3 of the drill's cylinder."""
+    fine = _FINE_BINS
+    inner = hist[1:-1]
+    # fine bin k's centre lies at k / fine in units of coarse bins from x_0
+    pos = np.arange(m * fine) / fine
+    lo = np.floor(pos).astype(np.int64)
+    frac = pos - lo
+    counts = np.bincount(lo, weights=inner * (1 - frac), minlength=m + 1)
+    counts += np.bincount(lo + 1, weights=inner * frac, minlength=m + 1)
+    return counts[:m] / (math.pi * radius_mm**2 * step_mm)
 
 
 def density_profile(
@@ -501,7 +574,8 @@ def density_profile(
     """Weight per mm^3 inside the drill's cylinder, binned along the path (spec section 3).
 
     With bone volume fractions as weights, ``density_profile * v_point`` is the swept BV/TV
-    (see :func:`bvtv_profile`).
+    (see :func:`bvtv_profile`). :meth:`CloudIndex.cylinder_profile` computes the same in
+    the query's pass.
 
     Parameters
     ----------
@@ -526,21 +600,15 @@ def density_profile(
     most ``dx / 16``).
     """
     m = depth_mm.size
-    fine = _FINE_BINS
-    u = near.s_mm - np.float32(depth_mm[0] - 0.5 * step_mm / fine)
-    u *= np.float32(fine / step_mm)
-    # fine bin + 1, with everything outside [0, m * fine) parked in the two end slots
-    np.clip(u, -1, m * fine, out=u)
-    np.floor(u, out=u)
-    u += 1  # exact: whole numbers below 2**24 (m <= 200 000 steps)
-    hist = np.bincount(u.astype(np.intp), weights=near.weights, minlength=m * fine + 2)[1:-1]
-    # fine bin k's centre lies at k / fine in units of coarse bins from x_0
-    pos = np.arange(m * fine) / fine
-    lo = np.floor(pos).astype(np.int64)
-    frac = pos - lo
-    counts = np.bincount(lo, weights=hist * (1 - frac), minlength=m + 1)
-    counts += np.bincount(lo + 1, weights=hist * frac, minlength=m + 1)
-    return counts[:m] / (math.pi * radius_mm**2 * step_mm)
+    fine_lo, fine_scale = _fine_bins(depth_mm, step_mm)
+    hist = np.zeros(m * _FINE_BINS + 2, dtype=np.float64)
+    s = np.ascontiguousarray(near.s_mm, dtype=np.float32)
+    w = _NO_WEIGHTS64 if near.weights is None else np.asarray(near.weights, dtype=np.float64)
+    _fine_kernel(s, w, fine_lo, fine_scale, hist)
+    return _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
+
+
+_NO_WEIGHTS64 = np.zeros(0, dtype=np.float64)
 
 
 def bvtv_profile(
@@ -772,3 +840,29 @@ def layers_along(
         layers.append(Layer(kind, lo, hi, mean))
     layers.sort(key=lambda layer: layer.start_mm)
     return tuple(layers)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the kernels of the cylinder query and
+    the density profile, for the array types an index may hold: weighted or not, writable
+    or read-only (memory-mapped ``.npy`` files). Call once at start-up so that no request
+    pays the compilation; later calls cost microseconds."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 4, size=(500, 3)).astype(np.float32)
+    w = rng.uniform(0, 1, size=500).astype(np.float32)
+    path = ScrewPath((2.0, 2.0, 0.0), (2.0, 2.5, 4.0))
+    depth = np.arange(-1.0, 5.0, 0.05)
+    for weights in (None, w):
+        index = CloudIndex(PointCloud(pts, weights=weights), cell_mm=0.4)
+        for writable in (True, False):
+            if not writable:
+                index.points_mm = index.points_mm.copy()
+                index.points_mm.setflags(write=False)
+                if index.weights is not None:
+                    index.weights = index.weights.copy()
+                    index.weights.setflags(write=False)
+            near = index.points_in_cylinder(path, radius_mm=1.0, s_range_mm=(-2.0, 5.0))
+            index.cylinder_profile(
+                path, radius_mm=1.0, s_range_mm=(-2.0, 5.0), depth_mm=depth, step_mm=0.05
+            )
+            density_profile(near, depth, radius_mm=1.0, step_mm=0.05)

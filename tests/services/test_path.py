@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from services.errors import InvalidPath
 from services.geometry import Drill, ScrewPath
@@ -91,42 +93,73 @@ def test_row_enumeration_reads_the_same_points_as_the_bounding_box(direction):
             np.testing.assert_allclose(near.s_mm, s, atol=2e-5)
 
 
-@pytest.mark.parametrize("block", [2, 97, 4096, "tail of one"])
-def test_the_blocked_query_gives_the_arrays_of_one_block(monkeypatch, block):
-    # truth: the whole read as one block (a block larger than anything read). Small blocks
-    # split rows, and runs of rows, across blocks, and a last block may hold one point:
-    # no point may be lost, repeated or moved, and the path-frame product per block must
-    # give the same bits.
-    rng = np.random.default_rng(5)
-    pts = rng.uniform(0, 12, size=(50_000, 3)).astype(np.float32)
-    w = rng.uniform(0, 1, pts.shape[0]).astype(np.float32)
-    index = CloudIndex(PointCloud(pts, weights=w), cell_mm=0.4)
-    paths = [
-        ScrewPath(tuple(rng.uniform(1, 11, 3)), tuple(rng.uniform(1, 11, 3))) for _ in range(6)
-    ]
-    paths.append(ScrewPath((6.0, 6.0, 0.5), (6.0, 6.0, 11.5)))  # along z: many short rows
-    paths.append(ScrewPath((0.5, 6.0, 6.0), (11.5, 6.0, 6.0)))  # along x: few long runs
-    if block == "tail of one":  # every point read lies inside, so the lone last one counts
-        rod = pts[np.hypot(pts[:, 0] - 6, pts[:, 1] - 6) < 1.0]
-        index = CloudIndex(PointCloud(rod, weights=w[: rod.shape[0]]), cell_mm=0.4)
-        paths = [
-            ScrewPath((6.0, 6.0, -1.0), (6.0, 6.0, 13.0)),
-            ScrewPath((6.1, 5.9, -1), (6, 6, 13)),
-        ]
-    for p in paths:
-        monkeypatch.setattr("services.path._BLOCK", 10**9)
-        ref = index.points_in_cylinder(p, radius_mm=1.5)
-        if block == "tail of one":
-            begin, end = index._row_slices(p.entry, p.axis, 0.0, p.length_mm, 1.5)
-            assert ref.s_mm.size == int((end - begin).sum())
-            monkeypatch.setattr("services.path._BLOCK", ref.s_mm.size - 1)
-        else:
-            monkeypatch.setattr("services.path._BLOCK", block)
-        near = index.points_in_cylinder(p, radius_mm=1.5)
-        assert ref.s_mm.size > 100
-        np.testing.assert_array_equal(near.s_mm, ref.s_mm)
-        np.testing.assert_array_equal(near.r_mm, ref.r_mm)
-        np.testing.assert_array_equal(near.weights, ref.weights)
+def _oracle(points, weights, path, radius, s0, s1):
+    """Every point of the cloud, ``s`` and ``r`` by the formula in float64 (no index)."""
+    d = points.astype(np.float64) - path.entry
+    s = d @ path.axis
+    r = np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d) - s * s, 0.0))
+    w = np.ones(points.shape[0]) if weights is None else weights.astype(np.float64)
+    return s, r, w
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    cell_mm=st.sampled_from([0.25, 0.4, 1.1]),
+    weighted=st.booleans(),
+    radius=st.floats(0.2, 3.0),
+    length=st.floats(0.5, 20.0),
+    s_lo=st.floats(-3.0, 2.0),
+    s_span=st.floats(0.1, 25.0),
+    axis_aligned=st.booleans(),
+)
+def test_the_compiled_query_and_its_profile_match_a_brute_force_oracle(
+    seed, cell_mm, weighted, radius, length, s_lo, s_span, axis_aligned
+):
+    # truth: every point of the cloud tested by the formula in float64; the kernel reads
+    # only the rows of cells and computes in float32, so a point within 1e-4 mm of the
+    # cylinder's surface or of an end of the s range may go either way
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0, 12, size=(6_000, 3)).astype(np.float32)
+    w = rng.uniform(0, 1, pts.shape[0]).astype(np.float32) if weighted else None
+    index = CloudIndex(PointCloud(pts, weights=w), cell_mm=cell_mm)
+    e = rng.uniform(1, 11, 3)
+    d = np.eye(3)[rng.integers(3)] * rng.choice([-1, 1]) if axis_aligned else rng.normal(size=3)
+    path = ScrewPath(tuple(e), tuple(e + length * d / np.linalg.norm(d)))
+    s0, s1 = s_lo, s_lo + s_span
+    # the oracle runs over the index's own copy of the cloud: the kernel keeps the points
+    # in that order, so kept points can be compared one by one
+    s, r, ow = _oracle(index.points_mm, index.weights, path, radius, s0, s1)
+    sure_in = (r <= radius - 1e-4) & (s >= s0 + 1e-4) & (s <= s1 - 1e-4)
+    maybe = (r <= radius + 1e-4) & (s >= s0 - 1e-4) & (s <= s1 + 1e-4)
+    near = index.points_in_cylinder(path, radius_mm=radius, s_range_mm=(s0, s1))
+    assert np.count_nonzero(sure_in) <= near.s_mm.size <= np.count_nonzero(maybe)
+    if np.array_equal(sure_in, maybe):  # no point on a surface: the very same points
+        np.testing.assert_allclose(near.s_mm, s[sure_in], atol=2e-5)
+        np.testing.assert_allclose(near.r_mm, r[sure_in], atol=2e-5)
+        if w is not None:
+            np.testing.assert_array_equal(near.weights, index.weights[sure_in])
+    assert np.all(near.r_mm <= radius + 1e-5)
+    assert np.all((near.s_mm >= s0 - 1e-5) & (near.s_mm <= s1 + 1e-5))
+    assert (near.weights is None) == (w is None)
+    total = near.s_mm.size if w is None else float(near.weights.sum(dtype=np.float64))
+    assert ow[sure_in].sum() - 1e-6 <= total <= ow[maybe].sum() + 1e-6
+    # the profile computed in the query's pass is the one density_profile gives for its points
+    step = 0.1
+    depth = s0 + step * np.arange(int(s_span / step) + 1)
+    near2, rho = index.cylinder_profile(
+        path, radius_mm=radius, s_range_mm=(s0, s1), depth_mm=depth, step_mm=step
+    )
+    assert rho is not None
+    np.testing.assert_array_equal(near2.s_mm, near.s_mm)
+    np.testing.assert_array_equal(near2.r_mm, near.r_mm)
+    np.testing.assert_array_equal(rho, density_profile(near, depth, radius_mm=radius, step_mm=step))
+    # ... and holds the weight of the points inside (those binned beyond the last centre
+    # are dropped, those before the first one too)
+    inside_bins = sure_in & (s >= depth[0] + step) & (s <= depth[-1] - step)
+    bin_weight = rho.sum() * np.pi * radius**2 * step
+    assert bin_weight >= ow[inside_bins].sum() - 1e-6
+    assert bin_weight <= ow[maybe].sum() + 1e-6
 
 
 def test_a_long_oblique_query_reads_cells_along_the_axis_only():
