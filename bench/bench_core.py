@@ -7,9 +7,11 @@ Two kinds of cloud:
 - a uniform random cloud filling a 130 mm cube, for paths of 5-120 mm in any direction (the
   cost of enumerating the cells along a long oblique path).
 
-For each: the cylinder query, the whole ``simulate`` and ``with_predictions`` (p50 / p99 in
-ms), the whole one's CPU time p50 (this thread: what a loaded machine does not inflate by
-waiting for a core) and the peak memory of one request (tracemalloc). ``--alternatives``
+For each: the cylinder query (wall p50, its CPU time p50 and both against the bandwidth floor),
+the whole ``simulate`` and ``with_predictions`` (p50 / p99 in ms), the whole one's CPU time p50
+(this thread: what a loaded machine does not inflate by waiting for a core) and the peak
+memory of one request (tracemalloc). The compiled kernels are warmed first
+(``services.force.warm_up``, timed: from numba's on-disk cache, or compiled when it is cold). ``--alternatives``
 also times scipy's cKDTree and open3d's batched fixed-radius search for the same points
 (balls along the axis).
 Run: ``python bench/bench_core.py [--quick] [--alternatives]``; print the load average beside.
@@ -29,6 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import services.force as force  # noqa: E402
 from services.force import simulate  # noqa: E402
 from services.geometry import ScrewPath  # noqa: E402
 from services.path import CloudIndex  # noqa: E402
@@ -83,6 +86,7 @@ def peak_mb(fn: object) -> float:
 
 def row(label: str, index: CloudIndex, path: ScrewPath, n: int) -> None:
     q = timed(lambda: index.points_in_cylinder(path, radius_mm=RADIUS_MM), n)
+    q_cpu = pct(CPU_MS, 50)
     near = index.points_in_cylinder(path, radius_mm=RADIUS_MM)
     begin, end = index._row_slices(path.entry, path.axis, 0.0, path.length_mm, RADIUS_MM)
     read = int((end - begin).sum())
@@ -97,7 +101,8 @@ def row(label: str, index: CloudIndex, path: ScrewPath, n: int) -> None:
     floor_ms = read * 12 / 16e9 * 1e3
     print(
         f"{label:<34} {path.length_mm:6.1f} {near.s_mm.size:9d} {read:9d} "
-        f"{pct(q, 50):7.2f} {q_ratio(pct(q, 50), floor_ms):6.1f} {pct(sim, 50):7.2f} "
+        f"{pct(q, 50):7.2f} {q_ratio(pct(q, 50), floor_ms):6.1f} {q_cpu:7.2f} "
+        f"{q_ratio(q_cpu, floor_ms):6.1f} {pct(sim, 50):7.2f} "
         f"{pct(pred, 50):7.2f} {pct(whole, 50):7.2f} {pct(whole, 99):7.2f} "
         f"{pct(whole_cpu, 50):7.2f} {mem:7.1f}"
     )
@@ -154,11 +159,16 @@ def main() -> None:
     args = ap.parse_args()
     n = 10 if args.quick else args.repeat
     print(f"cores: {os.cpu_count()}; load average {os.getloadavg()}")
+    if hasattr(force, "warm_up"):  # the compiled kernels (absent before issue 18's numba round)
+        t = time.perf_counter()
+        force.warm_up()
+        print(f"warm_up {time.perf_counter() - t:.2f} s")
     ph = make_phantom(PhantomSpec(lateral_mm=6.0))
     base = volume_to_cloud(ph.volume)
     p0 = ph.default_path()
     head = (
         f"{'path':<34} {'L mm':>6} {'inside':>9} {'read':>9} {'query':>7} {'x bw':>6} "
+        f"{'q CPU':>7} {'x bw':>6} "
         f"{'simul':>7} {'pred':>7} {'whole':>7} {'p99':>7} {'CPU':>7} {'MB':>7}"
     )
     for k in (1, 2) if args.quick else (1, 2, 5):
@@ -187,6 +197,7 @@ def main() -> None:
             c = np.full(3, 65.0)
             path = ScrewPath(tuple(c - 0.5 * length * u), tuple(c + 0.5 * length * u))
             row(f"cube, {name}", index, path, n)
+    print(f"load average {os.getloadavg()}")
 
 
 if __name__ == "__main__":

@@ -27,9 +27,13 @@ from services.sweep import SweepResult, evaluate_path, load_index_files, sweep, 
 
 
 def _warm(directory: str) -> int:
-    """Open the index in a worker (what the first chunk would do) and return the pid."""
+    """Open the index in a worker (what the first chunk would do), load the compiled kernels
+    (what a server's pool initializer does) and return the pid."""
+    from services import force
     from services.sweep import IndexFiles
 
+    if hasattr(force, "warm_up"):  # absent before issue 18's numba round
+        force.warm_up()
     load_index_files(IndexFiles(directory))
     return os.getpid()
 
@@ -61,6 +65,12 @@ def main() -> None:
     ap.add_argument("--no-serial", action="store_true", help="skip the one-process run")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}; load average {os.getloadavg()}")
+    from services import force
+
+    if hasattr(force, "warm_up"):
+        t = time.perf_counter()
+        force.warm_up()
+        print(f"warm_up {time.perf_counter() - t:.2f} s")
     ph = make_phantom(PhantomSpec())
     index = CloudIndex(volume_to_cloud(ph.volume))
     path = ph.default_path()
@@ -68,7 +78,6 @@ def main() -> None:
 
     # one candidate's cost, split
     sims, preds = [], []
-    from services import force
     from services.prediction import predict_switch_positions
     from services.sweep import SimulationOptions
 

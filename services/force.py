@@ -457,10 +457,9 @@ def _removed_kernel(
             x = top
         layer = first_layer
         if first_layer == 0:
-            if s[i] >= b2:
-                layer += 1
-            if s[i] >= b3:
-                layer += 1
+            layer += (s[i] >= b2) + (s[i] >= b3)
+        # a plain scatter: the slots of neighbouring points differ (r differs), so keeping
+        # the last slot in a register (as the profile does) mispredicts more than it saves
         flat[3 * (int(x) + 1) + layer] += weights[i] if weighted else 1.0
 
 

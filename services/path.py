@@ -494,11 +494,17 @@ def _cylinder_kernel(
     f20, f21, f22 = frame[2, 0], frame[2, 1], frame[2, 2]
     c0, c1, c2 = c[0], c[1], c[2]
     n = 0
+    # the bin last added to stays in a register (neighbouring points share a bin): the same
+    # additions in the same order as hist[k] += w point by point, without waiting for memory
+    cur_k = 0
+    cur = hist[0] if binned else 0.0
     for j in range(begin.size):
-        for i in range(begin[j], end[j]):
-            x = points[i, 0]
-            y = points[i, 1]
-            z = points[i, 2]
+        row = points[begin[j] : end[j]]  # a view indexed from 0: no negative-index checks
+        row_w = weights[begin[j] : end[j]] if weighted else weights
+        for t in range(row.shape[0]):
+            x = row[t, 0]
+            y = row[t, 1]
+            z = row[t, 2]
             a = _fma32(f12, z, _fma32(f11, y, f10 * x)) - c1
             b = _fma32(f22, z, _fma32(f21, y, f20 * x)) - c2
             r2 = a * a + b * b
@@ -509,17 +515,24 @@ def _cylinder_kernel(
                 continue
             out_s[n] = s
             out_r[n] = np.sqrt(r2)
-            w = weights[i] if weighted else np.float32(1.0)
+            w = row_w[t] if weighted else np.float32(1.0)
             if weighted:
                 out_w[n] = w
-            if binned:
-                t = (s - fine_lo) * fine_scale
-                if t < np.float32(-1.0):
-                    t = np.float32(-1.0)
-                elif t > top:
-                    t = top
-                hist[int(np.floor(t)) + 1] += w
             n += 1
+            if binned:
+                u = (s - fine_lo) * fine_scale
+                if u < np.float32(-1.0):
+                    u = np.float32(-1.0)
+                elif u > top:
+                    u = top
+                k = int(np.floor(u)) + 1
+                if k != cur_k:
+                    hist[cur_k] = cur
+                    cur_k = k
+                    cur = hist[k]
+                cur += w
+    if binned:
+        hist[cur_k] = cur
     return n
 
 
