@@ -11,9 +11,9 @@ For each: the cylinder query (wall p50, its CPU time p50 and both against the ba
 the whole ``simulate`` and ``with_predictions`` (p50 / p99 in ms), the whole one's CPU time p50
 (this thread: what a loaded machine does not inflate by waiting for a core) and the peak
 memory of one request (tracemalloc). The compiled kernels are warmed first
-(``services.force.warm_up``, timed: from numba's on-disk cache, or compiled when it is cold). ``--alternatives``
-also times scipy's cKDTree and open3d's batched fixed-radius search for the same points
-(balls along the axis).
+(``services.force.warm_up``, timed: from numba's on-disk cache, or compiled when it is
+cold). ``--alternatives`` also times scipy's cKDTree and open3d's batched fixed-radius
+search for the same points (balls along the axis).
 Run: ``python bench/bench_core.py [--quick] [--alternatives]``; print the load average beside.
 """
 
