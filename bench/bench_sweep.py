@@ -51,7 +51,7 @@ def _timed(label: str, run, n: int) -> SweepResult:  # type: ignore[no-untyped-d
 
 
 def _warm_pool(pool: Executor, directory: str, workers: int) -> None:
-    pids = set()
+    pids: set[int] = set()
     while len(pids) < workers:
         pids |= {f.result() for f in [pool.submit(_warm, directory) for _ in range(4 * workers)]}
 
@@ -100,7 +100,7 @@ def main() -> None:
         files = write_index_files(index, Path(tmp) / "index")
         ref = None
         if not args.no_serial:
-            ref = _timed("in one process", lambda: sweep(index, path, **kw), args.n)  # type: ignore[arg-type]
+            ref = _timed("in one process", lambda: sweep(index, path, **kw), args.n)
 
         t = time.perf_counter()
         with start_pool(args.workers) as pool:  # the server's pool: forkserver, 1 BLAS thread
@@ -110,7 +110,7 @@ def main() -> None:
             )
             pooled = _timed(
                 f"process pool, {args.workers} workers",
-                lambda: sweep(files, path, executor=pool, **kw),  # type: ignore[arg-type]
+                lambda: sweep(files, path, executor=pool, **kw),
                 args.n,
             )
         if ref is not None:
@@ -134,7 +134,7 @@ def main() -> None:
                 print(f"Dask LocalCluster cold start: {time.perf_counter() - t:.2f} s")
                 on_dask = _timed(
                     f"Dask LocalCluster, {args.workers} workers",
-                    lambda: sweep(files, path, executor=client.get_executor(), **kw),  # type: ignore[arg-type]
+                    lambda: sweep(files, path, executor=client.get_executor(), **kw),
                     args.n,
                 )
             print(f"  identical to the local run: {on_dask == ref}")

@@ -6,21 +6,24 @@ half-maximum rules applied to it, and a layer is cortical only where the smoothe
 reaches the cortical level (default 0.6: compact bone has a porosity of a few to ~15 %,
 trabecular bone a BV/TV of about 0.05-0.4).
 
-The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
-a cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
+The spatial index is a uniform grid whose points are stored sorted by cell, so the points of a
+cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
 reads only the rows the cylinder crosses (O(length x radius / cell^2) rows, any orientation),
-in blocks of 16384 points with one (3, 3) x (3, n) BLAS product each for the path-frame
-coordinates, so one path costs the same on a 1 M or a 29 M point cloud, and the whole index
-is two plain arrays besides the sorted points (cheap to cache on disk). Measured with
-``bench/bench_core.py --quick --alternatives`` (9.5 mm path, 1.5 mm radius, 1.5 and 5.8 M
-points, 2 cores at load average 2.6-2.8): the grid query 4.5-4.7 ms, scipy's
-``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s),
-open3d's batched ``core.nns.fixed_radius_search`` over the same balls 217-220 ms (build
-0.5 / 2.1 s). Both alternatives return each point of overlapping balls several times and need
-a de-duplication the grid does not; the grid wins because a cylinder is a union of whole rows
-of cells here. The query is still about 10x the memory-bandwidth floor of the points it reads
-(~440 k points x 12 B at 16 GB/s = 0.33 ms against ~3.3 ms of CPU): some fifteen numpy passes
-per point read.
+so one path costs the same on a 1 M or a 29 M point cloud, and the whole index is two plain
+arrays besides the sorted points (cheap to cache on disk). Each point read is handled once by a
+compiled kernel (numba, ``_cylinder_kernel``): its path-frame coordinates in float32 (fused
+multiply-adds, the bits a BLAS sgemm gave the earlier numpy form), the inside test, and for a
+simulation its fine density bin, so ``simulate`` gets the points and the profile from one pass.
+Measured with ``bench/bench_core.py --quick`` (9.5 mm path, 1.5 mm radius, ~443 k points read,
+~281 k inside; 2 cores shared with other jobs, load average 3.0-3.6): the query 1.7-2.7 ms of
+CPU, 5.1-7.3x the memory-bandwidth floor (443 k x 12 B at 16 GB/s = 0.33 ms), against 4.3-6.3
+ms for the numpy form in the same interleaved runs; the kernel's own pass is 1.2-1.4 ms
+(3.7-4.2x the floor, load 2.5-2.8), the rest is the row enumeration and Python. Earlier
+(``--alternatives``, load 2.6-2.8, 1.5 and 5.8 M points) the numpy grid query took 4.5-4.7 ms,
+scipy's ``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s)
+and open3d's batched ``core.nns.fixed_radius_search`` 217-220 ms (build 0.5 / 2.1 s): both
+return each point of overlapping balls several times and need a de-duplication the grid does
+not; the grid wins because a cylinder is a union of whole rows of cells here.
 """
 
 from __future__ import annotations

@@ -9,11 +9,12 @@ from services.force import (
     LAYER_CORTICAL1,
     LAYER_CORTICAL2,
     Material,
+    _removed_per_step,
     simulate,
     thresholds_from_key,
 )
 from services.geometry import Drill, ScrewPath
-from services.path import CloudIndex
+from services.path import Boundaries, CloudIndex, NearPoints
 from services.phantom import PhantomSpec, make_phantom
 from services.scan import PointCloud
 from tests.conftest import phantom_index
@@ -237,3 +238,45 @@ def test_cloud_without_point_volume_is_scaled_from_its_densest_stretch_and_says_
     assert guessed.key.f_peak1 == pytest.approx(known.key.f_peak1, rel=0.05)
     assert any("does not say what volume one point stands for" in w for w in guessed.warnings)
     assert not any("does not say" in w for w in known.warnings)
+
+
+@pytest.mark.parametrize(
+    "bounds",
+    [(0.5, 2.0, 6.0, 8.0), (0.5, 2.0, None, None), (0.5, None, None, 3.0), (None,) * 4],
+)
+@pytest.mark.parametrize("weighted", [True, False])
+def test_removal_histogram_matches_a_float64_oracle(bounds, weighted):
+    # truth: each point's step ceil((s + r / tan(beta/2) - x0) / dx - 1e-4) and its layer
+    # (how many of B2, B3 lie at or before s; cancellous without a cortex) computed in
+    # float64 and summed with np.add.at. The kernel computes in float32, so points within
+    # 1e-3 step of a step boundary or 1e-4 mm of B2/B3 are left out of the comparison.
+    rng = np.random.default_rng(11)
+    n, step, x0, half = 40_000, 0.05, -1.0, math.radians(59.0)
+    s = rng.uniform(-3.0, 12.0, n).astype(np.float32)
+    r = rng.uniform(0.0, 1.5, n).astype(np.float32)
+    w = rng.uniform(0.0, 1.0, n) if weighted else None
+    m = int(11.0 / step) + 1
+    b = Boundaries(*bounds)
+    k_f = (s.astype(np.float64) + r / math.tan(half) - x0) / step - 1e-4
+    near_edge = np.abs(k_f - np.round(k_f)) < 1e-3
+    for edge in (b.B2, b.B3):
+        if edge is not None:
+            near_edge |= np.abs(s - edge) < 1e-4
+    keep = ~near_edge
+    s, r, k_f = s[keep], r[keep], k_f[keep]
+    w = None if w is None else w[keep]
+    slot = np.clip(np.ceil(k_f), -1, m).astype(np.int64) + 1
+    if b.B1 is None:
+        layer = np.ones(s.size, dtype=np.int64)
+    else:
+        layer = sum((s >= e).astype(np.int64) for e in (b.B2, b.B3) if e is not None)
+    want = np.zeros((m + 2, 3))
+    np.add.at(want, (slot, layer), 1.0 if w is None else w)
+    got = _removed_per_step(
+        NearPoints(s, r, w), b, x_start_mm=x0, step_mm=step, m=m, half_angle_rad=half
+    )
+    assert got.shape == (m, 3)
+    np.testing.assert_allclose(got, want[1:-1], rtol=1e-12, atol=1e-12)
+    assert want[1:-1].sum() > 0.5 * (w.sum() if w is not None else s.size)
+    if b.B1 is None:
+        assert got[:, 0].sum() == got[:, 2].sum() == 0
