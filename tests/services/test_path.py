@@ -3,7 +3,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.errors import InvalidPath
+from services.errors import InvalidParameters, InvalidPath
 from services.geometry import Drill, ScrewPath
 from services.path import CloudIndex, density_profile, segment_layers
 from services.phantom import PhantomSpec, make_phantom
@@ -314,3 +314,23 @@ def test_path_ending_inside_cortex_has_no_far_surface():
     rho = np.where(depth < 1.0, 0.0, 0.95)
     b, _, _ = segment_layers(depth, rho)
     assert b.found == ("B1",)
+
+
+def test_a_profile_needs_both_its_depths_and_its_step(default_index):
+    path = ScrewPath((4.0, 4.0, 0.0), (4.2, 3.9, 10.0))
+    with pytest.raises(InvalidParameters, match="depth_mm and step_mm"):
+        default_index.cylinder_profile(path, radius_mm=1.5, depth_mm=np.arange(0.0, 10.0, 0.1))
+
+
+def test_warm_up_compiles_the_kernels_for_memory_mapped_indexes():
+    # truth: a sweep worker's index is memory-mapped read-only (services.sweep), and numba
+    # compiles a separate specialisation for read-only arrays; warm_up must have made it,
+    # for weighted and unweighted clouds, so that no request pays a compilation
+    from services import force
+    from services.path import _cylinder_kernel
+
+    force.warm_up()
+    read_only_points = [sig for sig in _cylinder_kernel.signatures if not sig[0].mutable]
+    assert read_only_points, _cylinder_kernel.signatures
+    assert {sig[1].mutable for sig in read_only_points} == {True, False}  # weights or none
+    assert force._removed_kernel.signatures
