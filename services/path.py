@@ -15,15 +15,15 @@ compiled kernel (numba, ``_cylinder_kernel``): its path-frame coordinates in flo
 multiply-adds, the bits a BLAS sgemm gave the earlier numpy form), the inside test, and for a
 simulation its fine density bin, so ``simulate`` gets the points and the profile from one pass.
 Measured with ``bench/bench_core.py --quick`` (9.5 mm path, 1.5 mm radius, ~443 k points read,
-~281 k inside; 2 cores shared with other jobs, load average 3.0-3.6): the query 1.7-2.7 ms of
-CPU, 5.1-7.3x the memory-bandwidth floor (443 k x 12 B at 16 GB/s = 0.33 ms), against 4.3-6.3
-ms for the numpy form in the same interleaved runs; the kernel's own pass is 1.2-1.4 ms
-(3.7-4.2x the floor, load 2.5-2.8), the rest is the row enumeration and Python. Earlier
-(``--alternatives``, load 2.6-2.8, 1.5 and 5.8 M points) the numpy grid query took 4.5-4.7 ms,
-scipy's ``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s)
-and open3d's batched ``core.nns.fixed_radius_search`` 217-220 ms (build 0.5 / 2.1 s): both
-return each point of overlapping balls several times and need a de-duplication the grid does
-not; the grid wins because a cylinder is a union of whole rows of cells here.
+~281 k inside; 2 cores shared with other jobs, load average 1.4-1.6): the query 1.7-1.9 ms of
+CPU, 5.0-5.6x the memory-bandwidth floor (443 k x 12 B at 16 GB/s = 0.33 ms), against 4.0-4.7
+ms for the numpy form in the same interleaved runs; the kernel's own pass is 1.2-1.3 ms
+(3.7-4.0x the floor), the rest is the row enumeration and Python. Earlier (``--alternatives``,
+load 2.6-2.8, 1.5 and 5.8 M points) the numpy grid query took 4.5-4.7 ms, scipy's
+``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s) and
+open3d's batched ``core.nns.fixed_radius_search`` 217-220 ms (build 0.5 / 2.1 s): both return
+each point of overlapping balls several times and need a de-duplication the grid does not; the
+grid wins because a cylinder is a union of whole rows of cells here.
 """
 
 from __future__ import annotations
