@@ -284,91 +284,23 @@ class CloudIndex:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Slices ``points_mm[begin:end]`` of the occupied cells the cylinder can touch.
 
-        One slice per row of cells (fixed y and z cell, a range of x cells), in key order.
+        One slice per row of cells (fixed y and z cell, a range of x cells), in key order
+        (compiled: ``_rows_kernel``).
         """
-        cell = self.cell_mm
-        lo = self.lo_mm
-        nx, ny, nz = (int(v) for v in self.dims)
-        rho = radius_mm + cell * math.sqrt(3) / 2  # cell centres within rho of the axis
-        sa, sb = s0 - rho, s1 + rho  # ... over s extended by rho: a capped cylinder
-        # The capped cylinder lies within rho * sqrt(2) of the segment [s0, s1] of the axis.
-        rho2 = rho * math.sqrt(2)
-        pa, pb = e + s0 * u, e + s1 * u
-        iz = np.arange(
-            max(0, _first_cell(min(pa[2], pb[2]) - rho2, lo[2], cell)),
-            min(nz - 1, _last_cell(max(pa[2], pb[2]) + rho2, lo[2], cell)) + 1,
+        return _rows_kernel(
+            np.ascontiguousarray(e, dtype=np.float64),
+            np.ascontiguousarray(u, dtype=np.float64),
+            float(s0),
+            float(s1),
+            float(radius_mm),
+            self.cell_mm,
+            np.ascontiguousarray(self.lo_mm, dtype=np.float64),
+            int(self.dims[0]),
+            int(self.dims[1]),
+            int(self.dims[2]),
+            self.cell_keys,
+            self.cell_starts,
         )
-        if iz.size == 0:
-            return _NO_ROWS
-        zc = lo[2] + (iz + 0.5) * cell
-        # the part of the segment within rho2 of each z slab, and its y extent
-        if abs(u[2]) > 1e-12:
-            t1 = (zc - rho2 - e[2]) / u[2]
-            t2 = (zc + rho2 - e[2]) / u[2]
-            t_lo = np.maximum(np.minimum(t1, t2), s0)
-            t_hi = np.minimum(np.maximum(t1, t2), s1)
-        else:
-            near = np.abs(zc - e[2]) <= rho2
-            t_lo = np.where(near, s0, np.inf)
-            t_hi = np.where(near, s1, -np.inf)
-        ok = t_lo <= t_hi
-        iz, t_lo, t_hi = iz[ok], t_lo[ok], t_hi[ok]
-        y1, y2 = e[1] + t_lo * u[1], e[1] + t_hi * u[1]
-        iy_lo = np.maximum(0, _first_cell(np.minimum(y1, y2) - rho2, lo[1], cell))
-        iy_hi = np.minimum(ny - 1, _last_cell(np.maximum(y1, y2) + rho2, lo[1], cell))
-        n_rows = np.maximum(iy_hi - iy_lo + 1, 0)
-        total = int(n_rows.sum())
-        if total == 0:
-            return _NO_ROWS
-        row_z = np.repeat(iz, n_rows)
-        first = np.repeat(np.cumsum(n_rows) - n_rows, n_rows)
-        row_y = np.repeat(iy_lo, n_rows) + (np.arange(total) - first)
-        # Each row's x range: |w|^2 - (w . u)^2 <= rho^2 (distance to the axis) and
-        # sa <= w . u <= sb, with w = c - e the cell centre from the entry.
-        dy = lo[1] + (row_y + 0.5) * cell - e[1]
-        dz = lo[2] + (row_z + 0.5) * cell - e[2]
-        c0 = u[1] * dy + u[2] * dz
-        a2 = u[1] * u[1] + u[2] * u[2]  # 1 - u_x^2, accurate near |u_x| = 1
-        const = dy * dy + dz * dz - c0 * c0 - rho * rho
-        if a2 > 1e-12:
-            half_b = -u[0] * c0
-            disc = half_b * half_b - a2 * const
-            root = np.sqrt(np.maximum(disc, 0.0))
-            x_lo = np.where(disc >= 0, (-half_b - root) / a2, np.inf)
-            x_hi = np.where(disc >= 0, (-half_b + root) / a2, -np.inf)
-        else:  # along x: the distance does not depend on x
-            x_lo = np.where(const <= 0, -np.inf, np.inf)
-            x_hi = np.where(const <= 0, np.inf, -np.inf)
-        if abs(u[0]) > 1e-12:
-            xs1, xs2 = (sa - c0) / u[0], (sb - c0) / u[0]
-            x_lo = np.maximum(x_lo, np.minimum(xs1, xs2))
-            x_hi = np.minimum(x_hi, np.maximum(xs1, xs2))
-        else:
-            inside = (c0 >= sa) & (c0 <= sb)
-            x_lo = np.where(inside, x_lo, np.inf)
-            x_hi = np.where(inside, x_hi, -np.inf)
-        ix_lo = _first_cell(x_lo + e[0], lo[0], cell)  # +-inf for empty rows: dropped below
-        ix_hi = _last_cell(x_hi + e[0], lo[0], cell)
-        ix_lo = np.maximum(ix_lo, 0)
-        ix_hi = np.minimum(ix_hi, nx - 1)
-        keep = ix_lo <= ix_hi
-        row_key = (row_z[keep] * ny + row_y[keep]) * nx
-        key_lo, key_hi = row_key + ix_lo[keep], row_key + ix_hi[keep]
-        keys = self.cell_keys
-        pos_lo = np.searchsorted(keys, key_lo, side="left")
-        # A row's occupied cells follow its first one in the sorted keys, at most one per
-        # cell of its x range: count them in that window instead of a second binary search
-        # (each search of millions of keys is a cache miss per level).
-        span = int((ix_hi[keep] - ix_lo[keep]).max(initial=0)) + 1
-        if key_lo.size * span <= _WINDOW_MAX:
-            at = pos_lo[:, None] + np.arange(span)
-            inside = at < keys.size
-            inside &= keys[np.minimum(at, keys.size - 1)] <= key_hi[:, None]
-            pos_hi = pos_lo + np.count_nonzero(inside, axis=1)
-        else:
-            pos_hi = np.searchsorted(keys, key_hi, side="right")
-        occupied = pos_hi > pos_lo
-        return self.cell_starts[pos_lo[occupied]], self.cell_starts[pos_hi[occupied]]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The index as plain arrays (for an on-disk cache; see ``from_arrays``)."""
@@ -428,22 +360,123 @@ class CloudIndex:
         return self
 
 
-_NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
-_WINDOW_MAX = 1 << 20
-"""Largest rows x cells window counted instead of searched (8 MB of keys)."""
 _CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
 
 
-def _first_cell(coord: Any, lo: float, cell: float) -> Any:
-    """Index of the first cell whose centre is at or after ``coord`` (clipped, int64)."""
-    f = np.ceil((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 - _CELL_EPS)
-    return np.clip(f, -1, 2**40).astype(np.int64)
+@njit(cache=True, nogil=True, fastmath=False)
+def _first_cell(coord: float, lo: float, cell: float) -> int:  # pragma: no cover - compiled
+    """Index of the first cell whose centre is at or after ``coord`` (clipped)."""
+    c = min(max(coord, -1e300), 1e300)
+    f = np.ceil((c - lo) / cell - 0.5 - _CELL_EPS)  # a float: no int64 overflow
+    return int(min(max(f, -1.0), 2.0**40))
 
 
-def _last_cell(coord: Any, lo: float, cell: float) -> Any:
-    """Index of the last cell whose centre is at or before ``coord`` (clipped, int64)."""
-    f = np.floor((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 + _CELL_EPS)
-    return np.clip(f, -1, 2**40).astype(np.int64)
+@njit(cache=True, nogil=True, fastmath=False)
+def _last_cell(coord: float, lo: float, cell: float) -> int:  # pragma: no cover - compiled
+    """Index of the last cell whose centre is at or before ``coord`` (clipped)."""
+    c = min(max(coord, -1e300), 1e300)
+    f = np.floor((c - lo) / cell - 0.5 + _CELL_EPS)
+    return int(min(max(f, -1.0), 2.0**40))
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _rows_kernel(
+    e: np.ndarray,
+    u: np.ndarray,
+    s0: float,
+    s1: float,
+    radius_mm: float,
+    cell: float,
+    lo: np.ndarray,
+    nx: int,
+    ny: int,
+    nz: int,
+    keys: np.ndarray,
+    starts: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """The rows of cells whose centres lie within ``rho = radius + half a cell diagonal`` of
+    the axis over ``s`` in ``[s0 - rho, s1 + rho]`` (a capped cylinder), as slices
+    ``[begin, end)`` of the sorted points, in key order.
+
+    Per z slab, the part of the segment within ``rho sqrt(2)`` of the slab gives the y cells;
+    per row (y, z), the x range solves ``|w|^2 - (w . u)^2 <= rho^2`` and
+    ``s0 - rho <= w . u <= s1 + rho`` (``w`` the cell centre from the entry); the row's first
+    occupied cell is a binary search of the cell keys, its last one the keys that follow
+    within the row's x range. So the work is O(rows) for any orientation.
+    """
+    rho = radius_mm + cell * math.sqrt(3.0) / 2  # cell centres within rho of the axis
+    sa, sb = s0 - rho, s1 + rho  # ... over s extended by rho: a capped cylinder
+    # The capped cylinder lies within rho * sqrt(2) of the segment [s0, s1] of the axis.
+    rho2 = rho * math.sqrt(2.0)
+    pa2, pb2 = e[2] + s0 * u[2], e[2] + s1 * u[2]
+    iz0 = max(0, _first_cell(min(pa2, pb2) - rho2, lo[2], cell))
+    iz1 = min(nz - 1, _last_cell(max(pa2, pb2) + rho2, lo[2], cell))
+    n_z = max(iz1 - iz0 + 1, 0)
+    iy_lo = np.zeros(n_z, dtype=np.int64)
+    iy_hi = np.full(n_z, -1, dtype=np.int64)
+    total = 0
+    for k in range(n_z):
+        zc = lo[2] + (iz0 + k + 0.5) * cell
+        # the part of the segment within rho2 of the z slab, and its y extent
+        if abs(u[2]) > 1e-12:
+            t1 = (zc - rho2 - e[2]) / u[2]
+            t2 = (zc + rho2 - e[2]) / u[2]
+            t_lo = max(min(t1, t2), s0)
+            t_hi = min(max(t1, t2), s1)
+        elif abs(zc - e[2]) <= rho2:
+            t_lo, t_hi = s0, s1
+        else:
+            continue
+        if not t_lo <= t_hi:
+            continue
+        y1, y2 = e[1] + t_lo * u[1], e[1] + t_hi * u[1]
+        iy_lo[k] = max(0, _first_cell(min(y1, y2) - rho2, lo[1], cell))
+        iy_hi[k] = min(ny - 1, _last_cell(max(y1, y2) + rho2, lo[1], cell))
+        total += max(iy_hi[k] - iy_lo[k] + 1, 0)
+    begin = np.empty(total, dtype=np.int64)
+    end = np.empty(total, dtype=np.int64)
+    n = 0
+    a2 = u[1] * u[1] + u[2] * u[2]  # 1 - u_x^2, accurate near |u_x| = 1
+    for k in range(n_z):
+        iz = iz0 + k
+        for iy in range(iy_lo[k], iy_hi[k] + 1):
+            dy = lo[1] + (iy + 0.5) * cell - e[1]
+            dz = lo[2] + (iz + 0.5) * cell - e[2]
+            c0 = u[1] * dy + u[2] * dz
+            const = dy * dy + dz * dz - c0 * c0 - rho * rho
+            if a2 > 1e-12:
+                half_b = -u[0] * c0
+                disc = half_b * half_b - a2 * const
+                if not disc >= 0:
+                    continue
+                root = math.sqrt(disc)
+                x_lo = (-half_b - root) / a2
+                x_hi = (-half_b + root) / a2
+            elif const <= 0:  # along x: the distance does not depend on x
+                x_lo, x_hi = -np.inf, np.inf
+            else:
+                continue
+            if abs(u[0]) > 1e-12:
+                xs1, xs2 = (sa - c0) / u[0], (sb - c0) / u[0]
+                x_lo = max(x_lo, min(xs1, xs2))
+                x_hi = min(x_hi, max(xs1, xs2))
+            elif not (c0 >= sa and c0 <= sb):
+                continue
+            ix_lo = max(_first_cell(x_lo + e[0], lo[0], cell), 0)
+            ix_hi = min(_last_cell(x_hi + e[0], lo[0], cell), nx - 1)
+            if ix_lo > ix_hi:
+                continue
+            row_key = (iz * ny + iy) * nx
+            key_hi = row_key + ix_hi
+            p = np.searchsorted(keys, row_key + ix_lo)
+            q = p
+            while q < keys.size and keys[q] <= key_hi:  # at most one key per cell of the row
+                q += 1
+            if q > p:
+                begin[n] = starts[p]
+                end[n] = starts[q]
+                n += 1
+    return begin[:n], end[:n]
 
 
 _NO_WEIGHTS = np.zeros(0, dtype=np.float32)
@@ -871,12 +904,13 @@ def warm_up() -> None:
     for weights in (None, w):
         index = CloudIndex(PointCloud(pts, weights=weights), cell_mm=0.4)
         for writable in (True, False):
-            if not writable:
-                index.points_mm = index.points_mm.copy()
-                index.points_mm.setflags(write=False)
-                if index.weights is not None:
-                    index.weights = index.weights.copy()
-                    index.weights.setflags(write=False)
+            if not writable:  # as services.sweep's memory-mapped index holds them
+                for name in ("points_mm", "weights", "cell_keys", "cell_starts"):
+                    array = getattr(index, name)
+                    if array is not None:
+                        array = array.copy()
+                        array.setflags(write=False)
+                        setattr(index, name, array)
             near = index.points_in_cylinder(path, radius_mm=1.0, s_range_mm=(-2.0, 5.0))
             index.cylinder_profile(
                 path, radius_mm=1.0, s_range_mm=(-2.0, 5.0), depth_mm=depth, step_mm=0.05

@@ -187,6 +187,9 @@ def test_path_outside_the_cloud_finds_nothing():
     index = CloudIndex(PointCloud(pts))
     near = index.points_in_cylinder(ScrewPath((50, 50, 50), (60, 50, 50)), radius_mm=1.5)
     assert near.s_mm.size == 0
+    # far beyond the grid (the largest coordinates a path may have), along and across x
+    for e, t in (((9e5, 0, 0), (9e5, 0, 10)), ((-9e5, 3, 3), (9e5, 3, 3))):
+        assert index.points_in_cylinder(ScrewPath(e, t), radius_mm=1.5).s_mm.size == 0
 
 
 def test_index_round_trips_through_arrays(default_index):
@@ -327,10 +330,11 @@ def test_warm_up_compiles_the_kernels_for_memory_mapped_indexes():
     # compiles a separate specialisation for read-only arrays; warm_up must have made it,
     # for weighted and unweighted clouds, so that no request pays a compilation
     from services import force
-    from services.path import _cylinder_kernel
+    from services.path import _cylinder_kernel, _rows_kernel
 
     force.warm_up()
     read_only_points = [sig for sig in _cylinder_kernel.signatures if not sig[0].mutable]
     assert read_only_points, _cylinder_kernel.signatures
     assert {sig[1].mutable for sig in read_only_points} == {True, False}  # weights or none
+    assert any(not sig[10].mutable for sig in _rows_kernel.signatures)  # the cell keys
     assert force._removed_kernel.signatures
