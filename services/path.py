@@ -15,16 +15,16 @@ point read is handled once by compiled kernels (numba, ``_rows_kernel`` and
 ``_cylinder_kernel``): the point's path-frame coordinates in float32 (fused multiply-adds, the
 bits a BLAS sgemm gave the earlier numpy form), the inside test, and for a simulation its fine
 density bin, so ``simulate`` gets the points and the profile from one pass. Measured with
-``bench/bench_core.py --quick`` (9.5 mm phantom paths, vertical and at 45 deg, 1.5 mm radius,
-427-448 k points read, ~281 k inside; 2 cores shared with other jobs, load average 1.1-1.6):
-the query 1.38-1.49 ms of CPU, 4.2-4.7x the memory-bandwidth floor (443 k x 12 B at 16 GB/s =
-0.33 ms), against 4.27-4.95 ms for the numpy form in the same interleaved runs; the point pass
-alone is 3.7-4.2x the floor. Earlier (``--alternatives``, load 2.6-2.8, 1.5 and 5.8 M points)
-the numpy grid query took 4.5-4.7 ms, scipy's ``cKDTree.query_ball_point`` over balls along the
-axis 221-292 ms (build 0.6 / 2.3 s) and open3d's batched ``core.nns.fixed_radius_search``
-217-220 ms (build 0.5 / 2.1 s): both return each point of overlapping balls several times and
-need a de-duplication the grid does not; the grid wins because a cylinder is a union of whole
-rows of cells here.
+``bench/bench_core.py --quick`` (phantom paths through its plate, vertical 9.5 mm and at 45 deg
+13.4 mm, 1.5 mm radius, 427-448 k points read, ~281 k inside; 2 cores shared with other jobs,
+load average 1.1-1.6): the query 1.38-1.49 ms of CPU, 4.2-4.7x the memory-bandwidth floor (443
+k x 12 B at 16 GB/s = 0.33 ms), against 4.27-4.95 ms for the numpy form in the same interleaved
+runs; the point pass alone is 3.7-4.2x the floor. Earlier (``--alternatives``, load 2.6-2.8,
+1.5 and 5.8 M points) the numpy grid query took 4.5-4.7 ms, scipy's
+``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s) and
+open3d's batched ``core.nns.fixed_radius_search`` 217-220 ms (build 0.5 / 2.1 s): both return
+each point of overlapping balls several times and need a de-duplication the grid does not; the
+grid wins because a cylinder is a union of whole rows of cells here.
 """
 
 from __future__ import annotations
