@@ -27,9 +27,13 @@ from services.sweep import SweepResult, evaluate_path, load_index_files, sweep, 
 
 
 def _warm(directory: str) -> int:
-    """Open the index in a worker (what the first chunk would do) and return the pid."""
+    """Open the index in a worker (what the first chunk would do), load the compiled kernels
+    (what a server's pool initializer does) and return the pid."""
+    from services import force
     from services.sweep import IndexFiles
 
+    if hasattr(force, "warm_up"):  # absent before issue 18's numba round
+        force.warm_up()
     load_index_files(IndexFiles(directory))
     return os.getpid()
 
@@ -47,7 +51,7 @@ def _timed(label: str, run, n: int) -> SweepResult:  # type: ignore[no-untyped-d
 
 
 def _warm_pool(pool: Executor, directory: str, workers: int) -> None:
-    pids = set()
+    pids: set[int] = set()
     while len(pids) < workers:
         pids |= {f.result() for f in [pool.submit(_warm, directory) for _ in range(4 * workers)]}
 
@@ -61,6 +65,12 @@ def main() -> None:
     ap.add_argument("--no-serial", action="store_true", help="skip the one-process run")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}; load average {os.getloadavg()}")
+    from services import force
+
+    if hasattr(force, "warm_up"):
+        t = time.perf_counter()
+        force.warm_up()
+        print(f"warm_up {time.perf_counter() - t:.2f} s")
     ph = make_phantom(PhantomSpec())
     index = CloudIndex(volume_to_cloud(ph.volume))
     path = ph.default_path()
@@ -68,7 +78,6 @@ def main() -> None:
 
     # one candidate's cost, split
     sims, preds = [], []
-    from services import force
     from services.prediction import predict_switch_positions
     from services.sweep import SimulationOptions
 
@@ -91,7 +100,7 @@ def main() -> None:
         files = write_index_files(index, Path(tmp) / "index")
         ref = None
         if not args.no_serial:
-            ref = _timed("in one process", lambda: sweep(index, path, **kw), args.n)  # type: ignore[arg-type]
+            ref = _timed("in one process", lambda: sweep(index, path, **kw), args.n)
 
         t = time.perf_counter()
         with start_pool(args.workers) as pool:  # the server's pool: forkserver, 1 BLAS thread
@@ -101,7 +110,7 @@ def main() -> None:
             )
             pooled = _timed(
                 f"process pool, {args.workers} workers",
-                lambda: sweep(files, path, executor=pool, **kw),  # type: ignore[arg-type]
+                lambda: sweep(files, path, executor=pool, **kw),
                 args.n,
             )
         if ref is not None:
@@ -125,7 +134,7 @@ def main() -> None:
                 print(f"Dask LocalCluster cold start: {time.perf_counter() - t:.2f} s")
                 on_dask = _timed(
                     f"Dask LocalCluster, {args.workers} workers",
-                    lambda: sweep(files, path, executor=client.get_executor(), **kw),  # type: ignore[arg-type]
+                    lambda: sweep(files, path, executor=client.get_executor(), **kw),
                     args.n,
                 )
             print(f"  identical to the local run: {on_dask == ref}")

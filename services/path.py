@@ -6,31 +6,39 @@ half-maximum rules applied to it, and a layer is cortical only where the smoothe
 reaches the cortical level (default 0.6: compact bone has a porosity of a few to ~15 %,
 trabecular bone a BV/TV of about 0.05-0.4).
 
-The spatial index is a uniform grid whose points are stored sorted by cell, so the points of
-a cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
+The spatial index is a uniform grid whose points are stored sorted by cell, so the points of a
+cell are one contiguous slice and a row of cells along x is one slice too. A cylinder query
 reads only the rows the cylinder crosses (O(length x radius / cell^2) rows, any orientation),
-in blocks of 16384 points with one (3, 3) x (3, n) BLAS product each for the path-frame
-coordinates, so one path costs the same on a 1 M or a 29 M point cloud, and the whole index
-is two plain arrays besides the sorted points (cheap to cache on disk). Measured with
-``bench/bench_core.py --quick --alternatives`` (9.5 mm path, 1.5 mm radius, 1.5 and 5.8 M
-points, 2 cores at load average 2.6-2.8): the grid query 4.5-4.7 ms, scipy's
-``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s),
-open3d's batched ``core.nns.fixed_radius_search`` over the same balls 217-220 ms (build
-0.5 / 2.1 s). Both alternatives return each point of overlapping balls several times and need
-a de-duplication the grid does not; the grid wins because a cylinder is a union of whole rows
-of cells here. The query is still about 10x the memory-bandwidth floor of the points it reads
-(~440 k points x 12 B at 16 GB/s = 0.33 ms against ~3.3 ms of CPU): some fifteen numpy passes
-per point read.
+so one path costs the same on a 1 M or a 29 M point cloud, and the whole index is two plain
+arrays besides the sorted points (cheap to cache on disk). The rows are enumerated and each
+point read is handled once by compiled kernels (numba, ``_rows_kernel`` and
+``_cylinder_kernel``): the point's path-frame coordinates in float32 (fused multiply-adds, the
+bits a BLAS sgemm gave the earlier numpy form), the inside test, and for a simulation its fine
+density bin, so ``simulate`` gets the points and the profile from one pass. Measured with
+``bench/bench_core.py --quick`` (phantom paths through its plate, vertical 9.5 mm and at 45 deg
+13.4 mm, 1.5 mm radius, 427-448 k points read, ~281 k inside; 2 cores shared with other jobs,
+load average 1.1-1.6): the query 1.38-1.49 ms of CPU, 4.2-4.7x the memory-bandwidth floor (443
+k x 12 B at 16 GB/s = 0.33 ms), against 4.27-4.95 ms for the numpy form in the same interleaved
+runs; the point pass alone is 3.7-4.2x the floor. Earlier (``--alternatives``, load 2.6-2.8,
+1.5 and 5.8 M points) the numpy grid query took 4.5-4.7 ms, scipy's
+``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s) and
+open3d's batched ``core.nns.fixed_radius_search`` 217-220 ms (build 0.5 / 2.1 s): both return
+each point of overlapping balls several times and need a de-duplication the grid does not; the
+grid wins because a cylinder is a union of whole rows of cells here.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import llvmlite.ir as llvm_ir
+import numba
 import numpy as np
+from numba import njit
+from numba.core import cgutils
+from numba.extending import intrinsic
 from scipy import ndimage
 
 from services.errors import InvalidParameters, InvalidScan
@@ -49,6 +57,7 @@ __all__ = [
     "density_profile",
     "layers_along",
     "segment_layers",
+    "warm_up",
 ]
 
 CORTICAL_BVTV = 0.6
@@ -198,190 +207,101 @@ class CloudIndex:
         point of the cylinder. They are enumerated row by row (a row: the cells along x at
         one (y, z)), each row's x-range solved from the distance to the axis, and a row is
         one contiguous slice of the sorted points, so the work is O(rows), about
-        ``length / cell * (2 radius / cell + 3)``, for any orientation.
+        ``length / cell * (2 radius / cell + 3)``, for any orientation. Each point read is
+        then transformed, tested and kept in one compiled pass (``_cylinder_kernel``).
+        """
+        return self.cylinder_profile(path, radius_mm=radius_mm, s_range_mm=s_range_mm)[0]
+
+    def cylinder_profile(
+        self,
+        path: ScrewPath,
+        *,
+        radius_mm: float,
+        s_range_mm: tuple[float, float] | None = None,
+        depth_mm: np.ndarray | None = None,
+        step_mm: float | None = None,
+    ) -> tuple[NearPoints, np.ndarray | None]:
+        """The points of :meth:`points_in_cylinder` and, in the same pass, their density
+        profile (what :func:`density_profile` gives for them) when ``depth_mm`` and
+        ``step_mm`` are given (else None).
+
+        The weights of the returned points are float64 (float32 in
+        :meth:`points_in_cylinder`'s answer, the index's own type, when no profile is asked
+        for); ``None`` when every point weighs 1.
         """
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
+        if (depth_mm is None) != (step_mm is None):
+            raise InvalidParameters("a profile needs both depth_mm and step_mm")
+        if depth_mm is not None and step_mm is not None:
+            m = int(depth_mm.size)
+            fine_lo, fine_scale = _fine_bins(depth_mm, step_mm)
+            hist = np.zeros(m * _FINE_BINS + 2, dtype=np.float64)
+        else:
+            m = 0
+            fine_lo = fine_scale = np.float32(0.0)
+            hist = np.zeros(0, dtype=np.float64)
         e, u = path.entry, path.axis
-        parts = list(self._cylinder_blocks(e, u, s0, s1, radius_mm))
-        if not parts:
-            return _empty_near(self.weights is not None)
-        s = np.concatenate([p[0] for p in parts])
-        r2 = np.concatenate([p[1] for p in parts])
-        w = None if self.weights is None else np.concatenate([p[2] for p in parts])
-        return NearPoints(s_mm=s, r_mm=np.sqrt(r2, out=r2), weights=w)
-
-    def _cylinder_blocks(
-        self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
-    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
-        """``(s, r^2, weights)`` of the points inside the cylinder, block by block.
-
-        The rows of cells to read are gathered into blocks of at most ``_BLOCK`` points,
-        transposed to one contiguous row per coordinate, so every pass over a block (the
-        path-frame product, the distance, the masks) works on arrays that stay in the
-        core's cache and on buffers reused from block to block.
-        """
         begin, end = self._row_slices(e, u, s0, s1, radius_mm)
-        if begin.size == 0:
-            return
-        # Rows next to each other in memory (only when a row holds every cell up to the next
-        # occupied one) are read as one slice.
-        new_run = np.r_[True, begin[1:] != end[:-1]]
-        run_begin = begin[new_run]
-        run_end = end[np.r_[new_run[1:], True]]
-        # Coordinates in the path's frame (u, e2, e1), one BLAS product per block. A
-        # (3, 3) x (3, _BLOCK) product stays under OpenBLAS's threading threshold (one
-        # thread, nothing to wait for on a busy machine) and gives the same bits as one
-        # product over all the points (tests/services/test_path.py).
+        n_read = int((end - begin).sum()) if begin.size else 0
+        weights = self.weights
+        w_type = np.float64 if m else np.float32
+        out_s = np.empty(n_read, dtype=np.float32)
+        out_r = np.empty(n_read, dtype=np.float32)
+        out_w = np.empty(0 if weights is None else n_read, dtype=w_type)
+        # Coordinates in the path's frame (u, e2, e1), in float32 as a BLAS sgemm of the
+        # frame and the points gives them (fused multiply-adds, same bits).
         frame64 = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
-        frame = frame64.astype(np.float32)
+        frame = np.ascontiguousarray(frame64.astype(np.float32))
         c = (frame64 @ e).astype(np.float32)
-        r_max2 = np.float32(radius_mm * radius_mm)
-        size = min(_BLOCK, int((run_end - run_begin).sum()))
-        xyz_buf = np.empty((3, size), dtype=np.float32)
-        q_buf = np.empty(3 * size, dtype=np.float32)
-        w_buf = np.empty(size, dtype=np.float32)
-        mask_buf = np.empty(size, dtype=bool)
-        test_buf = np.empty(size, dtype=bool)
-        points, weights = self.points_mm, self.weights
-        aos_buf: np.ndarray | None = None
-        for begin_a, end_a in _blocks(run_begin, run_end, size):
-            lengths = end_a - begin_a
-            n = int(lengths.sum())
-            rows = begin_a.size
-            take: np.ndarray | None = None
-            if n >= _LONG_ROW * rows:  # long rows: one transposing copy each
-                at = 0
-                for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True):
-                    xyz_buf[:, at : at + f - b] = points[b:f].T
-                    at += f - b
-            elif n >= _SHORT_ROW * rows:  # rows of a few cells: one copy, one transpose
-                if aos_buf is None:
-                    aos_buf = np.empty((size, 3), dtype=np.float32)
-                views = [points[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)]
-                xyz_buf[:, :n] = np.concatenate(views, out=aos_buf[:n]).T
-            else:  # a sparse cloud: rows of a point or two, gathered by one index
-                take = np.arange(n) + np.repeat(begin_a - (np.cumsum(lengths) - lengths), lengths)
-                xyz_buf[:, :n] = points[take].T
-            if n == 1 < size:  # numpy multiplies a single column without BLAS: other bits
-                xyz_buf[:, 1] = xyz_buf[:, 0]
-                q = (frame @ xyz_buf[:, :2])[:, :1]
-            else:
-                q = np.matmul(frame, xyz_buf[:, :n], out=q_buf[: 3 * n].reshape(3, n))
-            s, r2, w2 = q[0], q[1], q[2]
-            s -= c[0]
-            r2 -= c[1]
-            r2 *= r2
-            w2 -= c[2]
-            w2 *= w2
-            r2 += w2
-            inside = np.less_equal(r2, r_max2, out=mask_buf[:n])
-            if not (s.min() >= s0 and s.max() <= s1):  # only blocks at the ends test s
-                test = test_buf[:n]
-                inside &= np.greater_equal(s, s0, out=test)
-                inside &= np.less_equal(s, s1, out=test)
-            w = None
-            if weights is not None:
-                if take is not None:
-                    w = weights[take][inside]
-                else:
-                    w_rows = [
-                        weights[b:f] for b, f in zip(begin_a.tolist(), end_a.tolist(), strict=True)
-                    ]
-                    w = np.concatenate(w_rows, out=w_buf[:n])[inside]
-            yield s[inside], r2[inside], w
+        n = _cylinder_kernel(
+            self.points_mm,
+            _NO_WEIGHTS if weights is None else weights,
+            begin,
+            end,
+            frame,
+            c,
+            np.float32(radius_mm * radius_mm),
+            np.float32(s0),
+            np.float32(s1),
+            fine_lo,
+            fine_scale,
+            out_s,
+            out_r,
+            out_w,
+            hist,
+        )
+        # views of the buffers sized for the points read (~12-16 B each, no copy)
+        near = NearPoints(
+            s_mm=out_s[:n], r_mm=out_r[:n], weights=None if weights is None else out_w[:n]
+        )
+        if step_mm is None:
+            return near, None
+        return near, _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
 
     def _row_slices(
         self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
     ) -> tuple[np.ndarray, np.ndarray]:
         """Slices ``points_mm[begin:end]`` of the occupied cells the cylinder can touch.
 
-        One slice per row of cells (fixed y and z cell, a range of x cells), in key order.
+        One slice per row of cells (fixed y and z cell, a range of x cells), in key order
+        (compiled: ``_rows_kernel``).
         """
-        cell = self.cell_mm
-        lo = self.lo_mm
-        nx, ny, nz = (int(v) for v in self.dims)
-        rho = radius_mm + cell * math.sqrt(3) / 2  # cell centres within rho of the axis
-        sa, sb = s0 - rho, s1 + rho  # ... over s extended by rho: a capped cylinder
-        # The capped cylinder lies within rho * sqrt(2) of the segment [s0, s1] of the axis.
-        rho2 = rho * math.sqrt(2)
-        pa, pb = e + s0 * u, e + s1 * u
-        iz = np.arange(
-            max(0, _first_cell(min(pa[2], pb[2]) - rho2, lo[2], cell)),
-            min(nz - 1, _last_cell(max(pa[2], pb[2]) + rho2, lo[2], cell)) + 1,
+        return _rows_kernel(
+            np.ascontiguousarray(e, dtype=np.float64),
+            np.ascontiguousarray(u, dtype=np.float64),
+            float(s0),
+            float(s1),
+            float(radius_mm),
+            self.cell_mm,
+            np.ascontiguousarray(self.lo_mm, dtype=np.float64),
+            int(self.dims[0]),
+            int(self.dims[1]),
+            int(self.dims[2]),
+            self.cell_keys,
+            self.cell_starts,
         )
-        if iz.size == 0:
-            return _NO_ROWS
-        zc = lo[2] + (iz + 0.5) * cell
-        # the part of the segment within rho2 of each z slab, and its y extent
-        if abs(u[2]) > 1e-12:
-            t1 = (zc - rho2 - e[2]) / u[2]
-            t2 = (zc + rho2 - e[2]) / u[2]
-            t_lo = np.maximum(np.minimum(t1, t2), s0)
-            t_hi = np.minimum(np.maximum(t1, t2), s1)
-        else:
-            near = np.abs(zc - e[2]) <= rho2
-            t_lo = np.where(near, s0, np.inf)
-            t_hi = np.where(near, s1, -np.inf)
-        ok = t_lo <= t_hi
-        iz, t_lo, t_hi = iz[ok], t_lo[ok], t_hi[ok]
-        y1, y2 = e[1] + t_lo * u[1], e[1] + t_hi * u[1]
-        iy_lo = np.maximum(0, _first_cell(np.minimum(y1, y2) - rho2, lo[1], cell))
-        iy_hi = np.minimum(ny - 1, _last_cell(np.maximum(y1, y2) + rho2, lo[1], cell))
-        n_rows = np.maximum(iy_hi - iy_lo + 1, 0)
-        total = int(n_rows.sum())
-        if total == 0:
-            return _NO_ROWS
-        row_z = np.repeat(iz, n_rows)
-        first = np.repeat(np.cumsum(n_rows) - n_rows, n_rows)
-        row_y = np.repeat(iy_lo, n_rows) + (np.arange(total) - first)
-        # Each row's x range: |w|^2 - (w . u)^2 <= rho^2 (distance to the axis) and
-        # sa <= w . u <= sb, with w = c - e the cell centre from the entry.
-        dy = lo[1] + (row_y + 0.5) * cell - e[1]
-        dz = lo[2] + (row_z + 0.5) * cell - e[2]
-        c0 = u[1] * dy + u[2] * dz
-        a2 = u[1] * u[1] + u[2] * u[2]  # 1 - u_x^2, accurate near |u_x| = 1
-        const = dy * dy + dz * dz - c0 * c0 - rho * rho
-        if a2 > 1e-12:
-            half_b = -u[0] * c0
-            disc = half_b * half_b - a2 * const
-            root = np.sqrt(np.maximum(disc, 0.0))
-            x_lo = np.where(disc >= 0, (-half_b - root) / a2, np.inf)
-            x_hi = np.where(disc >= 0, (-half_b + root) / a2, -np.inf)
-        else:  # along x: the distance does not depend on x
-            x_lo = np.where(const <= 0, -np.inf, np.inf)
-            x_hi = np.where(const <= 0, np.inf, -np.inf)
-        if abs(u[0]) > 1e-12:
-            xs1, xs2 = (sa - c0) / u[0], (sb - c0) / u[0]
-            x_lo = np.maximum(x_lo, np.minimum(xs1, xs2))
-            x_hi = np.minimum(x_hi, np.maximum(xs1, xs2))
-        else:
-            inside = (c0 >= sa) & (c0 <= sb)
-            x_lo = np.where(inside, x_lo, np.inf)
-            x_hi = np.where(inside, x_hi, -np.inf)
-        ix_lo = _first_cell(x_lo + e[0], lo[0], cell)  # +-inf for empty rows: dropped below
-        ix_hi = _last_cell(x_hi + e[0], lo[0], cell)
-        ix_lo = np.maximum(ix_lo, 0)
-        ix_hi = np.minimum(ix_hi, nx - 1)
-        keep = ix_lo <= ix_hi
-        row_key = (row_z[keep] * ny + row_y[keep]) * nx
-        key_lo, key_hi = row_key + ix_lo[keep], row_key + ix_hi[keep]
-        keys = self.cell_keys
-        pos_lo = np.searchsorted(keys, key_lo, side="left")
-        # A row's occupied cells follow its first one in the sorted keys, at most one per
-        # cell of its x range: count them in that window instead of a second binary search
-        # (each search of millions of keys is a cache miss per level).
-        span = int((ix_hi[keep] - ix_lo[keep]).max(initial=0)) + 1
-        if key_lo.size * span <= _WINDOW_MAX:
-            at = pos_lo[:, None] + np.arange(span)
-            inside = at < keys.size
-            inside &= keys[np.minimum(at, keys.size - 1)] <= key_hi[:, None]
-            pos_hi = pos_lo + np.count_nonzero(inside, axis=1)
-        else:
-            pos_hi = np.searchsorted(keys, key_hi, side="right")
-        occupied = pos_hi > pos_lo
-        return self.cell_starts[pos_lo[occupied]], self.cell_starts[pos_hi[occupied]]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The index as plain arrays (for an on-disk cache; see ``from_arrays``)."""
@@ -441,58 +361,261 @@ class CloudIndex:
         return self
 
 
-_NO_ROWS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
-_WINDOW_MAX = 1 << 20
-"""Largest rows x cells window counted instead of searched (8 MB of keys)."""
-_LONG_ROW = 256
-"""Mean points per row from which a block's rows are transposed one by one."""
-_SHORT_ROW = 16
-"""Mean points per row below which a block is gathered by one index instead of slices."""
-_BLOCK = 16384
-"""Points per block of the cylinder query: 16384 x 12 B of coordinates and their path-frame
-copy fit a core's L2 cache."""
-
-
-def _blocks(
-    run_begin: np.ndarray, run_end: np.ndarray, size: int
-) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """The slices ``[begin, end)`` of each block of at most ``size`` points (a run longer
-    than what is left of a block is split), as two arrays per block."""
-    stream_end = np.cumsum(run_end - run_begin)
-    total = int(stream_end[-1])
-    cuts = np.arange(size, total, size)
-    # the piece boundaries in the stream of points read: every run's end and every cut
-    bounds = np.union1d(stream_end, cuts)
-    first = np.r_[0, bounds[:-1]]
-    run = np.searchsorted(stream_end, first, side="right")  # the run each piece lies in
-    begin = run_begin[run] + (first - (stream_end[run] - (run_end[run] - run_begin[run])))
-    end = begin + (bounds - first)
-    edges = np.searchsorted(first // size, np.arange(0, (total - 1) // size + 2)).tolist()
-    for i0, i1 in zip(edges[:-1], edges[1:], strict=True):
-        yield begin[i0:i1], end[i0:i1]
-
-
 _CELL_EPS = 1e-9  # of a cell: a centre on a row's boundary (up to rounding) is read
 
 
-def _first_cell(coord: Any, lo: float, cell: float) -> Any:
-    """Index of the first cell whose centre is at or after ``coord`` (clipped, int64)."""
-    f = np.ceil((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 - _CELL_EPS)
-    return np.clip(f, -1, 2**40).astype(np.int64)
+@njit(cache=True, nogil=True, fastmath=False)
+def _first_cell(coord: float, lo: float, cell: float) -> int:  # pragma: no cover - compiled
+    """Index of the first cell whose centre is at or after ``coord`` (clipped)."""
+    c = min(max(coord, -1e300), 1e300)
+    f = np.ceil((c - lo) / cell - 0.5 - _CELL_EPS)  # a float: no int64 overflow
+    return int(min(max(f, -1.0), 2.0**40))
 
 
-def _last_cell(coord: Any, lo: float, cell: float) -> Any:
-    """Index of the last cell whose centre is at or before ``coord`` (clipped, int64)."""
-    f = np.floor((np.clip(coord, -1e300, 1e300) - lo) / cell - 0.5 + _CELL_EPS)
-    return np.clip(f, -1, 2**40).astype(np.int64)
+@njit(cache=True, nogil=True, fastmath=False)
+def _last_cell(coord: float, lo: float, cell: float) -> int:  # pragma: no cover - compiled
+    """Index of the last cell whose centre is at or before ``coord`` (clipped)."""
+    c = min(max(coord, -1e300), 1e300)
+    f = np.floor((c - lo) / cell - 0.5 + _CELL_EPS)
+    return int(min(max(f, -1.0), 2.0**40))
 
 
-def _empty_near(weighted: bool) -> NearPoints:
-    z = np.zeros(0, dtype=np.float32)
-    return NearPoints(s_mm=z, r_mm=z, weights=z if weighted else None)
+@njit(cache=True, nogil=True, fastmath=False)
+def _rows_kernel(
+    e: np.ndarray,
+    u: np.ndarray,
+    s0: float,
+    s1: float,
+    radius_mm: float,
+    cell: float,
+    lo: np.ndarray,
+    nx: int,
+    ny: int,
+    nz: int,
+    keys: np.ndarray,
+    starts: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """The rows of cells whose centres lie within ``rho = radius + half a cell diagonal`` of
+    the axis over ``s`` in ``[s0 - rho, s1 + rho]`` (a capped cylinder), as slices
+    ``[begin, end)`` of the sorted points, in key order.
+
+    Per z slab, the part of the segment within ``rho sqrt(2)`` of the slab gives the y cells;
+    per row (y, z), the x range solves ``|w|^2 - (w . u)^2 <= rho^2`` and
+    ``s0 - rho <= w . u <= s1 + rho`` (``w`` the cell centre from the entry); the row's first
+    occupied cell is a binary search of the cell keys, its last one the keys that follow
+    within the row's x range. So the work is O(rows) for any orientation.
+    """
+    rho = radius_mm + cell * math.sqrt(3.0) / 2  # cell centres within rho of the axis
+    sa, sb = s0 - rho, s1 + rho  # ... over s extended by rho: a capped cylinder
+    # The capped cylinder lies within rho * sqrt(2) of the segment [s0, s1] of the axis.
+    rho2 = rho * math.sqrt(2.0)
+    pa2, pb2 = e[2] + s0 * u[2], e[2] + s1 * u[2]
+    iz0 = max(0, _first_cell(min(pa2, pb2) - rho2, lo[2], cell))
+    iz1 = min(nz - 1, _last_cell(max(pa2, pb2) + rho2, lo[2], cell))
+    n_z = max(iz1 - iz0 + 1, 0)
+    iy_lo = np.zeros(n_z, dtype=np.int64)
+    iy_hi = np.full(n_z, -1, dtype=np.int64)
+    total = 0
+    for k in range(n_z):
+        zc = lo[2] + (iz0 + k + 0.5) * cell
+        # the part of the segment within rho2 of the z slab, and its y extent
+        if abs(u[2]) > 1e-12:
+            t1 = (zc - rho2 - e[2]) / u[2]
+            t2 = (zc + rho2 - e[2]) / u[2]
+            t_lo = max(min(t1, t2), s0)
+            t_hi = min(max(t1, t2), s1)
+        elif abs(zc - e[2]) <= rho2:
+            t_lo, t_hi = s0, s1
+        else:
+            continue
+        if not t_lo <= t_hi:
+            continue
+        y1, y2 = e[1] + t_lo * u[1], e[1] + t_hi * u[1]
+        iy_lo[k] = max(0, _first_cell(min(y1, y2) - rho2, lo[1], cell))
+        iy_hi[k] = min(ny - 1, _last_cell(max(y1, y2) + rho2, lo[1], cell))
+        total += max(iy_hi[k] - iy_lo[k] + 1, 0)
+    begin = np.empty(total, dtype=np.int64)
+    end = np.empty(total, dtype=np.int64)
+    n = 0
+    a2 = u[1] * u[1] + u[2] * u[2]  # 1 - u_x^2, accurate near |u_x| = 1
+    for k in range(n_z):
+        iz = iz0 + k
+        for iy in range(iy_lo[k], iy_hi[k] + 1):
+            dy = lo[1] + (iy + 0.5) * cell - e[1]
+            dz = lo[2] + (iz + 0.5) * cell - e[2]
+            c0 = u[1] * dy + u[2] * dz
+            const = dy * dy + dz * dz - c0 * c0 - rho * rho
+            if a2 > 1e-12:
+                half_b = -u[0] * c0
+                disc = half_b * half_b - a2 * const
+                if not disc >= 0:
+                    continue
+                root = math.sqrt(disc)
+                x_lo = (-half_b - root) / a2
+                x_hi = (-half_b + root) / a2
+            elif const <= 0:  # along x: the distance does not depend on x
+                x_lo, x_hi = -np.inf, np.inf
+            else:
+                continue
+            if abs(u[0]) > 1e-12:
+                xs1, xs2 = (sa - c0) / u[0], (sb - c0) / u[0]
+                x_lo = max(x_lo, min(xs1, xs2))
+                x_hi = min(x_hi, max(xs1, xs2))
+            elif not (c0 >= sa and c0 <= sb):
+                continue
+            ix_lo = max(_first_cell(x_lo + e[0], lo[0], cell), 0)
+            ix_hi = min(_last_cell(x_hi + e[0], lo[0], cell), nx - 1)
+            if ix_lo > ix_hi:
+                continue
+            row_key = (iz * ny + iy) * nx
+            key_hi = row_key + ix_hi
+            p = np.searchsorted(keys, row_key + ix_lo)
+            q = p
+            while q < keys.size and keys[q] <= key_hi:  # at most one key per cell of the row
+                q += 1
+            if q > p:
+                begin[n] = starts[p]
+                end[n] = starts[q]
+                n += 1
+    return begin[:n], end[:n]
+
+
+_NO_WEIGHTS = np.zeros(0, dtype=np.float32)
+
+
+def _fma32_typer(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """``a * b + c`` rounded once (float32), as the fused multiply-adds of a BLAS sgemm."""
+    sig = numba.float32(numba.float32, numba.float32, numba.float32)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        f32 = llvm_ir.FloatType()
+        fn = cgutils.get_or_insert_function(
+            builder.module, llvm_ir.FunctionType(f32, [f32, f32, f32]), "llvm.fma.f32"
+        )
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+_fma32: Any = intrinsic(_fma32_typer)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _cylinder_kernel(
+    points: np.ndarray,
+    weights: np.ndarray,
+    begin: np.ndarray,
+    end: np.ndarray,
+    frame: np.ndarray,
+    c: np.ndarray,
+    r_max2: np.float32,
+    s0: np.float32,
+    s1: np.float32,
+    fine_lo: np.float32,
+    fine_scale: np.float32,
+    out_s: np.ndarray,
+    out_r: np.ndarray,
+    out_w: np.ndarray,
+    hist: np.ndarray,
+) -> int:  # pragma: no cover - compiled (numba); run by every query
+    """One pass over the points ``points[begin[j]:end[j]]``: path-frame coordinates
+    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r``,
+    weight (into ``out_*`` from 0) and, when ``hist`` is not empty, their fine density bin
+    (``hist[k + 1] += weight``, everything outside the bins in the two end slots). Returns
+    the number of points kept."""
+    weighted = weights.size > 0
+    binned = hist.size > 0
+    top = np.float32(hist.size - 2)
+    f00, f01, f02 = frame[0, 0], frame[0, 1], frame[0, 2]
+    f10, f11, f12 = frame[1, 0], frame[1, 1], frame[1, 2]
+    f20, f21, f22 = frame[2, 0], frame[2, 1], frame[2, 2]
+    c0, c1, c2 = c[0], c[1], c[2]
+    n = 0
+    # the bin last added to stays in a register (neighbouring points share a bin): the same
+    # additions in the same order as hist[k] += w point by point, without waiting for memory
+    cur_k = 0
+    cur = hist[0] if binned else 0.0
+    for j in range(begin.size):
+        row = points[begin[j] : end[j]]  # a view indexed from 0: no negative-index checks
+        row_w = weights[begin[j] : end[j]] if weighted else weights
+        for t in range(row.shape[0]):
+            x = row[t, 0]
+            y = row[t, 1]
+            z = row[t, 2]
+            a = _fma32(f12, z, _fma32(f11, y, f10 * x)) - c1
+            b = _fma32(f22, z, _fma32(f21, y, f20 * x)) - c2
+            r2 = a * a + b * b
+            if r2 > r_max2:
+                continue
+            s = _fma32(f02, z, _fma32(f01, y, f00 * x)) - c0
+            if s < s0 or s > s1:
+                continue
+            out_s[n] = s
+            out_r[n] = np.sqrt(r2)
+            w = row_w[t] if weighted else np.float32(1.0)
+            if weighted:
+                out_w[n] = w
+            n += 1
+            if binned:
+                u = (s - fine_lo) * fine_scale
+                if u < np.float32(-1.0):
+                    u = np.float32(-1.0)
+                elif u > top:
+                    u = top
+                k = int(np.floor(u)) + 1
+                if k != cur_k:
+                    hist[cur_k] = cur
+                    cur_k = k
+                    cur = hist[k]
+                cur += w
+    if binned:
+        hist[cur_k] = cur
+    return n
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _fine_kernel(
+    s: np.ndarray,
+    weights: np.ndarray,
+    fine_lo: np.float32,
+    fine_scale: np.float32,
+    hist: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba)
+    """The fine density bins of ``_cylinder_kernel`` for points given by ``s`` (float32)."""
+    weighted = weights.size > 0
+    top = np.float32(hist.size - 2)
+    for i in range(s.size):
+        t = (s[i] - fine_lo) * fine_scale
+        if t < np.float32(-1.0):
+            t = np.float32(-1.0)
+        elif t > top:
+            t = top
+        hist[int(np.floor(t)) + 1] += weights[i] if weighted else 1.0
 
 
 _FINE_BINS = 8
+
+
+def _fine_bins(depth_mm: np.ndarray, step_mm: float) -> tuple[np.float32, np.float32]:
+    """Origin and scale (float32) of the fine bins of ``dx / 8`` for the bin centres."""
+    return (
+        np.float32(depth_mm[0] - 0.5 * step_mm / _FINE_BINS),
+        np.float32(_FINE_BINS / step_mm),
+    )
+
+
+def _coarse_density(hist: np.ndarray, m: int, *, radius_mm: float, step_mm: float) -> np.ndarray:
+    """The fine bins (with their two end slots) shared out linearly to the ``m`` centres,
+    per mm^3 of the drill's cylinder."""
+    fine = _FINE_BINS
+    inner = hist[1:-1]
+    # fine bin k's centre lies at k / fine in units of coarse bins from x_0
+    pos = np.arange(m * fine) / fine
+    lo = np.floor(pos).astype(np.int64)
+    frac = pos - lo
+    counts = np.bincount(lo, weights=inner * (1 - frac), minlength=m + 1)
+    counts += np.bincount(lo + 1, weights=inner * frac, minlength=m + 1)
+    return counts[:m] / (math.pi * radius_mm**2 * step_mm)
 
 
 def density_profile(
@@ -501,7 +624,8 @@ def density_profile(
     """Weight per mm^3 inside the drill's cylinder, binned along the path (spec section 3).
 
     With bone volume fractions as weights, ``density_profile * v_point`` is the swept BV/TV
-    (see :func:`bvtv_profile`).
+    (see :func:`bvtv_profile`). :meth:`CloudIndex.cylinder_profile` computes the same in
+    the query's pass.
 
     Parameters
     ----------
@@ -526,21 +650,15 @@ def density_profile(
     most ``dx / 16``).
     """
     m = depth_mm.size
-    fine = _FINE_BINS
-    u = near.s_mm - np.float32(depth_mm[0] - 0.5 * step_mm / fine)
-    u *= np.float32(fine / step_mm)
-    # fine bin + 1, with everything outside [0, m * fine) parked in the two end slots
-    np.clip(u, -1, m * fine, out=u)
-    np.floor(u, out=u)
-    u += 1  # exact: whole numbers below 2**24 (m <= 200 000 steps)
-    hist = np.bincount(u.astype(np.intp), weights=near.weights, minlength=m * fine + 2)[1:-1]
-    # fine bin k's centre lies at k / fine in units of coarse bins from x_0
-    pos = np.arange(m * fine) / fine
-    lo = np.floor(pos).astype(np.int64)
-    frac = pos - lo
-    counts = np.bincount(lo, weights=hist * (1 - frac), minlength=m + 1)
-    counts += np.bincount(lo + 1, weights=hist * frac, minlength=m + 1)
-    return counts[:m] / (math.pi * radius_mm**2 * step_mm)
+    fine_lo, fine_scale = _fine_bins(depth_mm, step_mm)
+    hist = np.zeros(m * _FINE_BINS + 2, dtype=np.float64)
+    s = np.ascontiguousarray(near.s_mm, dtype=np.float32)
+    w = _NO_WEIGHTS64 if near.weights is None else np.asarray(near.weights, dtype=np.float64)
+    _fine_kernel(s, w, fine_lo, fine_scale, hist)
+    return _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
+
+
+_NO_WEIGHTS64 = np.zeros(0, dtype=np.float64)
 
 
 def bvtv_profile(
@@ -772,3 +890,30 @@ def layers_along(
         layers.append(Layer(kind, lo, hi, mean))
     layers.sort(key=lambda layer: layer.start_mm)
     return tuple(layers)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the kernels of the cylinder query and
+    the density profile, for the array types an index may hold: weighted or not, writable
+    or read-only (memory-mapped ``.npy`` files). Call once at start-up so that no request
+    pays the compilation; later calls cost microseconds."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 4, size=(500, 3)).astype(np.float32)
+    w = rng.uniform(0, 1, size=500).astype(np.float32)
+    path = ScrewPath((2.0, 2.0, 0.0), (2.0, 2.5, 4.0))
+    depth = np.arange(-1.0, 5.0, 0.05)
+    for weights in (None, w):
+        index = CloudIndex(PointCloud(pts, weights=weights), cell_mm=0.4)
+        for writable in (True, False):
+            if not writable:  # as services.sweep's memory-mapped index holds them
+                for name in ("points_mm", "weights", "cell_keys", "cell_starts"):
+                    array = getattr(index, name)
+                    if array is not None:
+                        array = array.copy()
+                        array.setflags(write=False)
+                        setattr(index, name, array)
+            near = index.points_in_cylinder(path, radius_mm=1.0, s_range_mm=(-2.0, 5.0))
+            index.cylinder_profile(
+                path, radius_mm=1.0, s_range_mm=(-2.0, 5.0), depth_mm=depth, step_mm=0.05
+            )
+            density_profile(near, depth, radius_mm=1.0, step_mm=0.05)
