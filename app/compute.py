@@ -46,6 +46,7 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
+from services import force
 from services import sweep as sweep_core
 from services.path import CloudIndex
 
@@ -97,6 +98,9 @@ def _init_worker(nice: int, server_pid: int) -> None:
     threading.Thread(
         target=_exit_with, args=(server_pid,), name="server-watch", daemon=True
     ).start()
+    # the core's compiled kernels, from numba's on-disk cache (compiled once on a new machine):
+    # no job pays for them
+    force.warm_up()
 
 
 def _exit_with(server_pid: int, period_s: float = 0.5) -> None:

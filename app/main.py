@@ -28,7 +28,7 @@ from app.openapi import add_body_schemas
 from app.plans import Plans, SimulationCache
 from app.store import Store
 from app.sweeps import SweepRunner
-from services import labels
+from services import force, labels
 from services.phantom import PhantomSpec
 
 log = logging.getLogger("bonedrill")
@@ -251,6 +251,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = await run_in_threadpool(Store, settings)
+        # The core's compiled kernels (numba) before anything is served: compiling holds the
+        # GIL (about 5 s on a new machine, 0.2-0.7 s from the on-disk cache afterwards), so no
+        # request in this process, and no live answer behind it, may be the first to call one.
+        await run_in_threadpool(force.warm_up)
         pool: ComputePool | None = app.state.compute
         if pool is not None:  # the forkserver imports the core once (~1 s): not on the loop
             await run_in_threadpool(pool.start)

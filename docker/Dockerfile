@@ -53,6 +53,7 @@ COPY --from=builder /opt/venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/tmp/numba \
     BONEDRILL_DATA_DIR=/data \
     BONEDRILL_VISER_PORT=8080
 
