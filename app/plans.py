@@ -537,6 +537,11 @@ class StopNotFeasible(Conflict):
         )
 
 
+def _params_of(body: schemas.PlanIn) -> schemas.PlanParams:
+    """A new plan's parameters (its body without the scan and the name)."""
+    return schemas.PlanParams.model_validate(body.model_dump(exclude={"scan_id", "name"}))
+
+
 class Plans:
     """Plans of one store: read, create, simulate, export, import, arm a recognizer."""
 
@@ -724,7 +729,16 @@ class Plans:
         (:class:`PathMissesBone`) before anything is stored; without it, such a plan is
         stored and its simulation says so (warnings, safety verdict).
         """
-        params = schemas.PlanParams.model_validate(body.model_dump(exclude={"scan_id", "name"}))
+        return self._store_new(body, _params_of(body), require_bone=require_bone)
+
+    def _store_new(
+        self,
+        body: schemas.PlanIn,
+        params: schemas.PlanParams,
+        *,
+        require_bone: bool,
+        result: force.SimulationResult | None = None,
+    ) -> Plan:
         return self._store(
             plan_id=new_id(),
             scan_id=body.scan_id,
@@ -732,25 +746,19 @@ class Plans:
             created_at=utcnow(),
             params=params,
             require_bone=require_bone,
+            result=result,
         )
 
     async def create_async(self, body: schemas.PlanIn, *, require_bone: bool = False) -> Plan:
         """:meth:`create` for the event loop: it awaits the simulation (compute pool) and
         stores in a thread."""
-        params = schemas.PlanParams.model_validate(body.model_dump(exclude={"scan_id", "name"}))
+        params = _params_of(body)
         path_of(params)
         await to_thread.run_sync(self.store.scan, body.scan_id)  # 404 before simulating
         result = await self.simulate_params_async(body.scan_id, params)
         return await to_thread.run_sync(
             functools.partial(
-                self._store,
-                plan_id=new_id(),
-                scan_id=body.scan_id,
-                name=body.name,
-                created_at=utcnow(),
-                params=params,
-                require_bone=require_bone,
-                result=result,
+                self._store_new, body, params, require_bone=require_bone, result=result
             )
         )
 
