@@ -13,7 +13,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +26,7 @@ from app.compute import ComputePool, worker_info
 from app.main import create_app
 from app.plans import SimulationCache, merge, run_simulation
 from app.store import Conflict
-from tests.app.conftest import AUTH, make_settings
+from tests.app.conftest import AUTH, make_settings, wait_until
 
 MAX_PENDING = 4
 
@@ -41,12 +41,8 @@ def _gate(directory: str) -> int:
     return os.getpid()
 
 
-def _wait_until(cond: Any, what: str, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
+def _wait_until(cond: Any, what: str) -> None:
+    wait_until(cond, 120.0, what, poll_s=0.01)
 
 
 class Gates:
@@ -62,6 +58,19 @@ class Gates:
 
     def open(self) -> None:
         (self.dir / "open").touch()
+
+
+def _kill_a_worker_under(call: Callable[[], None], pool: Any, gates: Gates, what: str) -> None:
+    """Run ``call`` in a thread; once its job is queued behind the gated workers, kill one of
+    them (SIGKILL, as the OOM killer would) and wait for ``call`` to return."""
+    t = threading.Thread(target=call)
+    t.start()
+    try:
+        _wait_until(lambda: pool.pending == pool.workers + 1, what)
+        os.kill(gates.running_pids()[0], signal.SIGKILL)
+        t.join(timeout=120)
+    finally:
+        gates.open()
 
 
 @pytest.fixture(scope="module")
@@ -188,14 +197,7 @@ def test_a_killed_worker_gives_503_then_the_next_request_works(client, plan, poo
     def request() -> None:
         out["r"] = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 4))
 
-    t = threading.Thread(target=request)
-    t.start()
-    try:
-        _wait_until(lambda: pool.pending == pool.workers + 1, "the simulation queued")
-        os.kill(gates.running_pids()[0], signal.SIGKILL)
-        t.join(timeout=120)
-    finally:
-        gates.open()
+    _kill_a_worker_under(request, pool, gates, "the simulation queued")
     assert out["r"].status_code == 503, out["r"].text
     assert "worker stopped unexpectedly" in out["r"].json()["detail"]
     r = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 4))
@@ -240,14 +242,7 @@ def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_r
         except Conflict as exc:
             got["refused"] = str(exc)
 
-    t = threading.Thread(target=arm)
-    t.start()
-    try:
-        _wait_until(lambda: pool.pending == pool.workers + 1, "the live simulation queued")
-        os.kill(gates.running_pids()[0], signal.SIGKILL)
-        t.join(timeout=120)
-    finally:
-        gates.open()
+    _kill_a_worker_under(arm, pool, gates, "the live simulation queued")
     assert "the plan's simulation failed" in got["refused"]
     assert "worker stopped unexpectedly" in got["refused"]
     assert plans.recognizer_for(fresh).thresholds.f_th1 > 0  # and then it works

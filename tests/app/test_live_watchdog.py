@@ -18,9 +18,9 @@ import itertools
 import json
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
 import pytest
@@ -32,6 +32,8 @@ from services.recognizer import Sample
 from tests.app.conftest import AUTH, TOKEN, free_socket, make_settings, wait_until
 from tests.app.timing import LatenessProbe
 from tests.app.uvicorn_server import batch_text, plan_simulation, plan_stream
+
+T = TypeVar("T")
 
 PHANTOM = {"seed": 2, "lateral_mm": 5.0}
 BATCH = 10
@@ -149,6 +151,16 @@ async def _real_time(
     return gap, t_prev
 
 
+def _first_clean(trial: Callable[[], Coroutine[Any, Any, T | None]]) -> T:
+    """The first of up to 3 runs of ``trial`` in which this client did not stall its own
+    stream (``trial`` returns None for such a run)."""
+    for _ in range(3):
+        result = asyncio.run(trial())
+        if result is not None:
+            return result
+    raise AssertionError("this client paused >= 80 ms in each of 3 runs: too loaded")
+
+
 @pytest.mark.timing
 def test_a_blocked_server_loop_is_not_a_stall_of_the_robot(
     server: _Server, plan: dict[str, Any], samples: list[Sample]
@@ -187,13 +199,7 @@ def test_a_blocked_server_loop_is_not_a_stall_of_the_robot(
             n_msgs,
         )
 
-    for _ in range(3):
-        result = asyncio.run(trial())
-        if result is not None:
-            break
-    else:
-        raise AssertionError("this client paused >= 80 ms in each of 3 runs: too loaded")
-    answers, gap, n_msgs = result
+    answers, gap, n_msgs = _first_clean(trial)
     late_s = server.app.state.manager.watchdog_late_s
     print(
         f"{len(answers)} answers; this client's longest send gap {gap * 1e3:.0f} ms; the "
@@ -248,13 +254,7 @@ def test_a_robot_that_goes_silent_is_stopped_even_while_the_loop_is_held_up(
         assert stops, "no stall STOP within 3 s of the last sample"
         return stops[0], t_stop - t_last, probe.max_late_s
 
-    for _ in range(3):
-        result = asyncio.run(trial())
-        if result is not None:
-            break
-    else:
-        raise AssertionError("this client paused >= 80 ms in each of 3 runs: too loaded")
-    stop, after_s, client_late_s = result
+    stop, after_s, client_late_s = _first_clean(trial)
     print(
         f"stall STOP {after_s * 1e3:.0f} ms after the last sample (timeout {STALL_S * 1e3:.0f}"
         f" ms, the loop blocked {block_s * 1e3:.0f} ms); this client's lateness "
