@@ -140,6 +140,19 @@ def _cycled(samples: Sequence[Sample], n: int, *, t_shift_s: float = 0.0) -> lis
     return out
 
 
+async def _send_paced(ws: Any, texts: Sequence[str], rate_hz: float, sent_at: Any) -> float:
+    """Send ``texts`` on the robot's own clock at ``rate_hz``, noting each send time in
+    ``sent_at``; the seconds the whole stream took."""
+    t0 = time.perf_counter()
+    for i, text in enumerate(texts):
+        delay = t0 + i / rate_hz - time.perf_counter()
+        if delay > 0.0005:
+            await asyncio.sleep(delay)
+        sent_at[i] = time.perf_counter()
+        await ws.send(text)
+    return time.perf_counter() - t0
+
+
 async def _open(server: LiveServer, plan_id: str) -> ClientConnection:
     return await connect(
         server.ws_url(f"/api/plans/{plan_id}/live"), compression=None, max_queue=None
@@ -223,16 +236,7 @@ async def paced(
 
     task = asyncio.create_task(reader())
     await asyncio.sleep(max(0.0, start_at - time.perf_counter()))
-    period = 1.0 / rate_hz
-    t0 = time.perf_counter()
-    for i, text in enumerate(texts):
-        due = t0 + i * period
-        delay = due - time.perf_counter()
-        if delay > 0.0005:
-            await asyncio.sleep(delay)
-        sent_at[i] = time.perf_counter()
-        await ws.send(text)
-    send_s = time.perf_counter() - t0
+    send_s = await _send_paced(ws, texts, rate_hz, sent_at)
     await task
     await ws.close()
     return {
@@ -371,14 +375,7 @@ async def echo_paced(
 
     task = asyncio.create_task(reader())
     await asyncio.sleep(0.5)
-    t0 = time.perf_counter()
-    for i, text in enumerate(texts):
-        delay = t0 + i / rate_hz - time.perf_counter()
-        if delay > 0.0005:
-            await asyncio.sleep(delay)
-        sent_at[i] = time.perf_counter()
-        await ws.send(text)
-    send_s = time.perf_counter() - t0
+    send_s = await _send_paced(ws, texts, rate_hz, sent_at)
     await task
     await ws.close()
     return {"rtt_ms": rtt_ms, "send_rate_hz": len(texts) / send_s}
