@@ -3,9 +3,10 @@
 Simulations, material fits, force plots and the local trajectory sweeps run in the
 :class:`ComputePool`'s worker processes, never in the server's: a job there cannot hold the
 server's GIL against the live path (a numpy call of 5-50 ms is not preempted by the GIL's
-switch interval). The pool is a ``ProcessPoolExecutor`` started with ``forkserver`` (a fork
-of a threaded server could inherit a held lock) of ``BONEDRILL_COMPUTE_WORKERS`` processes,
-each of which
+switch interval). The pool is ``BONEDRILL_COMPUTE_WORKERS`` processes started with
+``forkserver`` (a fork of a threaded server could inherit a held lock), each with a pipe of
+its own to the server (no executor's manager and feeder threads between a job and its
+worker), each of which
 
 - lowers its own priority by ``BONEDRILL_COMPUTE_NICE`` (``os.nice``): when the cores are
   busy, the server's live path wins them over a simulation;
@@ -19,9 +20,9 @@ Bounded: at most ``BONEDRILL_COMPUTE_MAX_PENDING`` jobs admitted and not finishe
 is refused with :class:`ComputeBusy` (a 429 naming the limit), never an unbounded backlog
 that makes every answer late. Jobs the live path depends on (the simulation that arms a
 run's recognizer) are admitted past the bound (``bounded=False``): they wait their turn in
-the queue, they are not refused. A job whose worker dies (``BrokenProcessPool``: killed,
-out of memory) fails with :class:`ComputeFailed` (a 503) and the pool is replaced, so the
-next job runs on fresh workers.
+the queue, they are not refused. A job whose worker dies (killed, out of memory) fails with
+:class:`ComputeFailed` (a 503); that worker is replaced, and the jobs queued behind it run on
+the replacement.
 
 The pool starts with the application's lifespan (in a thread: the forkserver's start-up
 imports the core, ~1 s) and the lifespan closes it.
@@ -33,12 +34,16 @@ import asyncio
 import logging
 import multiprocessing
 import os
+import pickle
 import threading
 import time
+import traceback
+from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from dataclasses import dataclass
 from multiprocessing import forkserver
+from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -160,8 +165,85 @@ def open_index(source: CloudIndex | sweep_core.IndexFiles) -> CloudIndex:
 # --- the pool ------------------------------------------------------------------------------
 
 
+def _serve(conn: Connection, nice: int, server_pid: int) -> None:
+    """A worker's life: initialise, say so, then run one job at a time from ``conn``.
+
+    A job is the pickle of ``(fn, args, kwargs)``; the answer is the pickle of
+    ``(True, result)`` or ``(False, exception)`` (an exception that does not pickle is sent
+    as a RuntimeError naming it). ``None``, or the server's end closing, ends the worker."""
+    _init_worker(nice, server_pid)
+    conn.send_bytes(pickle.dumps(("ready", os.getpid())))
+    while True:
+        try:
+            data = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        try:
+            job = pickle.loads(data)
+            if job is None:
+                return
+            fn, args, kwargs = job
+            answer = pickle.dumps((True, fn(*args, **kwargs)))
+        except BaseException as exc:  # the job's failure is its caller's: sent back
+            answer = _failure(exc)
+        try:
+            conn.send_bytes(answer)
+        except (EOFError, OSError):
+            return
+
+
+def _failure(exc: BaseException) -> bytes:
+    exc.add_note("(in compute worker " + str(os.getpid()) + ")\n" + traceback.format_exc())
+    try:
+        return pickle.dumps((False, exc))
+    except Exception:  # noqa: BLE001 - an exception that cannot travel is named instead
+        return pickle.dumps((False, RuntimeError(f"{type(exc).__name__}: {exc}")))
+
+
+_DIED = (
+    "a computation worker stopped unexpectedly (killed or out of memory) while working on "
+    "this request; the workers were restarted: try again"
+)
+
+
+@dataclass
+class _Job:
+    payload: bytes
+    future: Future[Any]
+    counted: bool
+
+
+class _Worker:
+    """One worker process, the server's end of its pipe, and the job it runs."""
+
+    def __init__(self, ctx: Any, nice: int, number: int) -> None:
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(
+            target=_serve,
+            args=(child, nice, os.getpid()),
+            name=f"bonedrill-compute-{number}",
+            daemon=True,
+        )
+        self.process.start()
+        child.close()
+        self.ready = False
+        self.pid: int | None = None
+        self.job: _Job | None = None
+
+
 class ComputePool:
-    """The application's process pool, with a bound on admitted jobs.
+    """The application's worker processes, with a bound on admitted jobs.
+
+    Each worker has a pipe of its own to the server: a job is written to an idle worker's pipe
+    by the thread that submits it (or, when every worker is busy, queued here and written by
+    the pool's reader thread as one finishes), and one reader thread waits on every worker's
+    pipe and process at once. A job's round trip is thus one wake-up of the worker and one of
+    the reader (and the awaiting event loop's), where a ``ProcessPoolExecutor`` adds its
+    manager and queue-feeder threads (0.6-1.0 against 0.27 ms measured on 2 cores for a
+    48 KB answer).
+
+    A worker that dies fails the job it was running (:class:`ComputeFailed`) and only that
+    one; it is replaced, and the queued jobs run on the replacement.
 
     Parameters
     ----------
@@ -179,52 +261,95 @@ class ComputePool:
         self.nice = int(nice)
         self.max_pending = max(1, int(max_pending))
         self._lock = threading.Lock()
-        self._executor: ProcessPoolExecutor | None = None
+        self._workers: list[_Worker] = []
+        self._queue: deque[_Job] = deque()
         self._pending = 0
-        self._closed = False
+        self._closed = True
+        self._reader: threading.Thread | None = None
+        self._wake_r, self._wake_w = -1, -1
+        self._started = threading.Event()
+        self._spawned = 0
         self.restarts = 0
-        """How many times a broken pool was replaced."""
+        """How many workers died and were replaced."""
 
     @property
     def pending(self) -> int:
-        """Jobs admitted and not finished."""
+        """Jobs admitted (and counted) and not finished."""
         return self._pending
+
+    def pids(self) -> list[int]:
+        """The workers' process ids (of those that are up)."""
+        with self._lock:
+            return [w.pid for w in self._workers if w.pid is not None]
 
     # lifecycle
 
     def start(self) -> None:
-        """Start the workers and wait until every one answers (blocking: call from a thread).
+        """Start the workers and wait until every one is ready (blocking: call from a thread).
 
         A closed pool starts again (an application's second lifespan)."""
+        self._ensure_running()
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            with self._lock:
+                if self._closed:
+                    raise ComputeFailed("the compute pool was closed while starting")
+                if sum(w.ready for w in self._workers) >= self.workers:
+                    return
+            time.sleep(0.01)
+        raise ComputeFailed("the compute workers did not start within 120 s")
+
+    def _ensure_running(self) -> None:
         with self._lock:
+            if not self._closed:
+                return
             self._closed = False
-        warm_up(self.executor(), self.workers)
+            self._wake_r, self._wake_w = os.pipe()
+            for _ in range(self.workers):
+                self._workers.append(self._spawn())
+            self._reader = threading.Thread(target=self._read, name="compute-reader", daemon=True)
+            self._reader.start()
 
-    def executor(self) -> ProcessPoolExecutor:
-        """The running executor (started on first use, replaced when broken)."""
-        with self._lock:
-            return self._executor_locked()
+    def _spawn(self) -> _Worker:
+        """A new worker process (forkserver: the server is threaded, a fork could inherit a
+        held lock). The forkserver is started with one BLAS thread in its environment."""
+        ctx = _context()
+        self._spawned += 1
+        return _Worker(ctx, self.nice, self._spawned)
 
-    def _executor_locked(self) -> ProcessPoolExecutor:
-        if self._closed:
-            raise ComputeFailed("the compute pool is closed (the server is shutting down)")
-        ex = self._executor
-        if ex is not None and getattr(ex, "_broken", False):
-            ex.shutdown(wait=False, cancel_futures=True)
-            ex, self._executor = None, None
-            self.restarts += 1
-            log.warning("a compute worker died: the pool was replaced")
-        if ex is None:
-            ex = self._executor = new_executor(self.workers, self.nice)
-        return ex
+    def executor(self) -> Executor:
+        """The pool as a ``concurrent.futures.Executor`` (for the sweeps' chunks): its jobs
+        are admitted past the bound and not counted in :attr:`pending`."""
+        self._ensure_running()
+        return _PoolExecutor(self)
 
     def close(self) -> None:
-        """Stop the workers; jobs not started are cancelled."""
+        """Stop the workers; jobs queued or running fail with :class:`ComputeFailed`."""
         with self._lock:
+            if self._closed:
+                return
             self._closed = True
-            ex, self._executor = self._executor, None
-        if ex is not None:
-            ex.shutdown(wait=False, cancel_futures=True)
+            workers, self._workers = self._workers, []
+            jobs = list(self._queue) + [w.job for w in workers if w.job is not None]
+            self._queue.clear()
+            self._pending = 0
+            os.write(self._wake_w, b"x")
+        for job in jobs:
+            _fail(job.future, ComputeFailed("the computation was cancelled (server shutting down)"))
+        for w in workers:
+            try:
+                w.conn.send_bytes(pickle.dumps(None))
+            except OSError:
+                pass
+        for w in workers:
+            w.process.join(timeout=0.5 if w.job is None else 0)
+            if w.process.is_alive():
+                w.process.terminate()
+            w.conn.close()
+        if self._reader is not None:
+            self._reader.join(timeout=5)
+        for fd in (self._wake_r, self._wake_w):
+            os.close(fd)
 
     # jobs
 
@@ -236,46 +361,36 @@ class ComputePool:
         The future fails with :class:`ComputeFailed` when the worker dies under the job.
         Raises :class:`ComputeBusy` when ``bounded`` and the pool holds ``max_pending`` jobs.
         """
+        return self._submit(fn, args, kwargs, bounded=bounded, counted=True)
+
+    def _submit(
+        self,
+        fn: Callable[..., T],
+        args: tuple[Any, ...],
+        kwargs: dict[str, Any],
+        *,
+        bounded: bool,
+        counted: bool,
+    ) -> Future[T]:
+        self._ensure_running()
+        future: Future[T] = Future()
+        future.set_running_or_notify_cancel()
+        job = _Job(pickle.dumps((fn, args, kwargs)), future, counted)
         with self._lock:
+            if self._closed:
+                raise ComputeFailed("the compute pool is closed (the server is shutting down)")
             if bounded and self._pending >= self.max_pending:
                 raise ComputeBusy(
                     f"the server is busy: {self._pending} computations are waiting or running "
                     f"(the limit is {self.max_pending}, BONEDRILL_COMPUTE_MAX_PENDING); "
                     "try again in a few seconds"
                 )
-            ex = self._executor_locked()
-            try:
-                inner = ex.submit(fn, *args, **kwargs)
-            except BrokenProcessPool:  # broken between the check and the submit
-                ex.shutdown(wait=False, cancel_futures=True)
-                self._executor = new_executor(self.workers, self.nice)
-                self.restarts += 1
-                inner = self._executor.submit(fn, *args, **kwargs)
-            self._pending += 1
-        out: Future[T] = Future()
-        out.set_running_or_notify_cancel()
-        inner.add_done_callback(lambda f: self._finished(f, out))
-        return out
-
-    def _finished(self, inner: Future[T], out: Future[T]) -> None:
-        with self._lock:
-            self._pending -= 1
-        if inner.cancelled():
-            out.set_exception(ComputeFailed("the computation was cancelled (server shutting down)"))
-            return
-        exc = inner.exception()
-        if isinstance(exc, BrokenProcessPool):
-            # the executor marks itself broken; the next submit replaces it
-            out.set_exception(
-                ComputeFailed(
-                    "a computation worker stopped unexpectedly (killed or out of memory) while "
-                    "working on this request; the workers were restarted: try again"
-                )
-            )
-        elif exc is not None:
-            out.set_exception(exc)
-        else:
-            out.set_result(inner.result())
+            if counted:
+                self._pending += 1
+            self._queue.append(job)
+            sends = self._assign_locked()
+        self._send(sends)
+        return future
 
     def run(self, fn: Callable[..., T], /, *args: Any, bounded: bool = True, **kwargs: Any) -> T:
         """``submit`` and wait (blocking; the waiting thread holds no GIL)."""
@@ -286,6 +401,137 @@ class ComputePool:
     ) -> T:
         """``submit`` and await it on the event loop."""
         return await asyncio.wrap_future(self.submit(fn, *args, bounded=bounded, **kwargs))
+
+    # the dispatch (under the lock) and the sends (outside it)
+
+    def _assign_locked(self) -> list[tuple[_Worker, _Job]]:
+        sends = []
+        for w in self._workers:
+            if not self._queue:
+                break
+            if w.ready and w.job is None:
+                w.job = self._queue.popleft()
+                sends.append((w, w.job))
+        return sends
+
+    def _send(self, sends: list[tuple[_Worker, _Job]]) -> None:
+        for w, job in sends:
+            try:
+                w.conn.send_bytes(job.payload)
+            except OSError:  # it died: the reader sees its process end and fails the job
+                pass
+
+    def _finish(self, job: _Job) -> None:
+        if job.counted:
+            self._pending -= 1
+
+    # the reader thread
+
+    def _read(self) -> None:
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+                by_conn = {w.conn: w for w in self._workers}
+                by_sentinel = {w.process.sentinel: w for w in self._workers}
+                wake = self._wake_r
+            try:
+                ready = wait([*by_conn, *by_sentinel, wake])
+            except (OSError, ValueError):  # closed under the wait: the pool is closing
+                continue
+            for r in ready:
+                if r == wake:
+                    os.read(wake, 64)
+                    continue
+                w = by_conn.get(r) or by_sentinel.get(r)
+                if w is None:
+                    continue
+                try:
+                    while w.conn.poll():
+                        self._answered(w, w.conn.recv_bytes())
+                except (EOFError, OSError):
+                    self._died(w)
+                    continue
+                if r in by_sentinel:
+                    self._died(w)
+
+    def _answered(self, w: _Worker, data: bytes) -> None:
+        try:
+            answer = pickle.loads(data)
+        except BaseException as exc:  # e.g. a result of a class the server cannot import
+            answer = (False, exc)
+        if answer[0] == "ready":
+            with self._lock:
+                w.ready, w.pid = True, int(answer[1])
+                sends = self._assign_locked()
+            self._send(sends)
+            return
+        with self._lock:
+            job, w.job = w.job, None
+            if job is not None:
+                self._finish(job)
+            sends = self._assign_locked()
+        self._send(sends)
+        if job is None:
+            return
+        ok, value = answer
+        if ok:
+            job.future.set_result(value)
+        else:
+            _fail(job.future, value)
+
+    def _died(self, w: _Worker) -> None:
+        with self._lock:
+            if w not in self._workers:
+                return
+            self._workers.remove(w)
+            job, w.job = w.job, None
+            if job is not None:
+                self._finish(job)
+            self.restarts += 1
+            if not self._closed:
+                self._workers.append(self._spawn())
+        w.conn.close()
+        w.process.join(timeout=1)
+        log.warning("compute worker %s died (exit code %s): replaced", w.pid, w.process.exitcode)
+        if job is not None:
+            _fail(job.future, ComputeFailed(_DIED))
+
+
+def _fail(future: Future[Any], exc: BaseException) -> None:
+    if not future.done():
+        future.set_exception(exc)
+
+
+class _PoolExecutor(Executor):
+    """:meth:`ComputePool.executor`: ``submit`` admitted past the bound, not counted."""
+
+    def __init__(self, pool: ComputePool) -> None:
+        self._pool = pool
+
+    def submit(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> Future[T]:
+        return self._pool._submit(fn, args, kwargs, bounded=False, counted=False)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Nothing: the pool belongs to the application, which closes it."""
+
+
+def _context() -> Any:
+    """The forkserver context, its server started with one BLAS thread in its environment
+    and the core preloaded (the server's own environment is restored)."""
+    ctx = multiprocessing.get_context("forkserver")
+    saved = {k: os.environ.get(k) for k in ONE_THREAD}
+    os.environ.update(dict.fromkeys(ONE_THREAD, "1"))
+    try:
+        ctx.set_forkserver_preload(_PRELOAD)
+        forkserver.ensure_running()  # now, with this environment (a no-op once it runs)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return ctx
 
 
 def warm_up(executor: ProcessPoolExecutor, workers: int) -> set[int]:
@@ -301,26 +547,11 @@ def warm_up(executor: ProcessPoolExecutor, workers: int) -> set[int]:
 
 
 def new_executor(workers: int, nice: int) -> ProcessPoolExecutor:
-    """A forkserver executor whose workers run ``_init_worker(nice, <this process>)``.
-
-    The forkserver takes the environment it starts with (one BLAS thread) and the server's
-    own environment is restored once it runs.
-    """
-    ctx = multiprocessing.get_context("forkserver")
-    saved = {k: os.environ.get(k) for k in ONE_THREAD}
-    os.environ.update(dict.fromkeys(ONE_THREAD, "1"))
-    try:
-        ctx.set_forkserver_preload(_PRELOAD)
-        forkserver.ensure_running()  # now, with this environment (a no-op once it runs)
-        return ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=ctx,
-            initializer=_init_worker,
-            initargs=(nice, os.getpid()),
-        )
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    """A forkserver ``ProcessPoolExecutor`` whose workers run ``_init_worker(nice, <this
+    process>)`` (a sweep bench's pool of its own, :func:`app.sweeps.start_pool`)."""
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=_context(),
+        initializer=_init_worker,
+        initargs=(nice, os.getpid()),
+    )

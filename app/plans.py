@@ -225,16 +225,33 @@ def run_simulation(
     return dataclasses.replace(result, predicted_switch_mm=predicted)
 
 
+@dataclass(frozen=True)
+class Simulated:
+    """A cached simulation: the core's result, and the JSON of its ``SimulationOut`` answer
+    once built (in the compute worker that simulated it, or on the first request for it)."""
+
+    result: force.SimulationResult
+    answer_json: str | None = None
+
+
+def answer_json(r: force.SimulationResult, p: schemas.PlanParams) -> str:
+    """The ``POST .../simulate`` answer of a simulation of ``p`` (its safety verdict uses the
+    recognition settings, which are part of the cache's key)."""
+    return simulation_out(r, recognition=p.recognition).model_dump_json()
+
+
 def simulate_job(
     files: services_sweep.IndexFiles,
     params_json: str,
     spacing_mm: tuple[float, float, float] | None,
-) -> force.SimulationResult:
-    """:func:`run_simulation` as a compute job: the parameters travel as their JSON (a str
-    pickles in microseconds, a pydantic model in a third of a millisecond of the server's
-    CPU)."""
+) -> Simulated:
+    """:func:`run_simulation` as a compute job, with its HTTP answer built beside it (the
+    server then only sends the text: no model construction and no JSON encoding in its
+    process). The parameters travel as their JSON (a str pickles in microseconds, a pydantic
+    model in a third of a millisecond of the server's CPU)."""
     p = schemas.PlanParams.model_validate_json(params_json)
-    return run_simulation(files, p, spacing_mm=spacing_mm)
+    result = run_simulation(files, p, spacing_mm=spacing_mm)
+    return Simulated(result, answer_json(result, p))
 
 
 def fit_fields(
@@ -297,12 +314,12 @@ class SimulationCache:
     ``spacing_of`` gives a scan's voxel spacing, from which the core picks the default step
     and window (drilling-model.md 11); every caller of ``get`` thus simulates the same way.
 
-    With a ``pool`` (and ``scan_dir_of``), a miss runs :func:`run_simulation` in a compute
-    worker on the scan's index files and the caller waits on its future (holding no GIL);
-    without one (tests of the core, the CLI), in the calling thread on the index it is given.
-    Either way a miss that is already being computed is not computed again: concurrent
-    callers of the same key wait on the same future. ``counts`` tells hits, misses, shared
-    waits and runs.
+    With a ``pool`` (and ``scan_dir_of``), a miss runs :func:`simulate_job` in a compute
+    worker on the scan's index files (the HTTP answer is built there too) and the caller
+    waits on its future (holding no GIL); without one (tests of the core, the CLI), in the
+    calling thread on the index it is given. Either way a miss that is already being computed
+    is not computed again: concurrent callers of the same key wait on the same future.
+    ``counts`` tells hits, misses, shared waits and runs.
     """
 
     def __init__(
@@ -315,8 +332,8 @@ class SimulationCache:
     ) -> None:
         if pool is not None and scan_dir_of is None:
             raise ValueError("a SimulationCache with a pool needs scan_dir_of")
-        self._items: OrderedDict[str, force.SimulationResult] = OrderedDict()
-        self._running: dict[str, Future[force.SimulationResult]] = {}
+        self._items: OrderedDict[str, Simulated] = OrderedDict()
+        self._running: dict[str, Future[Simulated]] = {}
         self._size = size
         self._lock = threading.Lock()
         self._spacing_of = spacing_of
@@ -347,27 +364,48 @@ class SimulationCache:
         ``bounded=False`` admits the job to the pool past its bound (the live path's
         simulations): it waits its turn instead of being refused with ComputeBusy.
         """
-        fut, compute = self._future(scan_id, p, bounded)
-        if compute is not None:  # in-process: this thread computes for every waiter
-            self._compute(fut, compute, index, scan_id, p)
-        return fut.result()
+        key, fut, compute = self._future(scan_id, p, bounded)
+        if compute:  # in-process: this thread computes for every waiter
+            self._compute(fut, key, index, scan_id, p)
+        return fut.result().result
 
     async def get_async(
         self, index: IndexArg, scan_id: str, p: schemas.PlanParams, *, bounded: bool = True
     ) -> force.SimulationResult:
         """:meth:`get` for the event loop: awaits the pool, or a thread without one."""
+        return (await self._simulated_async(index, scan_id, p, bounded)).result
+
+    async def answer_async(self, index: IndexArg, scan_id: str, p: schemas.PlanParams) -> str:
+        """The ``SimulationOut`` JSON of the simulation of ``p``: on a hit or a pooled miss
+        as it was built with the simulation (no work on the event loop); an entry computed
+        in-process gets it built once, in a thread."""
+        sim = await self._simulated_async(index, scan_id, p, True)
+        if sim.answer_json is not None:
+            return sim.answer_json
+        text: str = await to_thread.run_sync(answer_json, sim.result, p)
+        with self._lock:
+            key = scan_id + p.model_dump_json()
+            if self._items.get(key) is sim:
+                self._items[key] = dataclasses.replace(sim, answer_json=text)
+        return text
+
+    async def _simulated_async(
+        self, index: IndexArg, scan_id: str, p: schemas.PlanParams, bounded: bool
+    ) -> Simulated:
         if scan_id not in self._spacings:  # the database is read in a thread, once a scan
             await to_thread.run_sync(self.spacing_mm, scan_id)
-        fut, compute = self._future(scan_id, p, bounded)
-        if compute is not None:
-            await to_thread.run_sync(self._compute, fut, compute, index, scan_id, p)
+        key, fut, compute = self._future(scan_id, p, bounded)
+        if compute:
+            await to_thread.run_sync(self._compute, fut, key, index, scan_id, p)
+        if fut.done():  # a hit: no hop through the loop's callbacks
+            return fut.result()
         return await asyncio.wrap_future(fut)
 
     def _future(
         self, scan_id: str, p: schemas.PlanParams, bounded: bool
-    ) -> tuple[Future[force.SimulationResult], str | None]:
-        """The key's future: done (a hit), shared (running), or new; and the key to compute
-        in-process when the caller must compute it."""
+    ) -> tuple[str, Future[Simulated], bool]:
+        """The key and its future: done (a hit), shared (running), or new; and whether the
+        caller must compute it in-process."""
         key = scan_id + p.model_dump_json()
         spacing = self.spacing_mm(scan_id) if self.pool is not None else None
         with self._lock:
@@ -375,18 +413,18 @@ class SimulationCache:
             if hit is not None:
                 self._items.move_to_end(key)
                 self.counts["hits"] += 1
-                done: Future[force.SimulationResult] = Future()
+                done: Future[Simulated] = Future()
                 done.set_result(hit)
-                return done, None
+                return key, done, False
             running = self._running.get(key)
             if running is not None:
                 self.counts["shared"] += 1
-                return running, None
+                return key, running, False
             self.counts["misses"] += 1
             if self.pool is None or self._scan_dir_of is None:
-                fut: Future[force.SimulationResult] = Future()
+                fut: Future[Simulated] = Future()
                 self._running[key] = fut
-                return fut, key
+                return key, fut, True
             files = index_files_of(self._scan_dir_of(scan_id))
             fut = self.pool.submit(
                 simulate_job, files, key[len(scan_id) :], spacing, bounded=bounded
@@ -394,11 +432,11 @@ class SimulationCache:
             self.counts["runs"] += 1
             self._running[key] = fut
         fut.add_done_callback(lambda f: self._settle(key, f))
-        return fut, None
+        return key, fut, False
 
     def _compute(
         self,
-        fut: Future[force.SimulationResult],
+        fut: Future[Simulated],
         key: str,
         index: IndexArg,
         scan_id: str,
@@ -408,12 +446,12 @@ class SimulationCache:
             self.counts["runs"] += 1
         try:
             idx = index if isinstance(index, CloudIndex) else index()
-            fut.set_result(run_simulation(idx, p, spacing_mm=self.spacing_mm(scan_id)))
+            fut.set_result(Simulated(run_simulation(idx, p, spacing_mm=self.spacing_mm(scan_id))))
         except BaseException as exc:  # every waiter gets it; the caller re-raises it
             fut.set_exception(exc)
         self._settle(key, fut)
 
-    def _settle(self, key: str, fut: Future[force.SimulationResult]) -> None:
+    def _settle(self, key: str, fut: Future[Simulated]) -> None:
         with self._lock:
             self._running.pop(key, None)
             if fut.cancelled() or fut.exception() is not None:
@@ -548,6 +586,9 @@ class Plans:
     def __init__(self, store: Store, sims: SimulationCache) -> None:
         self.store = store
         self.sims = sims
+        self._params: OrderedDict[str, tuple[str, schemas.PlanParams]] = OrderedDict()
+        self._params_seen_removed = store.plans_removed
+        self._params_lock = threading.Lock()
 
     # reading
 
@@ -567,6 +608,38 @@ class Plans:
 
     def get(self, plan_id: str) -> Plan:
         return self.of_row(self.store.plan(plan_id))
+
+    def _known_params(self, plan_id: str) -> tuple[str, schemas.PlanParams] | None:
+        with self._params_lock:
+            if self._params_seen_removed != self.store.plans_removed:
+                self._params.clear()  # a plan was deleted: forget them all (rare, cheap)
+                self._params_seen_removed = self.store.plans_removed
+            known = self._params.get(plan_id)
+            if known is not None:
+                self._params.move_to_end(plan_id)
+            return known
+
+    async def params_of(self, plan_id: str) -> tuple[str, schemas.PlanParams]:
+        """The plan's scan id and parameters (NotFound for an unknown plan).
+
+        A stored plan's parameters never change (a rename or a registration changes other
+        fields; new parameters make a new plan), so they are kept for the 256 most recent
+        plans and a simulate request of a known plan reads no database. Deleting plans
+        (alone or with their scan) through this server's store drops what was kept; the
+        server is one process (the live sessions are in it too), so no other writer deletes
+        behind its back."""
+        known = self._known_params(plan_id)
+        if known is not None:
+            return known
+        removed = self.store.plans_removed
+        plan = await to_thread.run_sync(self.get, plan_id)
+        out = (plan.scan_id, plan.params)
+        with self._params_lock:
+            if removed == self.store.plans_removed == self._params_seen_removed:
+                self._params[plan_id] = out
+                while len(self._params) > 256:
+                    self._params.popitem(last=False)
+        return out
 
     def find(self, scan_id: str | None = None) -> list[Plan]:
         """All plans (of one scan when given), oldest first."""
@@ -592,6 +665,16 @@ class Plans:
     ) -> force.SimulationResult:
         """:meth:`simulate_params` for the event loop (it awaits the compute pool)."""
         return await self.sims.get_async(lambda: self.store.index(scan_id), scan_id, params)
+
+    async def simulation_answer_async(
+        self, plan_id: str, overrides: schemas.SimulateIn | None = None
+    ) -> str:
+        """The ``POST .../simulate`` answer (``SimulationOut`` JSON) of the plan with
+        ``overrides`` merged: built in the compute worker with the simulation, or kept with a
+        cached one, so the event loop only awaits."""
+        scan_id, params = await self.params_of(plan_id)
+        params = merge(params, overrides)
+        return await self.sims.answer_async(lambda: self.store.index(scan_id), scan_id, params)
 
     def simulation_out(
         self, plan: Plan, overrides: schemas.SimulateIn | None = None
@@ -875,6 +958,7 @@ __all__ = [
     "PathMissesBone",
     "Plans",
     "SimulationCache",
+    "Simulated",
     "StopNotFeasible",
     "merge",
     "migrate_material",

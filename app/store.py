@@ -112,6 +112,9 @@ class Store:
         self._indexes: OrderedDict[str, CloudIndex] = OrderedDict()
         self._index_cache_size = index_cache_size
         self._lock = threading.Lock()
+        self.plans_removed = 0
+        """Plans this store has deleted (with their scans or alone): a reader that keeps what
+        never changes of a plan (:meth:`app.plans.Plans.params_of`) drops it when this moves."""
         self._sweep()
 
     def close(self) -> None:
@@ -396,6 +399,7 @@ class Store:
                 )
             _delete_plans(s, plan_ids)
             s.execute(delete(ScanRow).where(ScanRow.id == scan_id))
+        self.plans_removed += len(plan_ids)
         with self._lock:
             self._indexes.pop(scan_id, None)
         return plan_ids
@@ -469,6 +473,7 @@ class Store:
             if s.get(PlanRow, plan_id) is None:
                 raise NotFound(f"no plan with id {plan_id!r}")
             _delete_plans(s, [plan_id])
+        self.plans_removed += 1
 
     def update_plan(self, plan_id: str, **fields: Any) -> PlanRow:
         with self.session() as s:

@@ -14,8 +14,7 @@ from app.api.scans import forget_runs, live_runs, runs_paused
 from app.deps import ManagerDep, PlansDep
 from app.errors import validation_detail
 from app.http import content_disposition
-from app.plans import Plans, fit_fields, merge, safety_of, simulation_out
-from services.force import SimulationResult
+from app.plans import Plans, fit_fields, safety_of
 
 router = APIRouter(prefix="/api/plans", tags=["plans"], responses=schemas.ERROR_RESPONSES)
 
@@ -50,22 +49,15 @@ def get_plan(plan_id: str, plans: PlansDep) -> schemas.PlanOut:
     return plans.get(plan_id).out()
 
 
-def _answer(result: SimulationResult, recognition: schemas.RecognitionIn) -> Response:
-    out = simulation_out(result, recognition=recognition)
-    return Response(out.model_dump_json(), media_type="application/json")
-
-
 @router.post("/{plan_id}/simulate", response_model=schemas.SimulationOut, responses=_BUSY)
 async def simulate(
     plan_id: str, plans: PlansDep, body: schemas.SimulateIn | None = None
 ) -> Response:
     """Simulate the thrust force along the plan's path (overrides merged field by field)."""
-    # the event loop only awaits: the plan is read, and the answer (curves as JSON) is
-    # built, in a thread; the simulation runs in a compute worker
-    plan = await run_in_threadpool(plans.get, plan_id)
-    params = merge(plan.params, body)
-    result = await plans.simulate_params_async(plan.scan_id, params)
-    return await run_in_threadpool(_answer, result, params.recognition)
+    # the event loop only awaits: the simulation and its JSON answer are made in a compute
+    # worker (a known plan's parameters are read from memory, an unknown one in a thread)
+    answer = await plans.simulation_answer_async(plan_id, body)
+    return Response(answer, media_type="application/json")
 
 
 async def _plot(plan_id: str, plans: Plans, fmt: Literal["png", "svg"]) -> Response:

@@ -8,6 +8,7 @@ by the machine's speed: no wall-clock bound anywhere.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import os
 import signal
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import event
 
 from app import schemas
 from app.compute import ComputePool, worker_info
@@ -60,14 +62,27 @@ class Gates:
         (self.dir / "open").touch()
 
 
-def _kill_a_worker_under(call: Callable[[], None], pool: Any, gates: Gates, what: str) -> None:
-    """Run ``call`` in a thread; once its job is queued behind the gated workers, kill one of
-    them (SIGKILL, as the OOM killer would) and wait for ``call`` to return."""
-    t = threading.Thread(target=call)
-    t.start()
+def _quiet(pool: ComputePool) -> None:
+    """Wait until the jobs of earlier tests are done and every worker is up."""
+    _wait_until(lambda: pool.pending == 0 and len(pool.pids()) == pool.workers, "the pool idle")
+
+
+def _kill_the_worker_under(call: Callable[[], None], pool: Any, tmp_path: Path, what: str) -> None:
+    """Run ``call`` in a thread with its job on a worker that dies under it: one worker is
+    gated, the other stopped (SIGSTOP) so that the job is written to it and waits there;
+    then that worker is killed (SIGKILL, as the OOM killer would) and ``call`` returns."""
+    _quiet(pool)
+    gates = Gates(pool, tmp_path / "gates", pool.workers - 1)
     try:
-        _wait_until(lambda: pool.pending == pool.workers + 1, what)
-        os.kill(gates.running_pids()[0], signal.SIGKILL)
+        _wait_until(lambda: len(gates.running_pids()) == pool.workers - 1, "a worker gated")
+        (idle,) = set(pool.pids()) - set(gates.running_pids())
+        os.kill(idle, signal.SIGSTOP)
+        t = threading.Thread(target=call)
+        t.start()
+        try:
+            _wait_until(lambda: pool.pending == pool.workers, what)
+        finally:
+            os.kill(idle, signal.SIGKILL)
         t.join(timeout=120)
     finally:
         gates.open()
@@ -190,20 +205,48 @@ def test_a_full_pool_answers_429_with_the_limit(client, plan, pool, tmp_path):
 
 def test_a_killed_worker_gives_503_then_the_next_request_works(client, plan, pool, tmp_path):
     restarts = pool.restarts
-    gates = Gates(pool, tmp_path / "gates", pool.workers)
-    _wait_until(lambda: len(gates.running_pids()) == pool.workers, "both workers gated")
     out: dict[str, Any] = {}
 
     def request() -> None:
         out["r"] = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 4))
 
-    _kill_a_worker_under(request, pool, gates, "the simulation queued")
+    _kill_the_worker_under(request, pool, tmp_path, "the simulation sent to the stopped worker")
     assert out["r"].status_code == 503, out["r"].text
     assert "worker stopped unexpectedly" in out["r"].json()["detail"]
     r = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 4))
     assert r.status_code == 200, r.text
     assert pool.restarts == restarts + 1
-    assert pool.pending == 0
+    _wait_until(lambda: pool.pending == 0, "the gate finished")
+    _wait_until(lambda: len(pool.pids()) == pool.workers, "the replacement ready")
+
+
+def test_jobs_queued_behind_a_killed_worker_run_on_its_replacement(client, plan, pool, tmp_path):
+    """Only the job a worker was running fails with it; what waited for a worker runs."""
+    _quiet(pool)
+    restarts = pool.restarts
+    gates = Gates(pool, tmp_path / "gates", pool.workers)
+    _wait_until(lambda: len(gates.running_pids()) == pool.workers, "both workers gated")
+    out: dict[str, Any] = {}
+
+    def request() -> None:
+        out["r"] = client.post(f"/api/plans/{plan['id']}/simulate", json=_material(plan, 8))
+
+    t = threading.Thread(target=request)
+    t.start()
+    try:
+        _wait_until(lambda: pool.pending == pool.workers + 1, "the simulation queued")
+        killed = gates.running_pids()[0]
+        os.kill(killed, signal.SIGKILL)
+        t.join(timeout=120)
+    finally:
+        gates.open()
+    assert out["r"].status_code == 200, out["r"].text
+    assert float(max(out["r"].json()["force_N"])) > 1.0
+    failed = [f for f in gates.futures if f.exception(timeout=120) is not None]
+    assert len(failed) == 1
+    assert "worker stopped unexpectedly" in str(failed[0].exception())
+    assert pool.restarts == restarts + 1
+    assert killed not in pool.pids()
 
 
 def test_the_live_path_is_admitted_past_the_bound(client, plan, pool, tmp_path):
@@ -232,8 +275,6 @@ def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_r
     plans = client.app.state.plans  # type: ignore[attr-defined]
     row = client.app.state.store.plan(plan["id"])  # type: ignore[attr-defined]
     fresh = dataclasses.replace(plans.of_row(row), params=_params(client, plan, 6))
-    gates = Gates(pool, tmp_path / "gates", pool.workers)
-    _wait_until(lambda: len(gates.running_pids()) == pool.workers, "both workers gated")
     got: dict[str, Any] = {}
 
     def arm() -> None:
@@ -242,7 +283,7 @@ def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_r
         except Conflict as exc:
             got["refused"] = str(exc)
 
-    _kill_a_worker_under(arm, pool, gates, "the live simulation queued")
+    _kill_the_worker_under(arm, pool, tmp_path, "the live simulation sent to the stopped worker")
     assert "the plan's simulation failed" in got["refused"]
     assert "worker stopped unexpectedly" in got["refused"]
     assert plans.recognizer_for(fresh).thresholds.f_th1 > 0  # and then it works
@@ -275,8 +316,68 @@ def test_without_a_pool_the_same_routes_compute_in_process_with_the_same_answer(
         assert png.status_code == 200
         assert png.content[:4] == b"\x89PNG"
         assert local.app.state.sims.counts["runs"] == runs  # type: ignore[attr-defined]
-    for key in ("depth_mm", "force_N", "predicted_switch_mm", "safety", "key_parameters"):
-        assert here.json()[key] == pooled.json()[key], key
+    # the answer the worker built is, field for field, the one the server builds itself
+    assert here.json() == pooled.json()
+    assert float(max(here.json()["force_N"])) > 1.0
+
+
+@contextlib.contextmanager
+def _statements(client: TestClient) -> Iterator[list[str]]:
+    """The SQL statements the app's database runs inside the block."""
+    engine = client.app.state.store.engine  # type: ignore[attr-defined]
+    seen: list[str] = []
+
+    def note(*args: Any) -> None:
+        seen.append(args[2])
+
+    event.listen(engine, "before_cursor_execute", note)
+    try:
+        yield seen
+    finally:
+        event.remove(engine, "before_cursor_execute", note)
+
+
+def test_a_known_plan_simulates_without_reading_the_database_until_it_is_deleted(
+    client, phantom_scan
+):
+    path = phantom_scan["ground_truth"]["default_path"]
+    body = {
+        "scan_id": phantom_scan["id"],
+        "entry_mm": path["entry_mm"],
+        "target_mm": path["target_mm"],
+    }
+    mine = client.post("/api/plans", json=body | {"name": "to delete"}).json()
+    first = client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 11))
+    assert first.status_code == 200, first.text
+    with _statements(client) as seen:
+        again = client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 12))  # miss
+        hit = client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 11))
+    assert again.status_code == hit.status_code == 200
+    assert seen == []  # neither the plan nor its scan was read again
+    assert hit.content == first.content  # the cached answer, byte for byte
+    assert again.json()["force_N"] != first.json()["force_N"]  # another material, other forces
+    # a rename changes what is kept of a plan elsewhere, never its parameters
+    assert client.patch(f"/api/plans/{mine['id']}", json={"name": "renamed"}).status_code == 200
+    assert client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 11)).content == (
+        first.content
+    )
+    assert client.delete(f"/api/plans/{mine['id']}").status_code == 204
+    gone = client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 11))
+    assert gone.status_code == 404, gone.text
+    assert mine["id"] in gone.json()["detail"]
+
+
+def test_a_plan_deleted_with_its_scan_is_not_simulated_from_memory(client):
+    scan = client.post("/api/scans/phantom", json={"seed": 4, "lateral_mm": 4.0}).json()
+    path = scan["ground_truth"]["default_path"]
+    mine = client.post(
+        "/api/plans",
+        json={"scan_id": scan["id"], "entry_mm": path["entry_mm"], "target_mm": path["target_mm"]},
+    ).json()
+    assert client.post(f"/api/plans/{mine['id']}/simulate", json={}).status_code == 200
+    assert client.delete(f"/api/scans/{scan['id']}?cascade=true").status_code == 204
+    gone = client.post(f"/api/plans/{mine['id']}/simulate", json={})
+    assert gone.status_code == 404, gone.text
 
 
 def _children(pid: int) -> set[int]:
