@@ -1,12 +1,14 @@
 """A whole ``POST /api/plans/{id}/simulate`` on a cache miss, predictions included (issue 18).
 
 Target: p50 <= 5 ms, p99 <= 15 ms, memory per request <= 50 MB, on 1-30 M points, vertical
-and diagonal paths of 5-120 mm. The request goes through the app in this process
-(``TestClient``: routing, validation, the application layer, the simulation, the predicted
-switches, the safety verdict, the JSON answer with the curves), each with a distinct
-``overrun_mm`` (2 mm + i nm) so the simulation cache never answers.
+and diagonal paths of 5-120 mm. Every request goes over HTTP to a real uvicorn in its own
+process (``tests/app/uvicorn_server.py``, the default settings: 2 compute workers at nice
++10), each with a distinct ``overrun_mm`` (2 mm + i nm) so the simulation cache never
+answers: routing, validation, the application layer, the compute worker's simulation, the
+predicted switches, the safety verdict and the JSON answer with the curves, and the client's
+own HTTP (httpx).
 
-Clouds:
+Clouds (stored in the data directory before the server starts, past the upload):
 
 - ``phantom``: the default phantom (0.05 mm voxels, Micro-CT density) tiled side by side to
   1, 10 and 30 M points; a 9.5 mm path through the plate, vertical and tilted 45 deg (13 mm).
@@ -15,31 +17,24 @@ Clouds:
   of 5, 30, 60 and 120 mm run inside bone the whole way; vertical (along z) and diagonal
   (along x+z).
 
-Memory: the peak of Python allocations during one request (tracemalloc, numpy's included),
-measured on separate requests (tracemalloc slows them). ``--profile`` prints where the time
-of the slowest case goes.
+Memory: the peak of Python allocations of one simulation in this process (tracemalloc,
+numpy's included; the core's part of a request, what a worker allocates).
 
-Over HTTP on a real uvicorn (``--http``, ``tests/app/uvicorn_server.py``: the server in its own
-process, as in production):
+``--http``: the phantom scan of one 6 mm tile (1.45 M points), the default 9.5 mm vertical path
+and a 13 mm path at 45 deg, sequential, p50/p99; then a live 1 kHz session (single-sample
+messages, the phantom plan's wrench stream) while another client (another process) sends
+simulate requests back to back, each with a new material (no cache hits): the session's round
+trip p50/p99/max, the watchdog (stall) STOPs it was sent, and the simulate requests' own
+latency; beside it the same session with no other client (the baseline).
 
-- the whole simulate request on a cache miss (phantom scan of one 6 mm tile, 1.16 M points;
-  the default 9.5 mm vertical path and a 13 mm path at 45 deg), sequential, p50/p99;
-- a live 1 kHz session (single-sample messages, the phantom plan's wrench stream) while
-  another client (another process) sends simulate requests back to back, each with a new
-  material (no cache hits): the session's round trip p50/p99/max, the watchdog (stall)
-  STOPs it was sent, and the simulate requests' own latency; beside it the same session
-  with no other client (the baseline).
-
-Run: ``PYTHONPATH=. python bench/bench_simulate.py [--n 40] [--sizes 1,10,30] [--profile]``;
+Run: ``PYTHONPATH=. python bench/bench_simulate.py [--n 40] [--sizes 1,10,30]``;
 ``PYTHONPATH=. python bench/bench_simulate.py --http [--n 100] [--live-s 20] [--sim-clients 1]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
 import os
-import pstats
 import sys
 import tempfile
 import time
@@ -50,15 +45,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fastapi.testclient import TestClient  # noqa: E402
-
-from app.config import Settings  # noqa: E402
-from app.main import create_app  # noqa: E402
+from app import schemas  # noqa: E402
+from app.plans import merge, run_simulation  # noqa: E402
 from app.schemas import SimulateIn  # noqa: E402
+from app.store import Store  # noqa: E402
 from services.phantom import PhantomSpec, make_phantom  # noqa: E402
 from services.scan import PointCloud, volume_to_cloud  # noqa: E402
-
-TOKEN = "bench-token"
 
 
 def tiled_phantom(m_points: float) -> tuple[PointCloud, list[tuple[str, list[float], list[float]]]]:
@@ -111,8 +103,7 @@ def rods(m_points: float) -> tuple[PointCloud, list[tuple[str, list[float], list
     return cloud, paths
 
 
-def add_scan(app, cloud: PointCloud, name: str) -> str:  # type: ignore[no-untyped-def]
-    store = app.state.store
+def add_scan(store: Store, cloud: PointCloud, name: str) -> str:
     row = store._commit_scan(  # a bench shortcut past the upload
         store.staging_dir(),
         cloud,
@@ -292,12 +283,81 @@ def http_bench(args: argparse.Namespace) -> None:
     print(f"load average after {os.getloadavg()}")
 
 
+def sizes_bench(args: argparse.Namespace) -> None:
+    """The whole request over HTTP on a real uvicorn, on clouds of 1-30 M points."""
+    import httpx
+
+    from app.store import Store
+    from tests.app.conftest import make_settings
+    from tests.app.uvicorn_server import AUTH, LiveServer
+
+    sizes = [float(x) for x in args.sizes.split(",")]
+    print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        data_dir = Path(tmp)
+        store = Store(make_settings(data_dir))
+        cases: list[tuple[str, str, list[float], list[float], float]] = []
+        for size in sizes:
+            for kind, make in (("phantom", tiled_phantom), ("rod", rods)):
+                cloud, paths = make(size)
+                label = f"{kind} {cloud.n_points / 1e6:.1f} M"
+                scan_id = add_scan(store, cloud, label)
+                index = store.index(scan_id)
+                for pname, e, t in paths:
+                    params = schemas.PlanParams.model_validate({"entry_mm": e, "target_mm": t})
+                    peaks = []
+                    for i in range(3):  # the core's allocations for one request (tracemalloc)
+                        p = merge(
+                            params,
+                            SimulateIn.model_validate(
+                                {"simulation": {"overrun_mm": 2.0 + 1e-6 * i}}
+                            ),
+                        )
+                        tracemalloc.start()
+                        run_simulation(index, p, spacing_mm=cloud.spacing_mm)
+                        peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
+                        tracemalloc.stop()
+                    cases.append((label, f"{scan_id}:{pname}", e, t, max(peaks)))
+                del cloud, index
+                store._indexes.clear()
+        store.close()
+        print(f"clouds stored; load average {os.getloadavg()}", flush=True)
+        print(
+            f"{'cloud':<16} {'path':<9} {'L mm':>5} {'p50 ms':>7} {'p99 ms':>7} {'max':>7} "
+            f"{'MB':>6}"
+        )
+        with LiveServer(data_dir) as server:
+            http = httpx.Client(headers=AUTH, timeout=120)
+            for label, key, e, t, mb in cases:
+                scan_id, pname = key.split(":")
+                plan = http.post(
+                    server.url("/api/plans"),
+                    json={"scan_id": scan_id, "entry_mm": e, "target_mm": t},
+                )
+                plan.raise_for_status()
+                pid = plan.json()["id"]
+                length = float(np.linalg.norm(np.subtract(t, e)))
+                times = []
+                for i in range(args.n + 1):
+                    body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * i}}
+                    t0 = time.perf_counter()
+                    r = http.post(server.url(f"/api/plans/{pid}/simulate"), json=body)
+                    r.raise_for_status()
+                    if i:  # the first one maps the worker's index
+                        times.append(1e3 * (time.perf_counter() - t0))
+                print(
+                    f"{label:<16} {pname:<9} {length:5.0f} {pct(times, 50):7.2f} "
+                    f"{pct(times, 99):7.2f} {max(times):7.2f} {mb:6.1f}",
+                    flush=True,
+                )
+    print(f"load average after {os.getloadavg()}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=40, help="requests per case")
     ap.add_argument("--sizes", default="1,10,30", help="cloud sizes in M points")
-    ap.add_argument("--profile", action="store_true")
-    ap.add_argument("--http", action="store_true", help="over HTTP on a real uvicorn")
+    ap.add_argument("--http", action="store_true", help="the phantom and the live session")
     ap.add_argument("--live-s", type=float, default=20.0, help="(--http) live session length")
     ap.add_argument("--sim-clients", type=int, default=1, help="(--http) simulating clients")
     ap.add_argument(
@@ -317,78 +377,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.http:
         http_bench(args)
-        return
-    sizes = [float(x) for x in args.sizes.split(",")]
-    print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
-    print(
-        f"{'cloud':<16} {'path':<9} {'L mm':>5} {'p50 ms':>7} {'p99 ms':>7} {'max':>7} "
-        f"{'MB':>6} {'samples':>8}"
-    )
-    worst: tuple[float, str, dict] | None = None  # type: ignore[type-arg]
-    with tempfile.TemporaryDirectory() as tmp:
-        settings = Settings(data_dir=Path(tmp), demo=False, viser_port=0, token=TOKEN)
-        with TestClient(create_app(settings)) as client:
-            client.headers["Authorization"] = f"Bearer {TOKEN}"
-            for size in sizes:
-                for kind, make in (("phantom", tiled_phantom), ("rod", rods)):
-                    cloud, paths = make(size)
-                    label = f"{kind} {cloud.n_points / 1e6:.1f} M"
-                    scan_id = add_scan(client.app, cloud, label)
-                    del cloud
-                    for pname, e, t in paths:
-                        plan = client.post(
-                            "/api/plans", json={"scan_id": scan_id, "entry_mm": e, "target_mm": t}
-                        )
-                        plan.raise_for_status()
-                        pid = plan.json()["id"]
-                        length = float(np.linalg.norm(np.subtract(t, e)))
-                        counter = iter(range(10**9))
-
-                        def request(pid: str = pid, counter=counter) -> dict:  # type: ignore[no-untyped-def,type-arg]
-                            body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * next(counter)}}
-                            r = client.post(f"/api/plans/{pid}/simulate", json=body)
-                            r.raise_for_status()
-                            return r.json()  # type: ignore[no-any-return]
-
-                        request()
-                        times = []
-                        for _ in range(args.n):
-                            t0 = time.perf_counter()
-                            out = request()
-                            times.append(1e3 * (time.perf_counter() - t0))
-                        peaks = []
-                        for _ in range(3):
-                            tracemalloc.start()
-                            request()
-                            peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
-                            tracemalloc.stop()
-                        samples = int(round((length + 3.0) / 0.5 * 1000))
-                        print(
-                            f"{label:<16} {pname:<9} {length:5.0f} {pct(times, 50):7.2f} "
-                            f"{pct(times, 99):7.2f} {max(times):7.2f} {max(peaks):6.1f} "
-                            f"{samples:8d}",
-                            flush=True,
-                        )
-                        if worst is None or pct(times, 50) > worst[0]:
-                            worst = (
-                                pct(times, 50),
-                                f"{label} {pname} {length:.0f} mm",
-                                {"id": pid},
-                            )
-                        del out
-            if args.profile and worst is not None:
-                print(f"\nprofile of the slowest case ({worst[1]}, p50 {worst[0]:.1f} ms):")
-                # the server's side of the request, in this thread (cProfile sees one thread)
-                plans = client.app.state.plans  # type: ignore[attr-defined]
-                plan_obj = plans.get(worst[2]["id"])
-                prof = cProfile.Profile()
-                prof.enable()
-                for i in range(10):
-                    over = SimulateIn.model_validate({"simulation": {"overrun_mm": 2.5 + 1e-6 * i}})
-                    plans.simulation_out(plan_obj, over).model_dump_json()
-                prof.disable()
-                pstats.Stats(prof).sort_stats("tottime").print_stats(16)
-    print(f"load average after {os.getloadavg()}")
+    else:
+        sizes_bench(args)
 
 
 if __name__ == "__main__":
