@@ -229,6 +229,10 @@ class _Worker:
         self.ready = False
         self.pid: int | None = None
         self.job: _Job | None = None
+        self.started = 0.0
+        """When its job was written to it (monotonic s)."""
+        self.overdue = False
+        """Stopped for running past the pool's ``timeout_s``."""
 
 
 class ComputePool:
@@ -254,12 +258,23 @@ class ComputePool:
     max_pending : int
         Jobs admitted and not finished (queued or running) at most; one more bounded job is
         refused with :class:`ComputeBusy`.
+    timeout_s : float, optional
+        A job running longer is stopped with its worker (which is replaced) and fails with
+        :class:`ComputeFailed` saying so; None: no limit.
     """
 
-    def __init__(self, *, workers: int, nice: int = 10, max_pending: int = 64) -> None:
+    def __init__(
+        self,
+        *,
+        workers: int,
+        nice: int = 10,
+        max_pending: int = 64,
+        timeout_s: float | None = None,
+    ) -> None:
         self.workers = max(1, int(workers))
         self.nice = int(nice)
         self.max_pending = max(1, int(max_pending))
+        self.timeout_s = None if timeout_s is None else float(timeout_s)
         self._lock = threading.Lock()
         self._workers: list[_Worker] = []
         self._queue: deque[_Job] = deque()
@@ -410,7 +425,7 @@ class ComputePool:
             if not self._queue:
                 break
             if w.ready and w.job is None:
-                w.job = self._queue.popleft()
+                w.job, w.started = self._queue.popleft(), time.monotonic()
                 sends.append((w, w.job))
         return sends
 
@@ -435,8 +450,9 @@ class ComputePool:
                 by_conn = {w.conn: w for w in self._workers}
                 by_sentinel = {w.process.sentinel: w for w in self._workers}
                 wake = self._wake_r
+                wait_s = self._stop_overdue_locked()
             try:
-                ready = wait([*by_conn, *by_sentinel, wake])
+                ready = wait([*by_conn, *by_sentinel, wake], timeout=wait_s)
             except (OSError, ValueError):  # closed under the wait: the pool is closing
                 continue
             for r in ready:
@@ -454,6 +470,26 @@ class ComputePool:
                     continue
                 if r in by_sentinel:
                     self._died(w)
+
+    def _stop_overdue_locked(self) -> float | None:
+        """Kill the workers whose job ran past ``timeout_s`` (their ends are seen as deaths);
+        how long the reader may wait: until the next job is due, or (none running) at most
+        ``timeout_s`` or 5 s, so that a job started meanwhile is checked in time without a
+        wake-up of the reader per job. None: no limit."""
+        if self.timeout_s is None:
+            return None
+        now, due = time.monotonic(), min(self.timeout_s, 5.0)
+        for w in self._workers:
+            if w.job is None or w.overdue:
+                continue
+            left = w.started + self.timeout_s - now
+            if left <= 0:
+                w.overdue = True
+                log.warning("a compute job ran past %.0f s: its worker is stopped", self.timeout_s)
+                w.process.kill()
+            else:
+                due = min(due, left)
+        return due
 
     def _answered(self, w: _Worker, data: bytes) -> None:
         try:
@@ -495,7 +531,15 @@ class ComputePool:
         w.process.join(timeout=1)
         log.warning("compute worker %s died (exit code %s): replaced", w.pid, w.process.exitcode)
         if job is not None:
-            _fail(job.future, ComputeFailed(_DIED))
+            _fail(
+                job.future,
+                ComputeFailed(
+                    f"the computation took longer than {self.timeout_s:g} s (the limit, "
+                    "BONEDRILL_COMPUTE_TIMEOUT_S) and was stopped"
+                    if w.overdue
+                    else _DIED
+                ),
+            )
 
 
 def _fail(future: Future[Any], exc: BaseException) -> None:

@@ -99,6 +99,12 @@ class Settings(BaseSettings):
         le=100_000,
         description="Compute jobs waiting or running at most; one more is refused (429).",
     )
+    compute_timeout_s: float = Field(
+        default=300.0,
+        gt=0,
+        le=86_400,
+        description="A compute job running longer is stopped with its worker (503 naming it).",
+    )
     gil_switch_interval_s: float = Field(
         default=0.0005,
         gt=0,

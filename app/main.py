@@ -330,13 +330,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             workers=settings.compute_workers,
             nice=settings.compute_nice,
             max_pending=settings.compute_max_pending,
+            timeout_s=settings.compute_timeout_s,
         )
         if settings.compute_workers > 0
         else None
     )
     app.state.sweeps = SweepRunner(
         # without a compute pool (compute_workers 0) sweeps still run in processes: their own
-        pool=app.state.compute or ComputePool(workers=1, nice=settings.compute_nice),
+        pool=app.state.compute
+        or ComputePool(workers=1, nice=settings.compute_nice, timeout_s=settings.compute_timeout_s),
         owns_pool=app.state.compute is None,
         dask_scheduler=settings.dask_scheduler,
     )

@@ -24,7 +24,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import event
 
 from app import schemas
-from app.compute import ComputePool, worker_info
+from app.compute import ComputeFailed, ComputePool, worker_info
 from app.main import create_app
 from app.plans import SimulationCache, merge, run_simulation
 from app.store import Conflict
@@ -287,6 +287,21 @@ def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_r
     assert "the plan's simulation failed" in got["refused"]
     assert "worker stopped unexpectedly" in got["refused"]
     assert plans.recognizer_for(fresh).thresholds.f_th1 > 0  # and then it works
+
+
+def test_a_job_past_the_time_limit_is_stopped_with_its_worker_and_the_pool_goes_on(tmp_path):
+    small = ComputePool(workers=1, nice=0, timeout_s=1.0)
+    small.start()
+    try:
+        (before,) = small.pids()
+        hung = small.submit(_gate, str(tmp_path))  # never opened: it would wait 120 s
+        with pytest.raises(ComputeFailed, match=r"longer than 1 s .*BONEDRILL_COMPUTE_TIMEOUT_S"):
+            hung.result(timeout=60)
+        assert small.run(worker_info)["pid"] != before  # a fresh worker answers
+        assert small.restarts == 1
+        assert small.pending == 0
+    finally:
+        small.close()
 
 
 def test_without_a_pool_the_same_routes_compute_in_process_with_the_same_answer(
