@@ -274,6 +274,12 @@ def volume_from_array(
     if units not in ("raw", "HU"):
         raise InvalidScan(f"units must be 'raw' or 'HU', got {units!r}")
     arr = np.asarray(data)
+    if arr.ndim == 2 and arr.shape[1] in (3, 4) and arr.shape[0] > 64:
+        raise InvalidScan(
+            f"a 2-D array of shape {arr.shape} is a list of {arr.shape[0]} points (x, y, z), "
+            "not an image slice: give a point cloud as .ply or .pcd (with its "
+            "point_volume_mm3), a volume as a 3-D (z, y, x) array"
+        )
     if arr.ndim == 2:
         arr = arr[np.newaxis]
     if arr.ndim != 3:

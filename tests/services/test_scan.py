@@ -409,6 +409,20 @@ def test_two_d_array_is_one_slice_and_bool_becomes_uint8(tmp_path: Path) -> None
     assert vol.data.dtype == np.uint8
 
 
+def test_a_list_of_points_saved_as_npy_is_refused_not_taken_for_a_slice(tmp_path: Path) -> None:
+    """An (N, 3) array of coordinates is not an image of N x 3 pixels: reconstructing it as
+    one slice would make a bone of nonsense (an upload of 23 M points gave 41 M "voxels")."""
+    pts = np.random.default_rng(0).uniform(0, 10, (5000, 3)).astype(np.float32)
+    np.save(tmp_path / "cloud.npy", pts)
+    with pytest.raises(InvalidScan, match=r"shape \(5000, 3\) is a list of 5000 points.*\.ply"):
+        load_volume(tmp_path / "cloud.npy", spacing_mm=0.05)
+    # a narrow real image (a 64-row strip of 3 pixels) and a 3-D volume are still images
+    strip = _saved(tmp_path / "strip.npy", np.ones((64, 3)))
+    assert load_volume(strip, spacing_mm=1).shape == (1, 64, 3)
+    stack = _saved(tmp_path / "stack.npy", np.ones((2, 5000, 3)))
+    assert load_volume(stack, spacing_mm=1).shape == (2, 5000, 3)
+
+
 def test_nifti_transposed_to_zyx_with_header_spacing(tmp_path: Path) -> None:
     xyz = np.arange(2 * 3 * 4, dtype=np.int16).reshape(2, 3, 4)  # (x, y, z)
     affine = np.diag([0.1, 0.2, 0.3, 1.0])
