@@ -35,7 +35,16 @@ Where it runs
     :class:`IndexFiles`, a directory of ``.npy`` files the workers memory-map (each worker
     opens it once), so a 30 M point cloud is not pickled per chunk; the workers must see that
     directory (a shared file system for a cluster). Each candidate's numbers depend only on
-    the candidate, so every executor and chunk size gives identical results.
+    the candidate, so every executor, chunk size and order gives identical results.
+
+Order and chunks
+    The candidates are evaluated in a locality order (:func:`locality_order`, a Z-order of
+    where each line crosses the plan's surface plane and its target plane), cut into
+    contiguous chunks: neighbouring candidates, whose cylinders overlap, run one after
+    another in the same worker and read points that are still in its caches. The chunks
+    shrink towards the end (:func:`chunk_sizes`) so that no worker is left with a long last
+    chunk while the others idle. The result is in candidate order whatever the order of
+    evaluation.
 """
 
 from __future__ import annotations
@@ -70,7 +79,9 @@ __all__ = [
     "SweepCandidate",
     "SweepResult",
     "candidate_paths",
+    "chunk_sizes",
     "evaluate_path",
+    "locality_order",
     "load_index_files",
     "rank_candidates",
     "sweep",
@@ -376,6 +387,65 @@ def candidate_paths(
     return entries, targets, offsets, tilts
 
 
+def _morton_key(q: np.ndarray, bits: int) -> np.ndarray:
+    """Z-order key of integer coordinates ``q`` (n, d), ``bits`` bits each (d * bits <= 64)."""
+    key = np.zeros(q.shape[0], dtype=np.uint64)
+    d = q.shape[1]
+    for b in range(bits - 1, -1, -1):
+        for j in range(d):
+            key = (key << np.uint64(1)) | ((q[:, j] >> np.uint64(b)) & np.uint64(1))
+    return key
+
+
+def locality_order(
+    entries_mm: np.ndarray, targets_mm: np.ndarray, path: ScrewPath, *, surface_depth_mm: float
+) -> np.ndarray:
+    """An evaluation order of the candidates that keeps neighbours together.
+
+    Each candidate line is described by where it crosses the plane through the plan's
+    surface point ``S0`` and the plane through its target, both perpendicular to the plan's
+    axis (4 coordinates in the plan's frame ``(e1, e2)``, mm); the candidates are sorted by
+    the Z-order (Morton) key of these coordinates on a 2^16 grid over their range. Lines
+    close in this order have close cylinders, which read mostly the same points.
+
+    Returns
+    -------
+    ndarray of int, shape (n,)
+        A permutation of ``range(n)`` (ties: candidate order).
+    """
+    entries, targets = np.asarray(entries_mm, float), np.asarray(targets_mm, float)
+    e1, e2, u = orthonormal_frame(path.axis)
+    axes = targets - entries
+    s_surface = surface_depth_mm
+    s_target = path.length_mm
+    coords = []
+    for s in (s_surface, s_target):
+        along = (entries - path.entry) @ u
+        step = axes @ u
+        # the point of each line at plan depth s (the lines are within 45 deg of the axis)
+        t = (s - along) / np.where(np.abs(step) > 1e-12, step, 1.0)
+        p = entries + t[:, None] * axes - path.entry
+        coords += [p @ e1, p @ e2]
+    c = np.column_stack(coords)
+    lo, span = c.min(axis=0), np.ptp(c, axis=0)
+    q = np.floor((c - lo) / np.where(span > 0, span, 1.0) * 65535.0).astype(np.uint64)
+    return np.argsort(_morton_key(q, 16), kind="stable")
+
+
+def chunk_sizes(n: int, chunk_size: int) -> list[int]:
+    """Sizes of the chunks ``n`` candidates are cut into: ``chunk_size`` each, then smaller
+    towards the end (an eighth of what remains, at least ``chunk_size / 8``), so the last
+    tasks are short and the workers finish together."""
+    sizes: list[int] = []
+    floor = max(1, -(-chunk_size // 8))
+    left = n
+    while left > 0:
+        size = min(left, chunk_size, max(floor, -(-left // 8)))
+        sizes.append(size)
+        left -= size
+    return sizes
+
+
 # --- one candidate ------------------------------------------------------------------------
 
 
@@ -585,7 +655,7 @@ def sweep(
     executor : concurrent.futures.Executor, optional
         Where the chunks run; None: in this process.
     chunk_size : int
-        Candidates per task.
+        Most candidates per task (the last tasks are smaller: :func:`chunk_sizes`).
 
     Returns
     -------
@@ -615,12 +685,13 @@ def sweep(
         cone_deg=cone_deg,
         n_candidates=n_candidates,
     )
-    numbers = np.arange(len(entries))
-    chunks = [numbers[i : i + chunk_size] for i in range(0, len(numbers), chunk_size)]
-    candidates: list[SweepCandidate] = []
+    order = locality_order(entries, targets, path, surface_depth_mm=surface)
+    bounds = np.cumsum([0, *chunk_sizes(len(order), chunk_size)])
+    chunks = [order[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    evaluated: list[SweepCandidate] = []
     if executor is None:
         for c in chunks:
-            candidates.extend(
+            evaluated.extend(
                 _evaluate_chunk(source, c, entries[c], targets[c], offsets[c], tilts[c], options)
             )
     else:
@@ -631,7 +702,8 @@ def sweep(
             for c in chunks
         ]
         for fut in futures:
-            candidates.extend(fut.result())
+            evaluated.extend(fut.result())
+    candidates = sorted(evaluated, key=lambda c: c.number)
     ranking = rank_candidates(
         candidates, stop_at=options.stop_at, radius_mm=radius_mm, cone_deg=cone_deg
     )
