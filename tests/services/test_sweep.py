@@ -23,7 +23,10 @@ from services.sweep import (
     SimulationOptions,
     SweepCandidate,
     candidate_paths,
+    chunk_sizes,
+    evaluate_path,
     load_index_files,
+    locality_order,
     rank_candidates,
     sweep,
     write_index_files,
@@ -241,6 +244,86 @@ def test_path_missing_the_bone_warns_and_places_candidates_at_its_entry(plate_in
     assert res.surface_point_mm == pytest.approx(path.entry_mm)
     assert any("does not meet bone" in w for w in res.warnings)
     assert res.ranking == ()
+
+
+def _crossings(
+    entries: np.ndarray, targets: np.ndarray, path: ScrewPath, depths: tuple[float, ...]
+) -> np.ndarray:
+    """Where each line crosses the planes perpendicular to the plan at ``depths`` (mm)."""
+    from services.geometry import orthonormal_frame
+
+    e1, e2, u = orthonormal_frame(path.axis)
+    axes = targets - entries
+    cols = []
+    for s in depths:
+        t = (s - (entries - path.entry) @ u) / (axes @ u)
+        p = entries + t[:, None] * axes - path.entry
+        cols += [p @ e1, p @ e2]
+    return np.column_stack(cols)
+
+
+def test_locality_order_puts_neighbouring_lines_one_after_another():
+    path = ScrewPath((1.0, 2.0, 3.0), (4.0, 6.0, 15.0))
+    entries, targets, _, _ = candidate_paths(
+        path, surface_depth_mm=1.5, radius_mm=2.0, cone_deg=10.0, n_candidates=1000
+    )
+    order = locality_order(entries, targets, path, surface_depth_mm=1.5)
+    assert sorted(order.tolist()) == list(range(1000))
+    c = _crossings(entries, targets, path, (1.5, path.length_mm))
+    step_halton = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    step_ordered = np.linalg.norm(np.diff(c[order], axis=0), axis=1)
+    # the Halton sequence jumps across the disk and the cone (3.4 mm between consecutive
+    # lines on average); the Z-order walks through neighbours (1.0 mm)
+    assert step_ordered.mean() < 0.35 * step_halton.mean()
+    # a chunk of 50 consecutive lines stays within part of the search space (3.5 of 7.5 mm)
+    spread = [np.ptp(c[order[i : i + 50]], axis=0).max() for i in range(0, 1000, 50)]
+    assert np.median(spread) < 0.6 * np.ptp(c, axis=0).max()
+
+
+@pytest.mark.parametrize(("n", "size"), [(1000, 50), (12, 2), (7, 50), (1, 1), (200, 1)])
+def test_chunk_sizes_cover_every_candidate_and_shrink_towards_the_end(n, size):
+    sizes = chunk_sizes(n, size)
+    assert sum(sizes) == n
+    assert max(sizes) <= size
+    assert min(sizes) >= 1
+    assert sizes == sorted(sizes, reverse=True)
+    if n >= 16 * size:  # a long sweep ends with chunks of an eighth of the full size
+        assert sizes[0] == size
+        assert sizes[-2] == -(-size // 8)
+
+
+def test_every_chunking_gives_the_same_sweep_and_each_candidate_equals_its_own_plan(
+    plate, plate_index, plate_sweep
+):
+    """The sweep's best is offered as a new plan: the figures of a candidate evaluated in a
+    chunk with its neighbours must be exactly those of its path simulated alone."""
+    for chunk in (1, 5, 24):
+        again = sweep(
+            plate_index,
+            _vertical_plan(plate),
+            options=OPTIONS,
+            radius_mm=1.5,
+            cone_deg=20.0,
+            n_candidates=24,
+            chunk_size=chunk,
+        )
+        assert again == plate_sweep
+    res = plate_sweep
+    picks = {res.ranking[0], res.ranking[-1], 0, 23}
+    for k in sorted(picks):
+        c = res.candidates[k]
+        path = ScrewPath(c.entry_mm, c.target_mm)
+        alone = sweep(
+            plate_index, path, options=OPTIONS, radius_mm=0.0, cone_deg=0.0, n_candidates=1
+        ).candidates[0]
+        mine = dataclasses.asdict(c) | {"number": 0, "offset_mm": (0.0, 0.0)}
+        mine |= {"tilt_deg": 0.0, "tilt_azimuth_deg": 0.0}
+        assert dataclasses.asdict(alone) == mine
+        # and the plan's own simulation, array for array
+        result, predicted = evaluate_path(plate_index, path, OPTIONS)
+        assert predicted == c.predicted_switch_mm
+        assert result.key.h_p1 == c.h_p1_mm
+        assert result.key.h_p2 == c.h_p2_mm
 
 
 def _backed_by_file(a: object) -> bool:
