@@ -223,26 +223,12 @@ def main() -> None:
         pool = stack.enter_context(start_pool(args.workers, nice=args.nice))
         _warm_pool(pool, files.directory, args.workers)
         print(f"process pool cold start ({args.workers} workers): {time.perf_counter() - t:.2f} s")
-        client = None
         if not args.no_dask:
-            import dask
+            import dask  # the optional extra "cluster"
             import distributed
 
             if not args.dask_default_malloc:
                 stack.enter_context(dask.config.set(DASK_WORKER_ENV))
-            print(f"Dask workers' environment: {dask.config.get(_ENV_KEY)}")
-            t = time.perf_counter()
-            cluster = stack.enter_context(
-                distributed.LocalCluster(
-                    n_workers=args.workers,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=None,
-                )
-            )
-            client = stack.enter_context(distributed.Client(cluster))
-            client.run(_warm, files.directory)
-            print(f"Dask LocalCluster cold start: {time.perf_counter() - t:.2f} s")
         ref: SweepResult | None = None
         for round_ in range(args.repeat):
             print(f"-- round {round_ + 1}/{args.repeat}")
@@ -261,14 +247,29 @@ def main() -> None:
             if ref is not None:
                 print(f"  identical to the first run: {pooled == ref}")
             ref = ref or pooled
-            if client is not None:
-                traced = _Traced(client.get_executor())
-                on_dask = _timed(
-                    f"Dask LocalCluster, {args.workers} workers",
-                    lambda: sweep(files, path, executor=traced, **kw),  # noqa: B023
-                    args.n,
-                )
-                traced.report(time.perf_counter())
+            if not args.no_dask:
+                # started for this run only: an idle cluster's scheduler (in this process)
+                # and workers would take CPU from the runs before it
+                print(f"Dask workers' environment: {dask.config.get(_ENV_KEY)}")
+                t = time.perf_counter()
+                with (
+                    distributed.LocalCluster(
+                        n_workers=args.workers,
+                        threads_per_worker=1,
+                        processes=True,
+                        dashboard_address=None,
+                    ) as cluster,
+                    distributed.Client(cluster) as client,
+                ):
+                    client.run(_warm, files.directory)
+                    print(f"Dask LocalCluster cold start: {time.perf_counter() - t:.2f} s")
+                    traced = _Traced(client.get_executor())
+                    on_dask = _timed(
+                        f"Dask LocalCluster, {args.workers} workers",
+                        lambda: sweep(files, path, executor=traced, **kw),  # noqa: B023
+                        args.n,
+                    )
+                    traced.report(time.perf_counter())
                 print(f"  identical to the first run: {on_dask == ref}")
         assert ref is not None
         best = ref.best
