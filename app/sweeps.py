@@ -7,6 +7,13 @@ niced, one BLAS thread each), the same processes that run simulations. Either wa
 server's event loop and the live path's threads only wait: the simulations run in other
 processes, the GIL stays free.
 
+A Dask cluster's workers should not keep Dask's own ``MALLOC_TRIM_THRESHOLD_=65536`` (the
+nanny's ``distributed.nanny.pre-spawn-environ``): it also fixes glibc's mmap threshold at
+128 kB, so each candidate's per-point buffers are mapped afresh and fault in again (~1,100
+faults a candidate), which costs ~30 % more CPU than the local pool. On connecting, the
+runner logs a warning naming the workers that do; bench/README.md ("Trajectory sweep") gives
+the workers' configuration (:data:`DASK_WORKER_ENVIRON`).
+
 The scan's index goes to the workers as ``services.sweep.IndexFiles`` under the data
 directory (``scans/<id>/sweep-index/``, written from the scan's ``index.npz`` by a worker the
 first time one needs it), memory-mapped by each worker once. The sweep's own thread only
@@ -19,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -39,6 +47,33 @@ from services.geometry import ScrewPath
 
 log = logging.getLogger("bonedrill")
 T = TypeVar("T")
+
+
+DASK_WORKER_ENVIRON = {"MALLOC_TRIM_THRESHOLD_": 1 << 27, "MALLOC_MMAP_THRESHOLD_": 1 << 25}
+"""What a Dask worker's nanny should set (``distributed.nanny.pre-spawn-environ``): trim the
+heap only above 128 MB, map only above 32 MB (glibc's largest threshold)."""
+
+_DASK_DEFAULT_TRIM = "65536"
+
+
+def _check_dask_workers(client: Any) -> None:
+    """Log a warning for workers started with Dask's 64 kB trim threshold (see above)."""
+    try:
+        # os.getenv: a function every worker has (they need not have the app installed)
+        trims = client.run(os.getenv, "MALLOC_TRIM_THRESHOLD_")
+    except Exception as exc:  # noqa: BLE001 - a check only: the sweep itself says what fails
+        log.info("could not read the Dask workers' malloc settings: %s", exc)
+        return
+    slow = sorted(w for w, trim in trims.items() if trim == _DASK_DEFAULT_TRIM)
+    if slow:
+        log.warning(
+            "%d Dask worker(s) run with MALLOC_TRIM_THRESHOLD_=65536 (Dask's default): sweeps "
+            "there cost ~30 %% more CPU; set distributed.nanny.pre-spawn-environ to %s on the "
+            "workers (%s)",
+            len(slow),
+            DASK_WORKER_ENVIRON,
+            ", ".join(slow),
+        )
 
 
 class SweepBusy(Exception):
@@ -113,6 +148,7 @@ class SweepRunner:
         with self._lock:
             if self._executor is None:
                 self._client = _dask_client(self.dask_scheduler)
+                _check_dask_workers(self._client)
                 self._executor = self._client.get_executor()
                 log.info("sweeps run on the Dask scheduler at %s", self.dask_scheduler)
             return self._executor

@@ -32,7 +32,7 @@ from concurrent.futures import Executor, Future
 from pathlib import Path
 from typing import Any
 
-from app.sweeps import start_pool
+from app.sweeps import DASK_WORKER_ENVIRON, start_pool
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 from services.phantom import PhantomSpec, make_phantom
@@ -40,15 +40,12 @@ from services.scan import volume_to_cloud
 from services.sweep import SweepResult, evaluate_path, load_index_files, sweep, write_index_files
 
 _ENV_KEY = "distributed.nanny.pre-spawn-environ"
-DASK_WORKER_ENV = {
-    f"{_ENV_KEY}.MALLOC_TRIM_THRESHOLD_": 1 << 27,
-    f"{_ENV_KEY}.MALLOC_MMAP_THRESHOLD_": 1 << 25,
-}
+DASK_WORKER_ENV = {f"{_ENV_KEY}.{k}": v for k, v in DASK_WORKER_ENVIRON.items()}
 """Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536``; setting it also
 fixes glibc's mmap threshold at 128 kB, so every array above that (a candidate's per-point
 buffers, ~2 MB each) is a fresh ``mmap`` whose pages fault in again and a ``munmap`` on
-free: ~1,100 page faults and ~2 ms of CPU per candidate. Trimming only above 128 MB and
-mapping only above 32 MB (glibc's largest threshold) keeps the heap's pages."""
+free: ~1,100 page faults and ~2 ms of CPU per candidate. ``app.sweeps.DASK_WORKER_ENVIRON``
+trims only above 128 MB and maps only above 32 MB (glibc's largest threshold)."""
 
 
 def _warm(directory: str) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 import threading
 from collections.abc import Iterator
@@ -140,17 +141,24 @@ def test_the_server_answers_while_a_sweep_runs(client, plan):
 
 @pytest.mark.slow
 def test_dask_scheduler_setting_runs_the_same_sweep_on_a_cluster(
-    swept, plan, data_dir, monkeypatch
+    swept, plan, data_dir, monkeypatch, caplog
 ):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
         monkeypatch.setenv("BONEDRILL_DASK_SCHEDULER", cluster.scheduler_address)
-        with TestClient(create_app(make_settings(data_dir))) as c:
+        with (
+            caplog.at_level(logging.WARNING, logger="bonedrill"),
+            TestClient(create_app(make_settings(data_dir))) as c,
+        ):
             c.headers.update(AUTH)
             r = c.post(f"/api/plans/{plan['id']}/sweep", json=SWEEP)
     assert r.status_code == 200, r.text
+    # a LocalCluster keeps Dask's MALLOC_TRIM_THRESHOLD_=65536: the operator is told, per worker
+    slow = [m for m in caplog.messages if "MALLOC_TRIM_THRESHOLD_=65536" in m]
+    assert len(slow) == 1
+    assert slow[0].startswith("2 Dask worker(s)")
     on_dask = r.json()
     assert on_dask["executor"] == "dask"
     assert on_dask["candidates"] == swept["candidates"]
@@ -166,3 +174,29 @@ def test_a_dask_scheduler_without_dask_installed_is_a_503_saying_so(plan, data_d
         r = c.post(f"/api/plans/{plan['id']}/sweep", json=SWEEP)
     assert r.status_code == 503
     assert "dask[distributed] is not installed" in r.json()["detail"]
+
+
+class _FakeClient:
+    """``Client.run(os.getenv, name)`` over workers with the given environments."""
+
+    def __init__(self, environ: dict[str, dict[str, str]]) -> None:
+        self.environ = environ
+
+    def run(self, fn: Any, *args: Any) -> dict[str, str | None]:
+        return {w: env.get(*args) for w, env in self.environ.items()}
+
+
+def test_dask_workers_with_a_large_trim_threshold_raise_no_warning(caplog):
+    from app.sweeps import DASK_WORKER_ENVIRON, _check_dask_workers
+
+    tuned = {k: str(v) for k, v in DASK_WORKER_ENVIRON.items()}
+    with caplog.at_level(logging.WARNING, logger="bonedrill"):
+        _check_dask_workers(_FakeClient({"tcp://a:1": tuned, "tcp://b:1": tuned}))
+        assert caplog.messages == []
+        _check_dask_workers(
+            _FakeClient({"tcp://a:1": tuned, "tcp://b:1": {"MALLOC_TRIM_THRESHOLD_": "65536"}})
+        )
+    assert len(caplog.messages) == 1
+    assert "1 Dask worker(s)" in caplog.messages[0]
+    assert "tcp://b:1" in caplog.messages[0]
+    assert "tcp://a:1" not in caplog.messages[0]
