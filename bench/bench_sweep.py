@@ -48,15 +48,20 @@ free: ~1,100 page faults and ~2 ms of CPU per candidate. ``app.sweeps.DASK_WORKE
 trims only above 128 MB and maps only above 32 MB (glibc's largest threshold)."""
 
 
-def _warm(directory: str) -> int:
-    """Open the index in a worker (what the first chunk would do), load the compiled kernels
-    (what a server's pool initializer does) and return the pid."""
+def _warm(directory: str, entry: tuple[float, ...], target: tuple[float, ...]) -> int:
+    """Load the compiled kernels (what a server's pool initializer does), open the index
+    (what the first chunk would do) and simulate the plan on it a few times (what the
+    server's first sweep or simulation does: the kernels' variants for the memory-mapped
+    arrays, the worker's malloc settling on its buffers' sizes); return the pid."""
     from services import force
-    from services.sweep import IndexFiles
+    from services.sweep import IndexFiles, SimulationOptions
 
     if hasattr(force, "warm_up"):  # absent before issue 18's numba round
         force.warm_up()
-    load_index_files(IndexFiles(directory))
+    index = load_index_files(IndexFiles(directory))
+    path = ScrewPath((entry[0], entry[1], entry[2]), (target[0], target[1], target[2]))
+    for _ in range(3):
+        evaluate_path(index, path, SimulationOptions())
     return os.getpid()
 
 
@@ -158,10 +163,10 @@ def _timed(label: str, run, n: int) -> SweepResult:  # type: ignore[no-untyped-d
     return res
 
 
-def _warm_pool(pool: Executor, directory: str, workers: int) -> None:
+def _warm_pool(pool: Executor, workers: int, *args: Any) -> None:
     pids: set[int] = set()
     while len(pids) < workers:
-        pids |= {f.result() for f in [pool.submit(_warm, directory) for _ in range(4 * workers)]}
+        pids |= {f.result() for f in [pool.submit(_warm, *args) for _ in range(4 * workers)]}
 
 
 def main() -> None:
@@ -218,7 +223,7 @@ def main() -> None:
         t = time.perf_counter()
         # the server's pool: forkserver, one BLAS thread, the server's niceness with --nice 10
         pool = stack.enter_context(start_pool(args.workers, nice=args.nice))
-        _warm_pool(pool, files.directory, args.workers)
+        _warm_pool(pool, args.workers, files.directory, path.entry_mm, path.target_mm)
         print(f"process pool cold start ({args.workers} workers): {time.perf_counter() - t:.2f} s")
         if not args.no_dask:
             import dask  # the optional extra "cluster"
@@ -258,7 +263,7 @@ def main() -> None:
                     ) as cluster,
                     distributed.Client(cluster) as client,
                 ):
-                    client.run(_warm, files.directory)
+                    client.run(_warm, files.directory, path.entry_mm, path.target_mm)
                     print(f"Dask LocalCluster cold start: {time.perf_counter() - t:.2f} s")
                     traced = _Traced(client.get_executor())
                     on_dask = _timed(
