@@ -60,6 +60,11 @@ ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 """BLAS/OpenMP thread counts pinned to 1 in the workers (as Dask's nanny does): the work is
 parallel across processes, and each worker's BLAS threads would only oversubscribe the cores."""
 
+WORKER_MALLOC = {"MALLOC_TRIM_THRESHOLD_": str(1 << 27), "MALLOC_MMAP_THRESHOLD_": str(1 << 25)}
+"""glibc malloc settings of the workers (read when the forkserver starts): a simulation's
+per-point buffers (MBs, freed after each job) stay in the heap instead of being mapped and
+faulted in again per job (400 k page faults in a 1,000-candidate sweep otherwise)."""
+
 _PRELOAD = ["app.plans", "app.plots"]
 """Imported once by the forkserver, so every worker (and a replacement after a crash) starts
 with the core loaded instead of importing it per process."""
@@ -307,8 +312,8 @@ def new_executor(workers: int, nice: int) -> ProcessPoolExecutor:
     own environment is restored once it runs.
     """
     ctx = multiprocessing.get_context("forkserver")
-    saved = {k: os.environ.get(k) for k in ONE_THREAD}
-    os.environ.update(dict.fromkeys(ONE_THREAD, "1"))
+    saved = {k: os.environ.get(k) for k in (*ONE_THREAD, *WORKER_MALLOC)}
+    os.environ.update(dict.fromkeys(ONE_THREAD, "1") | WORKER_MALLOC)
     try:
         ctx.set_forkserver_preload(_PRELOAD)
         forkserver.ensure_running()  # now, with this environment (a no-op once it runs)

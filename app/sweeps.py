@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from app.compute import (
+    WORKER_MALLOC,
     ComputeFailed,
     ComputePool,
     ensure_index_files,
@@ -49,9 +50,10 @@ log = logging.getLogger("bonedrill")
 T = TypeVar("T")
 
 
-DASK_WORKER_ENVIRON = {"MALLOC_TRIM_THRESHOLD_": 1 << 27, "MALLOC_MMAP_THRESHOLD_": 1 << 25}
-"""What a Dask worker's nanny should set (``distributed.nanny.pre-spawn-environ``): trim the
-heap only above 128 MB, map only above 32 MB (glibc's largest threshold)."""
+DASK_WORKER_ENVIRON = dict(WORKER_MALLOC)
+"""What a Dask worker's nanny should set (``distributed.nanny.pre-spawn-environ``), as the
+compute pool's workers have it: trim the heap only above 128 MB, map only above 32 MB
+(glibc's largest threshold)."""
 
 _DASK_DEFAULT_TRIM = "65536"
 

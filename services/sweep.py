@@ -416,15 +416,12 @@ def locality_order(
     entries, targets = np.asarray(entries_mm, float), np.asarray(targets_mm, float)
     e1, e2, u = orthonormal_frame(path.axis)
     axes = targets - entries
-    s_surface = surface_depth_mm
-    s_target = path.length_mm
+    along = (entries - path.entry) @ u
+    step = axes @ u  # > 0: the lines are within 45 deg of the plan's axis
     coords = []
-    for s in (s_surface, s_target):
-        along = (entries - path.entry) @ u
-        step = axes @ u
-        # the point of each line at plan depth s (the lines are within 45 deg of the axis)
+    for s in (surface_depth_mm, path.length_mm):
         t = (s - along) / np.where(np.abs(step) > 1e-12, step, 1.0)
-        p = entries + t[:, None] * axes - path.entry
+        p = entries + t[:, None] * axes - path.entry  # each line's point at plan depth s
         coords += [p @ e1, p @ e2]
     c = np.column_stack(coords)
     lo, span = c.min(axis=0), np.ptp(c, axis=0)

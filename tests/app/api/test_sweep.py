@@ -189,7 +189,7 @@ class _FakeClient:
 def test_dask_workers_with_a_large_trim_threshold_raise_no_warning(caplog):
     from app.sweeps import DASK_WORKER_ENVIRON, _check_dask_workers
 
-    tuned = {k: str(v) for k, v in DASK_WORKER_ENVIRON.items()}
+    tuned = dict(DASK_WORKER_ENVIRON)
     with caplog.at_level(logging.WARNING, logger="bonedrill"):
         _check_dask_workers(_FakeClient({"tcp://a:1": tuned, "tcp://b:1": tuned}))
         assert caplog.messages == []
@@ -200,3 +200,15 @@ def test_dask_workers_with_a_large_trim_threshold_raise_no_warning(caplog):
     assert "1 Dask worker(s)" in caplog.messages[0]
     assert "tcp://b:1" in caplog.messages[0]
     assert "tcp://a:1" not in caplog.messages[0]
+
+
+def test_pool_workers_keep_freed_buffers_in_their_heap():
+    """The compute pool's workers start with WORKER_MALLOC (not glibc's adaptive default)."""
+    import os
+
+    from app.compute import WORKER_MALLOC, new_executor
+
+    with new_executor(1, 0) as ex:
+        seen = {k: ex.submit(os.getenv, k).result() for k in WORKER_MALLOC}
+    assert seen == WORKER_MALLOC
+    assert int(seen["MALLOC_TRIM_THRESHOLD_"]) >= 1 << 27
