@@ -292,13 +292,19 @@ def load_index_files(files: IndexFiles) -> CloudIndex:
     return _load_index(str(Path(files.directory).resolve()), points.stat().st_mtime_ns)
 
 
+_MAPPED_BYTES = 4096
+"""Arrays of at least a page are memory-mapped; smaller ones (the grid's origin and shape,
+the scalars) are read into memory: a read-only memory-mapped ``lo_mm`` made numba
+compile another variant of the row kernel in each new worker (1.6-1.9 s once per machine)."""
+
+
 @lru_cache(maxsize=4)
 def _load_index(directory: str, mtime_ns: int) -> CloudIndex:
     del mtime_ns  # part of the cache key only: a rewritten directory is opened again
-    arrays = {
-        f.stem: np.load(f, mmap_mode="r", allow_pickle=False)
-        for f in sorted(Path(directory).glob("*.npy"))
-    }
+    arrays = {}
+    for f in sorted(Path(directory).glob("*.npy")):
+        a = np.load(f, mmap_mode="r", allow_pickle=False)
+        arrays[f.stem] = a if a.nbytes >= _MAPPED_BYTES else np.array(a)
     return CloudIndex.from_arrays(arrays)
 
 

@@ -341,6 +341,11 @@ def test_index_files_are_memory_mapped_and_simulate_the_same(tmp_path, plate, pl
     loaded = load_index_files(files)
     assert _backed_by_file(loaded.points_mm)
     assert _backed_by_file(loaded.weights)
+    # the grid's origin is a small array in memory (writable, as in a built index): numba's
+    # kernels need no variant of their own for a mapped index's ``lo_mm``
+    assert not _backed_by_file(loaded.lo_mm)
+    assert loaded.lo_mm.flags.writeable
+    np.testing.assert_array_equal(loaded.lo_mm, plate_index.lo_mm)
     assert load_index_files(IndexFiles(str(tmp_path / "idx"))) is loaded  # opened once
     path = _vertical_plan(plate)
     a, b = simulate(plate_index, path), simulate(loaded, path)
