@@ -294,8 +294,9 @@ def load_index_files(files: IndexFiles) -> CloudIndex:
 
 _MAPPED_BYTES = 4096
 """Arrays of at least a page are memory-mapped; smaller ones (the grid's origin and shape,
-the scalars) are read into memory: a read-only memory-mapped ``lo_mm`` made numba
-compile another variant of the row kernel in each new worker (1.6-1.9 s once per machine)."""
+the scalars) are read into memory: mapped, these read-only arrays made numba compile
+another kernel variant in the first simulation on a mapped index (1.6-1.9 s, once per
+machine while numba's on-disk cache keeps it)."""
 
 
 @lru_cache(maxsize=4)
