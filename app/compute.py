@@ -40,7 +40,7 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from multiprocessing import forkserver
 from multiprocessing.connection import Connection, wait
@@ -582,26 +582,3 @@ def _context() -> Any:
             else:
                 os.environ[k] = v
     return ctx
-
-
-def warm_up(executor: ProcessPoolExecutor, workers: int) -> set[int]:
-    """Have every worker of ``executor`` started (their pids)."""
-    pids: set[int] = set()
-    for _ in range(20):
-        pids |= {
-            f.result()["pid"] for f in [executor.submit(worker_info) for _ in range(2 * workers)]
-        }
-        if len(pids) >= workers:
-            break
-    return pids
-
-
-def new_executor(workers: int, nice: int) -> ProcessPoolExecutor:
-    """A forkserver ``ProcessPoolExecutor`` whose workers run ``_init_worker(nice, <this
-    process>)`` (a sweep bench's pool of its own, :func:`app.sweeps.start_pool`)."""
-    return ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=_context(),
-        initializer=_init_worker,
-        initargs=(nice, os.getpid()),
-    )

@@ -29,19 +29,15 @@ import logging
 import os
 import threading
 from collections.abc import Callable
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Executor, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
 from app.compute import (
     WORKER_MALLOC,
-    ComputeFailed,
     ComputePool,
     ensure_index_files,
     index_files_of,
-    new_executor,
-    warm_up,
 )
 from services import sweep as sweep_core
 from services.geometry import ScrewPath
@@ -189,11 +185,6 @@ class SweepRunner:
                 executor=executor,
                 chunk_size=max(1, min(50, -(-n_candidates // (4 * self.workers)))),
             )
-        except BrokenProcessPool as exc:
-            raise ComputeFailed(
-                "a computation worker stopped unexpectedly (killed or out of memory) during "
-                "the sweep; the workers are restarted: try again"
-            ) from exc
         finally:
             self._slots.release()
 
@@ -217,10 +208,3 @@ class SweepRunner:
             self._executor, self._client = None, None
         if self._owns_pool:
             self.pool.close()
-
-
-def start_pool(workers: int, *, nice: int = 0) -> ProcessPoolExecutor:
-    """A forkserver pool as the server's (one BLAS thread each) with every worker started."""
-    pool = new_executor(workers, nice)
-    warm_up(pool, workers)
-    return pool

@@ -32,7 +32,8 @@ from concurrent.futures import Executor, Future
 from pathlib import Path
 from typing import Any
 
-from app.sweeps import DASK_WORKER_ENVIRON, start_pool
+from app.compute import ComputePool
+from app.sweeps import DASK_WORKER_ENVIRON
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 from services.phantom import PhantomSpec, make_phantom
@@ -221,8 +222,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         files = write_index_files(index, Path(tmp) / "index")
         t = time.perf_counter()
-        # the server's pool: forkserver, one BLAS thread, the server's niceness with --nice 10
-        pool = stack.enter_context(start_pool(args.workers, nice=args.nice))
+        # the server's pool (app.compute.ComputePool): forkserver workers on pipes of their own,
+        # one BLAS thread, the server's niceness with --nice 10
+        compute = ComputePool(workers=args.workers, nice=args.nice)
+        compute.start()
+        stack.callback(compute.close)
+        pool = compute.executor()
         _warm_pool(pool, args.workers, files.directory, path.entry_mm, path.target_mm)
         print(f"process pool cold start ({args.workers} workers): {time.perf_counter() - t:.2f} s")
         if not args.no_dask:

@@ -206,9 +206,13 @@ def test_pool_workers_keep_freed_buffers_in_their_heap():
     """The compute pool's workers start with WORKER_MALLOC (not glibc's adaptive default)."""
     import os
 
-    from app.compute import WORKER_MALLOC, new_executor
+    from app.compute import WORKER_MALLOC, ComputePool
 
-    with new_executor(1, 0) as ex:
-        seen = {k: ex.submit(os.getenv, k).result() for k in WORKER_MALLOC}
+    pool = ComputePool(workers=1, nice=0)
+    pool.start()
+    try:
+        seen = {k: pool.run(os.getenv, k) for k in WORKER_MALLOC}
+    finally:
+        pool.close()
     assert seen == WORKER_MALLOC
     assert int(seen["MALLOC_TRIM_THRESHOLD_"]) >= 1 << 27
