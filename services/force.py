@@ -441,29 +441,35 @@ def _removed_kernel(
     b3: np.float32,
     flat: np.ndarray,
 ) -> None:  # pragma: no cover - compiled (numba)
-    """``flat[3 (k + 1) + layer] += weight`` per point, k its step (float32 arithmetic)."""
+    """``flat[3 (k + 1) + layer] += weight`` per point, k its step (float32 arithmetic), the
+    sums in point order.
+
+    Block by block: the slots of a block first, in a loop without branches (SIMD), then the
+    sums (a plain scatter: the slots of neighbouring points differ, r differs, so keeping
+    the last slot in a register, as the profile does, mispredicts more than it saves)."""
     weighted = weights.size > 0
     top = np.float32(m)
-    for i in range(s.size):
-        x = r[i] * cot_half
-        x = x + s[i]
-        x = x - x_start
-        x = x * inv_step
-        x = x - np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
-        x = np.ceil(x)
-        if x < np.float32(-1.0):
-            x = np.float32(-1.0)
-        elif x > top:
-            x = top
-        layer = first_layer
-        if first_layer == 0:
-            layer += (s[i] >= b2) + (s[i] >= b3)
-        # a plain scatter: the slots of neighbouring points differ (r differs), so keeping
-        # the last slot in a register (as the profile does) mispredicts more than it saves
-        flat[3 * (int(x) + 1) + layer] += weights[i] if weighted else 1.0
+    slot = np.empty(min(s.size, _BLOCK), dtype=np.int32)
+    for lo in range(0, s.size, _BLOCK):
+        hi = min(lo + _BLOCK, s.size)
+        for i in range(lo, hi):
+            x = r[i] * cot_half
+            x = x + s[i]
+            x = x - x_start
+            x = x * inv_step
+            x = x - np.float32(1e-4)  # in steps: a point on a step boundary is in that step
+            x = np.ceil(x)
+            x = max(x, np.float32(-1.0))
+            x = min(x, top)
+            layer = first_layer
+            if first_layer == 0:
+                layer += np.int32(s[i] >= b2) + np.int32(s[i] >= b3)
+            slot[i - lo] = 3 * (np.int32(x) + 1) + layer
+        for i in range(lo, hi):
+            flat[slot[i - lo]] += np.float64(weights[i]) if weighted else 1.0
 
 
-_NO_WEIGHTS64 = np.zeros(0, dtype=np.float64)
+_BLOCK = 2048  # points per block of slots (8 kB of them: in the L1 cache)
 
 
 def _removed_per_step(
@@ -490,7 +496,9 @@ def _removed_per_step(
         first = 0
         b2 = inf if boundaries.B2 is None else np.float32(boundaries.B2)
         b3 = inf if boundaries.B3 is None else np.float32(boundaries.B3)
-    w = _NO_WEIGHTS64 if near.weights is None else np.asarray(near.weights, dtype=np.float64)
+    w = _NO_WEIGHTS32 if near.weights is None else np.asarray(near.weights)
+    if w.dtype != np.float32 and w.dtype != np.float64:
+        w = w.astype(np.float64)
     _removed_kernel(
         np.ascontiguousarray(near.s_mm, dtype=np.float32),
         np.ascontiguousarray(near.r_mm, dtype=np.float32),
@@ -505,6 +513,9 @@ def _removed_per_step(
         flat,
     )
     return flat[3 : 3 * (m + 1)].reshape(m, 3)
+
+
+_NO_WEIGHTS32 = np.zeros(0, dtype=np.float32)
 
 
 def simulate(

@@ -225,9 +225,8 @@ class CloudIndex:
         profile (what :func:`density_profile` gives for them) when ``depth_mm`` and
         ``step_mm`` are given (else None).
 
-        The weights of the returned points are float64 (float32 in
-        :meth:`points_in_cylinder`'s answer, the index's own type, when no profile is asked
-        for); ``None`` when every point weighs 1.
+        The weights of the returned points are float32 (the index's own type), ``None``
+        when every point weighs 1.
         """
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
@@ -246,10 +245,9 @@ class CloudIndex:
         begin, end = self._row_slices(e, u, s0, s1, radius_mm)
         n_read = int((end - begin).sum()) if begin.size else 0
         weights = self.weights
-        w_type = np.float64 if m else np.float32
         out_s = np.empty(n_read, dtype=np.float32)
         out_r = np.empty(n_read, dtype=np.float32)
-        out_w = np.empty(0 if weights is None else n_read, dtype=w_type)
+        out_w = np.empty(0 if weights is None else n_read, dtype=np.float32)
         # Coordinates in the path's frame (u, e2, e1), in float32 as a BLAS sgemm of the
         # frame and the points gives them (fused multiply-adds, same bits).
         frame64 = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
