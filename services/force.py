@@ -463,7 +463,7 @@ def _removed_kernel(
             x = min(x, top)
             layer = first_layer
             if first_layer == 0:
-                layer += np.int32(s[i] >= b2) + np.int32(s[i] >= b3)
+                layer += int(s[i] >= b2) + int(s[i] >= b3)
             slot[i - lo] = 3 * (np.int32(x) + 1) + layer
         for i in range(lo, hi):
             flat[slot[i - lo]] += np.float64(weights[i]) if weighted else 1.0
