@@ -440,9 +440,10 @@ def _removed_kernel(
     b2: np.float32,
     b3: np.float32,
     flat: np.ndarray,
+    squared: bool,
 ) -> None:  # pragma: no cover - compiled (numba)
     """``flat[3 (k + 1) + layer] += weight`` per point, k its step (float32 arithmetic), the
-    sums in point order.
+    sums in point order. ``squared``: ``r`` holds ``r^2`` (its root is taken here, SIMD).
 
     Block by block: the slots of a block first, in a loop without branches (SIMD), then the
     sums (a plain scatter: the slots of neighbouring points differ, r differs, so keeping
@@ -453,7 +454,8 @@ def _removed_kernel(
     for lo in range(0, s.size, _BLOCK):
         hi = min(lo + _BLOCK, s.size)
         for i in range(lo, hi):
-            x = r[i] * cot_half
+            x = np.sqrt(r[i]) if squared else r[i]
+            x = x * cot_half
             x = x + s[i]
             x = x - x_start
             x = x * inv_step
@@ -488,6 +490,32 @@ def _removed_per_step(
     first step and slot m + 1 those after the last; both are dropped. The step arithmetic
     is float32, one compiled pass over the points (``_removed_kernel``).
     """
+    return _removed_counts(
+        near.s_mm,
+        near.r_mm,
+        near.weights,
+        boundaries,
+        squared=False,
+        x_start_mm=x_start_mm,
+        step_mm=step_mm,
+        m=m,
+        half_angle_rad=half_angle_rad,
+    )
+
+
+def _removed_counts(
+    s_mm: np.ndarray,
+    r_mm: np.ndarray,
+    weights: np.ndarray | None,
+    boundaries: Boundaries,
+    *,
+    squared: bool,
+    x_start_mm: float,
+    step_mm: float,
+    m: int,
+    half_angle_rad: float,
+) -> np.ndarray:
+    """:func:`_removed_per_step` of points given by ``s``, ``r`` (``r^2`` if ``squared``)."""
     flat = np.zeros(3 * (m + 2), dtype=np.float64)
     inf = np.float32(np.inf)
     if boundaries.B1 is None:  # no cortex: every removed point is cancellous bone (or marrow)
@@ -496,12 +524,12 @@ def _removed_per_step(
         first = 0
         b2 = inf if boundaries.B2 is None else np.float32(boundaries.B2)
         b3 = inf if boundaries.B3 is None else np.float32(boundaries.B3)
-    w = _NO_WEIGHTS32 if near.weights is None else np.asarray(near.weights)
+    w = _NO_WEIGHTS32 if weights is None else np.asarray(weights)
     if w.dtype != np.float32 and w.dtype != np.float64:
         w = w.astype(np.float64)
     _removed_kernel(
-        np.ascontiguousarray(near.s_mm, dtype=np.float32),
-        np.ascontiguousarray(near.r_mm, dtype=np.float32),
+        np.ascontiguousarray(s_mm, dtype=np.float32),
+        np.ascontiguousarray(r_mm, dtype=np.float32),
         w,
         np.float32(1.0 / math.tan(half_angle_rad)),
         np.float32(x_start_mm),
@@ -511,6 +539,7 @@ def _removed_per_step(
         b2,
         b3,
         flat,
+        squared,
     )
     return flat[3 : 3 * (m + 1)].reshape(m, 3)
 
@@ -612,13 +641,14 @@ def simulate(
     half = drill.half_angle_rad
     h = drill.tip_height_mm
     # one pass over the points read: the points inside and their density profile
-    near, rho = index.cylinder_profile(
+    kept = index.cylinder_pass(
         path,
         radius_mm=radius,
         s_range_mm=(x_start_mm - h - step_mm, float(depth[-1])),
         depth_mm=depth,
         step_mm=step_mm,
     )
+    rho = kept.density
     assert rho is not None
     pv = point_volume_mm3 if point_volume_mm3 is not None else index.cloud.point_volume_mm3
     pv_estimated = pv is None
@@ -630,8 +660,16 @@ def simulate(
     layers = layers_along(depth, smooth, boundaries, w_seg_mm=w_seg_mm)
     tip_layer = _tip_layers(depth, boundaries, layers)
 
-    n_removed = _removed_per_step(
-        near, boundaries, x_start_mm=x_start_mm, step_mm=step_mm, m=m, half_angle_rad=half
+    n_removed = _removed_counts(
+        kept.s_mm,
+        kept.r2_mm2,
+        kept.weights,
+        boundaries,
+        squared=True,
+        x_start_mm=x_start_mm,
+        step_mm=step_mm,
+        m=m,
+        half_angle_rad=half,
     )
     area = n_removed * (pv / step_mm)
 

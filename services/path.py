@@ -49,6 +49,7 @@ __all__ = [
     "CORTICAL_BVTV",
     "Boundaries",
     "CloudIndex",
+    "CylinderPass",
     "Layer",
     "LayerKind",
     "NearPoints",
@@ -120,6 +121,19 @@ class NearPoints:
     s_mm: np.ndarray
     r_mm: np.ndarray
     weights: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class CylinderPass:
+    """The points inside a path's cylinder as :meth:`CloudIndex.cylinder_pass` gives them:
+    ``s_mm`` and ``r2_mm2`` (the squared radial distance, float32) of shape (n,), float32
+    ``weights`` (None when every point weighs 1) and the density profile (None when not
+    asked for)."""
+
+    s_mm: np.ndarray
+    r2_mm2: np.ndarray
+    weights: np.ndarray | None
+    density: np.ndarray | None
 
 
 class CloudIndex:
@@ -228,6 +242,24 @@ class CloudIndex:
         The weights of the returned points are float32 (the index's own type), ``None``
         when every point weighs 1.
         """
+        kept = self.cylinder_pass(
+            path, radius_mm=radius_mm, s_range_mm=s_range_mm, depth_mm=depth_mm, step_mm=step_mm
+        )
+        r = kept.r2_mm2
+        np.sqrt(r, out=r)  # float32, correctly rounded: the bits of a sqrt per point
+        return NearPoints(s_mm=kept.s_mm, r_mm=r, weights=kept.weights), kept.density
+
+    def cylinder_pass(
+        self,
+        path: ScrewPath,
+        *,
+        radius_mm: float,
+        s_range_mm: tuple[float, float] | None = None,
+        depth_mm: np.ndarray | None = None,
+        step_mm: float | None = None,
+    ) -> CylinderPass:
+        """:meth:`cylinder_profile`'s one pass, the kept points' ``r^2`` not yet rooted
+        (``simulate`` takes the roots in its removal pass)."""
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
@@ -271,12 +303,15 @@ class CloudIndex:
             hist,
         )
         # views of the buffers sized for the points read (~12-16 B each, no copy)
-        near = NearPoints(
-            s_mm=out_s[:n], r_mm=out_r[:n], weights=None if weights is None else out_w[:n]
+        density = None
+        if step_mm is not None:
+            density = _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
+        return CylinderPass(
+            s_mm=out_s[:n],
+            r2_mm2=out_r[:n],
+            weights=None if weights is None else out_w[:n],
+            density=density,
         )
-        if step_mm is None:
-            return near, None
-        return near, _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
 
     def _row_slices(
         self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
@@ -512,15 +547,16 @@ def _cylinder_kernel(
     fine_lo: np.float32,
     fine_scale: np.float32,
     out_s: np.ndarray,
-    out_r: np.ndarray,
+    out_r2: np.ndarray,
     out_w: np.ndarray,
     hist: np.ndarray,
 ) -> int:  # pragma: no cover - compiled (numba); run by every query
     """One pass over the points ``points[begin[j]:end[j]]``: path-frame coordinates
-    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r``,
-    weight (into ``out_*`` from 0) and, when ``hist`` is not empty, their fine density bin
-    (``hist[k + 1] += weight``, everything outside the bins in the two end slots). Returns
-    the number of points kept."""
+    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r^2``
+    (its square root is taken later over the whole array, SIMD), weight (into ``out_*``
+    from 0) and, when ``hist`` is not empty, their fine density bin (``hist[k + 1] +=
+    weight``, everything outside the bins in the two end slots). Returns the number of
+    points kept."""
     weighted = weights.size > 0
     binned = hist.size > 0
     top = np.float32(hist.size - 2)
@@ -549,7 +585,7 @@ def _cylinder_kernel(
             if s < s0 or s > s1:
                 continue
             out_s[n] = s
-            out_r[n] = np.sqrt(r2)
+            out_r2[n] = r2
             w = row_w[t] if weighted else np.float32(1.0)
             if weighted:
                 out_w[n] = w
