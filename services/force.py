@@ -741,10 +741,13 @@ def simulate(
 
 def warm_up() -> None:
     """Compile (or load from numba's on-disk cache) every kernel a simulation runs: the
-    cylinder query's and the density profile's (:func:`services.path.warm_up`) and the
-    removal histogram's. Call once at start-up (and in each pool worker) so that no request
-    pays the compilation."""
+    cylinder query's and the density profile's (:func:`services.path.warm_up`), the
+    removal histogram's and the prediction's (:func:`services.prediction.warm_up`). Call
+    once at start-up (and in each pool worker) so that no request pays the compilation."""
+    from services.prediction import warm_up as prediction_warm_up  # it imports this module
+
     path_warm_up()
+    prediction_warm_up()
     rng = np.random.default_rng(0)
     pts = rng.uniform(0, 4, size=(500, 3)).astype(np.float32)
     for weights in (None, rng.uniform(0, 1, size=500).astype(np.float32)):

@@ -38,6 +38,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from services.errors import InvalidParameters
 from services.force import KeyParameters, SimulationResult, Thresholds
@@ -55,6 +56,7 @@ __all__ = [
     "accuracy_report",
     "predict_switch_positions",
     "switch_positions_of_curve",
+    "warm_up",
     "with_predictions",
 ]
 
@@ -169,8 +171,8 @@ class _Machine:
         rate_hz: float,
         n: int,
     ) -> None:
-        self.depth_grid = depth_grid
-        self.force_grid = force_grid
+        self.depth_grid = np.ascontiguousarray(depth_grid)  # the kernels' one array type
+        self.force_grid = np.ascontiguousarray(force_grid)
         self.th = th
         self.feed = float(feed_mm_s)
         self.rate = float(rate_hz)
@@ -232,37 +234,25 @@ class _Machine:
             total += (int(hi.sum()) << 32) + int((q - (hi << 32)).sum())
         return total * THRUST_QUANTUM_N / k
 
-    def _filtered(self, a: int, b: int, bias: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Time, depth and filtered tared thrust of samples ``a..b-1``."""
-        e = max(0, a - self.lookback)
-        t_ext, depth_ext, raw_ext = self._samples(e, b)
-        csum = np.concatenate(([0], np.cumsum(self._quantized(raw_ext))))
-        t = t_ext[a - e :]
-        cut = t - self.window_s + _TIME_EPS_S
-        idx = np.arange(a - e, b - e)
-        # The window's first sample: the first j with t_j > cut (what the recognizer pops),
-        # but no more than cap samples. Start a few samples early and step forward on that
-        # very comparison (the samples are evenly spaced, so a few steps suffice).
-        floor_lo = np.maximum(idx - self.lookback, 0)  # lookback <= cap - 1: within the slots
-        # Evenly spaced samples: the window holds about round(window * rate) of them; start
-        # there and step back, then forward, on the recognizer's comparison t_j <= cut.
-        lo = np.clip(idx - (round(self.window_s * self.rate) - 1), floor_lo, idx)
-        while True:
-            back = lo > floor_lo
-            back &= t_ext[np.maximum(lo - 1, 0)] > cut
-            if not back.any():
-                break
-            lo -= back
-        while True:
-            step = (t_ext[lo] <= cut) & (lo < idx)
-            if not step.any():
-                break
-            lo += step
-        total = csum[idx + 1] - csum[lo]
-        count = (idx - lo + 1).astype(np.float64)
-        f = total.astype(np.float64) * THRUST_QUANTUM_N / count
-        f -= bias
-        return t, depth_ext[a - e :], f
+    def _filtered(self, a: int, b: int, bias: float) -> np.ndarray:
+        """Filtered tared thrust of samples ``a..b-1`` (compiled: ``_filtered_kernel``)."""
+        ax = self.axis
+        return _filtered_kernel(
+            a,
+            b,
+            self.lookback,
+            self.rate,
+            float(self.depth_grid[0]),
+            self.feed,
+            self.depth_grid,
+            self.force_grid,
+            float(ax[0]),
+            float(ax[1]),
+            float(ax[2]),
+            self.window_s,
+            round(self.window_s * self.rate),
+            float(bias),
+        )
 
     def run(self) -> dict[str, float | None]:
         k = self._tare_end()
@@ -341,7 +331,7 @@ class _Machine:
             while j + 1 < len(todo) and todo[j + 1] - todo[j] <= _GAP_BLOCKS:
                 j += 1
             a, b = int(self.block_lo_sample[todo[i]]), int(self.block_hi_sample[todo[j]])
-            _, _, f = self._filtered(a, b, self.bias)
+            f = self._filtered(a, b, self.bias)
             for blk in range(todo[i], todo[j] + 1):
                 lo = int(self.block_lo_sample[blk]) - a
                 hi = int(self.block_hi_sample[blk]) - a
@@ -460,6 +450,84 @@ class _Machine:
         return int(rs[j]), int(i[j])
 
 
+@njit(cache=True, nogil=True, fastmath=False)
+def _interp(x: float, xp: np.ndarray, fp: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``numpy.interp(x, xp, fp)`` for a finite ``x`` and increasing ``xp``: numpy's own
+    arithmetic (``slope * (x - xp[j]) + fp[j]``, no fused multiply-add), the same bits."""
+    n = xp.size
+    if x < xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    j = np.searchsorted(xp, x, side="right") - 1  # xp[j] <= x < xp[j + 1]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + fp[j]
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _filtered_kernel(
+    a: int,
+    b: int,
+    lookback: int,
+    rate: float,
+    d0: float,
+    feed: float,
+    depth_grid: np.ndarray,
+    force_grid: np.ndarray,
+    ax: float,
+    ay: float,
+    az: float,
+    window_s: float,
+    n_window: int,
+    bias: float,
+) -> np.ndarray:  # pragma: no cover - compiled (numba)
+    """The recognizer's filtered tared thrust of samples ``a..b-1``, the very floats it
+    computes: sample i at ``t = i / rate``, depth ``d0 + feed t``, the curve interpolated
+    there, ``F . n`` as ``((f ax) ax + (f ay) ay) + (f az) az`` (a zero component skipped),
+    quantized (:func:`services.recognizer.quantize_thrust`), the window's integer sum over
+    the samples ``j`` with ``t_j > t_i - window + 1 ns`` (at most ``lookback + 1`` of them)
+    over their count, less ``bias``."""
+    e = max(0, a - lookback)
+    n_ext = b - e
+    t_ext = np.empty(n_ext)
+    csum = np.zeros(n_ext + 1, dtype=np.int64)
+    limit = _LIMIT_N
+    for i in range(n_ext):
+        t = (e + i) / rate
+        t_ext[i] = t
+        f = _interp(d0 + feed * t, depth_grid, force_grid)
+        raw = 0.0
+        first = True
+        for c in (ax, ay, az):
+            if c != 0.0:
+                term = f * c
+                term *= c
+                raw = term if first else raw + term
+                first = False
+        raw = min(max(raw, -limit), limit)
+        csum[i + 1] = csum[i] + np.int64(np.rint(raw * 1073741824.0))
+    out = np.empty(b - a)
+    for i in range(a - e, n_ext):
+        cut = t_ext[i] - window_s + _EPS_S
+        floor_lo = max(i - lookback, 0)
+        lo = min(max(i - (n_window - 1), floor_lo), i)
+        while lo > floor_lo and t_ext[lo - 1] > cut:
+            lo -= 1
+        while t_ext[lo] <= cut and lo < i:
+            lo += 1
+        total = csum[i + 1] - csum[lo]
+        f = np.float64(total) * _QUANTUM_N / np.float64(i - lo + 1)
+        out[i - (a - e)] = f - bias
+    return out
+
+
+_LIMIT_N = THRUST_LIMIT_N
+_QUANTUM_N = THRUST_QUANTUM_N
+_EPS_S = _TIME_EPS_S
+
+
 def _range_extremes(
     values: np.ndarray, lo: np.ndarray, hi: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -544,3 +612,14 @@ def accuracy_report(
         "max_abs_switch_error_mm": _max_abs([v["error_mm"] for v in switch.values()]),
         "max_abs_thickness_error_mm": _max_abs([v["error_mm"] for v in thickness.values()]),
     }
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the prediction's kernels; called by
+    :func:`services.force.warm_up`."""
+    depth = np.linspace(-1.0, 4.0, 101)
+    force = np.where((depth > 0.5) & (depth < 1.5), 8.0, 2.0) * (depth > 0)
+    force = np.where(depth > 2.5, 9.0, force) * (depth < 3.5)
+    switch_positions_of_curve(
+        depth, force, thresholds=Thresholds(1.0, 5.0, 4.0, 1.0), feed_mm_s=2.0
+    )
