@@ -1,0 +1,209 @@
+"""The compiled kernels of issue 18's fifth round against the numpy forms they replaced.
+
+Each kernel must give the very bits of the numpy code it stands for (the prediction's
+filtered thrust, ``numpy.interp``, the removal histogram from ``r^2``), on random inputs;
+the numpy forms are kept here as the oracles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services import force, prediction
+from services.force import _removed_counts, _removed_per_step
+from services.geometry import ScrewPath
+from services.path import Boundaries, CloudIndex, NearPoints
+from services.prediction import _filtered_kernel, _interp
+from services.recognizer import _TIME_EPS_S, THRUST_LIMIT_N, THRUST_QUANTUM_N
+from services.scan import PointCloud
+
+
+def _filtered_numpy(
+    a: int,
+    b: int,
+    *,
+    lookback: int,
+    rate: float,
+    depth_grid: np.ndarray,
+    force_grid: np.ndarray,
+    feed: float,
+    axis: tuple[float, float, float],
+    window_s: float,
+    bias: float,
+) -> np.ndarray:
+    """services.prediction's ``_Machine._filtered`` as it was in numpy (main b65ac53)."""
+    e = max(0, a - lookback)
+    t_ext = np.arange(e, b) / rate
+    depth_ext = depth_grid[0] + feed * t_ext
+    f_ext = np.interp(depth_ext, depth_grid, force_grid)
+    raw: np.ndarray | None = None
+    for c in axis:
+        if c != 0.0:
+            term = f_ext * c
+            term *= c
+            raw = term if raw is None else raw + term
+    if raw is None:
+        raw = np.zeros_like(f_ext)
+    q = np.rint(np.clip(raw, -THRUST_LIMIT_N, THRUST_LIMIT_N) * 1073741824.0).astype(np.int64)
+    csum = np.concatenate(([0], np.cumsum(q)))
+    t = t_ext[a - e :]
+    cut = t - window_s + _TIME_EPS_S
+    idx = np.arange(a - e, b - e)
+    floor_lo = np.maximum(idx - lookback, 0)
+    lo = np.clip(idx - (round(window_s * rate) - 1), floor_lo, idx)
+    while True:
+        back = lo > floor_lo
+        back &= t_ext[np.maximum(lo - 1, 0)] > cut
+        if not back.any():
+            break
+        lo -= back
+    while True:
+        step = (t_ext[lo] <= cut) & (lo < idx)
+        if not step.any():
+            break
+        lo += step
+    total = csum[idx + 1] - csum[lo]
+    count = (idx - lo + 1).astype(np.float64)
+    out = total.astype(np.float64) * THRUST_QUANTUM_N / count
+    out -= bias
+    return out
+
+
+def _random_curve(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    m = int(rng.integers(2, 400))
+    step = float(rng.choice([0.05, 0.1, 0.0375, 0.3]))
+    depth = float(rng.uniform(-2, 1)) + step * np.arange(m)
+    kind = rng.integers(3)
+    if kind == 0:  # layered, plateaus with exact repeats
+        force_n = np.repeat(rng.uniform(0, 12, m // 10 + 1), 10)[:m]
+    elif kind == 1:  # spiky
+        force_n = rng.gamma(1.5, 3.0, m)
+    else:  # smooth with zeros
+        force_n = np.maximum(0.0, 8 * np.sin(depth * rng.uniform(0.5, 3)))
+    return depth, force_n
+
+
+def test_the_interpolation_kernel_gives_numpy_interps_bits() -> None:
+    rng = np.random.default_rng(18)
+    for _ in range(200):
+        xp, fp = _random_curve(rng)
+        x = np.concatenate(
+            [
+                rng.uniform(xp[0] - 1, xp[-1] + 1, 300),
+                xp,  # on the grid
+                xp[:-1] + 0.5 * np.diff(xp),
+                [xp[0], xp[-1], np.nextafter(xp[-1], -np.inf), np.nextafter(xp[0], np.inf)],
+            ]
+        )
+        got = np.array([_interp(float(v), xp, fp) for v in x])
+        want = np.interp(x, xp, fp)
+        np.testing.assert_array_equal(got, want)
+        assert got.tobytes() == want.tobytes()  # the bits (signed zeros too)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_filtered_thrust_kernel_gives_the_numpy_forms_bits(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    for _ in range(40):
+        depth, force_n = _random_curve(rng)
+        rate = float(rng.choice([1000.0, 500.0, 1234.5, 250.0]))
+        feed = float(rng.choice([0.5, 0.05, 2.0, 1.3]))
+        window_s = float(rng.choice([0.0, 0.001, 0.005, 0.02, 0.0137]))
+        cap = int(rng.choice([64, 256, 4096]))
+        lookback = min(cap - 1, int(math.ceil(window_s * rate)) + 2)
+        axis_pick = rng.integers(3)
+        axis = (
+            (0.0, 0.0, 1.0)
+            if axis_pick == 0
+            else (0.0, -1.0, 0.0)
+            if axis_pick == 1
+            else tuple(float(v) for v in rng.normal(size=3) / np.linalg.norm(rng.normal(size=3)))
+        )
+        n = int((depth[-1] - depth[0]) / feed * rate)
+        if n < 2:
+            continue
+        a = int(rng.integers(0, n - 1))
+        b = int(rng.integers(a + 1, min(n, a + 3000) + 1))
+        bias = float(rng.choice([0.0, rng.normal()]))
+        want = _filtered_numpy(
+            a,
+            b,
+            lookback=lookback,
+            rate=rate,
+            depth_grid=depth,
+            force_grid=force_n,
+            feed=feed,
+            axis=axis,  # type: ignore[arg-type]
+            window_s=window_s,
+            bias=bias,
+        )
+        got = _filtered_kernel(
+            a,
+            b,
+            lookback,
+            rate,
+            float(depth[0]),
+            feed,
+            depth,
+            force_n,
+            float(axis[0]),
+            float(axis[1]),
+            float(axis[2]),
+            window_s,
+            round(window_s * rate),
+            bias,
+        )
+        assert got.tobytes() == want.tobytes()
+
+
+def test_the_removal_from_squared_radii_gives_the_rooted_ones_bits() -> None:
+    rng = np.random.default_rng(7)
+    for trial in range(30):
+        n = int(rng.integers(0, 5000))
+        s = rng.uniform(-2, 12, n).astype(np.float32)
+        r2 = rng.uniform(0, 2.25, n).astype(np.float32)
+        w = None if trial % 3 == 0 else rng.uniform(0, 1, n).astype(np.float32)
+        b = (
+            Boundaries(None, None, None, None)
+            if trial % 5 == 0
+            else Boundaries(1.0, float(rng.uniform(1, 5)), float(rng.uniform(5, 9)), 10.0)
+        )
+        kw = {"x_start_mm": -1.0, "step_mm": 0.05, "m": 261, "half_angle_rad": math.radians(59)}
+        want = _removed_per_step(NearPoints(s, np.sqrt(r2), w), b, **kw)  # type: ignore[arg-type]
+        got = _removed_counts(s, r2, w, b, squared=True, **kw)  # type: ignore[arg-type]
+        assert got.tobytes() == want.tobytes()
+
+
+def test_a_simulation_reads_the_points_once_and_matches_the_two_step_form() -> None:
+    # simulate's fused pass (cylinder_pass with r^2, roots in the removal pass) against the
+    # query's NearPoints and _removed_per_step, on a weighted random cloud
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 10, (60_000, 3)).astype(np.float32)
+    w = np.asarray(rng.uniform(0.1, 1.0, pts.shape[0]), dtype=np.float32)
+    index = CloudIndex(PointCloud(pts, weights=w, point_volume_mm3=10**3 / 60_000))
+    path = ScrewPath((5.0, 4.0, -0.5), (5.5, 5.0, 10.5))
+    result = force.simulate(index, path)
+    h = result.drill.tip_height_mm
+    near = index.points_in_cylinder(
+        path,
+        radius_mm=result.drill.radius_mm,
+        s_range_mm=(-1.0 - h - result.step_mm, float(result.depth_mm[-1])),
+    )
+    want = _removed_per_step(
+        near,
+        result.boundaries,
+        x_start_mm=-1.0,
+        step_mm=result.step_mm,
+        m=result.depth_mm.size,
+        half_angle_rad=result.drill.half_angle_rad,
+    )
+    np.testing.assert_array_equal(result.n_removed, want)
+    assert result.n_removed.sum() > 100  # the path crosses bone
+
+
+def test_warm_up_compiles_the_prediction_kernel() -> None:
+    force.warm_up()
+    assert prediction._filtered_kernel.signatures
