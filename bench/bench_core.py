@@ -14,7 +14,14 @@ memory of one request (tracemalloc). The compiled kernels are warmed first
 (``services.force.warm_up``, timed: from numba's on-disk cache, or compiled when it is
 cold). ``--alternatives`` also times scipy's cKDTree and open3d's batched fixed-radius
 search for the same points (balls along the axis).
-Run: ``python bench/bench_core.py [--quick] [--alternatives]``; print the load average beside.
+``--worker`` times what a compute worker does per simulate request: ``evaluate_path`` (the
+simulation and its prediction, the app's options) in a fresh process on the index's
+memory-mapped files (``services.sweep.load_index_files``), CPU per call (``thread_time``):
+the first call, calls one at a time (1 ms idle before each, as requests come) and calls in a
+tight loop, on the default phantom's vertical and 45 degree paths and 120 mm paths on
+``bench_simulate.py``'s clinical-density rods.
+Run: ``python bench/bench_core.py [--quick] [--alternatives] [--worker]``; print the load
+average beside.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_simulate's rods
 
 import services.force as force  # noqa: E402
 from services.force import simulate  # noqa: E402
@@ -151,14 +159,101 @@ def alternatives(cloud: PointCloud, index: CloudIndex, path: ScrewPath, n: int) 
     print(f"  open3d build {build_o3:.2f} s, fixed_radius_search p50 {pct(o3_ms, 50):.2f} ms")
 
 
+def worker_job(
+    directory: str,
+    paths: dict[str, tuple[tuple[float, ...], tuple[float, ...]]],
+    spacing_mm: tuple[float, float, float] | None,
+    n: int,
+) -> dict[str, dict[str, float]]:
+    """In a fresh worker process: CPU (ms) of evaluate_path on the memory-mapped index."""
+    from services.sweep import IndexFiles, SimulationOptions, evaluate_path, load_index_files
+
+    force.warm_up()
+    index = load_index_files(IndexFiles(directory))
+    options = SimulationOptions(spacing_mm=spacing_mm)
+    out = {}
+    for name, (entry, target) in paths.items():
+        path = ScrewPath(entry, target)  # type: ignore[arg-type]
+        c = time.thread_time()
+        evaluate_path(index, path, options)
+        first = (time.thread_time() - c) * 1e3
+        one, loop = [], []
+        for _ in range(n):
+            time.sleep(0.001)
+            c = time.thread_time()
+            evaluate_path(index, path, options)
+            one.append((time.thread_time() - c) * 1e3)
+        for _ in range(n):
+            c = time.thread_time()
+            evaluate_path(index, path, options)
+            loop.append((time.thread_time() - c) * 1e3)
+        out[name] = {
+            "first": first,
+            "one p50": pct(one, 50),
+            "one p99": pct(one, 99),
+            "loop p50": pct(loop, 50),
+        }
+    return out
+
+
+def worker_rows(n: int) -> None:
+    """evaluate_path's CPU per call in a fresh process on memory-mapped index files."""
+    import multiprocessing
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+
+    from bench_simulate import rods
+
+    from services.sweep import write_index_files
+
+    ph = make_phantom(PhantomSpec())
+    cloud = volume_to_cloud(ph.volume)
+    p0 = ph.default_path()
+    mid = 0.5 * (p0.entry + p0.target)
+    d = np.array([math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)])
+    half = 0.5 * p0.length_mm / d[2]
+    rod_cloud, rod_paths = rods(0.0)
+    jobs = [
+        (
+            cloud,
+            {
+                "phantom, vertical": (tuple(p0.entry), tuple(p0.target)),
+                "phantom, 45 deg": (tuple(mid - half * d), tuple(mid + half * d)),
+            },
+        ),
+        (
+            rod_cloud,
+            {f"rod, 120 mm {k}": (tuple(e), tuple(t)) for k, e, t in rod_paths if t[2] - e[2] > 80},
+        ),
+    ]
+    context = multiprocessing.get_context("spawn")
+    print(f"\nworker: evaluate_path CPU ms, fresh process, memory-mapped index, n={n}")
+    print(f"{'path':<26} {'first':>7} {'one p50':>8} {'one p99':>8} {'loop p50':>9}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, (c, paths) in enumerate(jobs):
+            files = write_index_files(CloudIndex(c), Path(tmp) / str(k))
+            with ProcessPoolExecutor(1, mp_context=context) as pool:
+                got = pool.submit(worker_job, files.directory, paths, c.spacing_mm, n).result()
+            for name, v in got.items():
+                print(
+                    f"{name:<26} {v['first']:7.2f} {v['one p50']:8.2f} {v['one p99']:8.2f} "
+                    f"{v['loop p50']:9.2f}"
+                )
+    print(f"load average {os.getloadavg()}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repeats, no 29 M cloud")
     ap.add_argument("--alternatives", action="store_true", help="time cKDTree and open3d")
+    ap.add_argument("--worker", action="store_true", help="only the fresh worker's CPU per call")
     ap.add_argument("--repeat", type=int, default=30)
     args = ap.parse_args()
     n = 10 if args.quick else args.repeat
     print(f"cores: {os.cpu_count()}; load average {os.getloadavg()}")
+    if args.worker:
+        worker_rows(max(n, 60))
+        return
     if hasattr(force, "warm_up"):  # the compiled kernels (absent before issue 18's numba round)
         t = time.perf_counter()
         force.warm_up()

@@ -321,14 +321,16 @@ class CloudIndex:
         One slice per row of cells (fixed y and z cell, a range of x cells), in key order
         (compiled: ``_rows_kernel``).
         """
+        # fresh writable copies of the small vectors: one compiled signature whatever their
+        # origin (a read-only memory map's lo_mm would compile another at the first query)
         return _rows_kernel(
-            np.ascontiguousarray(e, dtype=np.float64),
-            np.ascontiguousarray(u, dtype=np.float64),
+            np.array(e, dtype=np.float64),
+            np.array(u, dtype=np.float64),
             float(s0),
             float(s1),
             float(radius_mm),
             self.cell_mm,
-            np.ascontiguousarray(self.lo_mm, dtype=np.float64),
+            np.array(self.lo_mm, dtype=np.float64),
             int(self.dims[0]),
             int(self.dims[1]),
             int(self.dims[2]),

@@ -8,6 +8,8 @@ the numpy forms are kept here as the oracles.
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -207,3 +209,32 @@ def test_a_simulation_reads_the_points_once_and_matches_the_two_step_form() -> N
 def test_warm_up_compiles_the_prediction_kernel() -> None:
     force.warm_up()
     assert prediction._filtered_kernel.signatures
+
+
+def test_warm_up_compiles_every_signature_a_memory_mapped_index_needs(tmp_path: Path) -> None:
+    # A worker's index is memory-mapped read-only (services.sweep.load_index_files): after
+    # warm_up, its first simulation and prediction must not compile anything (a compile is
+    # ~1 s of CPU in the first request).
+    from services import path as path_core
+    from services.sweep import SimulationOptions, evaluate_path, load_index_files, write_index_files
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 6, (20_000, 3)).astype(np.float32)
+    w = np.asarray(rng.uniform(0.1, 1.0, pts.shape[0]), dtype=np.float32)
+    cloud = PointCloud(pts, weights=w, point_volume_mm3=6**3 / 20_000, spacing_mm=(0.2,) * 3)
+    files = write_index_files(CloudIndex(cloud), tmp_path / "index")
+    force.warm_up()
+    kernels: list[Any] = [
+        path_core._rows_kernel,
+        path_core._cylinder_kernel,
+        force._removed_kernel,
+        prediction._filtered_kernel,
+    ]
+    before = [len(k.signatures) for k in kernels]
+    index = load_index_files(files)
+    assert not index.points_mm.flags.writeable
+    result, predicted = evaluate_path(
+        index, ScrewPath((3.0, 3.0, -0.5), (3.2, 3.1, 6.5)), SimulationOptions()
+    )
+    assert result.n_removed.sum() > 0
+    assert [len(k.signatures) for k in kernels] == before
