@@ -340,32 +340,21 @@ class _Machine:
 
     def _condition(
         self, th: float, at_least: bool, pos: int, b_end: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """``f >= th`` (or ``f < th``) from sample ``pos`` to the end of block ``b_end - 1``, as
-        runs: the sample where each element starts and its value (a block known whole is
-        one element, a block computed exactly one element per sample)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What ``_walk_kernel`` reads to test ``f >= th`` (or ``f < th``) from sample ``pos``
+        to the end of block ``b_end - 1``: per block from the one holding ``pos``, its label
+        (:meth:`_labels`) and first and end samples, and the filtered thrust of the blocks
+        labelled 2, concatenated in block order."""
         L = _BLOCK_SAMPLES
         b0 = (pos - int(self.block_lo_sample[0])) // L
         lab = self._labels(th, at_least)[b0:b_end]
-        blocks = np.arange(b0, b_end)
-        exact = blocks[lab == 2]
+        exact = np.flatnonzero(lab == 2) + b0
         self._exact_blocks(exact)
-        sizes = self.block_hi_sample[b0:b_end] - self.block_lo_sample[b0:b_end]
-        counts = np.where(lab == 2, sizes, 1)
-        first = np.cumsum(counts) - counts
-        total = int(counts.sum())
-        offset = np.arange(total) - np.repeat(first, counts)
-        start = np.repeat(self.block_lo_sample[b0:b_end], counts) + offset
-        value = np.repeat(lab == 1, counts)
         if exact.size:
             f = np.concatenate([self.exact[int(b)] for b in exact])
-            value[np.repeat(lab == 2, counts)] = f >= th if at_least else f < th
-        keep = np.flatnonzero(start >= pos)
-        if start[0] < pos and lab[0] != 2:  # the block holding pos is known whole
-            keep = np.r_[0, keep]
-        start, value = start[keep], value[keep]
-        start[0] = pos
-        return start, value
+        else:
+            f = _NO_VALUES
+        return lab, f, self.block_lo_sample[b0:b_end], self.block_hi_sample[b0:b_end]
 
     def _transition(self, pos: int) -> int:
         """Run the current state from sample ``pos``; return where the next state starts
@@ -385,26 +374,27 @@ class _Machine:
                 th, at_least = f_th4, False
             else:
                 th, at_least = (f_th2, False) if self.state == 2 else (f_th3, True)
-            start, value = self._condition(th, at_least, pos, b_end)
-            if self.state in (2, 3) and not self.armed:
-                # arming is the opposite test: f >= f_th2 before f < f_th2, f < f_th3 before
-                # f >= f_th3; the arming sample itself cannot fire
-                arm = np.flatnonzero(~value)
-                if arm.size == 0 or arm[0] + 1 == value.size:
-                    if final:
-                        return self.n
-                    continue
-                start, value = start[arm[0] + 1 :], value[arm[0] + 1 :]
-            fired = self._first_fire(start, value, horizon)
-            if fired is None:
+            lab, f, lo_s, hi_s = self._condition(th, at_least, pos, b_end)
+            # arming (states 2 and 3) is the opposite test: f >= f_th2 before f < f_th2,
+            # f < f_th3 before f >= f_th3; the arming sample itself cannot fire
+            i_start, i_fire = _walk_kernel(
+                lab,
+                f,
+                lo_s,
+                hi_s,
+                pos,
+                th,
+                at_least,
+                self.state in (2, 3) and not self.armed,
+                horizon,
+                self.debounce_s - _TIME_EPS_S,
+                self.rate,
+                math.floor((self.debounce_s - _TIME_EPS_S) * self.rate) - 3,
+            )
+            if i_start < 0:  # no streak fires before the horizon: look further
                 if final:
                     return self.n
                 continue
-            if fired[0] < 0:  # a streak still open at the horizon: look further
-                if final:  # it lasts to the last sample without firing
-                    return self.n
-                continue
-            i_start, i_fire = fired
             self.state += 1
             self.switch[SWITCH_NAMES[self.state - 2]] = float(
                 self.depth_grid[0] + self.feed * (i_start / self.rate)
@@ -415,39 +405,100 @@ class _Machine:
                 del self.exact[blk]  # the samples before the next state are not read again
             return i_fire + 1
 
-    def _first_fire(
-        self, start: np.ndarray, value: np.ndarray, horizon: int
-    ) -> tuple[int, int] | None:
-        """The first streak of ``value`` that lasts ``debounce_s``: (its first sample, the
-        sample where the recognizer fires); ``(-1, -1)`` when the first streak that could
-        fire reaches the horizon undecided; None when no streak fires before it."""
-        if not value.any():
-            return None
-        v = value.astype(np.int8)
-        edges = np.flatnonzero(np.diff(v))
-        run_first = edges[value[edges + 1]] + 1
-        run_after = edges[~value[edges + 1]] + 1
-        if value[0]:
-            run_first = np.r_[0, run_first]
-        rs = start[run_first]
-        ends = np.full(rs.size, horizon, dtype=np.int64)
-        closed = start[run_after]
-        ends[: closed.size] = closed
-        need = self.debounce_s - _TIME_EPS_S
-        t_rs = rs / self.rate
-        # The recognizer fires at the first i of a streak with t_i - t_start >= need; that
-        # test is monotone in i: start a few samples early and step forward on it.
-        i = np.maximum(rs, rs + math.floor(need * self.rate) - 3)
-        while True:
-            late = i / self.rate - t_rs < need
-            if not late.any():
+
+_NO_VALUES = np.zeros(0, dtype=np.float64)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _elements(
+    lab: np.ndarray,
+    exact_f: np.ndarray,
+    lo_s: np.ndarray,
+    hi_s: np.ndarray,
+    pos: int,
+    th: float,
+    at_least: bool,
+) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """``_walk_kernel``'s elements: the sample where each starts and the condition on it."""
+    total = 0
+    for b in range(lab.size):
+        total += (hi_s[b] - lo_s[b]) if lab[b] == 2 else 1
+    start = np.empty(total, dtype=np.int64)
+    value = np.empty(total, dtype=np.bool_)
+    ne = 0
+    fi = 0
+    for b in range(lab.size):
+        if lab[b] == 2:
+            for smp in range(lo_s[b], hi_s[b]):
+                f = exact_f[fi]
+                fi += 1
+                if smp >= pos:
+                    start[ne] = smp
+                    value[ne] = f >= th if at_least else f < th
+                    ne += 1
+        elif b == 0 or lo_s[b] >= pos:
+            start[ne] = lo_s[b]
+            value[ne] = lab[b] == 1
+            ne += 1
+    start[0] = pos
+    return start[:ne], value[:ne]
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _walk_kernel(
+    lab: np.ndarray,
+    exact_f: np.ndarray,
+    lo_s: np.ndarray,
+    hi_s: np.ndarray,
+    pos: int,
+    th: float,
+    at_least: bool,
+    arming: bool,
+    horizon: int,
+    need_s: float,
+    rate: float,
+    early: int,
+) -> tuple[int, int]:  # pragma: no cover - compiled (numba)
+    """The first streak of the condition that lasts ``need_s``: (its first sample, the
+    sample where the recognizer fires), ``(-1, -1)`` when none fires before ``horizon``.
+
+    The condition is read as elements from sample ``pos``: a block known whole (label 0 or
+    1) is one element starting at its first sample (the block holding ``pos`` at ``pos``), a
+    block labelled 2 one element per sample (``exact_f >= th``, or ``< th``). With
+    ``arming``, the streaks count only after the first element where the condition does not
+    hold, and not from that element. A streak starting at ``rs`` fires at the first sample
+    ``i >= rs`` with ``i / rate - rs / rate >= need_s`` (from ``rs + early`` on, stepping on
+    that very test), if that comes before the streak's end (the next element where the
+    condition fails, or ``horizon``)."""
+    start, value = _elements(lab, exact_f, lo_s, hi_s, pos, th, at_least)
+    ne = start.size
+    e = 0
+    if arming:
+        a = -1
+        for k in range(ne):
+            if not value[k]:
+                a = k
                 break
-            i = i + late
-        fires = np.flatnonzero(i < ends)
-        if fires.size == 0:
-            return (-1, -1) if value[-1] else None
-        j = int(fires[0])
-        return int(rs[j]), int(i[j])
+        if a < 0 or a + 1 == ne:
+            return -1, -1
+        e = a + 1
+    while e < ne:
+        if not value[e]:
+            e += 1
+            continue
+        rs = start[e]
+        j = e + 1
+        while j < ne and value[j]:
+            j += 1
+        end = start[j] if j < ne else horizon
+        t_rs = rs / rate
+        i = max(rs, rs + early)
+        while i / rate - t_rs < need_s:
+            i += 1
+        if i < end:
+            return rs, i
+        e = j
+    return -1, -1
 
 
 @njit(cache=True, nogil=True, fastmath=False)
