@@ -218,10 +218,15 @@ def test_warm_up_compiles_every_signature_a_memory_mapped_index_needs(tmp_path: 
     from services import path as path_core
     from services.sweep import SimulationOptions, evaluate_path, load_index_files, write_index_files
 
+    # a plate on a 0.1 mm grid: cortices 1 mm thick (full), cancellous bone (BV/TV ~0.3)
+    g = np.arange(0.05, 6.0, 0.1)
+    x, y, z = (a.ravel() for a in np.meshgrid(g, g, g, indexing="ij"))
     rng = np.random.default_rng(5)
-    pts = rng.uniform(0, 6, (20_000, 3)).astype(np.float32)
-    w = np.asarray(rng.uniform(0.1, 1.0, pts.shape[0]), dtype=np.float32)
-    cloud = PointCloud(pts, weights=w, point_volume_mm3=6**3 / 20_000, spacing_mm=(0.2,) * 3)
+    cortex = (z < 1.0) | (z > 5.0)
+    keep = cortex | (rng.uniform(size=z.size) < 0.3)
+    pts = np.column_stack([x, y, z])[keep].astype(np.float32)
+    w = np.where(cortex[keep], 1.0, 0.9).astype(np.float32)
+    cloud = PointCloud(pts, weights=w, point_volume_mm3=0.001, spacing_mm=(0.1,) * 3)
     files = write_index_files(CloudIndex(cloud), tmp_path / "index")
     force.warm_up()
     kernels: list[Any] = [
@@ -229,6 +234,7 @@ def test_warm_up_compiles_every_signature_a_memory_mapped_index_needs(tmp_path: 
         path_core._cylinder_kernel,
         force._removed_kernel,
         prediction._filtered_kernel,
+        prediction._walk_kernel,
     ]
     before = [len(k.signatures) for k in kernels]
     index = load_index_files(files)
@@ -236,5 +242,6 @@ def test_warm_up_compiles_every_signature_a_memory_mapped_index_needs(tmp_path: 
     result, predicted = evaluate_path(
         index, ScrewPath((3.0, 3.0, -0.5), (3.2, 3.1, 6.5)), SimulationOptions()
     )
-    assert result.n_removed.sum() > 0
+    assert result.boundaries.B3 is not None  # two cortices: the prediction runs
+    assert predicted["P_s5"] is not None
     assert [len(k.signatures) for k in kernels] == before
