@@ -8,8 +8,9 @@ by sample (``tests/services/test_prediction.py`` checks it on random curves and 
 - the tare is the prefix of samples :func:`services.recognizer.in_tare` selects, its bias
   the exact integer sum of the quantized thrusts (:func:`services.recognizer.quantize_thrust`);
 - the moving average is a difference of an integer cumulative sum, the window's first sample
-  found with ``searchsorted`` on the very expression the recognizer evaluates (and clipped
-  to the recognizer's slot count), so the filtered thrust is the same float;
+  found by stepping on the very expression the recognizer evaluates (and clipped to the
+  recognizer's slot count), so the filtered thrust is the same float (compiled:
+  ``_filtered_kernel``, with ``numpy.interp``'s own arithmetic);
 - each transition is a test on the filtered thrust (``f >= f_th1``; ``f < f_th2`` after the
   first ``f >= f_th2``; ``f >= f_th3`` after the first ``f < f_th3``; ``f < f_th4``), the
   debounce the first run of it that lasts ``debounce_s``, its fire sample found by stepping
@@ -23,11 +24,12 @@ the quantum, the rounding of the sums and the tare. A block whose bounds lie who
 side of the current state's threshold is decided whole; only the few blocks a threshold may
 cross are filtered sample by sample (the moving average above, in ranges of consecutive
 blocks). The state machine then walks runs: a decided block is one element, a filtered block
-one element per sample. The cost is about the number of blocks (samples / 64) plus the
-samples near the crossings, not the number of samples; the blocks are examined in a window
-that doubles until the state ends, and a filtered block is dropped once the next state starts
-after it. Only a curve that stays within a rounding of the current threshold over a long
-stretch has that whole stretch filtered and kept (8 B per sample of it) until its state ends.
+one element per sample (compiled: ``_walk_kernel``). The cost is about the number of blocks
+(samples / 64) plus the samples near the crossings, not the number of samples; the blocks are
+examined in a window that doubles until the state ends, and a filtered block is dropped once
+the next state starts after it. Only a curve that stays within a rounding of the current
+threshold over a long stretch has that whole stretch filtered and kept (8 B per sample of it)
+until its state ends.
 """
 
 from __future__ import annotations
