@@ -242,12 +242,8 @@ class CloudIndex:
         The weights of the returned points are float32 (the index's own type), ``None``
         when every point weighs 1.
         """
-        kept = self.cylinder_pass(
-            path, radius_mm=radius_mm, s_range_mm=s_range_mm, depth_mm=depth_mm, step_mm=step_mm
-        )
-        r = kept.r2_mm2
-        np.sqrt(r, out=r)  # float32, correctly rounded: the bits of a sqrt per point
-        return NearPoints(s_mm=kept.s_mm, r_mm=r, weights=kept.weights), kept.density
+        kept = self._pass(path, radius_mm, s_range_mm, depth_mm, step_mm, root=True)
+        return NearPoints(s_mm=kept.s_mm, r_mm=kept.r2_mm2, weights=kept.weights), kept.density
 
     def cylinder_pass(
         self,
@@ -260,6 +256,19 @@ class CloudIndex:
     ) -> CylinderPass:
         """:meth:`cylinder_profile`'s one pass, the kept points' ``r^2`` not yet rooted
         (``simulate`` takes the roots in its removal pass)."""
+        return self._pass(path, radius_mm, s_range_mm, depth_mm, step_mm, root=False)
+
+    def _pass(
+        self,
+        path: ScrewPath,
+        radius_mm: float,
+        s_range_mm: tuple[float, float] | None,
+        depth_mm: np.ndarray | None,
+        step_mm: float | None,
+        *,
+        root: bool,
+    ) -> CylinderPass:
+        """The pass; ``r2_mm2`` of the answer holds ``r`` when ``root``."""
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
@@ -301,6 +310,7 @@ class CloudIndex:
             out_r,
             out_w,
             hist,
+            root,
         )
         # views of the buffers sized for the points read (~12-16 B each, no copy)
         density = None
@@ -552,13 +562,14 @@ def _cylinder_kernel(
     out_r2: np.ndarray,
     out_w: np.ndarray,
     hist: np.ndarray,
+    root: bool,
 ) -> int:  # pragma: no cover - compiled (numba); run by every query
     """One pass over the points ``points[begin[j]:end[j]]``: path-frame coordinates
-    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r^2``
-    (its square root is taken later over the whole array, SIMD), weight (into ``out_*``
-    from 0) and, when ``hist`` is not empty, their fine density bin (``hist[k + 1] +=
-    weight``, everything outside the bins in the two end slots). Returns the number of
-    points kept."""
+    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r``
+    (``r^2`` unless ``root``: simulate takes the roots in its removal pass, SIMD), weight
+    (into ``out_*`` from 0) and, when ``hist`` is not empty, their fine density bin
+    (``hist[k + 1] += weight``, everything outside the bins in the two end slots). Returns
+    the number of points kept."""
     weighted = weights.size > 0
     binned = hist.size > 0
     top = np.float32(hist.size - 2)
@@ -587,7 +598,7 @@ def _cylinder_kernel(
             if s < s0 or s > s1:
                 continue
             out_s[n] = s
-            out_r2[n] = r2
+            out_r2[n] = np.sqrt(r2) if root else r2
             w = row_w[t] if weighted else np.float32(1.0)
             if weighted:
                 out_w[n] = w
