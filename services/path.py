@@ -654,15 +654,29 @@ def _fine_bins(depth_mm: np.ndarray, step_mm: float) -> tuple[np.float32, np.flo
 def _coarse_density(hist: np.ndarray, m: int, *, radius_mm: float, step_mm: float) -> np.ndarray:
     """The fine bins (with their two end slots) shared out linearly to the ``m`` centres,
     per mm^3 of the drill's cylinder."""
+    return _coarse_kernel(hist, m, math.pi * radius_mm**2 * step_mm)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _coarse_kernel(hist: np.ndarray, m: int, volume: float) -> np.ndarray:  # pragma: no cover
+    """:func:`_coarse_density` compiled: fine bin k's centre lies at ``k / 8`` coarse bins
+    from ``x_0``; its weight goes ``1 - frac`` to the bin below and ``frac`` to the one
+    above, each share summed over k in order (as two ``numpy.bincount`` calls do), then the
+    two sums added: the bits of the numpy form."""
     fine = _FINE_BINS
-    inner = hist[1:-1]
-    # fine bin k's centre lies at k / fine in units of coarse bins from x_0
-    pos = np.arange(m * fine) / fine
-    lo = np.floor(pos).astype(np.int64)
-    frac = pos - lo
-    counts = np.bincount(lo, weights=inner * (1 - frac), minlength=m + 1)
-    counts += np.bincount(lo + 1, weights=inner * frac, minlength=m + 1)
-    return counts[:m] / (math.pi * radius_mm**2 * step_mm)
+    below = np.zeros(m + 1)
+    above = np.zeros(m + 1)
+    for k in range(m * fine):
+        pos = k / fine
+        lo = math.floor(pos)
+        frac = pos - lo
+        v = hist[k + 1]
+        below[lo] += v * (1 - frac)
+        above[lo + 1] += v * frac
+    out = np.empty(m)
+    for i in range(m):
+        out[i] = (below[i] + above[i]) / volume
+    return out
 
 
 def density_profile(

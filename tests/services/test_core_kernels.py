@@ -245,3 +245,23 @@ def test_warm_up_compiles_every_signature_a_memory_mapped_index_needs(tmp_path: 
     assert result.boundaries.B3 is not None  # two cortices: the prediction runs
     assert predicted["P_s5"] is not None
     assert [len(k.signatures) for k in kernels] == before
+
+
+def test_the_coarse_density_kernel_gives_the_two_bincounts_bits() -> None:
+    from services.path import _coarse_density
+
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        m = int(rng.integers(1, 3000))
+        hist = rng.uniform(0, 5, 8 * m + 2) * (rng.uniform(size=8 * m + 2) < 0.7)
+        radius, step = float(rng.uniform(0.3, 3)), float(rng.choice([0.05, 0.0375, 0.25]))
+        # the numpy form (main b65ac53)
+        inner = hist[1:-1]
+        pos = np.arange(m * 8) / 8
+        lo = np.floor(pos).astype(np.int64)
+        frac = pos - lo
+        counts = np.bincount(lo, weights=inner * (1 - frac), minlength=m + 1)
+        counts += np.bincount(lo + 1, weights=inner * frac, minlength=m + 1)
+        want = counts[:m] / (math.pi * radius**2 * step)
+        got = _coarse_density(hist, m, radius_mm=radius, step_mm=step)
+        assert got.tobytes() == want.tobytes()
