@@ -440,30 +440,38 @@ def _removed_kernel(
     b2: np.float32,
     b3: np.float32,
     flat: np.ndarray,
+    squared: bool,
 ) -> None:  # pragma: no cover - compiled (numba)
-    """``flat[3 (k + 1) + layer] += weight`` per point, k its step (float32 arithmetic)."""
+    """``flat[3 (k + 1) + layer] += weight`` per point, k its step (float32 arithmetic), the
+    sums in point order. ``squared``: ``r`` holds ``r^2`` (its root is taken here, SIMD).
+
+    Block by block: the slots of a block first, in a loop without branches (SIMD), then the
+    sums (a plain scatter: the slots of neighbouring points differ, r differs, so keeping
+    the last slot in a register, as the profile does, mispredicts more than it saves)."""
     weighted = weights.size > 0
     top = np.float32(m)
-    for i in range(s.size):
-        x = r[i] * cot_half
-        x = x + s[i]
-        x = x - x_start
-        x = x * inv_step
-        x = x - np.float32(1e-4)  # in steps: a point on a step boundary belongs to that step
-        x = np.ceil(x)
-        if x < np.float32(-1.0):
-            x = np.float32(-1.0)
-        elif x > top:
-            x = top
-        layer = first_layer
-        if first_layer == 0:
-            layer += (s[i] >= b2) + (s[i] >= b3)
-        # a plain scatter: the slots of neighbouring points differ (r differs), so keeping
-        # the last slot in a register (as the profile does) mispredicts more than it saves
-        flat[3 * (int(x) + 1) + layer] += weights[i] if weighted else 1.0
+    slot = np.empty(min(s.size, _BLOCK), dtype=np.int32)
+    for lo in range(0, s.size, _BLOCK):
+        hi = min(lo + _BLOCK, s.size)
+        for i in range(lo, hi):
+            x = np.sqrt(r[i]) if squared else r[i]
+            x = x * cot_half
+            x = x + s[i]
+            x = x - x_start
+            x = x * inv_step
+            x = x - np.float32(1e-4)  # in steps: a point on a step boundary is in that step
+            x = np.ceil(x)
+            x = max(x, np.float32(-1.0))
+            x = min(x, top)
+            layer = first_layer
+            if first_layer == 0:
+                layer += int(s[i] >= b2) + int(s[i] >= b3)
+            slot[i - lo] = 3 * (np.int32(x) + 1) + layer
+        for i in range(lo, hi):
+            flat[slot[i - lo]] += np.float64(weights[i]) if weighted else 1.0
 
 
-_NO_WEIGHTS64 = np.zeros(0, dtype=np.float64)
+_BLOCK = 2048  # points per block of slots (8 kB of them: in the L1 cache)
 
 
 def _removed_per_step(
@@ -482,6 +490,32 @@ def _removed_per_step(
     first step and slot m + 1 those after the last; both are dropped. The step arithmetic
     is float32, one compiled pass over the points (``_removed_kernel``).
     """
+    return _removed_counts(
+        near.s_mm,
+        near.r_mm,
+        near.weights,
+        boundaries,
+        squared=False,
+        x_start_mm=x_start_mm,
+        step_mm=step_mm,
+        m=m,
+        half_angle_rad=half_angle_rad,
+    )
+
+
+def _removed_counts(
+    s_mm: np.ndarray,
+    r_mm: np.ndarray,
+    weights: np.ndarray | None,
+    boundaries: Boundaries,
+    *,
+    squared: bool,
+    x_start_mm: float,
+    step_mm: float,
+    m: int,
+    half_angle_rad: float,
+) -> np.ndarray:
+    """:func:`_removed_per_step` of points given by ``s``, ``r`` (``r^2`` if ``squared``)."""
     flat = np.zeros(3 * (m + 2), dtype=np.float64)
     inf = np.float32(np.inf)
     if boundaries.B1 is None:  # no cortex: every removed point is cancellous bone (or marrow)
@@ -490,10 +524,12 @@ def _removed_per_step(
         first = 0
         b2 = inf if boundaries.B2 is None else np.float32(boundaries.B2)
         b3 = inf if boundaries.B3 is None else np.float32(boundaries.B3)
-    w = _NO_WEIGHTS64 if near.weights is None else np.asarray(near.weights, dtype=np.float64)
+    w = _NO_WEIGHTS32 if weights is None else np.asarray(weights)
+    if w.dtype != np.float32 and w.dtype != np.float64:
+        w = w.astype(np.float64)
     _removed_kernel(
-        np.ascontiguousarray(near.s_mm, dtype=np.float32),
-        np.ascontiguousarray(near.r_mm, dtype=np.float32),
+        np.ascontiguousarray(s_mm, dtype=np.float32),
+        np.ascontiguousarray(r_mm, dtype=np.float32),
         w,
         np.float32(1.0 / math.tan(half_angle_rad)),
         np.float32(x_start_mm),
@@ -503,8 +539,12 @@ def _removed_per_step(
         b2,
         b3,
         flat,
+        squared,
     )
     return flat[3 : 3 * (m + 1)].reshape(m, 3)
+
+
+_NO_WEIGHTS32 = np.zeros(0, dtype=np.float32)
 
 
 def simulate(
@@ -601,13 +641,14 @@ def simulate(
     half = drill.half_angle_rad
     h = drill.tip_height_mm
     # one pass over the points read: the points inside and their density profile
-    near, rho = index.cylinder_profile(
+    kept = index.cylinder_pass(
         path,
         radius_mm=radius,
         s_range_mm=(x_start_mm - h - step_mm, float(depth[-1])),
         depth_mm=depth,
         step_mm=step_mm,
     )
+    rho = kept.density
     assert rho is not None
     pv = point_volume_mm3 if point_volume_mm3 is not None else index.cloud.point_volume_mm3
     pv_estimated = pv is None
@@ -619,8 +660,16 @@ def simulate(
     layers = layers_along(depth, smooth, boundaries, w_seg_mm=w_seg_mm)
     tip_layer = _tip_layers(depth, boundaries, layers)
 
-    n_removed = _removed_per_step(
-        near, boundaries, x_start_mm=x_start_mm, step_mm=step_mm, m=m, half_angle_rad=half
+    n_removed = _removed_counts(
+        kept.s_mm,
+        kept.r2_mm2,
+        kept.weights,
+        boundaries,
+        squared=True,
+        x_start_mm=x_start_mm,
+        step_mm=step_mm,
+        m=m,
+        half_angle_rad=half,
     )
     area = n_removed * (pv / step_mm)
 
@@ -692,10 +741,13 @@ def simulate(
 
 def warm_up() -> None:
     """Compile (or load from numba's on-disk cache) every kernel a simulation runs: the
-    cylinder query's and the density profile's (:func:`services.path.warm_up`) and the
-    removal histogram's. Call once at start-up (and in each pool worker) so that no request
-    pays the compilation."""
+    cylinder query's and the density profile's (:func:`services.path.warm_up`), the
+    removal histogram's and the prediction's (:func:`services.prediction.warm_up`). Call
+    once at start-up (and in each pool worker) so that no request pays the compilation."""
+    from services.prediction import warm_up as prediction_warm_up  # it imports this module
+
     path_warm_up()
+    prediction_warm_up()
     rng = np.random.default_rng(0)
     pts = rng.uniform(0, 4, size=(500, 3)).astype(np.float32)
     for weights in (None, rng.uniform(0, 1, size=500).astype(np.float32)):

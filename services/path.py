@@ -49,6 +49,7 @@ __all__ = [
     "CORTICAL_BVTV",
     "Boundaries",
     "CloudIndex",
+    "CylinderPass",
     "Layer",
     "LayerKind",
     "NearPoints",
@@ -120,6 +121,19 @@ class NearPoints:
     s_mm: np.ndarray
     r_mm: np.ndarray
     weights: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class CylinderPass:
+    """The points inside a path's cylinder as :meth:`CloudIndex.cylinder_pass` gives them:
+    ``s_mm`` and ``r2_mm2`` (the squared radial distance, float32) of shape (n,), float32
+    ``weights`` (None when every point weighs 1) and the density profile (None when not
+    asked for)."""
+
+    s_mm: np.ndarray
+    r2_mm2: np.ndarray
+    weights: np.ndarray | None
+    density: np.ndarray | None
 
 
 class CloudIndex:
@@ -225,10 +239,36 @@ class CloudIndex:
         profile (what :func:`density_profile` gives for them) when ``depth_mm`` and
         ``step_mm`` are given (else None).
 
-        The weights of the returned points are float64 (float32 in
-        :meth:`points_in_cylinder`'s answer, the index's own type, when no profile is asked
-        for); ``None`` when every point weighs 1.
+        The weights of the returned points are float32 (the index's own type), ``None``
+        when every point weighs 1.
         """
+        kept = self._pass(path, radius_mm, s_range_mm, depth_mm, step_mm, root=True)
+        return NearPoints(s_mm=kept.s_mm, r_mm=kept.r2_mm2, weights=kept.weights), kept.density
+
+    def cylinder_pass(
+        self,
+        path: ScrewPath,
+        *,
+        radius_mm: float,
+        s_range_mm: tuple[float, float] | None = None,
+        depth_mm: np.ndarray | None = None,
+        step_mm: float | None = None,
+    ) -> CylinderPass:
+        """:meth:`cylinder_profile`'s one pass, the kept points' ``r^2`` not yet rooted
+        (``simulate`` takes the roots in its removal pass)."""
+        return self._pass(path, radius_mm, s_range_mm, depth_mm, step_mm, root=False)
+
+    def _pass(
+        self,
+        path: ScrewPath,
+        radius_mm: float,
+        s_range_mm: tuple[float, float] | None,
+        depth_mm: np.ndarray | None,
+        step_mm: float | None,
+        *,
+        root: bool,
+    ) -> CylinderPass:
+        """The pass; ``r2_mm2`` of the answer holds ``r`` when ``root``."""
         s0, s1 = s_range_mm if s_range_mm is not None else (0.0, path.length_mm)
         if not (math.isfinite(radius_mm) and radius_mm > 0 and s1 > s0):
             raise InvalidParameters("radius_mm must be > 0 and the s range increasing")
@@ -246,10 +286,9 @@ class CloudIndex:
         begin, end = self._row_slices(e, u, s0, s1, radius_mm)
         n_read = int((end - begin).sum()) if begin.size else 0
         weights = self.weights
-        w_type = np.float64 if m else np.float32
         out_s = np.empty(n_read, dtype=np.float32)
         out_r = np.empty(n_read, dtype=np.float32)
-        out_w = np.empty(0 if weights is None else n_read, dtype=w_type)
+        out_w = np.empty(0 if weights is None else n_read, dtype=np.float32)
         # Coordinates in the path's frame (u, e2, e1), in float32 as a BLAS sgemm of the
         # frame and the points gives them (fused multiply-adds, same bits).
         frame64 = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
@@ -271,14 +310,18 @@ class CloudIndex:
             out_r,
             out_w,
             hist,
+            root,
         )
         # views of the buffers sized for the points read (~12-16 B each, no copy)
-        near = NearPoints(
-            s_mm=out_s[:n], r_mm=out_r[:n], weights=None if weights is None else out_w[:n]
+        density = None
+        if step_mm is not None:
+            density = _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
+        return CylinderPass(
+            s_mm=out_s[:n],
+            r2_mm2=out_r[:n],
+            weights=None if weights is None else out_w[:n],
+            density=density,
         )
-        if step_mm is None:
-            return near, None
-        return near, _coarse_density(hist, m, radius_mm=radius_mm, step_mm=step_mm)
 
     def _row_slices(
         self, e: np.ndarray, u: np.ndarray, s0: float, s1: float, radius_mm: float
@@ -288,14 +331,16 @@ class CloudIndex:
         One slice per row of cells (fixed y and z cell, a range of x cells), in key order
         (compiled: ``_rows_kernel``).
         """
+        # fresh writable copies of the small vectors: one compiled signature whatever their
+        # origin (a read-only memory map's lo_mm would compile another at the first query)
         return _rows_kernel(
-            np.ascontiguousarray(e, dtype=np.float64),
-            np.ascontiguousarray(u, dtype=np.float64),
+            np.array(e, dtype=np.float64),
+            np.array(u, dtype=np.float64),
             float(s0),
             float(s1),
             float(radius_mm),
             self.cell_mm,
-            np.ascontiguousarray(self.lo_mm, dtype=np.float64),
+            np.array(self.lo_mm, dtype=np.float64),
             int(self.dims[0]),
             int(self.dims[1]),
             int(self.dims[2]),
@@ -514,13 +559,15 @@ def _cylinder_kernel(
     fine_lo: np.float32,
     fine_scale: np.float32,
     out_s: np.ndarray,
-    out_r: np.ndarray,
+    out_r2: np.ndarray,
     out_w: np.ndarray,
     hist: np.ndarray,
+    root: bool,
 ) -> int:  # pragma: no cover - compiled (numba); run by every query
     """One pass over the points ``points[begin[j]:end[j]]``: path-frame coordinates
-    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r``,
-    weight (into ``out_*`` from 0) and, when ``hist`` is not empty, their fine density bin
+    ``(s, r^2)`` in float32, the inside test, and for the points kept their ``s``, ``r``
+    (``r^2`` unless ``root``: simulate takes the roots in its removal pass, SIMD), weight
+    (into ``out_*`` from 0) and, when ``hist`` is not empty, their fine density bin
     (``hist[k + 1] += weight``, everything outside the bins in the two end slots). Returns
     the number of points kept."""
     weighted = weights.size > 0
@@ -551,7 +598,7 @@ def _cylinder_kernel(
             if s < s0 or s > s1:
                 continue
             out_s[n] = s
-            out_r[n] = np.sqrt(r2)
+            out_r2[n] = np.sqrt(r2) if root else r2
             w = row_w[t] if weighted else np.float32(1.0)
             if weighted:
                 out_w[n] = w
@@ -607,15 +654,29 @@ def _fine_bins(depth_mm: np.ndarray, step_mm: float) -> tuple[np.float32, np.flo
 def _coarse_density(hist: np.ndarray, m: int, *, radius_mm: float, step_mm: float) -> np.ndarray:
     """The fine bins (with their two end slots) shared out linearly to the ``m`` centres,
     per mm^3 of the drill's cylinder."""
+    return _coarse_kernel(hist, m, math.pi * radius_mm**2 * step_mm)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _coarse_kernel(hist: np.ndarray, m: int, volume: float) -> np.ndarray:  # pragma: no cover
+    """:func:`_coarse_density` compiled: fine bin k's centre lies at ``k / 8`` coarse bins
+    from ``x_0``; its weight goes ``1 - frac`` to the bin below and ``frac`` to the one
+    above, each share summed over k in order (as two ``numpy.bincount`` calls do), then the
+    two sums added: the bits of the numpy form."""
     fine = _FINE_BINS
-    inner = hist[1:-1]
-    # fine bin k's centre lies at k / fine in units of coarse bins from x_0
-    pos = np.arange(m * fine) / fine
-    lo = np.floor(pos).astype(np.int64)
-    frac = pos - lo
-    counts = np.bincount(lo, weights=inner * (1 - frac), minlength=m + 1)
-    counts += np.bincount(lo + 1, weights=inner * frac, minlength=m + 1)
-    return counts[:m] / (math.pi * radius_mm**2 * step_mm)
+    below = np.zeros(m + 1)
+    above = np.zeros(m + 1)
+    for k in range(m * fine):
+        pos = k / fine
+        lo = math.floor(pos)
+        frac = pos - lo
+        v = hist[k + 1]
+        below[lo] += v * (1 - frac)
+        above[lo + 1] += v * frac
+    out = np.empty(m)
+    for i in range(m):
+        out[i] = (below[i] + above[i]) / volume
+    return out
 
 
 def density_profile(

@@ -8,8 +8,9 @@ by sample (``tests/services/test_prediction.py`` checks it on random curves and 
 - the tare is the prefix of samples :func:`services.recognizer.in_tare` selects, its bias
   the exact integer sum of the quantized thrusts (:func:`services.recognizer.quantize_thrust`);
 - the moving average is a difference of an integer cumulative sum, the window's first sample
-  found with ``searchsorted`` on the very expression the recognizer evaluates (and clipped
-  to the recognizer's slot count), so the filtered thrust is the same float;
+  found by stepping on the very expression the recognizer evaluates (and clipped to the
+  recognizer's slot count), so the filtered thrust is the same float (compiled:
+  ``_filtered_kernel``, with ``numpy.interp``'s own arithmetic);
 - each transition is a test on the filtered thrust (``f >= f_th1``; ``f < f_th2`` after the
   first ``f >= f_th2``; ``f >= f_th3`` after the first ``f < f_th3``; ``f < f_th4``), the
   debounce the first run of it that lasts ``debounce_s``, its fire sample found by stepping
@@ -23,11 +24,12 @@ the quantum, the rounding of the sums and the tare. A block whose bounds lie who
 side of the current state's threshold is decided whole; only the few blocks a threshold may
 cross are filtered sample by sample (the moving average above, in ranges of consecutive
 blocks). The state machine then walks runs: a decided block is one element, a filtered block
-one element per sample. The cost is about the number of blocks (samples / 64) plus the
-samples near the crossings, not the number of samples; the blocks are examined in a window
-that doubles until the state ends, and a filtered block is dropped once the next state starts
-after it. Only a curve that stays within a rounding of the current threshold over a long
-stretch has that whole stretch filtered and kept (8 B per sample of it) until its state ends.
+one element per sample (compiled: ``_walk_kernel``). The cost is about the number of blocks
+(samples / 64) plus the samples near the crossings, not the number of samples; the blocks are
+examined in a window that doubles until the state ends, and a filtered block is dropped once
+the next state starts after it. Only a curve that stays within a rounding of the current
+threshold over a long stretch has that whole stretch filtered and kept (8 B per sample of it)
+until its state ends.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from services.errors import InvalidParameters
 from services.force import KeyParameters, SimulationResult, Thresholds
@@ -55,6 +58,7 @@ __all__ = [
     "accuracy_report",
     "predict_switch_positions",
     "switch_positions_of_curve",
+    "warm_up",
     "with_predictions",
 ]
 
@@ -169,8 +173,8 @@ class _Machine:
         rate_hz: float,
         n: int,
     ) -> None:
-        self.depth_grid = depth_grid
-        self.force_grid = force_grid
+        self.depth_grid = np.ascontiguousarray(depth_grid)  # the kernels' one array type
+        self.force_grid = np.ascontiguousarray(force_grid)
         self.th = th
         self.feed = float(feed_mm_s)
         self.rate = float(rate_hz)
@@ -232,37 +236,25 @@ class _Machine:
             total += (int(hi.sum()) << 32) + int((q - (hi << 32)).sum())
         return total * THRUST_QUANTUM_N / k
 
-    def _filtered(self, a: int, b: int, bias: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Time, depth and filtered tared thrust of samples ``a..b-1``."""
-        e = max(0, a - self.lookback)
-        t_ext, depth_ext, raw_ext = self._samples(e, b)
-        csum = np.concatenate(([0], np.cumsum(self._quantized(raw_ext))))
-        t = t_ext[a - e :]
-        cut = t - self.window_s + _TIME_EPS_S
-        idx = np.arange(a - e, b - e)
-        # The window's first sample: the first j with t_j > cut (what the recognizer pops),
-        # but no more than cap samples. Start a few samples early and step forward on that
-        # very comparison (the samples are evenly spaced, so a few steps suffice).
-        floor_lo = np.maximum(idx - self.lookback, 0)  # lookback <= cap - 1: within the slots
-        # Evenly spaced samples: the window holds about round(window * rate) of them; start
-        # there and step back, then forward, on the recognizer's comparison t_j <= cut.
-        lo = np.clip(idx - (round(self.window_s * self.rate) - 1), floor_lo, idx)
-        while True:
-            back = lo > floor_lo
-            back &= t_ext[np.maximum(lo - 1, 0)] > cut
-            if not back.any():
-                break
-            lo -= back
-        while True:
-            step = (t_ext[lo] <= cut) & (lo < idx)
-            if not step.any():
-                break
-            lo += step
-        total = csum[idx + 1] - csum[lo]
-        count = (idx - lo + 1).astype(np.float64)
-        f = total.astype(np.float64) * THRUST_QUANTUM_N / count
-        f -= bias
-        return t, depth_ext[a - e :], f
+    def _filtered(self, a: int, b: int, bias: float) -> np.ndarray:
+        """Filtered tared thrust of samples ``a..b-1`` (compiled: ``_filtered_kernel``)."""
+        ax = self.axis
+        return _filtered_kernel(
+            a,
+            b,
+            self.lookback,
+            self.rate,
+            float(self.depth_grid[0]),
+            self.feed,
+            self.depth_grid,
+            self.force_grid,
+            float(ax[0]),
+            float(ax[1]),
+            float(ax[2]),
+            self.window_s,
+            round(self.window_s * self.rate),
+            float(bias),
+        )
 
     def run(self) -> dict[str, float | None]:
         k = self._tare_end()
@@ -341,7 +333,7 @@ class _Machine:
             while j + 1 < len(todo) and todo[j + 1] - todo[j] <= _GAP_BLOCKS:
                 j += 1
             a, b = int(self.block_lo_sample[todo[i]]), int(self.block_hi_sample[todo[j]])
-            _, _, f = self._filtered(a, b, self.bias)
+            f = self._filtered(a, b, self.bias)
             for blk in range(todo[i], todo[j] + 1):
                 lo = int(self.block_lo_sample[blk]) - a
                 hi = int(self.block_hi_sample[blk]) - a
@@ -350,32 +342,21 @@ class _Machine:
 
     def _condition(
         self, th: float, at_least: bool, pos: int, b_end: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """``f >= th`` (or ``f < th``) from sample ``pos`` to the end of block ``b_end - 1``, as
-        runs: the sample where each element starts and its value (a block known whole is
-        one element, a block computed exactly one element per sample)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What ``_walk_kernel`` reads to test ``f >= th`` (or ``f < th``) from sample ``pos``
+        to the end of block ``b_end - 1``: per block from the one holding ``pos``, its label
+        (:meth:`_labels`) and first and end samples, and the filtered thrust of the blocks
+        labelled 2, concatenated in block order."""
         L = _BLOCK_SAMPLES
         b0 = (pos - int(self.block_lo_sample[0])) // L
         lab = self._labels(th, at_least)[b0:b_end]
-        blocks = np.arange(b0, b_end)
-        exact = blocks[lab == 2]
+        exact = np.flatnonzero(lab == 2) + b0
         self._exact_blocks(exact)
-        sizes = self.block_hi_sample[b0:b_end] - self.block_lo_sample[b0:b_end]
-        counts = np.where(lab == 2, sizes, 1)
-        first = np.cumsum(counts) - counts
-        total = int(counts.sum())
-        offset = np.arange(total) - np.repeat(first, counts)
-        start = np.repeat(self.block_lo_sample[b0:b_end], counts) + offset
-        value = np.repeat(lab == 1, counts)
         if exact.size:
             f = np.concatenate([self.exact[int(b)] for b in exact])
-            value[np.repeat(lab == 2, counts)] = f >= th if at_least else f < th
-        keep = np.flatnonzero(start >= pos)
-        if start[0] < pos and lab[0] != 2:  # the block holding pos is known whole
-            keep = np.r_[0, keep]
-        start, value = start[keep], value[keep]
-        start[0] = pos
-        return start, value
+        else:
+            f = _NO_VALUES
+        return lab, f, self.block_lo_sample[b0:b_end], self.block_hi_sample[b0:b_end]
 
     def _transition(self, pos: int) -> int:
         """Run the current state from sample ``pos``; return where the next state starts
@@ -395,26 +376,27 @@ class _Machine:
                 th, at_least = f_th4, False
             else:
                 th, at_least = (f_th2, False) if self.state == 2 else (f_th3, True)
-            start, value = self._condition(th, at_least, pos, b_end)
-            if self.state in (2, 3) and not self.armed:
-                # arming is the opposite test: f >= f_th2 before f < f_th2, f < f_th3 before
-                # f >= f_th3; the arming sample itself cannot fire
-                arm = np.flatnonzero(~value)
-                if arm.size == 0 or arm[0] + 1 == value.size:
-                    if final:
-                        return self.n
-                    continue
-                start, value = start[arm[0] + 1 :], value[arm[0] + 1 :]
-            fired = self._first_fire(start, value, horizon)
-            if fired is None:
+            lab, f, lo_s, hi_s = self._condition(th, at_least, pos, b_end)
+            # arming (states 2 and 3) is the opposite test: f >= f_th2 before f < f_th2,
+            # f < f_th3 before f >= f_th3; the arming sample itself cannot fire
+            i_start, i_fire = _walk_kernel(
+                lab,
+                f,
+                lo_s,
+                hi_s,
+                pos,
+                th,
+                at_least,
+                self.state in (2, 3) and not self.armed,
+                horizon,
+                self.debounce_s - _TIME_EPS_S,
+                self.rate,
+                math.floor((self.debounce_s - _TIME_EPS_S) * self.rate) - 3,
+            )
+            if i_start < 0:  # no streak fires before the horizon: look further
                 if final:
                     return self.n
                 continue
-            if fired[0] < 0:  # a streak still open at the horizon: look further
-                if final:  # it lasts to the last sample without firing
-                    return self.n
-                continue
-            i_start, i_fire = fired
             self.state += 1
             self.switch[SWITCH_NAMES[self.state - 2]] = float(
                 self.depth_grid[0] + self.feed * (i_start / self.rate)
@@ -425,39 +407,178 @@ class _Machine:
                 del self.exact[blk]  # the samples before the next state are not read again
             return i_fire + 1
 
-    def _first_fire(
-        self, start: np.ndarray, value: np.ndarray, horizon: int
-    ) -> tuple[int, int] | None:
-        """The first streak of ``value`` that lasts ``debounce_s``: (its first sample, the
-        sample where the recognizer fires); ``(-1, -1)`` when the first streak that could
-        fire reaches the horizon undecided; None when no streak fires before it."""
-        if not value.any():
-            return None
-        v = value.astype(np.int8)
-        edges = np.flatnonzero(np.diff(v))
-        run_first = edges[value[edges + 1]] + 1
-        run_after = edges[~value[edges + 1]] + 1
-        if value[0]:
-            run_first = np.r_[0, run_first]
-        rs = start[run_first]
-        ends = np.full(rs.size, horizon, dtype=np.int64)
-        closed = start[run_after]
-        ends[: closed.size] = closed
-        need = self.debounce_s - _TIME_EPS_S
-        t_rs = rs / self.rate
-        # The recognizer fires at the first i of a streak with t_i - t_start >= need; that
-        # test is monotone in i: start a few samples early and step forward on it.
-        i = np.maximum(rs, rs + math.floor(need * self.rate) - 3)
-        while True:
-            late = i / self.rate - t_rs < need
-            if not late.any():
+
+_NO_VALUES = np.zeros(0, dtype=np.float64)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _elements(
+    lab: np.ndarray,
+    exact_f: np.ndarray,
+    lo_s: np.ndarray,
+    hi_s: np.ndarray,
+    pos: int,
+    th: float,
+    at_least: bool,
+) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """``_walk_kernel``'s elements: the sample where each starts and the condition on it."""
+    total = 0
+    for b in range(lab.size):
+        total += (hi_s[b] - lo_s[b]) if lab[b] == 2 else 1
+    start = np.empty(total, dtype=np.int64)
+    value = np.empty(total, dtype=np.bool_)
+    ne = 0
+    fi = 0
+    for b in range(lab.size):
+        if lab[b] == 2:
+            for smp in range(lo_s[b], hi_s[b]):
+                f = exact_f[fi]
+                fi += 1
+                if smp >= pos:
+                    start[ne] = smp
+                    value[ne] = f >= th if at_least else f < th
+                    ne += 1
+        elif b == 0 or lo_s[b] >= pos:
+            start[ne] = lo_s[b]
+            value[ne] = lab[b] == 1
+            ne += 1
+    start[0] = pos
+    return start[:ne], value[:ne]
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _walk_kernel(
+    lab: np.ndarray,
+    exact_f: np.ndarray,
+    lo_s: np.ndarray,
+    hi_s: np.ndarray,
+    pos: int,
+    th: float,
+    at_least: bool,
+    arming: bool,
+    horizon: int,
+    need_s: float,
+    rate: float,
+    early: int,
+) -> tuple[int, int]:  # pragma: no cover - compiled (numba)
+    """The first streak of the condition that lasts ``need_s``: (its first sample, the
+    sample where the recognizer fires), ``(-1, -1)`` when none fires before ``horizon``.
+
+    The condition is read as elements from sample ``pos``: a block known whole (label 0 or
+    1) is one element starting at its first sample (the block holding ``pos`` at ``pos``), a
+    block labelled 2 one element per sample (``exact_f >= th``, or ``< th``). With
+    ``arming``, the streaks count only after the first element where the condition does not
+    hold, and not from that element. A streak starting at ``rs`` fires at the first sample
+    ``i >= rs`` with ``i / rate - rs / rate >= need_s`` (from ``rs + early`` on, stepping on
+    that very test), if that comes before the streak's end (the next element where the
+    condition fails, or ``horizon``)."""
+    start, value = _elements(lab, exact_f, lo_s, hi_s, pos, th, at_least)
+    ne = start.size
+    e = 0
+    if arming:
+        a = -1
+        for k in range(ne):
+            if not value[k]:
+                a = k
                 break
-            i = i + late
-        fires = np.flatnonzero(i < ends)
-        if fires.size == 0:
-            return (-1, -1) if value[-1] else None
-        j = int(fires[0])
-        return int(rs[j]), int(i[j])
+        if a < 0 or a + 1 == ne:
+            return -1, -1
+        e = a + 1
+    while e < ne:
+        if not value[e]:
+            e += 1
+            continue
+        rs = start[e]
+        j = e + 1
+        while j < ne and value[j]:
+            j += 1
+        end = start[j] if j < ne else horizon
+        t_rs = rs / rate
+        i = max(rs, rs + early)
+        while i / rate - t_rs < need_s:
+            i += 1
+        if i < end:
+            return rs, i
+        e = j
+    return -1, -1
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _interp(x: float, xp: np.ndarray, fp: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``numpy.interp(x, xp, fp)`` for a finite ``x`` and increasing ``xp``: numpy's own
+    arithmetic (``slope * (x - xp[j]) + fp[j]``, no fused multiply-add), the same bits."""
+    n = xp.size
+    if x < xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    j = np.searchsorted(xp, x, side="right") - 1  # xp[j] <= x < xp[j + 1]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + fp[j]
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _filtered_kernel(
+    a: int,
+    b: int,
+    lookback: int,
+    rate: float,
+    d0: float,
+    feed: float,
+    depth_grid: np.ndarray,
+    force_grid: np.ndarray,
+    ax: float,
+    ay: float,
+    az: float,
+    window_s: float,
+    n_window: int,
+    bias: float,
+) -> np.ndarray:  # pragma: no cover - compiled (numba)
+    """The recognizer's filtered tared thrust of samples ``a..b-1``, the very floats it
+    computes: sample i at ``t = i / rate``, depth ``d0 + feed t``, the curve interpolated
+    there, ``F . n`` as ``((f ax) ax + (f ay) ay) + (f az) az`` (a zero component skipped),
+    quantized (:func:`services.recognizer.quantize_thrust`), the window's integer sum over
+    the samples ``j`` with ``t_j > t_i - window + 1 ns`` (at most ``lookback + 1`` of them)
+    over their count, less ``bias``."""
+    e = max(0, a - lookback)
+    n_ext = b - e
+    t_ext = np.empty(n_ext)
+    csum = np.zeros(n_ext + 1, dtype=np.int64)
+    limit = _LIMIT_N
+    for i in range(n_ext):
+        t = (e + i) / rate
+        t_ext[i] = t
+        f = _interp(d0 + feed * t, depth_grid, force_grid)
+        raw = 0.0
+        first = True
+        for c in (ax, ay, az):
+            if c != 0.0:
+                term = f * c
+                term *= c
+                raw = term if first else raw + term
+                first = False
+        raw = min(max(raw, -limit), limit)
+        csum[i + 1] = csum[i] + np.int64(np.rint(raw * 1073741824.0))
+    out = np.empty(b - a)
+    for i in range(a - e, n_ext):
+        cut = t_ext[i] - window_s + _EPS_S
+        floor_lo = max(i - lookback, 0)
+        lo = min(max(i - (n_window - 1), floor_lo), i)
+        while lo > floor_lo and t_ext[lo - 1] > cut:
+            lo -= 1
+        while t_ext[lo] <= cut and lo < i:
+            lo += 1
+        total = csum[i + 1] - csum[lo]
+        f = np.float64(total) * _QUANTUM_N / np.float64(i - lo + 1)
+        out[i - (a - e)] = f - bias
+    return out
+
+
+_LIMIT_N = THRUST_LIMIT_N
+_QUANTUM_N = THRUST_QUANTUM_N
+_EPS_S = _TIME_EPS_S
 
 
 def _range_extremes(
@@ -544,3 +665,14 @@ def accuracy_report(
         "max_abs_switch_error_mm": _max_abs([v["error_mm"] for v in switch.values()]),
         "max_abs_thickness_error_mm": _max_abs([v["error_mm"] for v in thickness.values()]),
     }
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the prediction's kernels; called by
+    :func:`services.force.warm_up`."""
+    depth = np.linspace(-1.0, 4.0, 101)
+    force = np.where((depth > 0.5) & (depth < 1.5), 8.0, 2.0) * (depth > 0)
+    force = np.where(depth > 2.5, 9.0, force) * (depth < 3.5)
+    switch_positions_of_curve(
+        depth, force, thresholds=Thresholds(1.0, 5.0, 4.0, 1.0), feed_mm_s=2.0
+    )
