@@ -33,6 +33,7 @@ from matplotlib import image as mpimg
 from pydantic import ValidationError
 
 from app import plots, schemas
+from app.compute import ComputeBusy, ComputeFailed
 from app.config import Settings
 from app.db import ScanRow
 from app.errors import validation_detail
@@ -473,8 +474,8 @@ class Session:
                 fn(event)
             except ValidationError as exc:
                 self._say(f"Invalid parameters: {validation_detail(exc.errors())}")
-            except (DomainError, NotFound, Conflict, Busy) as exc:
-                self._say(str(exc))
+            except (DomainError, NotFound, Conflict, Busy, ComputeBusy, ComputeFailed) as exc:
+                self._say(str(exc))  # a full or broken compute pool says what to do, too
             except Exception as exc:  # a callback error must not kill the viewer
                 log.exception("viewer callback failed")
                 self._say(f"Error: {exc}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -13,6 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app import schemas
+from app.compute import ComputeBusy
 from app.config import Settings
 from app.main import create_app
 from app.plans import run_simulation as simulate_plan
@@ -618,6 +620,18 @@ def test_demo_run_moves_the_tip_along_the_path(planner, scan):
     assert "STOP" in planner.scene.nodes["/planner/tip/label"].text
     assert run_id[:8] in planner.g_live.content
     assert len(set(np.round(depths, 3))) >= 3  # it moved while we watched
+
+
+def test_a_busy_compute_pool_is_said_in_the_panel_not_as_an_error(planner, caplog):
+    def busy(_: object) -> None:
+        raise ComputeBusy("the server is busy: 64 computations are waiting or running")
+
+    with caplog.at_level(logging.ERROR, logger="bonedrill"):
+        planner._guarded(busy)(None)
+    assert planner.g_status.content.endswith(
+        "\n\nthe server is busy: 64 computations are waiting or running"
+    )
+    assert not caplog.records  # an expected condition: no traceback in the log
 
 
 def test_viewer_shows_the_verdict_and_refuses_a_demo_it_cannot_stop(planner, scan):
