@@ -40,6 +40,7 @@ import tempfile
 import time
 import tracemalloc
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -183,6 +184,19 @@ def _simulate_back_to_back(
     out.put((times, codes))  # type: ignore[attr-defined]
 
 
+def _miss_times(http: Any, url: str, n: int) -> list[float]:
+    """``n`` simulate requests on a cache miss (each its own ``overrun_mm``), ms each; one
+    more first, not counted: it maps the worker's index."""
+    times = []
+    for i in range(n + 1):
+        body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * i}}
+        t0 = time.perf_counter()
+        http.post(url, json=body).raise_for_status()
+        if i:
+            times.append(1e3 * (time.perf_counter() - t0))
+    return times
+
+
 def http_bench(args: argparse.Namespace) -> None:
     import multiprocessing
 
@@ -209,14 +223,7 @@ def http_bench(args: argparse.Namespace) -> None:
                 server.url("/api/plans"),
                 json={"scan_id": scan["id"], "entry_mm": e, "target_mm": t},
             ).json()
-            times = []
-            for i in range(args.n + 1):
-                body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * i}}
-                t0 = time.perf_counter()
-                r = http.post(server.url(f"/api/plans/{plan['id']}/simulate"), json=body)
-                r.raise_for_status()
-                if i:  # the first one opens the worker's index
-                    times.append(1e3 * (time.perf_counter() - t0))
+            times = _miss_times(http, server.url(f"/api/plans/{plan['id']}/simulate"), args.n)
             print(
                 f"simulate on a cache miss over HTTP, phantom {name}: p50 {pct(times, 50):.1f} "
                 f"ms, p99 {pct(times, 99):.1f} ms, max {max(times):.1f} ms ({args.n} requests)",
@@ -337,14 +344,7 @@ def sizes_bench(args: argparse.Namespace) -> None:
                 plan.raise_for_status()
                 pid = plan.json()["id"]
                 length = float(np.linalg.norm(np.subtract(t, e)))
-                times = []
-                for i in range(args.n + 1):
-                    body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * i}}
-                    t0 = time.perf_counter()
-                    r = http.post(server.url(f"/api/plans/{pid}/simulate"), json=body)
-                    r.raise_for_status()
-                    if i:  # the first one maps the worker's index
-                        times.append(1e3 * (time.perf_counter() - t0))
+                times = _miss_times(http, server.url(f"/api/plans/{pid}/simulate"), args.n)
                 print(
                     f"{label:<16} {pname:<9} {length:5.0f} {pct(times, 50):7.2f} "
                     f"{pct(times, 99):7.2f} {max(times):7.2f} {mb:6.1f}",
