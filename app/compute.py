@@ -35,6 +35,7 @@ import logging
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
 import time
 import traceback
@@ -175,7 +176,11 @@ def _serve(conn: Connection, nice: int, server_pid: int) -> None:
 
     A job is the pickle of ``(fn, args, kwargs)``; the answer is the pickle of
     ``(True, result)`` or ``(False, exception)`` (an exception that does not pickle is sent
-    as a RuntimeError naming it). ``None``, or the server's end closing, ends the worker."""
+    as a RuntimeError naming it). ``None``, or the server's end closing, ends the worker.
+
+    Ctrl-C in the terminal reaches the whole process group: a worker ignores it, and the
+    server, shutting down, closes the pool (a worker dying of it would be replaced first)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _init_worker(nice, server_pid)
     conn.send_bytes(pickle.dumps(("ready", os.getpid())))
     while True:

@@ -289,6 +289,19 @@ def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_r
     assert plans.recognizer_for(fresh).thresholds.f_th1 > 0  # and then it works
 
 
+def test_ctrl_c_in_the_terminal_leaves_the_workers_to_the_server():
+    """SIGINT reaches the whole process group; the server closes its pool, the workers wait."""
+    small = ComputePool(workers=1, nice=0)
+    small.start()
+    try:
+        (pid,) = small.pids()
+        os.kill(pid, signal.SIGINT)
+        assert small.run(worker_info)["pid"] == pid  # the same worker, alive, answers
+        assert small.restarts == 0
+    finally:
+        small.close()
+
+
 def test_a_job_past_the_time_limit_is_stopped_with_its_worker_and_the_pool_goes_on(tmp_path):
     small = ComputePool(workers=1, nice=0, timeout_s=1.0)
     small.start()
