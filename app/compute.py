@@ -290,9 +290,11 @@ class ComputePool:
         self._queue: deque[_Job] = deque()
         self._pending = 0
         self._closed = True
+        """No workers (not started yet, or closed)."""
+        self._closed_by_close = False
+        """Closed by :meth:`close`: only :meth:`start` opens it again (a late job is refused)."""
         self._reader: threading.Thread | None = None
         self._wake_r, self._wake_w = -1, -1
-        self._started = threading.Event()
         self._spawned = 0
         self.restarts = 0
         """How many workers died and were replaced."""
@@ -313,7 +315,7 @@ class ComputePool:
         """Start the workers and wait until every one is ready (blocking: call from a thread).
 
         A closed pool starts again (an application's second lifespan)."""
-        self._ensure_running()
+        self._ensure_running(reopen=True)
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             with self._lock:
@@ -324,11 +326,14 @@ class ComputePool:
             time.sleep(0.01)
         raise ComputeFailed("the compute workers did not start within 120 s")
 
-    def _ensure_running(self) -> None:
+    def _ensure_running(self, *, reopen: bool = False) -> None:
+        """Start the workers on first use; a pool closed by :meth:`close` only with ``reopen``."""
         with self._lock:
             if not self._closed:
                 return
-            self._closed = False
+            if self._closed_by_close and not reopen:
+                raise ComputeFailed("the compute pool is closed (the server is shutting down)")
+            self._closed = self._closed_by_close = False
             self._wake_r, self._wake_w = os.pipe()
             for _ in range(self.workers):
                 self._workers.append(self._spawn())
@@ -353,7 +358,7 @@ class ComputePool:
         with self._lock:
             if self._closed:
                 return
-            self._closed = True
+            self._closed = self._closed_by_close = True
             workers, self._workers = self._workers, []
             jobs = list(self._queue) + [w.job for w in workers if w.job is not None]
             self._queue.clear()

@@ -289,6 +289,22 @@ def test_a_worker_dying_under_a_live_run_s_simulation_refuses_the_run_with_the_r
     assert plans.recognizer_for(fresh).thresholds.f_th1 > 0  # and then it works
 
 
+def test_a_closed_pool_refuses_late_jobs_until_started_again():
+    """After the lifespan closed it, a job (a request still in flight) is refused, not given
+    freshly started workers; the next lifespan's start opens it again."""
+    small = ComputePool(workers=1, nice=0)
+    try:
+        assert small.run(worker_info)["pid"] > 0  # started on first use
+        small.close()
+        with pytest.raises(ComputeFailed, match="closed"):
+            small.submit(worker_info)
+        assert small.pids() == []
+        small.start()
+        assert small.run(worker_info)["pid"] in small.pids()
+    finally:
+        small.close()
+
+
 def test_ctrl_c_in_the_terminal_leaves_the_workers_to_the_server():
     """SIGINT reaches the whole process group; the server closes its pool, the workers wait."""
     small = ComputePool(workers=1, nice=0)
