@@ -103,8 +103,8 @@ def test_bad_sweep_parameters_are_refused_by_name(kwargs, word):
         candidate_paths(ScrewPath((0, 0, 0), (0, 0, 10)), surface_depth_mm=1.0, **args)
 
 
-@pytest.fixture(scope="module")
-def plate_sweep(plate, plate_index):
+def _plate_sweep(plate, plate_index, **kw):
+    """The 24-candidate sweep around the plate's vertical plan (``kw``: e.g. ``chunk_size``)."""
     return sweep(
         plate_index,
         _vertical_plan(plate),
@@ -112,7 +112,13 @@ def plate_sweep(plate, plate_index):
         radius_mm=1.5,
         cone_deg=20.0,
         n_candidates=24,
+        **kw,
     )
+
+
+@pytest.fixture(scope="module")
+def plate_sweep(plate, plate_index):
+    return _plate_sweep(plate, plate_index)
 
 
 def test_each_candidate_reports_the_true_cortical_purchase(plate, plate_sweep):
@@ -298,15 +304,7 @@ def test_every_chunking_gives_the_same_sweep_and_each_candidate_equals_its_own_p
     """The sweep's best is offered as a new plan: the figures of a candidate evaluated in a
     chunk with its neighbours must be exactly those of its path simulated alone."""
     for chunk in (1, 5, 24):
-        again = sweep(
-            plate_index,
-            _vertical_plan(plate),
-            options=OPTIONS,
-            radius_mm=1.5,
-            cone_deg=20.0,
-            n_candidates=24,
-            chunk_size=chunk,
-        )
+        again = _plate_sweep(plate, plate_index, chunk_size=chunk)
         assert again == plate_sweep
     res = plate_sweep
     picks = {res.ranking[0], res.ranking[-1], 0, 23}
