@@ -373,33 +373,33 @@ class SimulationCache:
         self, index: IndexArg, scan_id: str, p: schemas.PlanParams, *, bounded: bool = True
     ) -> force.SimulationResult:
         """:meth:`get` for the event loop: awaits the pool, or a thread without one."""
-        return (await self._simulated_async(index, scan_id, p, bounded)).result
+        return (await self._simulated_async(index, scan_id, p, bounded))[1].result
 
     async def answer_async(self, index: IndexArg, scan_id: str, p: schemas.PlanParams) -> str:
         """The ``SimulationOut`` JSON of the simulation of ``p``: on a hit or a pooled miss
         as it was built with the simulation (no work on the event loop); an entry computed
         in-process gets it built once, in a thread."""
-        sim = await self._simulated_async(index, scan_id, p, True)
+        key, sim = await self._simulated_async(index, scan_id, p, True)
         if sim.answer_json is not None:
             return sim.answer_json
         text: str = await to_thread.run_sync(answer_json, sim.result, p)
         with self._lock:
-            key = scan_id + p.model_dump_json()
             if self._items.get(key) is sim:
                 self._items[key] = dataclasses.replace(sim, answer_json=text)
         return text
 
     async def _simulated_async(
         self, index: IndexArg, scan_id: str, p: schemas.PlanParams, bounded: bool
-    ) -> Simulated:
+    ) -> tuple[str, Simulated]:
+        """The cache's key of ``p`` and its entry (computed, or awaited, on a miss)."""
         if scan_id not in self._spacings:  # the database is read in a thread, once a scan
             await to_thread.run_sync(self.spacing_mm, scan_id)
         key, fut, compute = self._future(scan_id, p, bounded)
         if compute:
             await to_thread.run_sync(self._compute, fut, key, index, scan_id, p)
         if fut.done():  # a hit: no hop through the loop's callbacks
-            return fut.result()
-        return await asyncio.wrap_future(fut)
+            return key, fut.result()
+        return key, await asyncio.wrap_future(fut)
 
     def _future(
         self, scan_id: str, p: schemas.PlanParams, bounded: bool
