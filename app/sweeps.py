@@ -74,6 +74,12 @@ def _check_dask_workers(client: Any) -> None:
         )
 
 
+def chunk_size_for(n_candidates: int, workers: int) -> int:
+    """Most candidates per task of a sweep on ``workers`` processes: about four tasks per
+    worker, at most 50 candidates each (the tasks shrink towards the end on top of this)."""
+    return max(1, min(50, -(-n_candidates // (4 * workers))))
+
+
 class SweepBusy(Exception):
     """As many sweeps as the runner allows are already running."""
 
@@ -183,7 +189,7 @@ class SweepRunner:
                 cone_deg=cone_deg,
                 n_candidates=n_candidates,
                 executor=executor,
-                chunk_size=max(1, min(50, -(-n_candidates // (4 * self.workers)))),
+                chunk_size=chunk_size_for(n_candidates, self.workers),
             )
         finally:
             self._slots.release()

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from app.compute import ComputePool
-from app.sweeps import DASK_WORKER_ENVIRON
+from app.sweeps import DASK_WORKER_ENVIRON, chunk_size_for
 from services.geometry import ScrewPath
 from services.path import CloudIndex
 from services.phantom import PhantomSpec, make_phantom
@@ -216,7 +216,7 @@ def main() -> None:
         f"one candidate: simulate {1e3 * statistics.median(sims):.2f} ms, "
         f"predict {1e3 * statistics.median(preds):.2f} ms (p50)"
     )
-    chunk = args.chunk or max(1, min(50, -(-args.n // (4 * args.workers))))  # as app.sweeps
+    chunk = args.chunk or chunk_size_for(args.n, args.workers)  # as a server's sweep
     kw = {"radius_mm": 2.0, "cone_deg": 10.0, "n_candidates": args.n, "chunk_size": chunk}
     print(f"chunk size {chunk}; pool niceness {args.nice}")
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
