@@ -1,4 +1,7 @@
-"""Dependencies shared by the routers: the store, the run manager, the access token."""
+"""Dependencies shared by the routers: the store, the run manager, the access token.
+
+All ``async``: they do no I/O, and FastAPI runs a plain ``def`` dependency in its thread
+pool, a hop of ~0.1 ms per dependency per request (more on a loaded machine)."""
 
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ def token_matches(expected: str, given: str | None) -> bool:
     return given is not None and hmac.compare_digest(expected.encode(), given.encode())
 
 
-def require_token(
+async def require_token(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
@@ -36,19 +39,19 @@ def require_token(
         raise HTTPException(status.HTTP_403_FORBIDDEN, "the bearer token is not valid")
 
 
-def get_store(request: Request) -> Store:
+async def get_store(request: Request) -> Store:
     return request.app.state.store
 
 
-def get_manager(request: Request) -> RunManager:
+async def get_manager(request: Request) -> RunManager:
     return request.app.state.manager
 
 
-def get_sims(request: Request) -> SimulationCache:
+async def get_sims(request: Request) -> SimulationCache:
     return request.app.state.sims
 
 
-def get_plans(request: Request) -> Plans:
+async def get_plans(request: Request) -> Plans:
     return request.app.state.plans
 
 

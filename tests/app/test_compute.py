@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import anyio.to_thread
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -381,8 +382,24 @@ def _statements(client: TestClient) -> Iterator[list[str]]:
         event.remove(engine, "before_cursor_execute", note)
 
 
+@contextlib.contextmanager
+def _thread_hops(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[str]]:
+    """What the app hands to a worker thread (``anyio.to_thread.run_sync``: FastAPI's and
+    Starlette's thread pool, sync dependencies and routes included) inside the block."""
+    seen: list[str] = []
+    real = anyio.to_thread.run_sync
+
+    async def counting(func: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        seen.append(getattr(func, "__qualname__", repr(func)))
+        return await real(func, *args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(anyio.to_thread, "run_sync", counting)
+        yield seen
+
+
 def test_a_known_plan_simulates_without_reading_the_database_until_it_is_deleted(
-    client, phantom_scan
+    client, phantom_scan, monkeypatch
 ):
     path = phantom_scan["ground_truth"]["default_path"]
     body = {
@@ -393,11 +410,14 @@ def test_a_known_plan_simulates_without_reading_the_database_until_it_is_deleted
     mine = client.post("/api/plans", json=body | {"name": "to delete"}).json()
     first = client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 11))
     assert first.status_code == 200, first.text
-    with _statements(client) as seen:
+    with _statements(client) as seen, _thread_hops(monkeypatch) as hops:
         again = client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 12))  # miss
         hit = client.post(f"/api/plans/{mine['id']}/simulate", json=_material(mine, 11))
     assert again.status_code == hit.status_code == 200
     assert seen == []  # neither the plan nor its scan was read again
+    # nor a thread used: the token check and the dependencies run on the event loop (a sync
+    # dependency would take a hop through the thread pool each), the simulation in a worker
+    assert hops == []
     assert hit.content == first.content  # the cached answer, byte for byte
     assert again.json()["force_N"] != first.json()["force_N"]  # another material, other forces
     # a rename changes what is kept of a plan elsewhere, never its parameters
