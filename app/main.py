@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import re
@@ -258,6 +259,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         pool: ComputePool | None = app.state.compute
         if pool is not None:  # the forkserver imports the core once (~1 s): not on the loop
             await run_in_threadpool(pool.start)
+            # uploads and phantoms are parsed and indexed in a worker: no GIL held beside the
+            # live path, and the memory peak of a large scan is not left in the server
+            store.build = functools.partial(pool.run, bounded=False)
         sims = SimulationCache(
             spacing_of=lambda sid: store.scan(sid).meta.get("spacing_mm"),
             pool=pool,

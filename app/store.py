@@ -16,9 +16,9 @@ import shutil
 import threading
 import uuid
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -96,6 +96,149 @@ def _study_meta(upload: Path) -> dict[str, Any]:
     return {} if info is None else {"study": info.as_dict()}
 
 
+@dataclass(frozen=True)
+class BuiltScan:
+    """A scan built in a staging directory (``index.npz``, ``meta.json``, the image) and the
+    fields of its database row: what a compute worker sends back (a few kB)."""
+
+    name: str
+    kind: str
+    original_filename: str | None
+    sha256: str
+    n_points: int
+    meta: dict[str, Any]
+    patient_T_image: list[list[float]]
+    frame_source: str
+
+
+ScanBuilder = Callable[..., BuiltScan]
+
+
+def _in_process(fn: Callable[..., BuiltScan], /, *args: Any, **kwargs: Any) -> BuiltScan:
+    return fn(*args, **kwargs)
+
+
+def build_scan_file(
+    staging: Path,
+    upload: Path,
+    *,
+    filename: str,
+    spacing_mm: tuple[float, float, float] | float | None = None,
+    origin_mm: tuple[float, float, float] | None = None,
+    threshold: float | None = None,
+    point_volume_mm3: float | None = None,
+) -> BuiltScan:
+    """Load an uploaded file (in ``staging``) and build its cloud, index and image there."""
+    loaded = scan.load_scan(
+        upload, spacing_mm=spacing_mm, origin_mm=origin_mm, point_volume_mm3=point_volume_mm3
+    )
+    if isinstance(loaded, scan.Volume):
+        cloud = scan.volume_to_cloud(loaded, threshold=threshold)
+        volume: scan.Volume | None = loaded
+        kind = "volume"
+    else:
+        cloud, volume, kind = loaded, None, "cloud"
+    return build_scan(
+        staging,
+        cloud,
+        volume,
+        name=filename,
+        kind=kind,
+        original_filename=filename,
+        sha256=_sha256(upload),
+        extra=_study_meta(upload) if kind == "volume" else {},
+    )
+
+
+def build_phantom(staging: Path, spec: phantom.PhantomSpec) -> BuiltScan:
+    """The synthetic phantom of ``spec``, built in ``staging`` with its ground truth."""
+    ph = phantom.make_phantom(spec)
+    cloud = scan.volume_to_cloud(ph.volume)
+    orig = staging / "original"
+    orig.mkdir()
+    np.savez_compressed(
+        orig / "phantom.npz",
+        volume=ph.volume.data,
+        spacing_mm=np.array(ph.volume.spacing_mm),
+        origin_mm=np.array(ph.volume.origin_mm),
+    )
+    truth = {
+        "normal": list(ph.truth.normal),
+        "centre_mm": list(ph.truth.centre_mm),
+        "curvature_per_mm": ph.truth.curvature_per_mm,
+        "offsets_mm": list(ph.truth.offsets_mm),
+        "layers": [
+            "B1 near surface",
+            "B2 cortical 1 / cancellous",
+            "B3 cancellous / cortical 2",
+            "B4 far surface",
+        ],
+        "default_path": {
+            "entry_mm": list(ph.default_path().entry_mm),
+            "target_mm": list(ph.default_path().target_mm),
+        },
+    }
+    return build_scan(
+        staging,
+        cloud,
+        ph.volume,
+        name=f"phantom seed {spec.seed}",
+        kind="phantom",
+        original_filename=None,
+        sha256=hashlib.sha256(ph.volume.data.tobytes()).hexdigest(),
+        extra={"phantom_spec": asdict(spec), "ground_truth": truth},
+    )
+
+
+def build_scan(
+    staging: Path,
+    cloud: scan.PointCloud,
+    volume: scan.Volume | None,
+    *,
+    name: str,
+    kind: str,
+    original_filename: str | None,
+    sha256: str,
+    extra: dict[str, Any],
+) -> BuiltScan:
+    """Index ``cloud`` and write its files (and the image of ``volume``) into ``staging``."""
+    index = CloudIndex(cloud)
+    np.savez(staging / "index.npz", **index.to_arrays())  # type: ignore[arg-type]
+    meta = cloud_meta(cloud, volume) | extra
+    (staging / "meta.json").write_text(json.dumps(meta))
+    if volume is not None:
+        _save_image(staging, volume, cloud.threshold)
+    # A phantom and a ready cloud have no patient: identity, marked assumed.
+    frame = volume if volume is not None and kind == "volume" else None
+    return BuiltScan(
+        name=name,
+        kind=kind,
+        original_filename=original_filename,
+        sha256=sha256,
+        n_points=cloud.n_points,
+        meta=meta,
+        patient_T_image=(
+            IDENTITY_4X4 if frame is None else np.asarray(frame.patient_T_image).tolist()
+        ),
+        frame_source="assumed" if frame is None else frame.frame_source,
+    )
+
+
+def _save_image(staging: Path, volume: scan.Volume, threshold: float | None) -> None:
+    """Keep the image beside the cloud, so slices can be drawn (issue 16)."""
+    # an assumed frame gets no R/L/A/P letters: they would claim what the file never said
+    known = volume.patient_T_image if volume.frame_source != "assumed" else None
+    grid = slices.ImageGrid(volume.shape, volume.spacing_mm, volume.origin_mm, known)
+    slices.save_image(
+        staging / "image",
+        volume.data,
+        grid,
+        units=volume.units,
+        threshold=threshold,
+        frame_source=volume.frame_source,
+    )
+
+
 class Store:
     """Scans, plans and runs of one data directory and database."""
 
@@ -112,6 +255,11 @@ class Store:
         self._indexes: OrderedDict[str, CloudIndex] = OrderedDict()
         self._index_cache_size = index_cache_size
         self._lock = threading.Lock()
+        self.build: ScanBuilder = _in_process
+        """Where a scan's files are built (:func:`build_scan_file`, :func:`build_phantom`):
+        here by default; the app hands it to a compute worker (``ComputePool.run``), so that
+        parsing an upload and indexing its points neither holds this process's GIL beside the
+        live path nor leaves its memory peak in the server."""
         self.plans_removed = 0
         """Plans this store has deleted (with their scans or alone): a reader that keeps what
         never changes of a plan (:meth:`app.plans.Plans.params_of`) drops it when this moves."""
@@ -178,108 +326,42 @@ class Store:
     ) -> ScanRow:
         """Load an uploaded file (already in ``staging``), build its cloud and index, store it."""
         try:
-            loaded = scan.load_scan(
+            built = self.build(
+                build_scan_file,
+                staging,
                 upload,
+                filename=filename,
                 spacing_mm=spacing_mm,
                 origin_mm=origin_mm,
+                threshold=threshold,
                 point_volume_mm3=point_volume_mm3,
             )
-            if isinstance(loaded, scan.Volume):
-                cloud = scan.volume_to_cloud(loaded, threshold=threshold)
-                volume: scan.Volume | None = loaded
-                kind = "volume"
-            else:
-                cloud, volume, kind = loaded, None, "cloud"
-            return self._commit_scan(
-                staging,
-                cloud,
-                volume,
-                name=filename,
-                kind=kind,
-                original_filename=filename,
-                sha256=_sha256(upload),
-                extra=_study_meta(upload) if kind == "volume" else {},
-            )
+            return self._commit_scan(staging, built)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 
     def add_phantom(self, spec: phantom.PhantomSpec) -> ScanRow:
         staging = self.staging_dir()
         try:
-            ph = phantom.make_phantom(spec)
-            cloud = scan.volume_to_cloud(ph.volume)
-            orig = staging / "original"
-            orig.mkdir()
-            np.savez_compressed(
-                orig / "phantom.npz",
-                volume=ph.volume.data,
-                spacing_mm=np.array(ph.volume.spacing_mm),
-                origin_mm=np.array(ph.volume.origin_mm),
-            )
-            truth = {
-                "normal": list(ph.truth.normal),
-                "centre_mm": list(ph.truth.centre_mm),
-                "curvature_per_mm": ph.truth.curvature_per_mm,
-                "offsets_mm": list(ph.truth.offsets_mm),
-                "layers": [
-                    "B1 near surface",
-                    "B2 cortical 1 / cancellous",
-                    "B3 cancellous / cortical 2",
-                    "B4 far surface",
-                ],
-                "default_path": {
-                    "entry_mm": list(ph.default_path().entry_mm),
-                    "target_mm": list(ph.default_path().target_mm),
-                },
-            }
-            return self._commit_scan(
-                staging,
-                cloud,
-                ph.volume,
-                name=f"phantom seed {spec.seed}",
-                kind="phantom",
-                original_filename=None,
-                sha256=hashlib.sha256(ph.volume.data.tobytes()).hexdigest(),
-                extra={"phantom_spec": asdict(spec), "ground_truth": truth},
-            )
+            return self._commit_scan(staging, self.build(build_phantom, staging, spec))
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 
-    def _commit_scan(
-        self,
-        staging: Path,
-        cloud: scan.PointCloud,
-        volume: scan.Volume | None,
-        *,
-        name: str,
-        kind: str,
-        original_filename: str | None,
-        sha256: str,
-        extra: dict[str, Any],
-    ) -> ScanRow:
+    def _commit_scan(self, staging: Path, built: BuiltScan) -> ScanRow:
+        """Rename what was built in ``staging`` into place, then give it its row."""
         scan_id = new_id()
-        index = CloudIndex(cloud)
-        np.savez(staging / "index.npz", **index.to_arrays())  # type: ignore[arg-type]
-        meta = cloud_meta(cloud, volume) | extra
-        (staging / "meta.json").write_text(json.dumps(meta))
-        if volume is not None:
-            self._save_image(staging, volume, cloud.threshold)
         final = self.scans_dir / scan_id
         staging.rename(final)
-        # A phantom and a ready cloud have no patient: identity, marked assumed.
-        frame = volume if volume is not None and kind == "volume" else None
         row = ScanRow(
             id=scan_id,
-            name=name,
-            kind=kind,
-            original_filename=original_filename,
-            sha256=sha256,
-            n_points=cloud.n_points,
-            meta=meta,
-            patient_T_image=(
-                IDENTITY_4X4 if frame is None else np.asarray(frame.patient_T_image).tolist()
-            ),
-            frame_source="assumed" if frame is None else frame.frame_source,
+            name=built.name,
+            kind=built.kind,
+            original_filename=built.original_filename,
+            sha256=built.sha256,
+            n_points=built.n_points,
+            meta=built.meta,
+            patient_T_image=built.patient_T_image,
+            frame_source=built.frame_source,
             created_at=utcnow(),
         )
         try:
@@ -288,22 +370,7 @@ class Store:
         except Exception:
             shutil.rmtree(final, ignore_errors=True)
             raise
-        self._remember(scan_id, index)
         return row
-
-    def _save_image(self, staging: Path, volume: scan.Volume, threshold: float | None) -> None:
-        """Keep the image beside the cloud, so slices can be drawn (issue 16)."""
-        # an assumed frame gets no R/L/A/P letters: they would claim what the file never said
-        known = volume.patient_T_image if volume.frame_source != "assumed" else None
-        grid = slices.ImageGrid(volume.shape, volume.spacing_mm, volume.origin_mm, known)
-        slices.save_image(
-            staging / "image",
-            volume.data,
-            grid,
-            units=volume.units,
-            threshold=threshold,
-            frame_source=volume.frame_source,
-        )
 
     def image(self, scan_id: str) -> slices.StoredImage:
         """The scan's stored image (memory-mapped); Conflict when it has none."""
@@ -523,4 +590,15 @@ def _delete_plans(s: Session, plan_ids: list[str]) -> None:
     s.execute(delete(PlanRow).where(PlanRow.id.in_(plan_ids)))
 
 
-__all__ = ["Conflict", "DomainError", "NotFound", "Store", "new_id", "safe_filename"]
+__all__ = [
+    "BuiltScan",
+    "Conflict",
+    "DomainError",
+    "NotFound",
+    "Store",
+    "build_phantom",
+    "build_scan",
+    "build_scan_file",
+    "new_id",
+    "safe_filename",
+]

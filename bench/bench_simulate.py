@@ -49,7 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app import schemas  # noqa: E402
 from app.plans import merge, run_simulation  # noqa: E402
 from app.schemas import SimulateIn  # noqa: E402
-from app.store import Store  # noqa: E402
+from app.store import Store, build_scan  # noqa: E402
 from services.phantom import PhantomSpec, make_phantom  # noqa: E402
 from services.scan import PointCloud, volume_to_cloud  # noqa: E402
 
@@ -105,17 +105,11 @@ def rods(m_points: float) -> tuple[PointCloud, list[tuple[str, list[float], list
 
 
 def add_scan(store: Store, cloud: PointCloud, name: str) -> str:
-    row = store._commit_scan(  # a bench shortcut past the upload
-        store.staging_dir(),
-        cloud,
-        None,
-        name=name,
-        kind="cloud",
-        original_filename=None,
-        sha256=name,
-        extra={},
+    staging = store.staging_dir()  # a bench shortcut past the upload
+    built = build_scan(
+        staging, cloud, None, name=name, kind="cloud", original_filename=None, sha256=name, extra={}
     )
-    return str(row.id)
+    return str(store._commit_scan(staging, built).id)
 
 
 def pct(v: list[float], q: float) -> float:

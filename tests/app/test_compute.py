@@ -475,3 +475,41 @@ def test_no_worker_outlives_a_killed_server(live_server_factory):
     assert len(workers) == 2, (forkserver, workers)  # started by the lifespan
     server.stop(kill=True)
     _wait_until(lambda: not any(_alive(p) for p in workers | forkserver), "the workers' exit")
+
+
+def test_a_scan_is_built_in_a_worker_and_one_dying_under_it_leaves_nothing(client, pool, tmp_path):
+    """A scan is parsed and indexed in a compute worker, so the server process never holds
+    its index (nor its GIL and memory peak beside the live path); a worker killed under the
+    build answers 503 and leaves no row, no scan directory and no staging directory."""
+    store = client.app.state.store  # type: ignore[attr-defined]
+    scans_before = {s["id"] for s in client.get("/api/scans").json()}
+    dirs_before = {p.name for p in store.scans_dir.iterdir()}
+    staging_before = {p.name for p in store.tmp_dir.iterdir()}
+    spec = {"seed": 7, "lateral_mm": 4.0}
+    out: dict[str, Any] = {}
+
+    def request() -> None:
+        out["r"] = client.post("/api/scans/phantom", json=spec)
+
+    _kill_the_worker_under(request, pool, tmp_path, "the build sent to the stopped worker")
+    assert out["r"].status_code == 503, out["r"].text
+    assert "worker stopped unexpectedly" in out["r"].json()["detail"]
+    assert {s["id"] for s in client.get("/api/scans").json()} == scans_before
+    assert {p.name for p in store.scans_dir.iterdir()} == dirs_before
+    assert {p.name for p in store.tmp_dir.iterdir()} == staging_before
+    _wait_until(lambda: pool.pending == 0 and len(pool.pids()) == pool.workers, "the pool idle")
+
+    made = client.post("/api/scans/phantom", json=spec)
+    assert made.status_code == 201, made.text
+    scan = made.json()
+    assert scan["id"] not in store._indexes  # built in a worker, not here
+    assert scan["n_points"] > 100_000
+    path = scan["ground_truth"]["default_path"]
+    plan = client.post(
+        "/api/plans",
+        json={"scan_id": scan["id"], "entry_mm": path["entry_mm"], "target_mm": path["target_mm"]},
+    ).json()
+    sim = client.post(f"/api/plans/{plan['id']}/simulate", json={}).json()
+    # the phantom's two cortices and the cancellous bone between them, on the worker's index
+    assert [la["kind"] for la in sim["layers"]] == ["cortical", "cancellous", "cortical"]
+    assert sim["safety"]["stop_feasible"] is True
