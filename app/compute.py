@@ -31,6 +31,7 @@ imports the core, ~1 s) and the lifespan closes it.
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import logging
 import multiprocessing
 import os
@@ -112,6 +113,29 @@ def _init_worker(nice: int, server_pid: int) -> None:
     # the core's compiled kernels, from numba's on-disk cache (compiled once on a new machine):
     # no job pays for them
     force.warm_up()
+
+
+def trimmed(fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> T:
+    """``fn(*args, **kwargs)``, then the heap it freed handed back to the system (glibc's
+    ``malloc_trim``): for a large job in a worker, such as building a scan of millions of
+    points, whose freed heap would otherwise stay resident in the worker until it ends."""
+    try:
+        return fn(*args, **kwargs)
+    finally:
+        if _LIBC is not None:
+            _LIBC.malloc_trim(0)
+
+
+def _libc() -> Any:
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.malloc_trim  # noqa: B018 - glibc only
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+_LIBC = _libc()
 
 
 def _exit_with(server_pid: int, period_s: float = 0.5) -> None:

@@ -261,7 +261,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await run_in_threadpool(pool.start)
             # uploads and phantoms are parsed and indexed in a worker: no GIL held beside the
             # live path, and the memory peak of a large scan is not left in the server
-            store.build = functools.partial(pool.run, bounded=False)
+            store.build = functools.partial(pool.run, compute.trimmed, bounded=False)
         sims = SimulationCache(
             spacing_of=lambda sid: store.scan(sid).meta.get("spacing_mm"),
             pool=pool,
