@@ -450,7 +450,7 @@ def _removed_kernel(
     the last slot in a register, as the profile does, mispredicts more than it saves)."""
     weighted = weights.size > 0
     top = np.float32(m)
-    slot = np.empty(min(s.size, _BLOCK), dtype=np.int32)
+    slot = np.empty(min(s.size, _BLOCK), dtype=np.uint32)  # >= 0: no wraparound checks
     for lo in range(0, s.size, _BLOCK):
         hi = min(lo + _BLOCK, s.size)
         for i in range(lo, hi):
@@ -466,7 +466,7 @@ def _removed_kernel(
             layer = first_layer
             if first_layer == 0:
                 layer += int(s[i] >= b2) + int(s[i] >= b3)
-            slot[i - lo] = 3 * (np.int32(x) + 1) + layer
+            slot[i - lo] = np.uint32(3 * (np.int32(x) + 1) + layer)
         for i in range(lo, hi):
             flat[slot[i - lo]] += np.float64(weights[i]) if weighted else 1.0
 

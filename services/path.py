@@ -597,11 +597,12 @@ def _cylinder_kernel(
             s = _fma32(f02, z, _fma32(f01, y, f00 * x)) - c0
             if s < s0 or s > s1:
                 continue
-            out_s[n] = s
-            out_r2[n] = np.sqrt(r2) if root else r2
+            i = np.uint64(n)  # unsigned: no negative-index wraparound per store
+            out_s[i] = s
+            out_r2[i] = np.sqrt(r2) if root else r2
             w = row_w[t] if weighted else np.float32(1.0)
             if weighted:
-                out_w[n] = w
+                out_w[i] = w
             n += 1
             if binned:
                 u = (s - fine_lo) * fine_scale
