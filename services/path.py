@@ -831,6 +831,316 @@ def segment_layers(
     used : SegmentationLevels
         The levels actually used.
     """
+    step = float(depth_mm[1] - depth_mm[0]) if depth_mm.size > 1 else 1.0
+    if not (math.isfinite(w_seg_mm) and w_seg_mm > 0):
+        raise InvalidParameters(f"w_seg_mm must be > 0, got {w_seg_mm!r}")
+    lv = levels or SegmentationLevels()
+    cortical = lv.cortical if lv.cortical is not None else CORTICAL_BVTV
+    if not (math.isfinite(cortical) and cortical > 0):
+        raise InvalidParameters(f"the cortical level must be > 0, got {cortical!r}")
+    x = np.ascontiguousarray(depth_mm, dtype=np.float64)
+    y = np.ascontiguousarray(density, dtype=np.float64)
+    if x.size == 0 or not (np.isfinite(x).all() and np.isfinite(y).all()):
+        return _segment_layers_numpy(depth_mm, density, w_seg_mm=w_seg_mm, levels=levels)
+    n_win = max(1, round(w_seg_mm / step))
+    nan = math.nan
+    smooth, out = _segment_kernel(
+        x,
+        y,
+        n_win,
+        nan if lv.rho_max is None else float(lv.rho_max),
+        nan if lv.surface is None else float(lv.surface),
+        nan if lv.rho_cort is None else float(lv.rho_cort),
+        float(cortical),
+    )
+    if out[3] == 1.0:
+        return _segment_layers_numpy(depth_mm, density, w_seg_mm=w_seg_mm, levels=levels)
+    rho_max = float(out[0])
+    if math.isnan(out[1]):  # no cortex
+        return (
+            Boundaries(None, None, None, None),
+            smooth,
+            SegmentationLevels(rho_max, None, None, cortical),
+        )
+    b1, b2, b3, b4 = (None if math.isnan(v) else float(v) for v in out[4:8])
+    used = SegmentationLevels(
+        rho_max=rho_max, surface=float(out[1]), rho_cort=float(out[2]), cortical=cortical
+    )
+    return Boundaries(B1=b1, B2=b2, B3=b3, B4=b4), smooth, used
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _block_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """numpy's pairwise sum of ``a[lo:lo + n]`` for ``n <= 128``: below 8 in order, else
+    eight running sums, combined in pairs, then the rest in order."""
+    if n < 8:
+        res = -0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _pairwise_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """``numpy.sum`` of ``a[lo:lo + n]`` (float64, contiguous) in numpy's pairwise order:
+    blocks of up to 128 (:func:`_block_sum`), above that the sum of the two halves (the
+    first a multiple of 8 long), the same bits. Without recursion: numba's cache cannot
+    load a recursive function (a crash at the first call in the next process)."""
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    # post-order walk of numpy's recursion: tasks (lo, n, combine?) and a stack of sums
+    t_lo = np.empty(128, dtype=np.int64)
+    t_n = np.empty(128, dtype=np.int64)
+    t_join = np.empty(128, dtype=np.bool_)
+    sums = np.empty(64)
+    n_t, n_s = 1, 0
+    t_lo[0], t_n[0], t_join[0] = lo, n, False
+    while n_t:
+        n_t -= 1
+        b, m, join = t_lo[n_t], t_n[n_t], t_join[n_t]
+        if join:  # both halves done: left + right (addition commutes; the grouping counts)
+            n_s -= 1
+            sums[n_s - 1] = sums[n_s - 1] + sums[n_s]
+        elif m <= 128:
+            sums[n_s] = _block_sum(a, b, m)
+            n_s += 1
+        else:
+            m2 = m // 2
+            m2 -= m2 % 8
+            t_lo[n_t], t_n[n_t], t_join[n_t] = b, m, True
+            t_lo[n_t + 1], t_n[n_t + 1], t_join[n_t + 1] = b + m2, m - m2, False
+            t_lo[n_t + 2], t_n[n_t + 2], t_join[n_t + 2] = b, m2, False
+            n_t += 3
+    return sums[0]
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _median_nearest(y: np.ndarray, size: int) -> np.ndarray:  # pragma: no cover - compiled
+    """``scipy.ndimage.median_filter(y, size, mode="nearest")`` for an odd ``size``: each
+    output is an element of its window, so the same values."""
+    n = y.size
+    half = size // 2
+    out = np.empty(n)
+    win = np.empty(size)
+    for i in range(n):
+        for j in range(size):
+            win[j] = y[min(max(i - half + j, 0), n - 1)]
+        win.sort()
+        out[i] = win[half]
+    return out
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _percentile99(y: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``numpy.percentile(y, 99)`` (method "linear"), numpy's arithmetic step by step."""
+    a = np.sort(y)
+    n = a.size
+    virtual = (n - 1) * (99 / 100)
+    prev = float(math.floor(virtual))
+    nxt = prev + 1.0
+    if virtual >= n - 1:  # numpy takes the last element, and its gamma from index -1
+        prev = -1.0
+        nxt = -1.0
+    gamma = virtual - prev
+    lo = a[int(prev)] if prev >= 0 else a[n - 1]
+    hi = a[int(nxt)] if nxt >= 0 else a[n - 1]
+    diff = hi - lo
+    if gamma >= 0.5:
+        return hi - diff * (1 - gamma)
+    return lo + diff * gamma
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _otsu256(v: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``services.scan.otsu_threshold(v)`` of float64 values with ``min < max`` (256 bins
+    on ``[min, max]``, ``numpy.histogram``'s bin arithmetic, the split of ``_otsu_split``
+    with ``numpy.sum``'s pairwise order): the same threshold, bit for bit."""
+    bins = 256
+    lo_f = v.min()
+    hi_f = v.max()
+    edges = np.empty(bins + 1)  # numpy.linspace(lo_f, hi_f, bins + 1)
+    delta = hi_f - lo_f
+    step = delta / bins
+    for i in range(bins + 1):
+        edges[i] = (i / bins) * delta + lo_f if step == 0 else i * step + lo_f
+    edges[bins] = hi_f
+    counts = np.zeros(bins, dtype=np.int64)
+    for i in range(v.size):  # numpy.histogram's uniform-bin path (every value in range)
+        a = v[i]
+        k = int(((a - lo_f) / delta) * bins)
+        if k == bins:
+            k -= 1
+        if a < edges[k]:
+            k -= 1
+        if a >= edges[k + 1] and k != bins - 1:
+            k += 1
+        counts[k] += 1
+    sums = np.empty(bins)
+    for k in range(bins):
+        sums[k] = counts[k] * (0.5 * (edges[k] + edges[k + 1]))
+    n_all = 0.0
+    for k in range(bins):
+        n_all += counts[k]  # integers: exact in any order
+    s_all = _pairwise_sum(sums, 0, bins)
+    between = np.empty(bins - 1)
+    w0 = 0.0
+    s0 = 0.0
+    for k in range(bins - 1):
+        w0 += counts[k]
+        s0 += sums[k]
+        w1 = n_all - w0
+        if w0 > 0 and w1 > 0:
+            d = s0 / w0 - (s_all - s0) / w1
+            between[k] = w0 * w1 * (d * d)
+        else:
+            between[k] = -1.0
+    first = 0
+    for k in range(bins - 1):
+        if between[k] > between[first]:
+            first = k
+    limit = between[first] * (1.0 - 1e-12)
+    run = bins - 1 - first
+    for k in range(first, bins - 1):
+        if not between[k] >= limit:
+            run = k - first
+            break
+    return edges[first + (run - 1) // 2 + 1]
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _crossing_c(x: np.ndarray, y: np.ndarray, i: int, level: float) -> float:  # pragma: no cover
+    """:func:`_crossing` compiled (the same operations)."""
+    if i <= 0:
+        return x[0]
+    y0, y1 = y[i - 1], y[i]
+    if y1 == y0:
+        return x[i]
+    return x[i - 1] + (level - y0) / (y1 - y0) * (x[i] - x[i - 1])
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _first_run_c(mask: np.ndarray, start: int, min_len: int) -> int:  # pragma: no cover
+    """:func:`_first_run` compiled; -1 for None."""
+    run = 0
+    for i in range(start, mask.size):
+        run = run + 1 if mask[i] else 0
+        if run == min_len:
+            return i - min_len + 1
+    return -1
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _otsu_above(smooth: np.ndarray, cut: float, surface: float) -> float:  # pragma: no cover
+    """Otsu's threshold of the values above ``cut`` (``surface`` without two distinct)."""
+    m = 0
+    for i in range(smooth.size):
+        if smooth[i] > cut:
+            m += 1
+    above = np.empty(m)
+    m = 0
+    for i in range(smooth.size):
+        if smooth[i] > cut:
+            above[m] = smooth[i]
+            m += 1
+    return _otsu256(above) if m > 1 and above.min() < above.max() else surface
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _segment_kernel(
+    x: np.ndarray,
+    y: np.ndarray,
+    n_win: int,
+    rho_max_in: float,
+    surface_in: float,
+    rho_cort_in: float,
+    cortical: float,
+) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """:func:`_segment_layers_numpy` compiled, the same arithmetic: the smoothed profile and
+    ``(rho_max, surface, rho_cort, flag, B1, B2, B3, B4)``, NaN for None (NaN ``surface``: no
+    cortex; flag 1: no sample reaches the surface level given, for the numpy form to
+    answer). The levels given are not NaN."""
+    nan = np.nan
+    out = np.full(8, nan)
+    n = y.size
+    size = n_win if n_win % 2 == 1 else n_win + 1
+    smooth = _median_nearest(y, size)
+    rho_max = rho_max_in if not math.isnan(rho_max_in) else _percentile99(smooth)
+    out[0] = rho_max
+    if rho_max <= 0 or smooth.max() < cortical:
+        return smooth, out
+    surface = surface_in if not math.isnan(surface_in) else rho_max / 2
+    rho_cort = rho_cort_in
+    if math.isnan(rho_cort):
+        rho_cort = min(_otsu_above(smooth, 0.05 * rho_max, surface), cortical)
+    out[1] = surface
+    out[2] = rho_cort
+    dense = smooth >= rho_cort
+    i_solid = 0
+    while smooth[i_solid] < cortical:
+        i_solid += 1
+    i1 = 0
+    for i in range(i_solid, -1, -1):
+        if smooth[i] < surface:
+            i1 = i + 1
+            break
+    b1 = _crossing_c(x, smooth, i1, surface)
+    i4 = n - 1
+    while i4 >= 0 and not smooth[i4] >= surface:
+        i4 -= 1
+    if i4 < 0:  # a surface level above the profile: the numpy form's error
+        out[3] = 1.0
+        return smooth, out
+    b4 = nan if i4 == n - 1 else _crossing_c(x, smooth, i4 + 1, surface)
+    b2 = b3 = nan
+    i2 = _first_run_c(~dense, i_solid, n_win)
+    if i2 >= 0:
+        i3 = _first_run_c(dense, i2, n_win)
+        end3 = -1
+        if i3 >= 0:
+            gap = _first_run_c(~dense, i3, n_win)
+            end3 = gap if gap >= 0 else n
+        if i3 >= 0 and end3 >= 0 and smooth[i3:end3].max() >= cortical:
+            b2 = _crossing_c(x, smooth, i2, rho_cort)
+            b3 = _crossing_c(x, smooth, i3, rho_cort)
+            if i4 < i3:
+                b4 = nan
+        elif (
+            smooth[i2:].max() >= BONE_BVTV
+            and _pairwise_sum(smooth, i2, n - i2) / (n - i2) >= 0.05 * rho_max
+        ):
+            b2 = _crossing_c(x, smooth, i2, rho_cort)
+            b4 = nan
+    out[4], out[5], out[6], out[7] = b1, b2, b3, b4
+    return smooth, out
+
+
+def _segment_layers_numpy(
+    depth_mm: np.ndarray,
+    density: np.ndarray,
+    *,
+    w_seg_mm: float = 0.3,
+    levels: SegmentationLevels | None = None,
+) -> tuple[Boundaries, np.ndarray, SegmentationLevels]:
+    """:func:`segment_layers` in numpy (the compiled form's oracle; and for a profile
+    holding NaN or inf, which the compiled form does not handle)."""
     smooth, n_win = _smoothed(depth_mm, density, w_seg_mm)
     lv = levels or SegmentationLevels()
     cortical = lv.cortical if lv.cortical is not None else CORTICAL_BVTV

@@ -1,4 +1,5 @@
-"""The compiled kernels of issue 18's fifth round against the numpy forms they replaced.
+"""The compiled kernels of issue 18's fifth and seventh rounds against the numpy forms they
+replaced.
 
 Each kernel must give the very bits of the numpy code it stands for (the prediction's
 filtered thrust, ``numpy.interp``, the removal histogram from ``r^2``), on random inputs;
@@ -232,6 +233,7 @@ def test_warm_up_compiles_every_signature_a_memory_mapped_index_needs(tmp_path: 
     kernels: list[Any] = [
         path_core._rows_kernel,
         path_core._cylinder_kernel,
+        path_core._segment_kernel,
         force._removed_kernel,
         prediction._filtered_kernel,
         prediction._walk_kernel,
@@ -265,3 +267,85 @@ def test_the_coarse_density_kernel_gives_the_two_bincounts_bits() -> None:
         want = counts[:m] / (math.pi * radius**2 * step)
         got = _coarse_density(hist, m, radius_mm=radius, step_mm=step)
         assert got.tobytes() == want.tobytes()
+
+
+# --- the segmentation (seventh round): services.path._segment_kernel -----------------------
+
+
+def test_the_pairwise_sum_kernel_gives_numpy_sums_bits() -> None:
+    from services.path import _pairwise_sum
+
+    rng = np.random.default_rng(21)
+    for n in [*range(1, 300), 511, 1000, 4097, 70_001]:
+        a = rng.standard_normal(n) * 10 ** rng.uniform(-3, 3, n)
+        assert _pairwise_sum(a, 0, n) == np.sum(a), n
+        if n > 5:
+            assert _pairwise_sum(a, 5, n - 5) == np.sum(a[5:]), n
+    # a plain left-to-right sum differs from numpy's on such data: the test can tell
+    a = rng.standard_normal(4097) * 10 ** rng.uniform(-3, 3, 4097)
+    assert float(sum(a.tolist())) != float(np.sum(a))
+
+
+def test_the_otsu_percentile_and_median_kernels_give_the_numpy_forms_bits() -> None:
+    from scipy import ndimage
+
+    from services.path import _median_nearest, _otsu256, _percentile99
+    from services.scan import otsu_threshold
+
+    rng = np.random.default_rng(22)
+    for t in range(400):
+        v = rng.uniform(0, 1, int(rng.integers(2, 2000))) ** rng.uniform(0.2, 5)
+        if t % 3 == 0:
+            v = np.round(v, 2)  # ties, empty bins and plateaus of equal scores
+        if v.min() < v.max():
+            assert _otsu256(v) == otsu_threshold(v)
+        assert _percentile99(v) == float(np.percentile(v, 99))
+        for size in (1, 3, 7, 15):
+            assert np.array_equal(
+                _median_nearest(v, size), ndimage.median_filter(v, size=size, mode="nearest")
+            )
+
+
+def test_segment_layers_gives_the_numpy_forms_boundaries_levels_and_profile() -> None:
+    from services.path import SegmentationLevels, _segment_layers_numpy, segment_layers
+
+    rng = np.random.default_rng(23)
+    found: set[tuple[str, ...]] = set()
+    for t in range(600):
+        m = int(rng.integers(2, 800))
+        step = float(rng.choice([0.05, 0.0375, 0.25, 1.0, 0.03]))
+        x = -1.0 + step * np.arange(m)
+        # air, a cortex, cancellous bone, a second cortex, air, with noise
+        c = np.sort(rng.uniform(0, m, 4)).astype(int)
+        y = np.zeros(m)
+        y[c[0] : c[1]] = rng.uniform(0.5, 1.0)
+        y[c[1] : c[2]] = rng.uniform(0.0, 0.4)
+        y[c[2] : c[3]] = rng.uniform(0.3, 1.0)
+        y = np.clip(y + rng.normal(0, rng.uniform(0, 0.2), m), 0, None)
+        if t % 7 == 0:
+            y = np.round(y, 1)
+        levels = None
+        if t % 5 == 0:
+            pick = rng.uniform(size=4) < 0.5
+            levels = SegmentationLevels(
+                rho_max=float(rng.uniform(0.3, 1)) if pick[0] else None,
+                surface=float(rng.uniform(0.1, 0.5)) if pick[1] else None,
+                rho_cort=float(rng.uniform(0.2, 0.7)) if pick[2] else None,
+                cortical=float(rng.uniform(0.3, 0.9)) if pick[3] else None,
+            )
+        w = float(rng.uniform(0.02, 2.0))
+        b0, smooth0, used0 = _segment_layers_numpy(x, y, w_seg_mm=w, levels=levels)
+        b1, smooth1, used1 = segment_layers(x, y, w_seg_mm=w, levels=levels)
+        assert b1 == b0, t
+        assert used1 == used0, t
+        assert smooth1.dtype == smooth0.dtype, t
+        assert np.array_equal(smooth1, smooth0), t
+        found.add(b0.found)
+    # every outcome of the rules was met
+    assert found >= {(), ("B1",), ("B1", "B4"), ("B1", "B2"), ("B1", "B2", "B3", "B4")}
+    # a profile with NaN goes to the numpy form (and is answered as it was)
+    x = np.arange(0.0, 5.0, 0.05)
+    y = np.where((x > 1) & (x < 2), 0.9, 0.1)
+    y[3] = np.nan
+    b_nan = segment_layers(x, y, w_seg_mm=0.3)[0]
+    assert b_nan == _segment_layers_numpy(x, y, w_seg_mm=0.3)[0]
