@@ -42,7 +42,7 @@ from numba.extending import intrinsic
 from scipy import ndimage
 
 from services.errors import InvalidParameters, InvalidScan
-from services.geometry import ScrewPath, orthonormal_frame
+from services.geometry import ScrewPath
 from services.scan import Calibration, PointCloud, otsu_threshold
 
 __all__ = [
@@ -291,7 +291,7 @@ class CloudIndex:
         out_w = np.empty(0 if weights is None else n_read, dtype=np.float32)
         # Coordinates in the path's frame (u, e2, e1), in float32 as a BLAS sgemm of the
         # frame and the points gives them (fused multiply-adds, same bits).
-        frame64 = np.stack(orthonormal_frame(u)[::-1])  # rows: u, e2, e1
+        frame64 = _path_frame(u)  # rows: u, e2, e1
         frame = np.ascontiguousarray(frame64.astype(np.float32))
         c = (frame64 @ e).astype(np.float32)
         n = _cylinder_kernel(
@@ -526,6 +526,23 @@ def _rows_kernel(
 
 
 _NO_WEIGHTS = np.zeros(0, dtype=np.float32)
+
+
+def _path_frame(axis: np.ndarray) -> np.ndarray:
+    """``np.stack(orthonormal_frame(axis)[::-1])`` (rows ``u, e2, e1``), the same operations
+    (``np.linalg.norm`` is ``sqrt(x.dot(x))``, ``np.cross`` products and differences) without
+    the numpy calls' overheads (~0.08 ms a query)."""
+    v = np.asarray(axis, dtype=np.float64)
+    n = v / math.sqrt(float(v.dot(v)))
+    a0, a1, a2 = float(n[0]), float(n[1]), float(n[2])
+    if abs(a0) < 0.9:  # the helper (1, 0, 0)
+        e1 = np.array([a1 * 0.0 - a2 * 0.0, a2 * 1.0 - a0 * 0.0, a0 * 0.0 - a1 * 1.0])
+    else:  # the helper (0, 1, 0)
+        e1 = np.array([a1 * 0.0 - a2 * 1.0, a2 * 0.0 - a0 * 0.0, a0 * 1.0 - a1 * 0.0])
+    e1 = e1 / math.sqrt(float(e1.dot(e1)))
+    b0, b1, b2 = float(e1[0]), float(e1[1]), float(e1[2])
+    e2 = [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]
+    return np.array([[a0, a1, a2], e2, [b0, b1, b2]])
 
 
 def _fma32_typer(typingctx: Any, a: Any, b: Any, c: Any) -> Any:

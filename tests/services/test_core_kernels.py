@@ -349,3 +349,17 @@ def test_segment_layers_gives_the_numpy_forms_boundaries_levels_and_profile() ->
     y[3] = np.nan
     b_nan = segment_layers(x, y, w_seg_mm=0.3)[0]
     assert b_nan == _segment_layers_numpy(x, y, w_seg_mm=0.3)[0]
+
+
+def test_the_query_frame_is_orthonormal_frames_bits() -> None:
+    from services.geometry import orthonormal_frame
+    from services.path import _path_frame
+
+    rng = np.random.default_rng(24)
+    for i in range(3000):
+        u = rng.standard_normal(3) * 10 ** rng.uniform(-3, 3)
+        if i % 10 == 0:
+            u[rng.integers(3)] = 0.0  # signed zeros in the products
+        if i % 17 == 0:
+            u = np.array([0.0, 0.0, -1.0]) * rng.uniform(0.1, 10)
+        assert np.array_equal(_path_frame(u), np.stack(orthonormal_frame(u)[::-1])), u
