@@ -216,11 +216,14 @@ class CloudIndex:
 
         Notes
         -----
-        The cells read are those whose centre lies within ``radius_mm`` plus half a cell
-        diagonal of the axis, over ``s`` extended by as much: every cell that can hold a
-        point of the cylinder. They are enumerated row by row (a row: the cells along x at
-        one (y, z)), each row's x-range solved from the distance to the axis, and a row is
-        one contiguous slice of the sorted points, so the work is O(rows), about
+        The cells read are those whose centre lies within ``radius_mm`` plus the largest
+        distance from a cell's centre to its corners across the axis (``h sqrt(3 - m^2)``,
+        ``h`` half a cell, between ``h sqrt(2)`` for an axis along a grid axis and half a
+        cell diagonal), over ``s`` extended by the corners' reach along the axis: every cell
+        that can hold a point of the cylinder (``_rows_kernel``). They are enumerated row by
+        row (a row: the cells along x at one (y, z)), each row's x-range solved from the
+        distance to the axis, and a row is one contiguous slice of the sorted points, so the
+        work is O(rows), about
         ``length / cell * (2 radius / cell + 3)``, for any orientation. Each point read is
         then transformed, tested and kept in one compiled pass (``_cylinder_kernel``).
         """
@@ -440,18 +443,33 @@ def _rows_kernel(
     keys: np.ndarray,
     starts: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
-    """The rows of cells whose centres lie within ``rho = radius + half a cell diagonal`` of
-    the axis over ``s`` in ``[s0 - rho, s1 + rho]`` (a capped cylinder), as slices
-    ``[begin, end)`` of the sorted points, in key order.
+    """The rows of cells that can hold a point within ``radius`` of the axis with ``s`` in
+    ``[s0, s1]`` (their centres within ``rho_r`` of the axis over ``s`` in ``[s0 - rho_s,
+    s1 + rho_s]``, a capped cylinder), as slices ``[begin, end)`` of the sorted points, in
+    key order.
 
     Per z slab, the part of the segment within ``rho sqrt(2)`` of the slab gives the y cells;
-    per row (y, z), the x range solves ``|w|^2 - (w . u)^2 <= rho^2`` and
-    ``s0 - rho <= w . u <= s1 + rho`` (``w`` the cell centre from the entry); the row's first
+    per row (y, z), the x range solves ``|w|^2 - (w . u)^2 <= rho_r^2`` and
+    ``s0 - rho_s <= w . u <= s1 + rho_s`` (``w`` the cell centre from the entry); the row's first
     occupied cell is a binary search of the cell keys, its last one the keys that follow
     within the row's x range. So the work is O(rows) for any orientation.
     """
     rho = radius_mm + cell * math.sqrt(3.0) / 2  # cell centres within rho of the axis
-    sa, sb = s0 - rho, s1 + rho  # ... over s extended by rho: a capped cylinder
+    # A point p = c + d of a cell (centre c, |d_k| <= h) is within the radius of the axis
+    # only if c is within radius + max |d - (d . u) u| = radius + h sqrt(3 - m^2) (the max of
+    # a convex function at a corner; m the smallest |+-u_x +- u_y +- u_z|), and has s in
+    # [s0, s1] only if c's s is within h (|u_x| + |u_y| + |u_z|) of it: the rows' x ranges
+    # use these (a vertical path's cells within 0.28 mm instead of 0.35 mm beyond its
+    # radius; 5-8 % fewer points read), widened by far more than float32's rounding of the
+    # kept points' test; the slabs and y ranges below keep the wider rho.
+    h = cell / 2
+    ua, ub, uc = abs(u[0]), abs(u[1]), abs(u[2])
+    m = min(abs(ua - ub - uc), abs(ua - ub + uc), abs(ua + ub - uc), ua + ub + uc)
+    scale = abs(e[0]) + abs(e[1]) + abs(e[2]) + abs(lo[0]) + abs(lo[1]) + abs(lo[2])
+    margin = 1e-4 * cell + 1e-5 * (scale + cell * (nx + ny + nz))
+    rho_r = min(rho, radius_mm + h * math.sqrt(max(3.0 - m * m, 0.0)) + margin)
+    rho_s = min(rho, h * (ua + ub + uc) + margin)
+    sa, sb = s0 - rho_s, s1 + rho_s  # ... over s extended: a capped cylinder
     # The capped cylinder lies within rho * sqrt(2) of the segment [s0, s1] of the axis.
     rho2 = rho * math.sqrt(2.0)
     pa2, pb2 = e[2] + s0 * u[2], e[2] + s1 * u[2]
@@ -489,7 +507,7 @@ def _rows_kernel(
             dy = lo[1] + (iy + 0.5) * cell - e[1]
             dz = lo[2] + (iz + 0.5) * cell - e[2]
             c0 = u[1] * dy + u[2] * dz
-            const = dy * dy + dz * dz - c0 * c0 - rho * rho
+            const = dy * dy + dz * dz - c0 * c0 - rho_r * rho_r
             if a2 > 1e-12:
                 half_b = -u[0] * c0
                 disc = half_b * half_b - a2 * const
