@@ -176,10 +176,34 @@ def test_a_long_oblique_query_reads_cells_along_the_axis_only():
     want = _brute(pts, path, radius, 0.0, path.length_mm)
     np.testing.assert_allclose(np.sort(near.s_mm), want, atol=1e-4)
     assert want.size > 200
-    # rows are capped at radius + half a cell diagonal: (1 + 0.35)^2 / 1 ~ 1.8x the area,
-    # plus the x extent of whole cells: well under 4x the points inside
+    # rows are capped at radius + at most half a cell diagonal: (1 + 0.35)^2 / 1 ~ 1.8x the
+    # area, plus the x extent of whole cells: well under 4x the points inside
     assert n_read < 4 * near.s_mm.size
     assert begin.size < 2 * path.length_mm / 0.4 * (2 * 1.35 / 0.4 + 3)
+
+
+def test_a_query_reads_only_the_cells_that_can_hold_a_kept_point():
+    # truth: a vertical path's cells, 0.4 mm, can hold a point within the radius only if
+    # their centre lies within radius + 0.2 sqrt(2) mm of the axis (not radius + half a
+    # cell diagonal, 0.2 sqrt(3)); the points read are those cells' points (up to the
+    # margin of a few um), and the points kept are the brute force's
+    rng = np.random.default_rng(8)
+    pts = rng.uniform(0, 12, size=(300_000, 3)).astype(np.float32)
+    index = CloudIndex(PointCloud(pts), cell_mm=0.4)
+    radius = 1.5
+    path = ScrewPath((6.13, 5.87, 1.0), (6.13, 5.87, 11.0))
+    begin, end = index._row_slices(path.entry, path.axis, 0.0, path.length_mm, radius)
+    n_read = int((end - begin).sum())
+    cells = np.floor((pts.astype(np.float64) - index.lo_mm) / 0.4)
+    centre = (cells + 0.5) * 0.4 + index.lo_mm
+    d = np.hypot(centre[:, 0] - 6.13, centre[:, 1] - 5.87)
+    z_ok = (centre[:, 2] >= 1.0 - 0.2 - 1e-3) & (centre[:, 2] <= 11.0 + 0.2 + 1e-3)
+    tight = np.count_nonzero((d <= radius + 0.2 * np.sqrt(2) + 1e-3) & z_ok)
+    loose = np.count_nonzero((d <= radius + 0.2 * np.sqrt(3)) & z_ok)
+    assert n_read <= tight < 0.97 * loose
+    near = index.points_in_cylinder(path, radius_mm=radius)
+    want = _brute(pts, path, radius, 0.0, path.length_mm)
+    np.testing.assert_allclose(np.sort(near.s_mm), want, atol=1e-4)
 
 
 def test_path_outside_the_cloud_finds_nothing():
