@@ -24,7 +24,11 @@ runs; the point pass alone is 3.7-4.2x the floor. Earlier (``--alternatives``, l
 ``cKDTree.query_ball_point`` over balls along the axis 221-292 ms (build 0.6 / 2.3 s) and
 open3d's batched ``core.nns.fixed_radius_search`` 217-220 ms (build 0.5 / 2.1 s): both return
 each point of overlapping balls several times and need a de-duplication the grid does not; the
-grid wins because a cylinder is a union of whole rows of cells here.
+grid wins because a cylinder is a union of whole rows of cells here. Since issue 18's seventh
+round a row's x range holds only the cells that can hold a kept point (``_rows_kernel``): the
+phantom's vertical plan reads 389 k points instead of 433 k for the same 279 k kept; and the
+segmentation of the profile (``segment_layers``) is compiled too (``_segment_kernel``, the
+numpy form's bits).
 """
 
 from __future__ import annotations
