@@ -178,17 +178,45 @@ def _simulate_back_to_back(
     out.put((times, codes))  # type: ignore[attr-defined]
 
 
-def _miss_times(http: Any, url: str, n: int) -> list[float]:
-    """``n`` simulate requests on a cache miss (each its own ``overrun_mm``), ms each; one
-    more first, not counted: it maps the worker's index."""
+def _miss_times(http: Any, url: str, n: int, *, first: int = 0) -> list[float]:
+    """``n`` simulate requests on a cache miss (each its own ``overrun_mm``, from ``first``),
+    ms each; one more first, not counted: it maps the worker's index."""
     times = []
-    for i in range(n + 1):
+    for i in range(first, first + n + 1):
         body = {"simulation": {"overrun_mm": 2.0 + 1e-6 * i}}
         t0 = time.perf_counter()
         http.post(url, json=body).raise_for_status()
-        if i:
+        if i > first:
             times.append(1e3 * (time.perf_counter() - t0))
     return times
+
+
+class LeanClient:
+    """A keep-alive ``http.client`` connection with httpx's ``post(url, json=...)``: what a
+    robot's or a planning station's own client costs, without httpx's ~0.4-0.6 ms a request
+    (its URL parsing, models and cookie handling, measured in this bench)."""
+
+    def __init__(self, base: str, headers: dict[str, str]) -> None:
+        import http.client
+        from urllib.parse import urlsplit
+
+        u = urlsplit(base)
+        self._conn = http.client.HTTPConnection(u.hostname or "127.0.0.1", u.port, timeout=120)
+        self._base = f"{u.scheme}://{u.netloc}"
+        self._headers = {**headers, "content-type": "application/json"}
+
+    def post(self, url: str, *, json: Any) -> LeanClient:
+        import json as json_module
+
+        path = url.removeprefix(self._base)
+        self._conn.request("POST", path, body=json_module.dumps(json), headers=self._headers)
+        r = self._conn.getresponse()
+        self._body, self._status = r.read(), r.status
+        return self
+
+    def raise_for_status(self) -> None:
+        if self._status >= 400:
+            raise RuntimeError(f"HTTP {self._status}: {self._body[:200]!r}")
 
 
 def http_bench(args: argparse.Namespace) -> None:
@@ -289,11 +317,13 @@ def sizes_bench(args: argparse.Namespace) -> None:
     import httpx
 
     from app.store import Store
+    from services import force
     from tests.app.conftest import make_settings
     from tests.app.uvicorn_server import AUTH, LiveServer
 
     sizes = [float(x) for x in args.sizes.split(",")]
     print(f"cores {os.cpu_count()}; load average {os.getloadavg()}")
+    force.warm_up()  # the kernels loaded (or compiled) before tracemalloc counts a request
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = Path(tmp)
         store = Store(make_settings(data_dir))
@@ -325,10 +355,11 @@ def sizes_bench(args: argparse.Namespace) -> None:
         print(f"clouds stored; load average {os.getloadavg()}", flush=True)
         print(
             f"{'cloud':<16} {'path':<9} {'L mm':>5} {'p50 ms':>7} {'p99 ms':>7} {'max':>7} "
-            f"{'MB':>6}"
+            f"{'MB':>6} | lean client: {'p50 ms':>7} {'p99 ms':>7} {'max':>7}"
         )
         with LiveServer(data_dir) as server:
             http = httpx.Client(headers=AUTH, timeout=120)
+            lean = LeanClient(server.url(""), AUTH)
             for label, key, e, t, mb in cases:
                 scan_id, pname = key.split(":")
                 plan = http.post(
@@ -338,10 +369,15 @@ def sizes_bench(args: argparse.Namespace) -> None:
                 plan.raise_for_status()
                 pid = plan.json()["id"]
                 length = float(np.linalg.norm(np.subtract(t, e)))
-                times = _miss_times(http, server.url(f"/api/plans/{pid}/simulate"), args.n)
+                url = server.url(f"/api/plans/{pid}/simulate")
+                times = _miss_times(http, url, args.n)
+                # the same requests from a lean client, cache misses too (other overruns)
+                lean_times = _miss_times(lean, url, args.n, first=args.n + 1)
                 print(
                     f"{label:<16} {pname:<9} {length:5.0f} {pct(times, 50):7.2f} "
-                    f"{pct(times, 99):7.2f} {max(times):7.2f} {mb:6.1f}",
+                    f"{pct(times, 99):7.2f} {max(times):7.2f} {mb:6.1f} | "
+                    f"{'':13}{pct(lean_times, 50):7.2f} {pct(lean_times, 99):7.2f} "
+                    f"{max(lean_times):7.2f}",
                     flush=True,
                 )
     print(f"load average after {os.getloadavg()}")
