@@ -26,7 +26,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 from anyio import to_thread
 
-from app import schemas
+from app import scan_jobs, schemas
 from app.compute import ComputeFailed, ComputePool, index_files_of, open_index
 from app.db import PlanRow, ScanRow, utcnow
 from app.store import Conflict, Store, new_id
@@ -689,6 +689,18 @@ class Plans:
         if self.sims.pool is None:
             return fn(*args, **kwargs)
         return self.sims.pool.run(fn, *args, **kwargs)
+
+    async def points_async(self, scan_id: str, max_points: int) -> bytes:
+        """The scan's display subsample as its JSON answer, made in a compute worker on the
+        index's files (without a pool, in a thread on the index held here)."""
+        await to_thread.run_sync(self.store.scan, scan_id)  # 404 first
+        if not (self.store.scans_dir / scan_id / "index.npz").exists():
+            raise Conflict(f"scan {scan_id!r} has lost its point cloud cache")
+        if self.sims.pool is None:
+            index = await to_thread.run_sync(self.store.index, scan_id)
+            return await to_thread.run_sync(scan_jobs.points_json, index, max_points)
+        files = index_files_of(self.store.scans_dir / scan_id)
+        return await self.sims.pool.run_async(scan_jobs.points_json, files, max_points)
 
     async def compute_async(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> T:
         """:meth:`compute` for the event loop (a thread without a pool)."""

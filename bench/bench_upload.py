@@ -8,9 +8,11 @@ A real uvicorn (``tests/app/uvicorn_server.py``, default settings: 2 compute wor
    simulation on the new scan. The compute workers' memory is not the server's and is not
    counted here.
 2. ``live``: a live 1 kHz session (single-sample messages, the phantom plan's stream) while
-   another process uploads the shared clinical CT (46 DICOM slices, zipped) back to back;
-   beside it the same session with nothing else running (the baseline). Its round trip
-   p50/p99/max, the watchdog (stall) STOPs, and the uploads' own latency.
+   another process uploads the shared clinical CT (46 DICOM slices, zipped, 3.4 MB) back to
+   back, then while it asks for 2 M-point display subsamples of the phantom
+   (``GET /api/scans/{id}/points``) back to back; and the same session with nothing else
+   running (the baseline). Its round trip
+   p50/p99/max, the watchdog (stall) STOPs, and the other requests' own latency.
 
 Run: ``PYTHONPATH=. python bench/bench_upload.py [--ply-m 23] [--live-s 20] [--skip-memory]``.
 Needs ``../shared/data`` beside the repository for the live case.
@@ -171,18 +173,22 @@ def _zip_of(folder: Path) -> bytes:
     return buf.getvalue()
 
 
-def _upload_back_to_back(base: str, data: bytes, stop: Any, out: Any) -> None:
-    """The other client (another process): uploads of ``data`` one after another."""
+def _other_back_to_back(base: str, what: str, arg: Any, stop: Any, out: Any) -> None:
+    """The other client (another process), one request after another: ``upload`` the zip
+    ``arg`` (each scan deleted again), or ``points`` of scan ``arg`` (2 M points each)."""
     import httpx
 
     times, codes = [], []
     with httpx.Client(headers=AUTH, timeout=600) as http:
         while not stop.is_set():
             t0 = time.perf_counter()
-            r = http.post(f"{base}/api/scans", files={"file": ("ct.zip", data)})
+            if what == "upload":
+                r = http.post(f"{base}/api/scans", files={"file": ("ct.zip", arg)})
+            else:
+                r = http.get(f"{base}/api/scans/{arg}/points", params={"max_points": 2_000_000})
             times.append(1e3 * (time.perf_counter() - t0))
             codes.append(r.status_code)
-            if r.status_code == 201:  # keep the disk from filling: the scan is not needed
+            if what == "upload" and r.status_code == 201:  # keep the disk from filling
                 http.delete(f"{base}/api/scans/{r.json()['id']}")
     out.put((times, codes))
 
@@ -214,24 +220,31 @@ def live_bench(args: argparse.Namespace) -> None:
         samples = plan_stream(plan_simulation(PHANTOM, robot), robot)
         stream = _cycled(samples, int(args.live_s * 1e3))
         ctx = multiprocessing.get_context("spawn")
-        for label, uploading in (("baseline", False), ("clinical CT uploads back to back", True)):
+        cases = [
+            ("baseline", "", None),
+            ("clinical CT uploads back to back", "upload", data),
+            ("2 M-point display subsamples back to back", "points", scan["id"]),
+        ]
+        for label, what, arg in cases:
             stop, out = ctx.Event(), ctx.Queue()
             other = ctx.Process(
-                target=_upload_back_to_back, args=(server.url(""), data, stop, out), daemon=True
+                target=_other_back_to_back,
+                args=(server.url(""), what, arg, stop, out),
+                daemon=True,
             )
-            if uploading:
+            if what:
                 other.start()
                 time.sleep(3.0)
             load = os.getloadavg()
             res = _run(paced(server, robot["id"], stream, rate_hz=1000.0, start_at=0.0))
             stop.set()
             line = ""
-            if uploading:
+            if what:
                 times, codes = out.get(timeout=600)
                 other.join(60)
                 line = (
-                    f"; {len(data) / 1e6:.1f} MB zip, {len(times)} uploads (status "
-                    f"{sorted(set(codes))}) p50 {np.median(times):.0f} ms"
+                    f"; {len(times)} {what} requests (status {sorted(set(codes))}) p50 "
+                    f"{np.median(times):.0f} ms"
                 )
             rtt = res["rtt_ms"]
             print(

@@ -8,12 +8,11 @@ from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from typing import Annotated
 
-import numpy as np
 from fastapi import APIRouter, File, Form, HTTPException, Query, Response, UploadFile, status
 
 from app import schemas
 from app.db import IDENTITY_4X4, ScanRow
-from app.deps import ManagerDep, StoreDep
+from app.deps import ManagerDep, PlansDep, StoreDep
 from app.live import RunManager
 from app.store import Conflict, Store, safe_filename
 from services.phantom import PhantomSpec
@@ -198,24 +197,13 @@ def delete_scan(
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.get("/{scan_id}/points")
-def get_points(
+@router.get("/{scan_id}/points", response_model=schemas.PointsOut)
+async def get_points(
     scan_id: str,
-    store: StoreDep,
+    plans: PlansDep,
     max_points: Annotated[int, Query(ge=1, le=5_000_000)] = 200_000,
-) -> schemas.PointsOut:
+) -> Response:
     """A reproducible subsample of the cloud for display, with a local density for colour."""
-    index = store.index(scan_id)
-    n = index.n_points
-    counts = np.diff(index.cell_starts)
-    density = np.repeat(counts / max(1, counts.max()), counts)
-    pick = (
-        np.arange(n)
-        if n <= max_points
-        else np.sort(np.random.default_rng(0).choice(n, size=max_points, replace=False))
-    )
-    return schemas.PointsOut(
-        n_total=n,
-        points_mm=np.round(index.points_mm[pick].astype(np.float64), 4).tolist(),
-        density=np.round(density[pick], 3).tolist(),
-    )
+    # made in a compute worker on the index's files: a subsample of millions of points and its
+    # JSON would hold this process's GIL (and memory) beside the live path for seconds
+    return Response(await plans.points_async(scan_id, max_points), media_type="application/json")

@@ -24,7 +24,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import event
 
-from app import schemas
+from app import scan_jobs, schemas
 from app.compute import ComputeFailed, ComputePool, worker_info
 from app.main import create_app
 from app.plans import SimulationCache, merge, run_simulation
@@ -361,8 +361,13 @@ def test_without_a_pool_the_same_routes_compute_in_process_with_the_same_answer(
         assert png.status_code == 200
         assert png.content[:4] == b"\x89PNG"
         assert local.app.state.sims.counts["runs"] == runs  # type: ignore[attr-defined]
+        points_here = local.get(f"/api/scans/{scan['id']}/points", params={"max_points": 999})
+    some = {"max_points": 999}
+    points_pooled = client.get(f"/api/scans/{phantom_scan['id']}/points", params=some)
     # the answer the worker built is, field for field, the one the server builds itself
     assert here.json() == pooled.json()
+    assert points_here.status_code == 200, points_here.text
+    assert points_here.content == points_pooled.content
     assert float(max(here.json()["force_N"])) > 1.0
 
 
@@ -513,3 +518,26 @@ def test_a_scan_is_built_in_a_worker_and_one_dying_under_it_leaves_nothing(clien
     # the phantom's two cortices and the cancellous bone between them, on the worker's index
     assert [la["kind"] for la in sim["layers"]] == ["cortical", "cancellous", "cortical"]
     assert sim["safety"]["stop_feasible"] is True
+
+
+def test_the_display_subsample_is_made_in_a_worker_without_loading_the_index_here(client):
+    """``GET /api/scans/{id}/points`` answers from a worker on the index's files: the server
+    never loads the cloud (a subsample of millions of points and its JSON would hold its GIL
+    beside the live path for seconds); the answer is the in-process one, point for point."""
+    store = client.app.state.store  # type: ignore[attr-defined]
+    scan = client.post("/api/scans/phantom", json={"seed": 8, "lateral_mm": 4.0}).json()
+    r = client.get(f"/api/scans/{scan['id']}/points", params={"max_points": 20_000})
+    assert r.status_code == 200, r.text
+    assert scan["id"] not in store._indexes
+    pts = r.json()
+    assert pts["n_total"] == scan["n_points"]
+    assert len(pts["points_mm"]) == len(pts["density"]) == 20_000
+    # the same seeded subsample as the server would make itself, from the index it holds
+    assert r.content == scan_jobs.points_json(store.index(scan["id"]), 20_000)
+    lo, hi = (np.asarray(b) for b in scan["bounds_mm"])
+    p = np.asarray(pts["points_mm"])
+    assert np.all(p >= lo - 1e-3)
+    assert np.all(p <= hi + 1e-3)
+    assert 0.0 < min(pts["density"]) <= max(pts["density"]) == 1.0
+    missing = client.get("/api/scans/nope/points")
+    assert missing.status_code == 404, missing.text
