@@ -26,8 +26,10 @@ def points_json(source: CloudIndex | sweep_core.IndexFiles, max_points: int) -> 
         if n <= max_points
         else np.sort(np.random.default_rng(0).choice(n, size=max_points, replace=False))
     )
-    out = schemas.PointsOut(
-        n_total=n,
+    # built from arrays of known types: constructed, not validated again (1.7 s of 4.3 for
+    # 2 M points)
+    out = schemas.PointsOut.model_construct(
+        n_total=int(n),
         points_mm=np.round(index.points_mm[pick].astype(np.float64), 4).tolist(),
         density=np.round(density[pick], 3).tolist(),
     )
