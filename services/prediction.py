@@ -30,6 +30,13 @@ examined in a window that doubles until the state ends, and a filtered block is 
 the next state starts after it. Only a curve that stays within a rounding of the current
 threshold over a long stretch has that whole stretch filtered and kept (8 B per sample of it)
 until its state ends.
+
+That is :meth:`_Machine.run_blocks`, the numpy and Python form kept as the tests' oracle;
+:meth:`_Machine.run` does the same after the tare in two compiled kernels, the same floats and
+decisions: ``_bounds_kernel`` (the blocks' bounds) and ``_state_kernel`` per state (its
+elements read one by one over the whole schedule, a block that may cross filtered when
+reached, the walk stopping at the first streak that fires; a doubling window only ever cut a
+streak a longer look then finished). Phantom plan: 0.52-0.57 ms -> 0.17-0.18 ms a prediction.
 """
 
 from __future__ import annotations
@@ -66,6 +73,7 @@ _CHUNK = 1 << 16
 _INT64_SAFE = 2**62
 _BLOCK_SAMPLES = 64
 _GAP_BLOCKS = 8
+_DEFAULT_SETTINGS = RecognizerSettings()  # frozen: one instance serves every call
 
 
 def predict_switch_positions(
@@ -145,7 +153,7 @@ def switch_positions_of_curve(
         ``P_s2..P_s5`` in mm (the depth of the first sample of the streak that made the
         transition), None for a state never reached.
     """
-    settings = RecognizerSettings() if settings is None else settings
+    settings = _DEFAULT_SETTINGS if settings is None else settings
     depth_grid = np.asarray(depth_mm, dtype=np.float64)
     force_grid = np.asarray(force_n, dtype=np.float64)
     if depth_grid.ndim != 1 or depth_grid.shape != force_grid.shape or depth_grid.size == 0:
@@ -257,6 +265,69 @@ class _Machine:
         )
 
     def run(self) -> dict[str, float | None]:
+        """The switch positions (compiled after the tare: ``_bounds_kernel``, ``_state_kernel``)."""
+        k = self._tare_end()
+        if k >= self.n:
+            return self.switch
+        self.bias = self._bias(k)
+        s = sum(c * c for c in self.axis if c != 0.0)  # F . n of a force f along the axis: f s
+        peak = float(np.max(np.abs(self.force_grid)))
+        margin = THRUST_QUANTUM_N + 1e-12 * (peak * max(s, 1.0) + abs(self.bias) + 1.0)
+        lo_b, hi_b = _bounds_kernel(
+            self.depth_grid,
+            self.force_grid,
+            k,
+            self.n,
+            self.lookback,
+            self.rate,
+            self.feed,
+            float(s),
+            float(self.bias),
+            margin,
+        )
+        ax = self.axis
+        filt = (
+            k,
+            self.n,
+            self.lookback,
+            self.rate,
+            float(self.depth_grid[0]),
+            self.feed,
+            self.depth_grid,
+            self.force_grid,
+            float(ax[0]),
+            float(ax[1]),
+            float(ax[2]),
+            self.window_s,
+            round(self.window_s * self.rate),
+            float(self.bias),
+        )
+        need_s = self.debounce_s - _TIME_EPS_S
+        early = math.floor(need_s * self.rate) - 3
+        pos = k
+        while self.state < 5 and pos < self.n:
+            th, at_least = (
+                (self.th[0], True),
+                (self.th[1], False),
+                (self.th[2], True),
+                (self.th[3], False),
+            )[self.state - 1]
+            arming = self.state in (2, 3)
+            i_start, i_fire = _state_kernel(
+                lo_b, hi_b, pos, th, at_least, arming, need_s, early, *filt
+            )
+            if i_start < 0:
+                break
+            self.state += 1
+            self.switch[SWITCH_NAMES[self.state - 2]] = float(
+                self.depth_grid[0] + self.feed * (i_start / self.rate)
+            )
+            pos = i_fire + 1
+        return self.switch
+
+    def run_blocks(self) -> dict[str, float | None]:
+        """:meth:`run` in its numpy and Python form, block bounds and windows doubling
+        (the oracle of ``tests/services/test_core_kernels.py``)."""
         k = self._tare_end()
         if k >= self.n:
             return self.switch
@@ -574,6 +645,138 @@ def _filtered_kernel(
         f = np.float64(total) * _QUANTUM_N / np.float64(i - lo + 1)
         out[i - (a - e)] = f - bias
     return out
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _bounds_kernel(
+    depth_grid: np.ndarray,
+    force_grid: np.ndarray,
+    k: int,
+    n: int,
+    lookback: int,
+    rate: float,
+    feed: float,
+    s: float,
+    bias: float,
+    margin: float,
+) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """``_Machine._block_bounds``'s ``block_lo`` and ``block_hi``, the same floats: per block
+    of ``_BLOCK_SAMPLES`` from sample ``k``, the extremes of the curve at the depths its
+    windows start and end and of its grid values between, times ``s``, clipped, less the
+    bias, widened by ``margin``."""
+    d0 = depth_grid[0]
+    n_blocks = (n - k + _BLOCK_SAMPLES - 1) // _BLOCK_SAMPLES
+    lo_b = np.empty(n_blocks)
+    hi_b = np.empty(n_blocks)
+    for blk in range(n_blocks):
+        a_s = k + blk * _BLOCK_SAMPLES
+        b_s = min(a_s + _BLOCK_SAMPLES, n)
+        depth_a = d0 + feed * (max(a_s - lookback, 0) / rate)
+        depth_b = d0 + feed * ((b_s - 1) / rate)
+        at_a = _interp(depth_a, depth_grid, force_grid)
+        at_b = _interp(depth_b, depth_grid, force_grid)
+        f_min = min(at_a, at_b)
+        f_max = max(at_a, at_b)
+        g0 = np.searchsorted(depth_grid, depth_a, side="right")
+        g1 = np.searchsorted(depth_grid, depth_b, side="left")
+        for g in range(g0, g1):
+            f_min = min(f_min, force_grid[g])
+            f_max = max(f_max, force_grid[g])
+        lo_b[blk] = min(max(f_min * s, -_LIMIT_N), _LIMIT_N) - bias - margin
+        hi_b[blk] = min(max(f_max * s, -_LIMIT_N), _LIMIT_N) - bias + margin
+    return lo_b, hi_b
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _state_kernel(
+    lo_b: np.ndarray,
+    hi_b: np.ndarray,
+    pos: int,
+    t: float,
+    at_least: bool,
+    arming: bool,
+    need_s: float,
+    early: int,
+    k: int,
+    n: int,
+    lookback: int,
+    rate: float,
+    d0: float,
+    feed: float,
+    depth_grid: np.ndarray,
+    force_grid: np.ndarray,
+    ax: float,
+    ay: float,
+    az: float,
+    window_s: float,
+    n_window: int,
+    bias: float,
+) -> tuple[int, int]:  # pragma: no cover - compiled (numba)
+    """One state of :meth:`_Machine.run_blocks` from sample ``pos`` over the whole schedule:
+    ``_walk_kernel``'s first streak of ``f >= t`` (or ``f < t``) lasting ``need_s``, its
+    elements read one by one (a block wholly on one side of ``t``, by ``lo_b`` / ``hi_b``, one
+    element; another one element per filtered sample, ``_filtered_kernel``'s floats, with
+    the arguments after ``k``). A horizon there only ever cut a streak that a longer look
+    then finished, so the whole schedule gives the same streak. ``(-1, -1)`` when none."""
+    armed = not arming
+    in_streak = False
+    rs = 0
+    i_fire = 0
+    blk = (pos - k) // _BLOCK_SAMPLES
+    f_blk = _NO_VALUES
+    while blk < lo_b.size:
+        a_s = k + blk * _BLOCK_SAMPLES
+        b_s = min(a_s + _BLOCK_SAMPLES, n)
+        lab = 2
+        if lo_b[blk] >= t:
+            lab = 1 if at_least else 0
+        if hi_b[blk] < t:
+            lab = 0 if at_least else 1
+        first_smp = max(a_s, pos)
+        n_el = 1
+        if lab == 2:
+            f_blk = _filtered_kernel(
+                a_s,
+                b_s,
+                lookback,
+                rate,
+                d0,
+                feed,
+                depth_grid,
+                force_grid,
+                ax,
+                ay,
+                az,
+                window_s,
+                n_window,
+                bias,
+            )
+            n_el = b_s - first_smp
+        for e in range(n_el):
+            smp = first_smp + e
+            if lab == 2:
+                f = f_blk[smp - a_s]
+                value = f >= t if at_least else f < t
+            else:
+                value = lab == 1
+            if not armed:
+                armed = not value  # streaks count from the element after the first false one
+            elif in_streak:
+                if smp > i_fire:
+                    return rs, i_fire
+                in_streak = value
+            elif value:
+                in_streak = True
+                rs = smp
+                t_rs = rs / rate
+                i = max(rs, rs + early)
+                while i / rate - t_rs < need_s:
+                    i += 1
+                i_fire = i
+        blk += 1
+    if in_streak and i_fire < n:
+        return rs, i_fire
+    return -1, -1
 
 
 _LIMIT_N = THRUST_LIMIT_N

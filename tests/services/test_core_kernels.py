@@ -363,3 +363,31 @@ def test_the_query_frame_is_orthonormal_frames_bits() -> None:
         if i % 17 == 0:
             u = np.array([0.0, 0.0, -1.0]) * rng.uniform(0.1, 10)
         assert np.array_equal(_path_frame(u), np.stack(orthonormal_frame(u)[::-1])), u
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_state_machine_gives_the_block_forms_switch_positions(seed: int) -> None:
+    # _Machine.run (bounds and states compiled, the whole schedule per state) against
+    # run_blocks (numpy bounds, Python windows doubling), on curves that cross, tie and hover.
+    from services.force import Thresholds
+    from services.recognizer import RecognizerSettings, tip_schedule
+
+    rng = np.random.default_rng(100 + seed)
+    found = 0
+    for _ in range(40):
+        depth, force_n = _random_curve(rng)
+        if rng.random() < 0.3:  # long paths: windows that double, blocks by the thousand
+            depth = depth[0] + (depth - depth[0]) * 20.0
+        th = Thresholds(*(float(v) for v in rng.choice([0.5, 2.0, 4.0, 6.0, 8.0], 4)))
+        feed = float(rng.choice([0.5, 1.0, 2.5]))
+        rec = RecognizerSettings(
+            debounce_s=float(rng.choice([0.0, 0.005, 0.02, 0.3])),
+            filter_window_s=float(rng.choice([0.001, 0.01, 0.05])),
+            axis_sensor=((0.0, 0.0, 1.0), (0.3, -0.2, 0.9))[int(rng.integers(2))],
+        )
+        n = tip_schedule(float(depth[0]), float(depth[-1]), feed_mm_s=feed, rate_hz=1000.0)
+        args = (depth, force_n, (th.f_th1, th.f_th2, th.f_th3, th.f_th4), feed, rec, 1000.0, n)
+        got = prediction._Machine(*args).run()
+        assert got == prediction._Machine(*args).run_blocks()
+        found += sum(v is not None for v in got.values())
+    assert found > 40  # the curves do reach later states
