@@ -1235,10 +1235,45 @@ def _segment_layers_numpy(
 
 
 def _mean_between(x: np.ndarray, y: np.ndarray, lo: float, hi: float) -> float:
+    if x.dtype == np.float64 and y.dtype == np.float64:  # compiled: the same sum and count
+        total, count = _selected_sum(x, y, lo, hi)
+        if count:
+            return float(total / count)
+        return float(np.interp(0.5 * (lo + hi), x, y))
     sel = (x >= lo) & (x < hi)
     if not sel.any():
         return float(np.interp(0.5 * (lo + hi), x, y))
     return float(y[sel].mean())
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _selected_sum(
+    x: np.ndarray, y: np.ndarray, lo: float, hi: float
+) -> tuple[float, int]:  # pragma: no cover - compiled (numba)
+    """``y[(x >= lo) & (x < hi)]``'s ``numpy.sum`` (pairwise, the same bits) and count."""
+    buf = np.empty(x.size)
+    c = 0
+    for i in range(x.size):
+        if x[i] >= lo and x[i] < hi:
+            buf[c] = y[i]
+            c += 1
+    return (_pairwise_sum(buf, 0, c) if c else 0.0), c
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _level_edges(y: np.ndarray, level: float) -> np.ndarray:  # pragma: no cover - compiled
+    """``flatnonzero(diff(r_[0, y >= level, 0]))``: where the runs of ``y >= level`` start
+    and end (one past their last sample)."""
+    out = np.empty(y.size + 1, dtype=np.int64)
+    c = 0
+    prev = False
+    for i in range(y.size + 1):
+        cur = i < y.size and y[i] >= level
+        if cur != prev:
+            out[c] = i
+            c += 1
+        prev = cur
+    return out[:c]
 
 
 def layers_along(
@@ -1274,8 +1309,10 @@ def layers_along(
         inner.append((cortices[0][1], cortices[1][0]))
         blocked.append(inner[0])
     # Elsewhere, non-cortical bone is a run of smoothed BV/TV >= BONE_BVTV outside the above.
-    bone = y >= BONE_BVTV
-    edges = np.flatnonzero(np.diff(np.r_[0, bone.astype(np.int8), 0]))
+    if y.dtype == np.float64:
+        edges = _level_edges(np.ascontiguousarray(y), BONE_BVTV)
+    else:
+        edges = np.flatnonzero(np.diff(np.r_[0, (y >= BONE_BVTV).astype(np.int8), 0]))
     for i0, i1 in zip(edges[::2], edges[1::2], strict=True):
         lo = _crossing(x, y, int(i0), BONE_BVTV) if i0 > 0 else float(x[0])
         hi = end_all if i1 >= x.size else _crossing(x, y, int(i1), BONE_BVTV)
@@ -1328,3 +1365,6 @@ def warm_up() -> None:
                 path, radius_mm=1.0, s_range_mm=(-2.0, 5.0), depth_mm=depth, step_mm=0.05
             )
             density_profile(near, depth, radius_mm=1.0, step_mm=0.05)
+    y = np.sin(depth)  # layers_along's kernels
+    _level_edges(y, BONE_BVTV)
+    _selected_sum(depth, y, 0.0, 1.0)

@@ -391,3 +391,26 @@ def test_the_compiled_state_machine_gives_the_block_forms_switch_positions(seed:
         assert got == prediction._Machine(*args).run_blocks()
         found += sum(v is not None for v in got.values())
     assert found > 40  # the curves do reach later states
+
+
+def test_layers_alongs_kernels_give_the_numpy_forms_edges_and_means() -> None:
+    from services.path import BONE_BVTV, _level_edges, _mean_between, _selected_sum
+
+    rng = np.random.default_rng(33)
+    for _ in range(200):
+        m = int(rng.integers(1, 3000))
+        x = -1.0 + 0.05 * np.arange(m)
+        y = np.repeat(rng.uniform(0, 0.6, m // 7 + 1), 7)[:m] * rng.uniform(0.5, 1.5, m)
+        y[rng.random(m) < 0.02] = BONE_BVTV  # ties at the level
+        edges = np.flatnonzero(np.diff(np.r_[0, (y >= BONE_BVTV).astype(np.int8), 0]))
+        assert np.array_equal(_level_edges(y, BONE_BVTV), edges)
+        lo, hi = sorted(rng.uniform(-1.5, x[-1] + 0.5, 2))
+        sel = (x >= lo) & (x < hi)
+        total, count = _selected_sum(x, y, lo, hi)
+        assert count == int(sel.sum())
+        if count:
+            assert total == np.sum(y[sel])
+            assert _mean_between(x, y, lo, hi) == float(y[sel].mean())
+            # float32 profiles keep the numpy form: the same value as before
+            y32 = y.astype(np.float32)
+            assert _mean_between(x, y32, lo, hi) == float(y32[sel].mean())
