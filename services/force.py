@@ -547,6 +547,77 @@ def _removed_counts(
 _NO_WEIGHTS32 = np.zeros(0, dtype=np.float32)
 
 
+def _force_numpy(
+    depth: np.ndarray,
+    tip_layer: np.ndarray,
+    cutting: np.ndarray,
+    boundaries: Boundaries,
+    material: Material,
+    h: float,
+    half: float,
+    a: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Indentation, elastic force and thrust (eqs. 1, 3, 5) in numpy: ``_force_kernel``'s
+    oracle in the tests."""
+    m = depth.size
+    indentation = np.zeros(m)
+    e_mod = np.zeros(m)
+    for code, start, e_val in (
+        (LAYER_CORTICAL1, boundaries.B1, material.E_p1),
+        (LAYER_CORTICAL2, boundaries.B3, material.E_p2),
+    ):
+        sel = tip_layer == code
+        if start is not None and sel.any():
+            indentation[sel] = np.minimum(depth[sel] - start, h)
+            e_mod[sel] = e_val
+    elastic = (math.pi / 2) * e_mod * indentation**2 * math.tan(half)
+    force = a * cutting + (1 - a) * elastic
+    return indentation, elastic, force
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _force_kernel(
+    depth: np.ndarray,
+    tip_layer: np.ndarray,
+    cutting: np.ndarray,
+    has_b1: bool,
+    b1: float,
+    has_b3: bool,
+    b3: float,
+    e_p1: float,
+    e_p2: float,
+    h: float,
+    tan_half: float,
+    a: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """:func:`_force_numpy` in one pass, the same operations in the same order: in a
+    cortex (``tip_layer`` 1 from ``b1``, 3 from ``b3``) ``d = min(x - start, h)`` and
+    ``((pi / 2) E) d^2 tan(beta / 2)``, else 0; ``a F_c + (1 - a) F_e``."""
+    m = depth.size
+    indentation = np.zeros(m)
+    elastic = np.empty(m)
+    force = np.empty(m)
+    c = math.pi / 2
+    b = 1 - a
+    for i in range(m):
+        e_mod = 0.0
+        code = tip_layer[i]
+        if code == _CORTICAL1 and has_b1:
+            indentation[i] = min(depth[i] - b1, h)
+            e_mod = e_p1
+        elif code == _CORTICAL2 and has_b3:
+            indentation[i] = min(depth[i] - b3, h)
+            e_mod = e_p2
+        d = indentation[i]
+        elastic[i] = c * e_mod * (d * d) * tan_half
+        force[i] = a * cutting[i] + b * elastic[i]
+    return indentation, elastic, force
+
+
+_CORTICAL1 = LAYER_CORTICAL1
+_CORTICAL2 = LAYER_CORTICAL2
+
+
 def simulate(
     index: CloudIndex,
     path: ScrewPath,
@@ -681,18 +752,21 @@ def simulate(
         k_tip = np.array([0.0, material.K_p1, material.K_s, material.K_p2])[tip_layer]
         cutting = cut_coef * area.sum(axis=1) * k_tip
 
-    indentation = np.zeros(m)
-    e_mod = np.zeros(m)
-    for code, start, e_val in (
-        (LAYER_CORTICAL1, boundaries.B1, material.E_p1),
-        (LAYER_CORTICAL2, boundaries.B3, material.E_p2),
-    ):
-        sel = tip_layer == code
-        if start is not None and sel.any():
-            indentation[sel] = np.minimum(depth[sel] - start, h)
-            e_mod[sel] = e_val
-    elastic = (math.pi / 2) * e_mod * indentation**2 * math.tan(half)
-    force = a * cutting + (1 - a) * elastic
+    b1, b3 = boundaries.B1, boundaries.B3
+    indentation, elastic, force = _force_kernel(
+        depth,
+        tip_layer,
+        np.ascontiguousarray(cutting, dtype=np.float64),
+        b1 is not None,
+        0.0 if b1 is None else float(b1),
+        b3 is not None,
+        0.0 if b3 is None else float(b3),
+        float(material.E_p1),
+        float(material.E_p2),
+        float(h),
+        math.tan(half),
+        float(a),
+    )
 
     key = key_parameters(depth, force, tip_layer, boundaries)
     cortical_level = used.cortical if used.cortical is not None else CORTICAL_BVTV

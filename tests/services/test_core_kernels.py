@@ -414,3 +414,40 @@ def test_layers_alongs_kernels_give_the_numpy_forms_edges_and_means() -> None:
             # float32 profiles keep the numpy form: the same value as before
             y32 = y.astype(np.float32)
             assert _mean_between(x, y32, lo, hi) == float(y32[sel].mean())
+
+
+def test_the_force_kernel_gives_the_numpy_forms_bits() -> None:
+    from services.force import Material, _force_kernel, _force_numpy
+
+    rng = np.random.default_rng(44)
+    elastic_cases = 0
+    for _ in range(100):
+        m = int(rng.integers(1, 2000))
+        depth = -1.0 + float(rng.choice([0.05, 0.0375, 0.3])) * np.arange(m)
+        tip_layer = np.sort(rng.integers(0, 4, m)).astype(np.int8)
+        cutting = rng.gamma(1.5, 3.0, m) * (rng.random(m) < 0.9)
+        b1 = None if rng.random() < 0.2 else float(rng.uniform(-1, 2))
+        b3 = None if rng.random() < 0.3 else float(rng.uniform(2, 6))
+        b = Boundaries(B1=b1, B2=None, B3=b3, B4=None)
+        mat = Material(E_p1=float(rng.uniform(50, 400)), E_p2=float(rng.uniform(50, 400)))
+        h, half, a = float(rng.uniform(0.2, 1.0)), float(rng.uniform(0.5, 1.2)), 0.37
+        want = _force_numpy(depth, tip_layer, cutting, b, mat, h, half, a)
+        got = _force_kernel(
+            depth,
+            tip_layer,
+            cutting,
+            b1 is not None,
+            0.0 if b1 is None else b1,
+            b3 is not None,
+            0.0 if b3 is None else b3,
+            mat.E_p1,
+            mat.E_p2,
+            h,
+            math.tan(half),
+            a,
+        )
+        for w, g in zip(want, got, strict=True):
+            assert w.dtype == g.dtype
+            assert np.array_equal(w, g)
+        elastic_cases += bool(want[1].any())
+    assert elastic_cases > 50  # most cases have an indentation force to compare
