@@ -692,10 +692,12 @@ def simulate(
     ):
         raise InvalidParameters(f"point_volume_mm3 must be > 0, got {point_volume_mm3!r}")
     spacing = spacing_mm if spacing_mm is not None else _cloud_spacing(index.cloud)
+    # default_step_mm(path, spacing) from the extent computed once (ScrewPath.axis and
+    # length_mm are recomputed on every access)
     extent = voxel_extent_mm(path.axis, spacing) if spacing is not None else None
     step_given = step_mm is not None
     if step_mm is None:
-        step_mm = default_step_mm(path, spacing)
+        step_mm = MIN_STEP_MM if extent is None else max(MIN_STEP_MM, extent)
     if not (math.isfinite(step_mm) and 0 < step_mm <= 5.0):
         raise InvalidParameters(f"step_mm must lie in (0, 5] mm, got {step_mm!r}")
     if w_seg_mm is None:
