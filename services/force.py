@@ -25,6 +25,7 @@ from services.path import (
     Layer,
     NearPoints,
     SegmentationLevels,
+    _pairwise_sum,
     layers_along,
     segment_layers,
 )
@@ -267,6 +268,50 @@ def key_parameters(
     depth_mm: np.ndarray, force_n: np.ndarray, tip_layer: np.ndarray, b: Boundaries
 ) -> KeyParameters:
     """Paper III.A key parameters from a thrust curve and its tip layers (spec section 6)."""
+    if force_n.dtype == np.float64 and tip_layer.dtype == np.int8 and force_n.size:
+        # compiled: the same maxima, and the cancellous mean from numpy's pairwise sum
+        n1, p1, n3, p3, n_s, sum_s = _key_kernel(
+            np.ascontiguousarray(force_n), np.ascontiguousarray(tip_layer)
+        )
+        return KeyParameters(
+            f_peak1=float(p1) if n1 else None,
+            f_peak2=float(p3) if n3 else None,
+            f_s=float(sum_s / n_s) if n_s else None,
+            h_p1=None if b.B2 is None or b.B1 is None else b.B2 - b.B1,
+            h_s=None if b.B3 is None or b.B2 is None else b.B3 - b.B2,
+            h_p2=None if b.B4 is None or b.B3 is None else b.B4 - b.B3,
+        )
+    return _key_parameters_numpy(force_n, tip_layer, b)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _key_kernel(
+    force_n: np.ndarray, tip_layer: np.ndarray
+) -> tuple[int, float, int, float, int, float]:  # pragma: no cover - compiled (numba)
+    """Count and maximum of the thrust in the first and second cortex, count and
+    ``numpy.sum`` (pairwise order) in the cancellous layer."""
+    buf = np.empty(force_n.size)
+    n1 = n3 = n_s = 0
+    p1 = p3 = 0.0
+    for i in range(force_n.size):
+        code = tip_layer[i]
+        f = force_n[i]
+        if code == _CORTICAL1:
+            p1 = f if n1 == 0 else max(p1, f)
+            n1 += 1
+        elif code == _CORTICAL2:
+            p3 = f if n3 == 0 else max(p3, f)
+            n3 += 1
+        elif code == _CANCELLOUS:
+            buf[n_s] = f
+            n_s += 1
+    return n1, p1, n3, p3, n_s, (_pairwise_sum(buf, 0, n_s) if n_s else 0.0)
+
+
+def _key_parameters_numpy(
+    force_n: np.ndarray, tip_layer: np.ndarray, b: Boundaries
+) -> KeyParameters:
+    """:func:`key_parameters` in numpy (other dtypes; the compiled form's oracle)."""
 
     def _max(code: int) -> float | None:
         sel = tip_layer == code
@@ -616,6 +661,7 @@ def _force_kernel(
 
 _CORTICAL1 = LAYER_CORTICAL1
 _CORTICAL2 = LAYER_CORTICAL2
+_CANCELLOUS = LAYER_CANCELLOUS
 
 
 def simulate(

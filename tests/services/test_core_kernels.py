@@ -451,3 +451,23 @@ def test_the_force_kernel_gives_the_numpy_forms_bits() -> None:
             assert np.array_equal(w, g)
         elastic_cases += bool(want[1].any())
     assert elastic_cases > 50  # most cases have an indentation force to compare
+
+
+def test_the_key_parameters_kernel_gives_the_numpy_forms_values() -> None:
+    from services.force import _key_parameters_numpy, key_parameters
+
+    rng = np.random.default_rng(55)
+    seen_none = seen_all = 0
+    for _ in range(300):
+        m = int(rng.integers(1, 3000))
+        tip_layer = np.sort(rng.integers(0, 4, m)).astype(np.int8)
+        if rng.random() < 0.3:
+            tip_layer[tip_layer == rng.integers(1, 4)] = 0  # a layer the tip never enters
+        force_n = rng.gamma(1.5, 3.0, m) * (rng.random(m) < 0.8)
+        b = Boundaries(B1=0.5, B2=2.0 if rng.random() < 0.8 else None, B3=5.0, B4=6.5)
+        got = key_parameters(np.zeros(m), force_n, tip_layer, b)
+        assert got == _key_parameters_numpy(force_n, tip_layer, b)
+        seen_none += got.f_s is None or got.f_peak1 is None or got.f_peak2 is None
+        seen_all += None not in (got.f_s, got.f_peak1, got.f_peak2)
+    assert seen_none > 20
+    assert seen_all > 100
