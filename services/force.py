@@ -25,6 +25,7 @@ from services.path import (
     Layer,
     NearPoints,
     SegmentationLevels,
+    _pairwise_sum,
     layers_along,
     segment_layers,
 )
@@ -267,6 +268,50 @@ def key_parameters(
     depth_mm: np.ndarray, force_n: np.ndarray, tip_layer: np.ndarray, b: Boundaries
 ) -> KeyParameters:
     """Paper III.A key parameters from a thrust curve and its tip layers (spec section 6)."""
+    if force_n.dtype == np.float64 and tip_layer.dtype == np.int8 and force_n.size:
+        # compiled: the same maxima, and the cancellous mean from numpy's pairwise sum
+        n1, p1, n3, p3, n_s, sum_s = _key_kernel(
+            np.ascontiguousarray(force_n), np.ascontiguousarray(tip_layer)
+        )
+        return KeyParameters(
+            f_peak1=float(p1) if n1 else None,
+            f_peak2=float(p3) if n3 else None,
+            f_s=float(sum_s / n_s) if n_s else None,
+            h_p1=None if b.B2 is None or b.B1 is None else b.B2 - b.B1,
+            h_s=None if b.B3 is None or b.B2 is None else b.B3 - b.B2,
+            h_p2=None if b.B4 is None or b.B3 is None else b.B4 - b.B3,
+        )
+    return _key_parameters_numpy(force_n, tip_layer, b)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _key_kernel(
+    force_n: np.ndarray, tip_layer: np.ndarray
+) -> tuple[int, float, int, float, int, float]:  # pragma: no cover - compiled (numba)
+    """Count and maximum of the thrust in the first and second cortex, count and
+    ``numpy.sum`` (pairwise order) in the cancellous layer."""
+    buf = np.empty(force_n.size)
+    n1 = n3 = n_s = 0
+    p1 = p3 = 0.0
+    for i in range(force_n.size):
+        code = tip_layer[i]
+        f = force_n[i]
+        if code == _CORTICAL1:
+            p1 = f if n1 == 0 else max(p1, f)
+            n1 += 1
+        elif code == _CORTICAL2:
+            p3 = f if n3 == 0 else max(p3, f)
+            n3 += 1
+        elif code == _CANCELLOUS:
+            buf[n_s] = f
+            n_s += 1
+    return n1, p1, n3, p3, n_s, (_pairwise_sum(buf, 0, n_s) if n_s else 0.0)
+
+
+def _key_parameters_numpy(
+    force_n: np.ndarray, tip_layer: np.ndarray, b: Boundaries
+) -> KeyParameters:
+    """:func:`key_parameters` in numpy (other dtypes; the compiled form's oracle)."""
 
     def _max(code: int) -> float | None:
         sel = tip_layer == code
@@ -547,6 +592,78 @@ def _removed_counts(
 _NO_WEIGHTS32 = np.zeros(0, dtype=np.float32)
 
 
+def _force_numpy(
+    depth: np.ndarray,
+    tip_layer: np.ndarray,
+    cutting: np.ndarray,
+    boundaries: Boundaries,
+    material: Material,
+    h: float,
+    half: float,
+    a: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Indentation, elastic force and thrust (eqs. 1, 3, 5) in numpy: ``_force_kernel``'s
+    oracle in the tests."""
+    m = depth.size
+    indentation = np.zeros(m)
+    e_mod = np.zeros(m)
+    for code, start, e_val in (
+        (LAYER_CORTICAL1, boundaries.B1, material.E_p1),
+        (LAYER_CORTICAL2, boundaries.B3, material.E_p2),
+    ):
+        sel = tip_layer == code
+        if start is not None and sel.any():
+            indentation[sel] = np.minimum(depth[sel] - start, h)
+            e_mod[sel] = e_val
+    elastic = (math.pi / 2) * e_mod * indentation**2 * math.tan(half)
+    force = a * cutting + (1 - a) * elastic
+    return indentation, elastic, force
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _force_kernel(
+    depth: np.ndarray,
+    tip_layer: np.ndarray,
+    cutting: np.ndarray,
+    has_b1: bool,
+    b1: float,
+    has_b3: bool,
+    b3: float,
+    e_p1: float,
+    e_p2: float,
+    h: float,
+    tan_half: float,
+    a: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled (numba)
+    """:func:`_force_numpy` in one pass, the same operations in the same order: in a
+    cortex (``tip_layer`` 1 from ``b1``, 3 from ``b3``) ``d = min(x - start, h)`` and
+    ``((pi / 2) E) d^2 tan(beta / 2)``, else 0; ``a F_c + (1 - a) F_e``."""
+    m = depth.size
+    indentation = np.zeros(m)
+    elastic = np.empty(m)
+    force = np.empty(m)
+    c = math.pi / 2
+    b = 1 - a
+    for i in range(m):
+        e_mod = 0.0
+        code = tip_layer[i]
+        if code == _CORTICAL1 and has_b1:
+            indentation[i] = min(depth[i] - b1, h)
+            e_mod = e_p1
+        elif code == _CORTICAL2 and has_b3:
+            indentation[i] = min(depth[i] - b3, h)
+            e_mod = e_p2
+        d = indentation[i]
+        elastic[i] = c * e_mod * (d * d) * tan_half
+        force[i] = a * cutting[i] + b * elastic[i]
+    return indentation, elastic, force
+
+
+_CORTICAL1 = LAYER_CORTICAL1
+_CORTICAL2 = LAYER_CORTICAL2
+_CANCELLOUS = LAYER_CANCELLOUS
+
+
 def simulate(
     index: CloudIndex,
     path: ScrewPath,
@@ -621,10 +738,12 @@ def simulate(
     ):
         raise InvalidParameters(f"point_volume_mm3 must be > 0, got {point_volume_mm3!r}")
     spacing = spacing_mm if spacing_mm is not None else _cloud_spacing(index.cloud)
+    # default_step_mm(path, spacing) from the extent computed once (ScrewPath.axis and
+    # length_mm are recomputed on every access)
     extent = voxel_extent_mm(path.axis, spacing) if spacing is not None else None
     step_given = step_mm is not None
     if step_mm is None:
-        step_mm = default_step_mm(path, spacing)
+        step_mm = MIN_STEP_MM if extent is None else max(MIN_STEP_MM, extent)
     if not (math.isfinite(step_mm) and 0 < step_mm <= 5.0):
         raise InvalidParameters(f"step_mm must lie in (0, 5] mm, got {step_mm!r}")
     if w_seg_mm is None:
@@ -681,18 +800,21 @@ def simulate(
         k_tip = np.array([0.0, material.K_p1, material.K_s, material.K_p2])[tip_layer]
         cutting = cut_coef * area.sum(axis=1) * k_tip
 
-    indentation = np.zeros(m)
-    e_mod = np.zeros(m)
-    for code, start, e_val in (
-        (LAYER_CORTICAL1, boundaries.B1, material.E_p1),
-        (LAYER_CORTICAL2, boundaries.B3, material.E_p2),
-    ):
-        sel = tip_layer == code
-        if start is not None and sel.any():
-            indentation[sel] = np.minimum(depth[sel] - start, h)
-            e_mod[sel] = e_val
-    elastic = (math.pi / 2) * e_mod * indentation**2 * math.tan(half)
-    force = a * cutting + (1 - a) * elastic
+    b1, b3 = boundaries.B1, boundaries.B3
+    indentation, elastic, force = _force_kernel(
+        depth,
+        tip_layer,
+        np.ascontiguousarray(cutting, dtype=np.float64),
+        b1 is not None,
+        0.0 if b1 is None else float(b1),
+        b3 is not None,
+        0.0 if b3 is None else float(b3),
+        float(material.E_p1),
+        float(material.E_p2),
+        float(h),
+        math.tan(half),
+        float(a),
+    )
 
     key = key_parameters(depth, force, tip_layer, boundaries)
     cortical_level = used.cortical if used.cortical is not None else CORTICAL_BVTV

@@ -363,3 +363,111 @@ def test_the_query_frame_is_orthonormal_frames_bits() -> None:
         if i % 17 == 0:
             u = np.array([0.0, 0.0, -1.0]) * rng.uniform(0.1, 10)
         assert np.array_equal(_path_frame(u), np.stack(orthonormal_frame(u)[::-1])), u
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_state_machine_gives_the_block_forms_switch_positions(seed: int) -> None:
+    # _Machine.run (bounds and states compiled, the whole schedule per state) against
+    # run_blocks (numpy bounds, Python windows doubling), on curves that cross, tie and hover.
+    from services.force import Thresholds
+    from services.recognizer import RecognizerSettings, tip_schedule
+
+    rng = np.random.default_rng(100 + seed)
+    found = 0
+    for _ in range(40):
+        depth, force_n = _random_curve(rng)
+        if rng.random() < 0.3:  # long paths: windows that double, blocks by the thousand
+            depth = depth[0] + (depth - depth[0]) * 20.0
+        th = Thresholds(*(float(v) for v in rng.choice([0.5, 2.0, 4.0, 6.0, 8.0], 4)))
+        feed = float(rng.choice([0.5, 1.0, 2.5]))
+        rec = RecognizerSettings(
+            debounce_s=float(rng.choice([0.0, 0.005, 0.02, 0.3])),
+            filter_window_s=float(rng.choice([0.001, 0.01, 0.05])),
+            axis_sensor=((0.0, 0.0, 1.0), (0.3, -0.2, 0.9))[int(rng.integers(2))],
+        )
+        n = tip_schedule(float(depth[0]), float(depth[-1]), feed_mm_s=feed, rate_hz=1000.0)
+        args = (depth, force_n, (th.f_th1, th.f_th2, th.f_th3, th.f_th4), feed, rec, 1000.0, n)
+        got = prediction._Machine(*args).run()
+        assert got == prediction._Machine(*args).run_blocks()
+        found += sum(v is not None for v in got.values())
+    assert found > 40  # the curves do reach later states
+
+
+def test_layers_alongs_kernels_give_the_numpy_forms_edges_and_means() -> None:
+    from services.path import BONE_BVTV, _level_edges, _mean_between, _selected_sum
+
+    rng = np.random.default_rng(33)
+    for _ in range(200):
+        m = int(rng.integers(1, 3000))
+        x = -1.0 + 0.05 * np.arange(m)
+        y = np.repeat(rng.uniform(0, 0.6, m // 7 + 1), 7)[:m] * rng.uniform(0.5, 1.5, m)
+        y[rng.random(m) < 0.02] = BONE_BVTV  # ties at the level
+        edges = np.flatnonzero(np.diff(np.r_[0, (y >= BONE_BVTV).astype(np.int8), 0]))
+        assert np.array_equal(_level_edges(y, BONE_BVTV), edges)
+        lo, hi = sorted(rng.uniform(-1.5, x[-1] + 0.5, 2))
+        sel = (x >= lo) & (x < hi)
+        total, count = _selected_sum(x, y, lo, hi)
+        assert count == int(sel.sum())
+        if count:
+            assert total == np.sum(y[sel])
+            assert _mean_between(x, y, lo, hi) == float(y[sel].mean())
+            # float32 profiles keep the numpy form: the same value as before
+            y32 = y.astype(np.float32)
+            assert _mean_between(x, y32, lo, hi) == float(y32[sel].mean())
+
+
+def test_the_force_kernel_gives_the_numpy_forms_bits() -> None:
+    from services.force import Material, _force_kernel, _force_numpy
+
+    rng = np.random.default_rng(44)
+    elastic_cases = 0
+    for _ in range(100):
+        m = int(rng.integers(1, 2000))
+        depth = -1.0 + float(rng.choice([0.05, 0.0375, 0.3])) * np.arange(m)
+        tip_layer = np.sort(rng.integers(0, 4, m)).astype(np.int8)
+        cutting = rng.gamma(1.5, 3.0, m) * (rng.random(m) < 0.9)
+        b1 = None if rng.random() < 0.2 else float(rng.uniform(-1, 2))
+        b3 = None if rng.random() < 0.3 else float(rng.uniform(2, 6))
+        b = Boundaries(B1=b1, B2=None, B3=b3, B4=None)
+        mat = Material(E_p1=float(rng.uniform(50, 400)), E_p2=float(rng.uniform(50, 400)))
+        h, half, a = float(rng.uniform(0.2, 1.0)), float(rng.uniform(0.5, 1.2)), 0.37
+        want = _force_numpy(depth, tip_layer, cutting, b, mat, h, half, a)
+        got = _force_kernel(
+            depth,
+            tip_layer,
+            cutting,
+            b1 is not None,
+            0.0 if b1 is None else b1,
+            b3 is not None,
+            0.0 if b3 is None else b3,
+            mat.E_p1,
+            mat.E_p2,
+            h,
+            math.tan(half),
+            a,
+        )
+        for w, g in zip(want, got, strict=True):
+            assert w.dtype == g.dtype
+            assert np.array_equal(w, g)
+        elastic_cases += bool(want[1].any())
+    assert elastic_cases > 50  # most cases have an indentation force to compare
+
+
+def test_the_key_parameters_kernel_gives_the_numpy_forms_values() -> None:
+    from services.force import _key_parameters_numpy, key_parameters
+
+    rng = np.random.default_rng(55)
+    seen_none = seen_all = 0
+    for _ in range(300):
+        m = int(rng.integers(1, 3000))
+        tip_layer = np.sort(rng.integers(0, 4, m)).astype(np.int8)
+        if rng.random() < 0.3:
+            tip_layer[tip_layer == rng.integers(1, 4)] = 0  # a layer the tip never enters
+        force_n = rng.gamma(1.5, 3.0, m) * (rng.random(m) < 0.8)
+        b = Boundaries(B1=0.5, B2=2.0 if rng.random() < 0.8 else None, B3=5.0, B4=6.5)
+        got = key_parameters(np.zeros(m), force_n, tip_layer, b)
+        assert got == _key_parameters_numpy(force_n, tip_layer, b)
+        seen_none += got.f_s is None or got.f_peak1 is None or got.f_peak2 is None
+        seen_all += None not in (got.f_s, got.f_peak1, got.f_peak2)
+    assert seen_none > 20
+    assert seen_all > 100
