@@ -661,6 +661,24 @@ def _echo_stream(n: int) -> list[Sample]:
     ]
 
 
+def robot_plan(http: httpx.Client, server: LiveServer, scan: dict[str, Any]) -> dict[str, Any]:
+    """A plan along the phantom scan's default path with no stop armed, for a robot that
+    streams the whole path (the benches' live sessions)."""
+    path = scan["ground_truth"]["default_path"]
+    r = http.post(
+        server.url("/api/plans"),
+        json={
+            "scan_id": scan["id"],
+            "entry_mm": path["entry_mm"],
+            "target_mm": path["target_mm"],
+            "recognition": {"stop_at": None},
+        },
+    )
+    r.raise_for_status()
+    out: dict[str, Any] = r.json()
+    return out
+
+
 def _run(coro: Any) -> Any:
     """Run the client on uvloop when it is there (it is with uvicorn[standard])."""
     try:

@@ -225,7 +225,7 @@ def http_bench(args: argparse.Namespace) -> None:
     import httpx
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_live import _q, _run, paced
+    from bench_live import _q, _run, paced, robot_plan
 
     from tests.app.uvicorn_server import AUTH, LiveServer, plan_simulation, plan_stream
 
@@ -251,16 +251,7 @@ def http_bench(args: argparse.Namespace) -> None:
                 f"ms, p99 {pct(times, 99):.1f} ms, max {max(times):.1f} ms ({args.n} requests)",
                 flush=True,
             )
-        path = scan["ground_truth"]["default_path"]
-        robot = http.post(
-            server.url("/api/plans"),
-            json={
-                "scan_id": scan["id"],
-                "entry_mm": path["entry_mm"],
-                "target_mm": path["target_mm"],
-                "recognition": {"stop_at": None},
-            },
-        ).json()
+        robot = robot_plan(http, server, scan)
         samples = plan_stream(plan_simulation(PHANTOM, robot), robot)
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from bench_live import _cycled

@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_live import _cycled, _q, _run, paced  # noqa: E402
+from bench_live import _cycled, _q, _run, paced, robot_plan  # noqa: E402
 
 from tests.app.uvicorn_server import AUTH, LiveServer, plan_simulation, plan_stream  # noqa: E402
 
@@ -207,16 +207,7 @@ def live_bench(args: argparse.Namespace) -> None:
     ):
         http = httpx.Client(headers=AUTH, timeout=120)
         scan = http.post(server.url("/api/scans/phantom"), json=PHANTOM).json()
-        path = scan["ground_truth"]["default_path"]
-        robot = http.post(
-            server.url("/api/plans"),
-            json={
-                "scan_id": scan["id"],
-                "entry_mm": path["entry_mm"],
-                "target_mm": path["target_mm"],
-                "recognition": {"stop_at": None},
-            },
-        ).json()
+        robot = robot_plan(http, server, scan)
         samples = plan_stream(plan_simulation(PHANTOM, robot), robot)
         stream = _cycled(samples, int(args.live_s * 1e3))
         ctx = multiprocessing.get_context("spawn")
