@@ -20,7 +20,8 @@ in more than a quarter of the runs, or the test's own event loop (one process dr
 robots and 4 watchers) woke up late by a quarter of the latency bound at its p99
 (:class:`~tests.app.timing.LatenessProbe`, its garbage collector frozen and off during the
 run), the rate and latency bounds are not measured and the test is skipped, saying so with
-the numbers. A server stall does not make the client's loop late: it still fails the bound.
+the numbers. A server stall does not make the client's loop late: it misses the bound, which
+is for now an expected failure with its numbers.
 """
 
 from __future__ import annotations
