@@ -504,6 +504,7 @@ def _rows_kernel(
     begin = np.empty(total, dtype=np.int64)
     end = np.empty(total, dtype=np.int64)
     n = 0
+    after = 0  # every key before it is below the next row's keys (rows come in key order)
     a2 = u[1] * u[1] + u[2] * u[2]  # 1 - u_x^2, accurate near |u_x| = 1
     for k in range(n_z):
         iz = iz0 + k
@@ -536,15 +537,41 @@ def _rows_kernel(
                 continue
             row_key = (iz * ny + iy) * nx
             key_hi = row_key + ix_hi
-            p = np.searchsorted(keys, row_key + ix_lo)
+            p = _search_from(keys, row_key + ix_lo, after)
             q = p
             while q < keys.size and keys[q] <= key_hi:  # at most one key per cell of the row
                 q += 1
+            after = q
             if q > p:
                 begin[n] = starts[p]
                 end[n] = starts[q]
                 n += 1
     return begin[:n], end[:n]
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _search_from(keys: np.ndarray, key: int, after: int) -> int:  # pragma: no cover - compiled
+    """``np.searchsorted(keys, key)`` (the first index whose key is >= ``key``) for a key
+    above every key before ``after``: a galloping search forward from ``after``, then a binary
+    one in the last step. The next row's keys are usually a few cells on, so this reads a few
+    neighbouring keys instead of ~log2(cells) scattered ones (the rod's 120 mm path: ~3,000
+    rows in 1 M keys)."""
+    n = keys.size
+    lo = after  # keys[lo - 1] < key (or lo == 0)
+    step = 1
+    hi = lo
+    while hi < n and keys[hi] < key:
+        lo = hi + 1
+        hi = lo + step
+        step *= 2
+    hi = min(hi, n)
+    while lo < hi:  # the first index in [lo, hi) with keys[i] >= key; keys[hi] >= key or hi == n
+        mid = (lo + hi) // 2
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 _NO_WEIGHTS = np.zeros(0, dtype=np.float32)

@@ -471,3 +471,21 @@ def test_the_key_parameters_kernel_gives_the_numpy_forms_values() -> None:
         seen_all += None not in (got.f_s, got.f_peak1, got.f_peak2)
     assert seen_none > 20
     assert seen_all > 100
+
+
+def test_the_rows_galloping_search_gives_searchsorteds_index() -> None:
+    """``_search_from`` (the rows' first occupied cell, searched forward from the previous
+    row's end) is ``numpy.searchsorted``'s left index whenever every key before ``after`` is
+    below the key: on sparse and dense sorted keys, keys absent and present, at both ends."""
+    from services.path import _search_from
+
+    rng = np.random.default_rng(31)
+    for trial in range(400):
+        n = int(rng.integers(0, 3000))
+        gap = int(rng.choice([1, 2, 50, 10_000]))
+        keys = np.unique(rng.integers(0, max(1, n * gap), n)).astype(np.int64)
+        for _ in range(20):
+            key = int(rng.integers(-5, int(keys[-1]) + 10 if keys.size else 10))
+            expected = int(np.searchsorted(keys, key))
+            after = int(rng.integers(0, expected + 1))  # any start with keys[:after] < key
+            assert _search_from(keys, key, after) == expected, (trial, key, after)
