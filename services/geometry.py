@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -58,6 +59,11 @@ class Drill:
         return self.radius_mm / math.tan(self.half_angle_rad)
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
 @dataclass(frozen=True)
 class ScrewPath:
     """Entry ``E`` and target ``T`` in the image frame (mm). Depth 0 is at E, along ``u``."""
@@ -81,22 +87,25 @@ class ScrewPath:
         object.__setattr__(self, "entry_mm", tuple(float(v) for v in e))
         object.__setattr__(self, "target_mm", tuple(float(v) for v in t))
 
-    @property
+    # Computed once a path (a simulation reads them ~10 times; the norm was ~5 us each) and
+    # read-only, since every caller shares them.
+
+    @cached_property
     def entry(self) -> np.ndarray:
-        return np.asarray(self.entry_mm, dtype=np.float64)
+        return _read_only(np.asarray(self.entry_mm, dtype=np.float64))
 
-    @property
+    @cached_property
     def target(self) -> np.ndarray:
-        return np.asarray(self.target_mm, dtype=np.float64)
+        return _read_only(np.asarray(self.target_mm, dtype=np.float64))
 
-    @property
+    @cached_property
     def length_mm(self) -> float:
         return float(np.linalg.norm(self.target - self.entry))
 
-    @property
+    @cached_property
     def axis(self) -> np.ndarray:
         """Unit vector ``u = (T - E) / |T - E|``."""
-        return (self.target - self.entry) / self.length_mm
+        return _read_only((self.target - self.entry) / self.length_mm)
 
     def point_at(self, depth_mm: float) -> np.ndarray:
         """The tip position in the image frame at ``depth_mm``."""
