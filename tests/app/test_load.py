@@ -271,8 +271,11 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
         if bad
     ]
     if behind:
-        # Known and open (issue 18's closing note of 2026-12-22): with the client's own loop
+        # Known and open (issue 18's closing notes of 2026-12-22): with the client's own loop
         # on time, the server's loop fell behind by 0.3-1.8 s under this load in 4 of 6 runs
-        # that day (its handlers 0.2 ms at p99). Reported, with the numbers, not hidden; the
-        # checks above (errors, stall STOPs, every sample stored) still fail the test.
+        # that day (its handlers 0.2 ms at p99). The wait is in uvicorn's per-connection
+        # queue before the handler: one event loop takes ~170 us of wall a single-sample
+        # message when the cores are shared, 8,000 a second are more than it has
+        # (bench/README.md, "8 sessions at 1 kHz"). Reported, with the numbers, not hidden;
+        # the checks above (errors, stall STOPs, every sample stored) still fail the test.
         pytest.xfail("the server fell behind: " + "; ".join(behind))
