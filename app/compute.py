@@ -72,9 +72,10 @@ WORKER_MALLOC = {"MALLOC_TRIM_THRESHOLD_": str(1 << 27), "MALLOC_MMAP_THRESHOLD_
 per-point buffers (MBs, freed after each job) stay in the heap instead of being mapped and
 faulted in again per job (400 k page faults in a 1,000-candidate sweep otherwise)."""
 
-_PRELOAD = ["app.plans", "app.plots"]
+_PRELOAD = ["app.plans", "app.plots", "app.warm"]
 """Imported once by the forkserver, so every worker (and a replacement after a crash) starts
-with the core loaded instead of importing it per process."""
+with the core loaded, and its compiled kernels (``app.warm``), instead of loading them per
+process."""
 
 
 class ComputeBusy(Exception):
@@ -111,7 +112,7 @@ def _init_worker(nice: int, server_pid: int) -> None:
         target=_exit_with, args=(server_pid,), name="server-watch", daemon=True
     ).start()
     # the core's compiled kernels, from numba's on-disk cache (compiled once on a new machine):
-    # no job pays for them
+    # no job pays for them (microseconds: the forkserver loaded them, app.warm)
     force.warm_up()
 
 

@@ -1,7 +1,9 @@
-"""Shared fixtures: phantoms and their clouds, built once per session."""
+"""Shared fixtures: phantoms and their clouds, built once per session; the store's phantom
+scans too (``tests/phantom_cache.py``: each spec built once, copied into every later store)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -9,6 +11,7 @@ import pytest
 from services.path import CloudIndex
 from services.phantom import Phantom, PhantomSpec, make_phantom
 from services.scan import volume_to_cloud
+from tests import phantom_cache
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -35,3 +38,15 @@ def default_phantom() -> Phantom:
 @pytest.fixture(scope="session")
 def default_index(default_phantom: Phantom) -> CloudIndex:
     return phantom_index(default_phantom)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def phantom_builds(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Every ``Store.add_phantom`` of the session (in this process, its compute workers and the
+    server subprocesses, which read the directory from ``phantom_cache.ENV``) builds each spec
+    once and copies it afterwards: the same files and row, without ~1.5 s per module."""
+    d = tmp_path_factory.mktemp("phantom-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(phantom_cache.ENV, str(d))
+        mp.setattr(phantom_cache.app_store, "build_phantom", phantom_cache.CachedPhantomBuilder(d))
+        yield d

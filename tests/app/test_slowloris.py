@@ -2,8 +2,9 @@
 
 The server runs in a subprocess whose open-file limit is 256, with the options of
 ``bonedrill serve`` (``app.serving.uvicorn_options``) but a 2 s header deadline and at most 50
-connections sending headers. 400 clients each send a request line and one header, then
-nothing. The control run is plain uvicorn with the same file limit: there the same attack
+connections sending headers, and no compute pool (the attack and the health check never reach
+one; its start is ~4 s of each server's). 400 clients each send a request line and one header,
+then nothing. The control run is plain uvicorn with the same file limit: there the same attack
 leaves the health check unanswered, so the test shows the guard is what keeps it answering.
 """
 
@@ -35,7 +36,7 @@ import uvicorn
 from app.main import create_app
 from app.serving import ServerLimits, uvicorn_options
 from tests.app.conftest import make_settings
-app = create_app(make_settings(__import__("pathlib").Path(sys.argv[1])))
+app = create_app(make_settings(__import__("pathlib").Path(sys.argv[1]), compute_workers=0))
 opts = uvicorn_options(ServerLimits(**json.loads(sys.argv[2]))) if sys.argv[2] != "plain" else {{}}
 uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[3]), log_level="warning", **opts)
 """

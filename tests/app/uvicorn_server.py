@@ -19,8 +19,10 @@ Used by the real-server fixtures of ``tests/app/conftest.py`` (``test_live_uvico
         server.ws_url(f"/api/plans/{plan_id}/live")   # ws://127.0.0.1:PORT/...?token=...
 
 Run as ``python -m tests.app.uvicorn_server --data-dir D --fd N [--settings JSON] [--timing]``
-(what :class:`LiveServer` does); ``--timing`` sets ``app.state.live_timing`` so every live answer
-carries ``server_ms``, the time from the message's arrival to its answer.
+(:class:`LiveServer` runs ``tests.app.uvicorn_child``, the same with the compute pool's
+forkserver started before the app is imported, ~3 s sooner up); ``--timing`` sets
+``app.state.live_timing`` so every live answer carries ``server_ms``, the time from the
+message's arrival to its answer.
 """
 
 from __future__ import annotations
@@ -113,7 +115,7 @@ class LiveServer:
         cmd = [
             sys.executable,
             "-m",
-            "tests.app.uvicorn_server",
+            "tests.app.uvicorn_child",  # _serve, after starting the pool's forkserver
             "--data-dir",
             str(self.data_dir),
             "--fd",

@@ -15,7 +15,7 @@ import pytest
 import uvicorn
 
 from app.main import create_app
-from tests.app.conftest import AUTH, TOKEN, make_settings
+from tests.app.conftest import AUTH, TOKEN, app_in_thread, make_settings
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
@@ -31,6 +31,9 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 VIEWPORT = {"width": 1280, "height": 800}
+SWIFTSHADER_ARGS = [*CHROMIUM_ARGS, "--enable-unsafe-swiftshader"]  # WebGL on the CPU
+"""The 3D viewer's browser (test_viewer_e2e.py, test_viewer_sessions.py)."""
+VIEWER_VIEWPORT = {"width": 1000, "height": 700}
 
 
 @pytest.fixture(scope="session")
@@ -131,3 +134,24 @@ def page(browser: Any, server: str) -> Iterator[Any]:
     yield pg
     context.close()
     assert not errors, f"uncaught errors in the page: {errors}"
+
+
+# --- the 3D viewer (test_viewer_e2e.py, test_viewer_sessions.py) -----------------------------
+
+
+@pytest.fixture(scope="package")
+def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
+    """The app (demo phantom and plan seeded) on a real uvicorn, viser on its own free port:
+    ``(base_url, app)``. One for both viewer modules (a start seeds the demo and opens viser)."""
+    with app_in_thread(
+        tmp_path_factory.mktemp("viewer-e2e"), demo=True, viewer_max_points=60_000
+    ) as served:
+        yield served
+
+
+@pytest.fixture(scope="package")
+def swiftshader_browser(playwright_driver: Any, chromium_exe: str) -> Iterator[Any]:
+    """A chromium rendering WebGL on the CPU (SwiftShader), for the viewer modules."""
+    b = playwright_driver.chromium.launch(executable_path=chromium_exe, args=SWIFTSHADER_ARGS)
+    yield b
+    b.close()

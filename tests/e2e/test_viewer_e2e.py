@@ -2,47 +2,28 @@
 
 Headless Debian chromium renders WebGL through SwiftShader (``--enable-unsafe-swiftshader``),
 slowly: the viewer shows 60 k points here (``app.state.viewer_max_points``) to keep frames
-under a second. The fixtures are this file's own (the app with viser on, a chromium with
-SwiftShader), so they do not clash with the frontend tests' session fixtures.
+under a second. The fixtures (``tests/e2e/conftest.py``'s ``planner_app``, the app with viser
+on, and ``swiftshader_browser``, a chromium with SwiftShader) are the viewer modules' own, so
+they do not clash with the frontend tests' session fixtures; this module and
+``test_viewer_sessions.py`` share one of each (this one runs first and sees a fresh app).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from pathlib import Path
-from typing import Any
 
 import httpx
 import numpy as np
 import pytest
 
-from tests.app.conftest import AUTH, TOKEN, app_in_thread, wait_until
-from tests.e2e.conftest import CHROMIUM_ARGS as PAGE_CHROMIUM_ARGS
+from tests.app.conftest import AUTH, TOKEN, wait_until
+from tests.e2e.conftest import ARTIFACTS, VIEWER_VIEWPORT
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
-ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
-CHROMIUM_ARGS = [*PAGE_CHROMIUM_ARGS, "--enable-unsafe-swiftshader"]  # WebGL on the CPU
-VIEWPORT = {"width": 1000, "height": 700}
+VIEWPORT = VIEWER_VIEWPORT
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Any]]:
-    """The app (demo phantom and plan seeded) on a real uvicorn, viser on its own free port."""
-    with app_in_thread(
-        tmp_path_factory.mktemp("viewer-e2e"), demo=True, viewer_max_points=60_000
-    ) as served:
-        yield served
-
-
-@pytest.fixture(scope="module")
-def swiftshader_browser(playwright_driver: Any, chromium_exe: str) -> Iterator[Any]:
-    b = playwright_driver.chromium.launch(executable_path=chromium_exe, args=CHROMIUM_ARGS)
-    yield b
-    b.close()
 
 
 def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_browser):
@@ -52,13 +33,17 @@ def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_
     page.set_default_timeout(30_000)
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
+    before = set(viewer.planner.sessions)  # none on a fresh app (the app is shared)
     try:
         page.goto(f"{base}/viewer/?token={TOKEN}")  # through the app: sets the cookie
         assert page.url == f"{base}/viewer/"  # the token left the address
         canvas = page.locator("canvas").first
         canvas.wait_for()
-        wait_until(lambda: viewer.planner.sessions, what="the browser connects to viser")
-        (planner,) = viewer.planner.sessions.values()
+        new = wait_until(
+            lambda: set(viewer.planner.sessions) - before, what="the browser connects to viser"
+        )
+        (client_id,) = new
+        planner = viewer.planner.session(client_id)
         page.get_by_text("Click the bone").first.wait_for()
         box = canvas.bounding_box()
         assert box is not None
@@ -70,7 +55,7 @@ def test_two_clicks_and_simulate_store_the_picked_path(planner_app, swiftshader_
         wait_until(lambda: planner.entry is not None, what="the first click sets the entry")
         page.get_by_text("Entry picked at").first.wait_for()
 
-        client = next(iter(viewer.server.get_clients().values()))
+        client = viewer.server.get_clients()[client_id]
         before = np.array(client.camera.position)
         page.get_by_role("button", name="Flip view").click()
         wait_until(

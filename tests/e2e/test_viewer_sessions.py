@@ -5,7 +5,7 @@ the app's /viewer/ (behind the token): one by the page's "Open in 3D viewer" lin
 plan, one by the address with ?token=. Each clicks its own entry and target on the same scan,
 their steps interleaved, and each simulates: each gets its own stored plan with its own
 points, and neither sees the other's picks. The app and the SwiftShader browser are those of
-tests/e2e/test_viewer_e2e.py.
+tests/e2e/test_viewer_e2e.py (tests/e2e/conftest.py's, shared).
 """
 
 from __future__ import annotations
@@ -20,12 +20,8 @@ import pytest
 
 from app.viewer.planner import Session
 from tests.app.conftest import AUTH, TOKEN, wait_until
-from tests.e2e.test_viewer_e2e import (  # noqa: F401  (fixtures)
-    ARTIFACTS,
-    VIEWPORT,
-    planner_app,
-    swiftshader_browser,
-)
+from tests.e2e.conftest import ARTIFACTS
+from tests.e2e.conftest import VIEWER_VIEWPORT as VIEWPORT
 
 pytestmark = pytest.mark.slow
 
