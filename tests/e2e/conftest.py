@@ -33,7 +33,10 @@ CHROMIUM_ARGS = [
 VIEWPORT = {"width": 1280, "height": 800}
 SWIFTSHADER_ARGS = [*CHROMIUM_ARGS, "--enable-unsafe-swiftshader"]  # WebGL on the CPU
 """The 3D viewer's browser (test_viewer_e2e.py, test_viewer_sessions.py)."""
-VIEWER_VIEWPORT = {"width": 1000, "height": 700}
+VIEWER_VIEWPORT = {"width": 800, "height": 560}
+"""SwiftShader draws every pixel on the CPU, two pages at once in test_viewer_sessions.py: at
+800 x 560 (0.45 MP, the canvas left of viser's 390 px panel) instead of 1000 x 700 the module
+took 59 s instead of 115 s on the same machine."""
 
 
 @pytest.fixture(scope="session")
