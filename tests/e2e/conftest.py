@@ -108,11 +108,15 @@ def chromium_exe() -> str:
     return exe
 
 
-@pytest.fixture(scope="session")
-def browser(playwright_driver: Any, chromium_exe: str) -> Iterator[Any]:
-    b = playwright_driver.chromium.launch(executable_path=chromium_exe, args=CHROMIUM_ARGS)
+def _launched(playwright_driver: Any, chromium_exe: str, args: list[str]) -> Iterator[Any]:
+    b = playwright_driver.chromium.launch(executable_path=chromium_exe, args=args)
     yield b
     b.close()
+
+
+@pytest.fixture(scope="session")
+def browser(playwright_driver: Any, chromium_exe: str) -> Iterator[Any]:
+    yield from _launched(playwright_driver, chromium_exe, CHROMIUM_ARGS)
 
 
 @pytest.fixture(scope="session")
@@ -155,6 +159,4 @@ def planner_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str,
 @pytest.fixture(scope="package")
 def swiftshader_browser(playwright_driver: Any, chromium_exe: str) -> Iterator[Any]:
     """A chromium rendering WebGL on the CPU (SwiftShader), for the viewer modules."""
-    b = playwright_driver.chromium.launch(executable_path=chromium_exe, args=SWIFTSHADER_ARGS)
-    yield b
-    b.close()
+    yield from _launched(playwright_driver, chromium_exe, SWIFTSHADER_ARGS)
