@@ -738,8 +738,7 @@ def simulate(
     ):
         raise InvalidParameters(f"point_volume_mm3 must be > 0, got {point_volume_mm3!r}")
     spacing = spacing_mm if spacing_mm is not None else _cloud_spacing(index.cloud)
-    # default_step_mm(path, spacing) from the extent computed once (ScrewPath.axis and
-    # length_mm are recomputed on every access)
+    # default_step_mm(path, spacing) from the extent computed once, here
     extent = voxel_extent_mm(path.axis, spacing) if spacing is not None else None
     step_given = step_mm is not None
     if step_mm is None:
