@@ -8,10 +8,9 @@ and image per module. :class:`CachedPhantomBuilder` stands in for
 worker, or the calling thread): on a spec it has not seen it runs the real builder into the
 staging directory and keeps a copy of the staging directory's files and of the
 :class:`~app.store.BuiltScan`; on a spec it has seen it copies those files into the staging
-directory and returns that ``BuiltScan`` (in the second after the same store's previous
-phantom, as a real build's 1.5 s made it: the store orders scans by whole seconds). The
-builder is deterministic in its spec (the same files, the same sha256), so the store, its row
-and every answer are those of a real build; only the time differs. It is a picklable object
+directory and returns that ``BuiltScan``. The builder is deterministic in its spec (the same
+files, the same sha256), so the store, its row and every answer are those of a real build;
+only the time differs. It is a picklable object
 holding its cache directory, so it runs in the compute workers like the real builder, and the
 server subprocesses of ``tests/app/uvicorn_server.py`` install it from :data:`ENV` (the same
 directory: one build per spec for the whole session).
@@ -22,11 +21,9 @@ once, from the code under test.
 
 from __future__ import annotations
 
-import math
 import os
 import pickle
 import shutil
-import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -38,8 +35,6 @@ ENV = "BONEDRILL_TEST_PHANTOM_CACHE"
 
 _REAL = app_store.build_phantom
 _BUILT = "built.pickle"
-_COMMIT_S = 0.25
-"""Margin for the store's commit of the row after the build returns (the row's second)."""
 
 
 class CachedPhantomBuilder:
@@ -51,26 +46,7 @@ class CachedPhantomBuilder:
     def __call__(self, staging: Path, spec: Any) -> app_store.BuiltScan:
         entry = self.cache_dir / uuid.uuid5(uuid.NAMESPACE_OID, repr(spec)).hex
         built_file = entry / _BUILT
-        # a scan's created_at has whole seconds (app.db.utcnow) and "the newest scan" is the
-        # last by (created_at, id): a real build takes over a second, so two phantoms of one
-        # store were always in two seconds; a copy waits for the next second to keep it so
-        store_key = uuid.uuid5(uuid.NAMESPACE_OID, str(staging.parent.resolve())).hex
-        stamp = self.cache_dir / f"last-{store_key}"
-        try:
-            wait_s = math.floor(float(stamp.read_text())) + 1 - time.time()
-        except FileNotFoundError:
-            wait_s = 0.0
-        try:
-            return self._build(entry, built_file, staging, spec, wait_s)
-        finally:
-            stamp.write_text(repr(time.time() + _COMMIT_S))
-
-    def _build(
-        self, entry: Path, built_file: Path, staging: Path, spec: Any, wait_s: float
-    ) -> app_store.BuiltScan:
         if built_file.exists():
-            if wait_s > 0:
-                time.sleep(wait_s)
             for item in (entry / "files").iterdir():
                 if item.is_dir():
                     shutil.copytree(item, staging / item.name)

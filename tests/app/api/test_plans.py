@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -454,3 +455,16 @@ def test_identify_json_and_csv(client, plan):
     assert mismatch.status_code == 422
     assert "force_N" in mismatch.json()["detail"]
     assert len(sim["depth_mm"]) > 100
+
+
+def test_plans_made_within_one_second_list_in_the_order_they_were_made(client, phantom_scan):
+    """``GET /api/plans`` is oldest first: plans stored a few milliseconds apart keep their
+    order (their ``created_at`` has microseconds; with whole seconds the random id decided
+    the order of plans made in the same second, and "the newest" was a guess)."""
+    made = [_create(client, phantom_scan, name=f"order {i}")["id"] for i in range(6)]
+    listed = [p["id"] for p in client.get(f"/api/plans?scan_id={phantom_scan['id']}").json()]
+    assert [i for i in listed if i in made] == made
+    stamps = [
+        datetime.fromisoformat(client.get(f"/api/plans/{i}").json()["created_at"]) for i in made
+    ]
+    assert all(a < b for a, b in zip(stamps, stamps[1:], strict=False))
