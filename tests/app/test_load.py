@@ -139,7 +139,8 @@ async def _one_run(
         while n_answers < i and time.perf_counter() < deadline:
             await asyncio.sleep(0.01)
         reading.cancel()
-        out.runs.append((run_id, i, [s.t_s for s in todo[:i]]))
+        if i:  # a run opened as the 60 s ended sent nothing: no answer named it
+            out.runs.append((run_id, i, [s.t_s for s in todo[:i]]))
         if n_answers < i:
             out.errors.append(f"run {run_id}: {i - n_answers} messages unanswered")
 
