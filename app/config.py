@@ -65,6 +65,14 @@ class Settings(BaseSettings):
     max_live_sessions: int = Field(
         default=16, ge=1, le=10_000, description="Live websocket sessions connected at once."
     )
+    live_max_lag_s: float = Field(
+        default=0.5,
+        gt=0,
+        le=60,
+        description="How much later than when drilling began a live connection's samples may "
+        "reach the recognizer (s; the plan's stall timeout if longer) before its run is stopped "
+        "with 'the server fell behind the stream'.",
+    )
     max_demo_runs: int = Field(default=2, ge=0, le=100, description="Demo runs streaming at once.")
     max_watchers: int = Field(
         default=128, ge=0, le=100_000, description="Watch websockets connected at once."

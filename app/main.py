@@ -279,6 +279,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 max_live_sessions=settings.max_live_sessions,
                 max_demo_runs=settings.max_demo_runs,
                 max_watchers=settings.max_watchers,
+                max_lag_s=settings.live_max_lag_s,
                 worker_threads=settings.worker_threads,
                 switch_interval_s=settings.gil_switch_interval_s,
             ),

@@ -216,6 +216,7 @@ async def paced(
     server_ms: list[float] = []
     errors: list[str] = []
     watchdog: list[str] = []
+    behind: list[str] = []  # STOPs because the samples reached the recognizer ever later
     last: dict[str, Any] = {}
 
     async def reader() -> None:
@@ -223,8 +224,7 @@ async def paced(
         k = 0
         while k < len(texts):
             a = json.loads(await ws.recv())
-            if a.get("watchdog"):  # an unsolicited STOP, not an answer
-                watchdog.append(str(a.get("reason")))
+            if _unsolicited(a, watchdog, behind):
                 continue
             rtt_ms.append((time.perf_counter() - sent_at[k]) * 1e3)
             if "server_ms" in a:
@@ -244,6 +244,7 @@ async def paced(
         "server_ms": server_ms,
         "errors": errors,
         "watchdog": watchdog,
+        "behind": behind,
         "send_rate_hz": len(texts) / send_s,
         "n_samples": last.get("n_samples"),
         "run_id": last.get("run_id"),
@@ -507,6 +508,7 @@ async def hostile_run(
     rtt_ms: list[float] = []
     server_ms: list[float] = []  # the server's own time per answer (arrival to answer sent)
     watchdog: list[str] = []
+    behind: list[str] = []  # STOPs because the samples reached the recognizer ever later
     errors: list[str] = []
     stop_ms: float | None = None
     stop_server_ms: float | None = None
@@ -520,8 +522,7 @@ async def hostile_run(
         nonlocal stop_ms, stop_server_ms, k
         while k < len(texts):
             a = json.loads(await ws.recv())
-            if a.get("watchdog"):
-                watchdog.append(str(a.get("reason")))
+            if _unsolicited(a, watchdog, behind):
                 continue
             if "error" in a:
                 errors.append(a["error"])
@@ -570,6 +571,7 @@ async def hostile_run(
         "rtt_ms": rtt_ms,
         "server_ms": server_ms,
         "watchdog": watchdog,
+        "behind": behind,
         "errors": errors,
         "max_lag": max(lag) if lag else 0,
         "late_ms": late_ms,
@@ -642,6 +644,7 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
             "server time p50/p99/max ms": _pcts([v for r in runs for v in r["server_ms"]]),
             "stall stops": f"{stalls} ({explained} in runs where the robot itself paused "
             f">= 100 ms; not explained so: {stalls - explained})",
+            "fell-behind stops": str(sum(len(r["behind"]) for r in runs)),
             "errors": str(errors),
             "storage lag max": f"{max(r['max_lag'] for r in runs)} samples",
             "robot's own send late max ms": ", ".join(f"{r['late_ms']:.0f}" for r in runs),
@@ -652,6 +655,16 @@ def hostile(server: LiveServer, http: httpx.Client, scan: dict[str, Any], args: 
     res.ok = len(known) == len(stops) and max(known) <= 20 and _q(rtt, 0.99) <= 10
     res.ok = res.ok and stalls == explained
     return res
+
+
+def _unsolicited(a: dict[str, Any], watchdog: list[str], behind: list[str]) -> bool:
+    """File an unsolicited STOP by its origin (a stall, or the server falling behind the
+    stream) and say so; False for an answer to a message."""
+    for key, into in (("watchdog", watchdog), ("lag", behind)):
+        if a.get(key):
+            into.append(str(a.get("reason")))
+            return True
+    return False
 
 
 def _echo_stream(n: int) -> list[Sample]:
@@ -828,6 +841,7 @@ def main() -> None:
                         "server p50/p99/max ms": _pcts(srv),
                         "errors": str(errors),
                         "stall stops": str(stalls),
+                        "fell-behind stops": str(sum(len(r["behind"]) for r in runs)),
                     }
                     | cpu.figures(count * len(runs), count * len(runs)),
                 )

@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 log = logging.getLogger("bonedrill.live")
 
-StopOrigin = Literal["recognizer", "watchdog", "manual", "storage", "takeover"]
+StopOrigin = Literal["recognizer", "watchdog", "lag", "manual", "storage", "takeover"]
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,6 +17,13 @@ publisher subscribe to; they are delivered on the watch tick, once the robot's a
 
 Stall watchdog: see :meth:`RunManager._watchdog` (deadlines, not a tick; a loop that was late
 is never the robot's stall).
+
+Falling behind: a robot's messages wait in its connection's queue until the event loop reads
+them; when the server cannot keep up (too many sessions for its cores), that wait grows
+without any sample missing, the recognizer sees the drill's state later and later, and the
+watchdog, on the same loop, cannot tell. :meth:`RunManager.check_lag` measures it from each
+message's last sample time against its arrival and stops the run when the samples reach the
+recognizer ``max_lag_s`` later than when drilling began (origin ``"lag"``).
 """
 
 from __future__ import annotations
@@ -87,6 +94,10 @@ class LiveLimits:
     max_live_sessions: int = 16
     max_demo_runs: int = 2
     max_watchers: int = 128
+    max_lag_s: float = 0.5
+    """How much later than when drilling began a connection's samples may reach the
+    recognizer before its run is stopped (s; the plan's stall timeout when that is longer):
+    see :meth:`RunManager.check_lag`."""
     worker_threads: int = 2
     """Threads of the default worker pool (sync routes, simulations): each CPU-bound thread
     competes for the GIL with the event loop, so fewer of them keep the answers quick."""
@@ -164,6 +175,9 @@ class LiveRun:
         self.notify: Callable[[dict[str, Any]], Awaitable[None]] | None = None
         """Set by the connection: how a stop outside an answer reaches the client."""
         self.task: asyncio.Task[None] | None = None
+        self.lag_base_s: float | None = None
+        """The least (arrival - sample time) of this connection's messages since drilling
+        began, in s (monotonic clock minus the robot's): see :meth:`RunManager.check_lag`."""
 
     @property
     def stopped(self) -> bool:
@@ -551,6 +565,7 @@ class RunManager:
     def _take(self, lr: LiveRun, *, claim: bool = True) -> LiveRun:
         lr.connected = True
         lr.evicted = None
+        lr.lag_base_s = None  # a new connection: its own way here
         lr.last_arrival = time.monotonic()
         lr.dirty = True
         self._call_on_loop(self._poke_watchdog)  # a resumed run may be drilling already
@@ -615,6 +630,8 @@ class RunManager:
         """
         self.check_order(lr, samples)
         n = len(samples)
+        if n and lr.connected:
+            self.check_lag(lr, samples[-1].t_s, time.monotonic())
         if n <= RECOGNIZE_CHUNK:
             return self.submit_samples(lr, samples, checked=True)[1]
         answer: dict[str, Any] = {}
@@ -734,6 +751,41 @@ class RunManager:
         return answer
 
     # --- stops outside the recognizer ----------------------------------------------------
+
+    def check_lag(self, lr: LiveRun, t_s: float, arrived_s: float) -> float:
+        """Stop the run when its samples reach the recognizer too late (call on the loop).
+
+        ``t_s`` is the message's last sample time (the robot's clock), ``arrived_s`` when
+        the connection read the message (monotonic). Their difference is the robot's clock
+        offset plus the message's way here, including its wait in the connection's queue.
+        While the run is not drilling the baseline follows each message (a robot may pause
+        there); from the first drilling message on it is the least difference seen, and the
+        lag is how much later than that a message arrives. At ``max_lag_s`` (0.5 s by
+        default, or the plan's stall timeout if longer) the run is stopped: the server is
+        not keeping up with the stream. A loop blocked once for a few stall timeouts is
+        not stopped for (its backlog drains in ms, and the recognizer sees it all); a
+        server already behind when drilling began is not seen, a growing wait is.
+
+        ``t_s`` must be the robot's clock: a client that sends its samples slower than their
+        times say (a slow replay) looks like a server falling behind. Returns the lag in s.
+        """
+        offset = arrived_s - t_s
+        base = lr.lag_base_s
+        if base is None or offset < base or not lr.drilling:
+            lr.lag_base_s = offset
+            return 0.0
+        lag = offset - base
+        limit = max(self.limits.max_lag_s, lr.rec.settings.stall_timeout_s)
+        if lag >= limit and not lr.stopped:
+            self.halt(
+                lr,
+                f"the server fell behind the stream: samples reach the recognizer "
+                f"{lag * 1e3:.0f} ms later than when drilling began (limit {limit * 1e3:.0f} "
+                f"ms), so its states and stop would come late; too many sessions for this "
+                f"server",
+                origin="lag",
+            )
+        return lag
 
     def halt(self, lr: LiveRun, reason: str, *, origin: StopOrigin) -> asyncio.Future[None] | None:
         """Stop the run now (call on the loop): tell its client at once, store the stop.

@@ -264,3 +264,75 @@ def test_a_robot_that_goes_silent_is_stopped_even_while_the_loop_is_held_up(
     assert stop["reason"].startswith("stream stalled")
     assert after_s >= STALL_S
     assert after_s <= STALL_S + block_s + 0.1 + client_late_s
+
+
+@pytest.mark.timing
+def test_a_server_that_cannot_keep_up_stops_the_run_instead_of_recognizing_late(
+    server: _Server, plan: dict[str, Any], samples: list[Sample], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The server takes 15 ms over each of the robot's 10 ms messages (a server with more
+    sessions than cores): the robot's messages wait longer and longer in the socket, every
+    sample arrives and the stall watchdog cannot see it. Its samples reach the recognizer
+    later and later; at 0.5 s (``max_lag_s``, the default) behind where they were when
+    drilling began, the run is stopped, saying why, and the stop is stored."""
+    manager = server.app.state.manager
+    assert manager.limits.max_lag_s == 0.5
+    start = _drilling_index(plan, samples)
+    n = 1400
+    check_order = manager.check_order
+    slow = threading.Event()
+
+    def slow_check_order(lr: Any, batch: Any) -> None:
+        if slow.is_set():
+            time.sleep(0.015)  # holds the loop, as too many sessions on two cores do
+        check_order(lr, batch)
+
+    monkeypatch.setattr(manager, "check_order", slow_check_order)
+
+    async def trial() -> tuple[list[dict[str, Any]], float] | None:
+        async with connect(
+            server.ws_url(f"/api/plans/{plan['id']}/live"), compression=None, max_queue=None
+        ) as ws:
+            answers: list[dict[str, Any]] = []
+            reading = asyncio.create_task(_reader(ws, answers))
+            for i in range(0, start, 100):  # to the cortex at once
+                await ws.send(batch_text(samples[i : min(i + 100, start)]))
+            await asyncio.sleep(0.05)
+            slow.set()
+            try:
+                gap, _ = await _real_time(ws, samples, start, n)
+                deadline = time.perf_counter() + 10
+                while not any(a.get("lag") for a in answers) and time.perf_counter() < deadline:
+                    await asyncio.sleep(0.005)
+            finally:
+                slow.clear()
+            reading.cancel()
+        if gap >= CLIENT_PAUSE_S:
+            print(f"this client paused {gap * 1e3:.0f} ms itself: run again")
+            return None
+        return answers, gap
+
+    answers, _ = _first_clean(trial)
+    lag_stops = [a for a in answers if a.get("lag")]
+    assert lag_stops, "no STOP though the samples reached the recognizer ever later"
+    stop = lag_stops[0]
+    print(f"lag STOP at sample {stop['n_samples']}: {stop['reason']}")
+    assert stop["stop"]
+    assert stop["reason"].startswith("the server fell behind the stream")
+    assert "limit 500 ms" in stop["reason"]
+    assert not any(a.get("watchdog") for a in answers)  # not blamed on the robot
+    # the lag grows 5 ms a message (15 ms handling, 10 ms apart): 0.5 s after ~100 messages
+    # of drilling; the drilling began at `start` (the burst before it was at the cortex)
+    n_at_stop = stop["n_samples"] - start
+    assert 600 <= n_at_stop <= n, n_at_stop
+    # every later answer says stop, and the run's record says why
+    after = [a for a in answers if "error" not in a and a["n_samples"] > stop["n_samples"]]
+    assert after
+    assert all(a["stop"] for a in after)
+    run_id = stop["run_id"]
+    with httpx.Client(base_url=server.url(""), headers=AUTH, timeout=30) as http:
+        wait_until(
+            lambda: http.get(f"/api/runs/{run_id}").json().get("stop"), 10, "the stop stored"
+        )
+        run = http.get(f"/api/runs/{run_id}").json()
+    assert run["reason"].startswith("the server fell behind the stream")

@@ -7,9 +7,10 @@ its own clock whatever the answers do), and when the stream ends opens the next 
 a plan of its own (one connected run per plan) on the same scan and path; four watchers
 follow the connected runs of the first four plans. Pass: every sample sent is stored,
 exactly, in its run; no error and no stall STOP; every watcher gets its ~30 messages a
-second; the round trip (send to answer) has p99 < 100 ms (generous: the machine is shared); a
-miss of these rate and latency bounds is an expected failure for now (xfail, with its
-numbers: see the test).
+second; the round trip (send to answer) has p99 < 100 ms (generous: the machine is shared); no
+run is stopped because its samples reached the recognizer ever later (``max_lag_s``: the
+server falling behind). A miss of these rate, latency and lag bounds is an expected failure
+for now (xfail, with its numbers: see the test).
 ``bench/bench_live.py`` measures the same load in detail; this is the test that fails when
 it breaks.
 
@@ -74,6 +75,9 @@ class Session:
     late_stops: list[str] = field(default_factory=list)
     """Stall STOPs after this robot itself went quiet (its process starved on a loaded
     machine): the watchdog doing its job, not a failure of the server."""
+    lag_stops: list[str] = field(default_factory=list)
+    """STOPs because the samples reached the recognizer ever later (``max_lag_s``): the
+    server falling behind, reported with the rate and latency bounds."""
 
 
 LATE_S = 0.08
@@ -114,6 +118,9 @@ async def _one_run(
             nonlocal n_answers, run_id
             while True:
                 a = json.loads(await ws.recv())
+                if a.get("lag"):  # an unsolicited STOP: the server fell behind
+                    out.lag_stops.append(str(a.get("reason")))
+                    continue
                 if a.get("watchdog"):  # an unsolicited STOP, not an answer
                     late = _send_gap_s(sent_at) >= LATE_S
                     (out.late_stops if late else out.stall_stops).append(str(a.get("reason")))
@@ -227,11 +234,13 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
     errors = [e for s in sessions for e in s.errors]
     stalls = [e for s in sessions for e in s.stall_stops]
     late = [e for s in sessions for e in s.late_stops]
+    lagged = [e for s in sessions for e in s.lag_stops]
     print(
         f"{N_SESSIONS} sessions x {RATE_HZ:.0f} Hz x {DURATION_S:.0f} s: {n_sent} samples in "
         f"{n_runs} runs; round trip p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {lat_ms.max():.1f} "
         f"ms; server p50 {s50:.2f} ms, p99 {s99:.2f} ms; {len(errors)} errors, {len(stalls)} "
-        f"stall stops ({len(late)} more after the robot itself paused); watchers "
+        f"stall stops ({len(late)} more after the robot itself paused), {len(lagged)} stops "
+        f"because the server fell behind; watchers "
         f"{min(rates):.1f}-{max(rates):.1f} msg/s, longest gap "
         f"{max(gaps) * 1e3:.0f} ms; the client's loop late p99 {client_late_ms:.1f} ms, max "
         f"{probe.max_late_s * 1e3:.0f} ms"
@@ -268,6 +277,7 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
             (f"watchers got {min(rates):.1f} msg/s (> 20 expected)", min(rates) <= 20),
             (f"a watcher's longest gap {max(gaps):.2f} s (< 1 s expected)", max(gaps) >= 1.0),
             (f"round trip p99 {p99:.0f} ms (< {P99_MS:.0f} ms expected)", p99 >= P99_MS),
+            (f"{len(lagged)} runs stopped: {lagged[0] if lagged else ''}", bool(lagged)),
         )
         if bad
     ]
@@ -277,6 +287,8 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
         # that day (its handlers 0.2 ms at p99). The wait is in uvicorn's per-connection
         # queue before the handler: one event loop takes ~170 us of wall a single-sample
         # message when the cores are shared, 8,000 a second are more than it has
-        # (bench/README.md, "8 sessions at 1 kHz"). Reported, with the numbers, not hidden;
+        # (bench/README.md, "8 sessions at 1 kHz"). Since 2026-12-24 such a wait stops the run
+        # at 0.5 s (app.live.runs.RunManager.check_lag) instead of recognizing ever later.
+        # Reported, with the numbers, not hidden;
         # the checks above (errors, stall STOPs, every sample stored) still fail the test.
         pytest.xfail("the server fell behind: " + "; ".join(behind))
