@@ -71,7 +71,7 @@ class Settings(BaseSettings):
         le=60,
         description="How much later than when drilling began a live connection's samples may "
         "reach the recognizer (s; the plan's stall timeout if longer) before its run is stopped "
-        "with 'the server fell behind the stream'.",
+        "with 'the samples arrive late'.",
     )
     max_demo_runs: int = Field(default=2, ge=0, le=100, description="Demo runs streaming at once.")
     max_watchers: int = Field(

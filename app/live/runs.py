@@ -762,12 +762,13 @@ class RunManager:
         there); from the first drilling message on it is the least difference seen, and the
         lag is how much later than that a message arrives. At ``max_lag_s`` (0.5 s by
         default, or the plan's stall timeout if longer) the run is stopped: the server is
-        not keeping up with the stream. A loop blocked once for a few stall timeouts is
-        not stopped for (its backlog drains in ms, and the recognizer sees it all); a
-        server already behind when drilling began is not seen, a growing wait is.
+        not keeping up with the stream, or the robot sends late. A loop blocked once for a
+        few stall timeouts is not stopped for (its backlog drains in ms, and the recognizer
+        sees it all); a server already behind when drilling began is not seen, a growing wait is.
 
-        ``t_s`` must be the robot's clock: a client that sends its samples slower than their
-        times say (a slow replay) looks like a server falling behind. Returns the lag in s.
+        ``t_s`` must be the robot's clock: a client that sends its samples later than their
+        times say (a paused sender, a slow replay) is stopped the same way; the server cannot
+        tell its own queue from the robot's. Returns the lag in s.
         """
         offset = arrived_s - t_s
         base = lr.lag_base_s
@@ -779,10 +780,10 @@ class RunManager:
         if lag >= limit and not lr.stopped:
             self.halt(
                 lr,
-                f"the server fell behind the stream: samples reach the recognizer "
-                f"{lag * 1e3:.0f} ms later than when drilling began (limit {limit * 1e3:.0f} "
-                f"ms), so its states and stop would come late; too many sessions for this "
-                f"server",
+                f"the samples arrive late: they reach the recognizer {lag * 1e3:.0f} ms "
+                f"later than when drilling began (limit {limit * 1e3:.0f} ms), so its states "
+                f"and stop would come late; the server is not keeping up with its sessions, "
+                f"or the robot sends its samples late",
                 origin="lag",
             )
         return lag

@@ -318,7 +318,7 @@ def test_a_server_that_cannot_keep_up_stops_the_run_instead_of_recognizing_late(
     stop = lag_stops[0]
     print(f"lag STOP at sample {stop['n_samples']}: {stop['reason']}")
     assert stop["stop"]
-    assert stop["reason"].startswith("the server fell behind the stream")
+    assert stop["reason"].startswith("the samples arrive late")
     assert "limit 500 ms" in stop["reason"]
     assert not any(a.get("watchdog") for a in answers)  # not blamed on the robot
     # the lag grows 5 ms a message (15 ms handling, 10 ms apart): 0.5 s after ~100 messages
@@ -335,4 +335,4 @@ def test_a_server_that_cannot_keep_up_stops_the_run_instead_of_recognizing_late(
             lambda: http.get(f"/api/runs/{run_id}").json().get("stop"), 10, "the stop stored"
         )
         run = http.get(f"/api/runs/{run_id}").json()
-    assert run["reason"].startswith("the server fell behind the stream")
+    assert run["reason"].startswith("the samples arrive late")

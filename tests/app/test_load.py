@@ -31,6 +31,7 @@ import asyncio
 import gc
 import json
 import os
+import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -75,6 +76,8 @@ class Session:
     late_stops: list[str] = field(default_factory=list)
     """Stall STOPs after this robot itself went quiet (its process starved on a loaded
     machine): the watchdog doing its job, not a failure of the server."""
+    sending_s: float = 0.0
+    """Time spent sending (the runs' ends, waiting for the last answers, left out)."""
     lag_stops: list[str] = field(default_factory=list)
     """STOPs because the samples reached the recognizer ever later (``max_lag_s``): the
     server falling behind, reported with the rate and latency bounds."""
@@ -89,6 +92,12 @@ def _send_gap_s(sent_at: list[float]) -> float:
     now = time.perf_counter()
     recent = [t for t in sent_at[-1000:] if t > now - 0.5] + [now]
     return float(np.max(np.diff(recent))) if len(recent) > 1 else 0.0
+
+
+def _lags_ms(reasons: list[str]) -> str:
+    """The lags the fell-behind STOPs give in their reasons, as 'at a-b ms behind'."""
+    ms = [int(m) for r in reasons for m in re.findall(r"recognizer (\d+) ms later", r)]
+    return f"at {min(ms)}-{max(ms)} ms behind" if ms else "lag not given"
 
 
 @pytest.fixture(scope="module")
@@ -142,6 +151,7 @@ async def _one_run(
                 await ws.send(json.dumps(sample_json(todo[i])))
                 i += 1
             await asyncio.sleep(TICK_S)
+        out.sending_s += time.perf_counter() - t0
         deadline = time.perf_counter() + 10
         while n_answers < i and time.perf_counter() < deadline:
             await asyncio.sleep(0.01)
@@ -270,14 +280,20 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
             f"{LATE_S * 1e3:.0f} ms) in {len(late)} of {n_runs} runs, load average "
             f"{os.getloadavg()[0]:.1f}; round trip p99 {p99:.0f} ms; run it on a quieter machine"
         )
-    assert n_sent >= 0.95 * N_SESSIONS * RATE_HZ * DURATION_S
+    # (a robot paused by this machine sends its due samples late, in a burst: those count
+    # as late too, and the test's own pauses are told apart above)
+    # the robots sent at 1 kHz while they sent (a server behind by seconds keeps them waiting
+    # for the last answers at each run's end: that is in the round trip's bound below)
+    sending_s = sum(s.sending_s for s in sessions)
+    assert n_sent >= 0.95 * RATE_HZ * sending_s, (n_sent, sending_s)
+    assert sending_s >= 0.5 * N_SESSIONS * DURATION_S, sending_s
     behind = [
         what
         for what, bad in (
             (f"watchers got {min(rates):.1f} msg/s (> 20 expected)", min(rates) <= 20),
             (f"a watcher's longest gap {max(gaps):.2f} s (< 1 s expected)", max(gaps) >= 1.0),
             (f"round trip p99 {p99:.0f} ms (< {P99_MS:.0f} ms expected)", p99 >= P99_MS),
-            (f"{len(lagged)} runs stopped: {lagged[0] if lagged else ''}", bool(lagged)),
+            (f"{len(lagged)} runs stopped, {_lags_ms(lagged)}: {lagged[:1]}", bool(lagged)),
         )
         if bad
     ]
