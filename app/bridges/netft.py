@@ -16,7 +16,9 @@ so the recognizer integrates the plan's feed. It prints every state change and t
 Choices fixed here:
 
 - **Time.** With ``rate_hz`` (the box's configured RDT rate) a sample's time is
-  ``(rdt_sequence - first) / rate_hz``: exact and immune to network jitter. Without it, the
+  ``(rdt_sequence - first) / rate_hz``: exact and immune to network jitter, if it is the
+  box's true rate (one set above it makes the times run slow, and the live endpoint stops a
+  run whose samples arrive ever later, "the samples arrive late"). Without it, the
   time is the bridge's monotonic clock at receipt (nudged by 1 us when two packets arrive
   within the clock's resolution, since times must increase).
 - **Order.** A record whose ``rdt_sequence`` is not after the previous one (a duplicate or a
@@ -293,7 +295,8 @@ class BridgeConfig:
     counts_per_force, counts_per_torque : float
         From the box's calibration page (counts per N, per N m).
     rate_hz : float or None
-        The box's RDT output rate; gives sample times from the sequence numbers.
+        The box's RDT output rate, as set on the box; gives sample times from the sequence
+        numbers.
     batch_s : float
         Forwarding period (s): the samples gathered in it go in messages of at most
         ``max_batch`` samples.
