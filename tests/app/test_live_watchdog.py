@@ -14,11 +14,12 @@ client's own lateness over the same wait (tests/app/timing.py).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import json
 import threading
 import time
-from collections.abc import Callable, Coroutine, Iterator
+from collections.abc import AsyncIterator, Callable, Coroutine, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -136,6 +137,26 @@ async def _reader(ws: ClientConnection, into: list[dict[str, Any]]) -> None:
         into.append(a)
 
 
+@contextlib.asynccontextmanager
+async def _at_the_cortex(
+    server: _Server, plan: dict[str, Any], samples: list[Sample], start: int
+) -> AsyncIterator[tuple[ClientConnection, list[dict[str, Any]]]]:
+    """A live connection to ``plan`` whose robot has sent every sample before ``start`` at
+    once (to the cortex), its answers read into the list as they come."""
+    async with connect(
+        server.ws_url(f"/api/plans/{plan['id']}/live"), compression=None, max_queue=None
+    ) as ws:
+        answers: list[dict[str, Any]] = []
+        reading = asyncio.create_task(_reader(ws, answers))
+        for i in range(0, start, 100):
+            await ws.send(batch_text(samples[i : min(i + 100, start)]))
+        await asyncio.sleep(0.05)
+        try:
+            yield ws, answers
+        finally:
+            reading.cancel()
+
+
 async def _real_time(
     ws: ClientConnection, samples: list[Sample], first: int, n: int
 ) -> tuple[float, float]:
@@ -172,14 +193,7 @@ def test_a_blocked_server_loop_is_not_a_stall_of_the_robot(
     sent = start + 1400
 
     async def trial() -> tuple[list[dict[str, Any]], float, int] | None:
-        async with connect(
-            server.ws_url(f"/api/plans/{plan['id']}/live"), compression=None, max_queue=None
-        ) as ws:
-            answers: list[dict[str, Any]] = []
-            reading = asyncio.create_task(_reader(ws, answers))
-            for i in range(0, start, 100):  # to the cortex at once
-                await ws.send(batch_text(samples[i : min(i + 100, start)]))
-            await asyncio.sleep(0.05)
+        async with _at_the_cortex(server, plan, samples, start) as (ws, answers):
             gap0, _ = await _real_time(ws, samples, start, 200)
             server.block(BLOCK_S, again_after_s=0.005)
             gap1, _ = await _real_time(ws, samples, start + 200, 1200)
@@ -189,7 +203,6 @@ def test_a_blocked_server_loop_is_not_a_stall_of_the_robot(
                 if time.perf_counter() > wait_end:
                     break
                 await asyncio.sleep(0.005)
-            reading.cancel()
         if max(gap0, gap1) >= CLIENT_PAUSE_S:  # this client stalled its own stream
             print(f"this client paused {max(gap0, gap1) * 1e3:.0f} ms itself: run again")
             return None
@@ -228,14 +241,7 @@ def test_a_robot_that_goes_silent_is_stopped_even_while_the_loop_is_held_up(
     block_s = 0.15
 
     async def trial() -> tuple[dict[str, Any], float, float] | None:
-        async with connect(
-            server.ws_url(f"/api/plans/{plan['id']}/live"), compression=None, max_queue=None
-        ) as ws:
-            answers: list[dict[str, Any]] = []
-            reading = asyncio.create_task(_reader(ws, answers))
-            for i in range(0, start, 100):
-                await ws.send(batch_text(samples[i : min(i + 100, start)]))
-            await asyncio.sleep(0.05)
+        async with _at_the_cortex(server, plan, samples, start) as (ws, answers):
             async with LatenessProbe() as probe:
                 gap, t_last = await _real_time(ws, samples, start, 300)
                 await asyncio.sleep(max(0.0, t_last + 0.02 - time.perf_counter()))
@@ -246,7 +252,6 @@ def test_a_robot_that_goes_silent_is_stopped_even_while_the_loop_is_held_up(
                         break
                     await asyncio.sleep(0.001)
                 t_stop = time.perf_counter()
-            reading.cancel()
         if gap >= CLIENT_PAUSE_S:
             print(f"this client paused {gap * 1e3:.0f} ms itself: run again")
             return None
@@ -290,14 +295,7 @@ def test_a_server_that_cannot_keep_up_stops_the_run_instead_of_recognizing_late(
     monkeypatch.setattr(manager, "check_order", slow_check_order)
 
     async def trial() -> tuple[list[dict[str, Any]], float] | None:
-        async with connect(
-            server.ws_url(f"/api/plans/{plan['id']}/live"), compression=None, max_queue=None
-        ) as ws:
-            answers: list[dict[str, Any]] = []
-            reading = asyncio.create_task(_reader(ws, answers))
-            for i in range(0, start, 100):  # to the cortex at once
-                await ws.send(batch_text(samples[i : min(i + 100, start)]))
-            await asyncio.sleep(0.05)
+        async with _at_the_cortex(server, plan, samples, start) as (ws, answers):
             slow.set()
             try:
                 gap, _ = await _real_time(ws, samples, start, n)
@@ -306,7 +304,6 @@ def test_a_server_that_cannot_keep_up_stops_the_run_instead_of_recognizing_late(
                     await asyncio.sleep(0.005)
             finally:
                 slow.clear()
-            reading.cancel()
         if gap >= CLIENT_PAUSE_S:
             print(f"this client paused {gap * 1e3:.0f} ms itself: run again")
             return None
