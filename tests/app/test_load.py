@@ -280,10 +280,10 @@ def test_eight_sessions_at_1_khz_for_60_s_and_four_watchers(
             f"{LATE_S * 1e3:.0f} ms) in {len(late)} of {n_runs} runs, load average "
             f"{os.getloadavg()[0]:.1f}; round trip p99 {p99:.0f} ms; run it on a quieter machine"
         )
-    # (a robot paused by this machine sends its due samples late, in a burst: those count
-    # as late too, and the test's own pauses are told apart above)
     # the robots sent at 1 kHz while they sent (a server behind by seconds keeps them waiting
-    # for the last answers at each run's end: that is in the round trip's bound below)
+    # for the last answers at each run's end: that is in the round trip's bound below; a
+    # robot paused by this machine sends its due samples late, in a burst, which the server
+    # sees as late samples too)
     sending_s = sum(s.sending_s for s in sessions)
     assert n_sent >= 0.95 * RATE_HZ * sending_s, (n_sent, sending_s)
     assert sending_s >= 0.5 * N_SESSIONS * DURATION_S, sending_s
