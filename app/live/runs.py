@@ -176,8 +176,9 @@ class LiveRun:
         """Set by the connection: how a stop outside an answer reaches the client."""
         self.task: asyncio.Task[None] | None = None
         self.lag_base_s: float | None = None
-        """The least (arrival - sample time) of this connection's messages since drilling
-        began, in s (monotonic clock minus the robot's): see :meth:`RunManager.check_lag`."""
+        """The reference (arrival - sample time) of this connection's messages, in s
+        (monotonic clock minus the robot's): the last message's while the run is not drilling,
+        the least since drilling began; see :meth:`RunManager.check_lag`."""
 
     @property
     def stopped(self) -> bool:
